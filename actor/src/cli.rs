@@ -1,0 +1,243 @@
+//! `actor step` (drive a task over stdin/stdout JSON lines) and `actor bench` (task cost over physics).
+
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64;
+use serde_json::json;
+
+use crate::task::{Env, EnvError, EnvOptions, find_task};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "actor",
+    version,
+    about = "Actor process: owns one Gymnasium-v5 MuJoCo environment"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Step a task with actions read from stdin, one JSON array per line; writes JSON lines.
+    ///
+    /// Output: first {"reset":true,"obs":[...]}, then for each action
+    /// {"obs":[...],"reward":r,"terminated":b,"truncated":b}; after a step that terminated or
+    /// truncated, another {"reset":true,"obs":[...]} line. Floats round-trip exactly.
+    Step(StepArgs),
+    /// Env-steps/s of a task against a bare loop of frame_skip mj_step calls on the same model.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TaskArgs {
+    /// Task name: Hopper, HalfCheetah, Walker2d, Swimmer, Reacher, InvertedPendulum,
+    /// InvertedDoublePendulum (case-insensitive, "-v5" suffix accepted).
+    #[arg(long)]
+    pub task: String,
+    /// Seed of the reset-noise RNG.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
+    #[arg(long, value_name = "DIR")]
+    pub assets: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct StepArgs {
+    #[command(flatten)]
+    pub task: TaskArgs,
+    /// Every reset puts qpos = qpos0 and qvel = 0 exactly (Reacher's goal at its qpos0 too).
+    #[arg(long)]
+    pub zero_reset_noise: bool,
+    /// Time limit in steps [default: Gymnasium's, 1000 or Reacher's 50].
+    #[arg(long, value_name = "N")]
+    pub max_episode_len: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub task: TaskArgs,
+    /// Env steps per measured round (three rounds each for the task and the bare loop).
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: usize,
+}
+
+/// An error with the exit code it deserves: 2 for usage and input errors, 1 otherwise.
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+impl Failure {
+    fn usage(error: impl Into<anyhow::Error>) -> Failure {
+        Failure {
+            code: 2,
+            error: error.into(),
+        }
+    }
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(error: anyhow::Error) -> Failure {
+        Failure { code: 1, error }
+    }
+}
+
+/// Runs the parsed command line and reports a failure on stderr.
+pub fn main_with(cli: Cli) -> ExitCode {
+    let result = match cli.command {
+        Command::Step(args) => step(&args),
+        Command::Bench(args) => bench(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            eprintln!("actor: error: {:#}", f.error);
+            ExitCode::from(f.code)
+        }
+    }
+}
+
+fn make_env(args: &TaskArgs, options: EnvOptions) -> Result<Env, Failure> {
+    let spec = find_task(&args.task).map_err(Failure::usage)?;
+    let options = EnvOptions {
+        assets: args.assets.clone(),
+        seed: args.seed,
+        ..options
+    };
+    Env::new(spec, &options).map_err(|e| match e {
+        EnvError::Param(_) | EnvError::EpisodeLen => Failure::usage(e),
+        other => Failure::from(anyhow::Error::new(other)),
+    })
+}
+
+fn step(args: &StepArgs) -> Result<(), Failure> {
+    let options = EnvOptions {
+        zero_reset_noise: args.zero_reset_noise,
+        max_episode_len: args.max_episode_len,
+        ..EnvOptions::default()
+    };
+    let mut env = make_env(&args.task, options)?;
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    let mut emit = |value: serde_json::Value| -> Result<(), Failure> {
+        writeln!(out, "{value}")
+            .and_then(|_| out.flush())
+            .context("writing to stdout")?;
+        Ok(())
+    };
+    emit(json!({"reset": true, "obs": env.reset()}))?;
+    for (i, line) in std::io::stdin().lock().lines().enumerate() {
+        let number = i + 1;
+        let line = line.with_context(|| format!("reading stdin line {number}"))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let action: Vec<f64> = serde_json::from_str(&line).map_err(|e| {
+            Failure::usage(anyhow::anyhow!(
+                "stdin line {number}: expected a JSON array of {} numbers ({e})",
+                env.act_dim()
+            ))
+        })?;
+        let step = env
+            .step(&action)
+            .map_err(|e| Failure::usage(anyhow::anyhow!("stdin line {number}: {e}")))?;
+        emit(json!({
+            "obs": env.obs(),
+            "reward": step.reward,
+            "terminated": step.terminated,
+            "truncated": step.truncated,
+        }))?;
+        if step.terminated || step.truncated {
+            emit(json!({"reset": true, "obs": env.reset()}))?;
+        }
+    }
+    Ok(())
+}
+
+fn bench(args: &BenchArgs) -> Result<(), Failure> {
+    if args.steps == 0 {
+        return Err(Failure::usage(anyhow::anyhow!("--steps must be ≥ 1")));
+    }
+    let mut env = make_env(&args.task, EnvOptions::default())?;
+    let mut bare = make_env(&args.task, EnvOptions::default())?;
+    let (low, high) = env.action_bounds();
+    let (low, high) = (low.to_vec(), high.to_vec());
+    let act_dim = env.act_dim();
+    let mut rng = Pcg64::seed_from_u64(args.task.seed);
+    let actions: Vec<f64> = (0..args.steps * act_dim)
+        .map(|i| {
+            let k = i % act_dim;
+            low[k] + (high[k] - low[k]) * rng.random::<f64>()
+        })
+        .collect();
+
+    // The bare loop resets where the task did, so both see the same kind of states.
+    let mut resets = Vec::new();
+    let mut env_best = f64::INFINITY;
+    let mut bare_best = f64::INFINITY;
+    let frame_skip = env.spec().frame_skip;
+    for _round in 0..3 {
+        resets.clear();
+        let start = Instant::now();
+        env.reset();
+        for (t, action) in actions.chunks_exact(act_dim).enumerate() {
+            let step = env.step(action).context("stepping the task")?;
+            if step.terminated || step.truncated {
+                env.reset();
+                resets.push(t);
+            }
+        }
+        env_best = env_best.min(start.elapsed().as_secs_f64());
+
+        let data = bare.mujoco();
+        let start = Instant::now();
+        data.reset();
+        data.forward();
+        let mut next_reset = resets.iter().peekable();
+        for (t, action) in actions.chunks_exact(act_dim).enumerate() {
+            data.ctrl_mut().copy_from_slice(action);
+            for _ in 0..frame_skip {
+                data.step();
+            }
+            if next_reset.peek() == Some(&&t) {
+                next_reset.next();
+                data.reset();
+                data.forward();
+            }
+        }
+        bare_best = bare_best.min(start.elapsed().as_secs_f64());
+    }
+    let env_sps = args.steps as f64 / env_best;
+    let bare_sps = args.steps as f64 / bare_best;
+    let ratio = env_sps / bare_sps;
+    let task = env.spec().gym_id();
+    println!(
+        "{task}: task {env_sps:.0} env-steps/s, bare mj_step loop {bare_sps:.0} env-steps/s \
+         (frame_skip {frame_skip}), ratio {ratio:.3}; best of 3 rounds of {} steps, {} resets a round",
+        args.steps,
+        resets.len()
+    );
+    println!(
+        "{}",
+        json!({
+            "task": task,
+            "steps": args.steps,
+            "resets": resets.len(),
+            "env_steps_per_s": env_sps,
+            "bare_steps_per_s": bare_sps,
+            "ratio": ratio,
+        })
+    );
+    Ok(())
+}

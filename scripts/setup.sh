@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Fetches MuJoCo's C library and Gymnasium's v5 model files from pinned PyPI wheels into third_party/.
+# Idempotent: when everything is in place and matches scripts/third_party.sha256 it returns at once.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+tp="$root/third_party"
+sums="$root/scripts/third_party.sha256"
+reqs="$root/scripts/requirements.txt"
+
+die() { echo "setup: $*" >&2; exit 1; }
+
+verified() { (cd "$tp" && sha256sum --check --quiet --status "$sums") 2>/dev/null && [ -L "$tp/mujoco/lib/libmujoco.so" ]; }
+
+if verified; then
+  exit 0
+fi
+
+command -v python3 >/dev/null || die "python3 not found; install Python 3 with pip (e.g. apt-get install python3 python3-pip)"
+python3 -m pip --version >/dev/null 2>&1 || die "pip not found for python3; install it (e.g. apt-get install python3-pip)"
+
+wheels="$tp/wheels"
+mkdir -p "$wheels"
+echo "setup: fetching pinned wheels (mujoco 3.17.0, gymnasium 1.4.0) into $wheels"
+# The platform flags pick the manylinux cp311 wheel whatever the local Python is; nothing is installed.
+if ! python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.11 \
+    --platform manylinux_2_28_x86_64 --require-hashes -r "$reqs" -d "$wheels"; then
+  die "could not download the pinned wheels from PyPI; check that the package registry is reachable (pip config, proxy) and retry"
+fi
+
+python3 - "$wheels" "$tp" <<'PY'
+import pathlib, sys, zipfile
+wheels, tp = map(pathlib.Path, sys.argv[1:])
+def extract(pattern, prefix, dest):
+    [wheel] = sorted(wheels.glob(pattern))
+    with zipfile.ZipFile(wheel) as z:
+        for name in z.namelist():
+            if name.startswith(prefix) and not name.endswith("/"):
+                out = dest / name[len(prefix):]
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_bytes(z.read(name))
+extract("mujoco-3.17.0-*.whl", "mujoco/libmujoco.so.3.17.0", tp / "mujoco/lib/libmujoco.so.3.17.0")
+extract("gymnasium-1.4.0-*.whl", "gymnasium/envs/mujoco/assets/", tp / "assets")
+PY
+ln -sfn libmujoco.so.3.17.0 "$tp/mujoco/lib/libmujoco.so"
+
+if ! (cd "$tp" && sha256sum --check --quiet "$sums"); then
+  die "extracted files do not match scripts/third_party.sha256; delete third_party/ and rerun"
+fi
+echo "setup: MuJoCo 3.17.0 in third_party/mujoco/lib, Gymnasium 1.4.0 model files in third_party/assets"

@@ -1,0 +1,98 @@
+//! Helpers for the integration tests in `tests/tests/`.
+
+use std::path::{Path, PathBuf};
+
+/// Path of a workspace binary (`actor`, `learner`, `orchestrator`) built next to this test.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile> dir");
+    let path = dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: build the binaries first (`cargo build --workspace --bins`; `make test` does)",
+        path.display()
+    );
+    path
+}
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("repo root")
+        .to_path_buf()
+}
+
+/// One recorded Gymnasium trace (see tests/gymnasium/make_fixtures.py).
+#[derive(Debug, serde::Deserialize)]
+pub struct Fixture {
+    pub task: String,
+    pub max_episode_len: usize,
+    pub actions: Vec<Vec<f64>>,
+    pub transcript: Vec<Line>,
+}
+
+/// A line of `actor step`'s output: a reset, or a step.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct Line {
+    #[serde(default)]
+    pub reset: bool,
+    pub obs: Vec<f64>,
+    #[serde(default)]
+    pub reward: Option<f64>,
+    #[serde(default)]
+    pub terminated: Option<bool>,
+    #[serde(default)]
+    pub truncated: Option<bool>,
+}
+
+pub fn fixture_paths() -> Vec<PathBuf> {
+    let dir = repo_root().join("tests/fixtures/gymnasium");
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
+        .map(|entry| entry.expect("dir entry").path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    paths.sort();
+    paths
+}
+
+pub fn load_fixture(path: &Path) -> Fixture {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Largest absolute deviation between two transcripts; panics on a structural difference
+/// (line count, reset placement, termination or truncation flags, observation length).
+pub fn max_deviation(task: &str, want: &[Line], got: &[Line]) -> f64 {
+    assert_eq!(want.len(), got.len(), "{task}: transcript lengths differ");
+    let mut worst: f64 = 0.0;
+    for (i, (w, g)) in want.iter().zip(got).enumerate() {
+        assert_eq!(w.reset, g.reset, "{task} line {i}: reset differs");
+        assert_eq!(
+            w.terminated, g.terminated,
+            "{task} line {i}: terminated differs"
+        );
+        assert_eq!(
+            w.truncated, g.truncated,
+            "{task} line {i}: truncated differs"
+        );
+        assert_eq!(
+            w.obs.len(),
+            g.obs.len(),
+            "{task} line {i}: obs length differs"
+        );
+        for (a, b) in w.obs.iter().zip(&g.obs) {
+            worst = worst.max((a - b).abs());
+        }
+        if let (Some(a), Some(b)) = (w.reward, g.reward) {
+            worst = worst.max((a - b).abs());
+        }
+        assert!(!worst.is_nan(), "{task} line {i}: NaN");
+    }
+    worst
+}
