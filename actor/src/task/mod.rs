@@ -225,7 +225,7 @@ impl TaskSpec {
         ];
         for (name, range) in ranges {
             if let Some((lo, hi)) = range
-                && !(lo < hi)
+                && lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less)
             {
                 return Err(EnvError::Param(format!(
                     "{name} = [{lo}, {hi}] must have low < high (±inf allowed, NaN not)"
@@ -666,9 +666,13 @@ impl Env {
                     && inside(qpos[2], self.params.healthy_angle_range)
             }
             Health::PoleUpright => {
-                qpos.iter().chain(qvel.iter()).all(|x| x.is_finite()) && !(qpos[1].abs() > 0.2)
+                qpos.iter().chain(qvel.iter()).all(|x| x.is_finite()) && qpos[1].abs() <= 0.2
             }
-            Health::TipAbove => !(self.data.site_xpos()[0][2] <= 1.0),
+            Health::TipAbove => {
+                // Gymnasium terminates on `y <= 1`, which a NaN height never satisfies.
+                let y = self.data.site_xpos()[0][2];
+                y > 1.0 || y.is_nan()
+            }
         }
     }
 

@@ -1,0 +1,36 @@
+# Quick start: `make up` (set-up, release build, the main job) and `make test` (set-up, whole suite).
+CARGO ?= cargo
+TASK ?= Hopper
+
+.PHONY: up test setup build lint bench fixtures clean
+
+setup:
+	scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --workspace --bins
+
+# The distributed runtime does not exist yet, so the main job today is the task benchmark.
+up: build
+	target/release/actor bench --task $(TASK)
+
+# Integration tests spawn the real binaries, so build them first.
+test: setup
+	$(CARGO) build --workspace --bins
+	$(CARGO) test --workspace
+
+lint: setup
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+bench: build
+	for t in Hopper Walker2d HalfCheetah Swimmer Reacher InvertedPendulum InvertedDoublePendulum; do \
+		target/release/actor bench --task $$t --steps 20000 || exit 1; done
+
+# Re-records tests/fixtures/gymnasium/ with the real Gymnasium in a throwaway venv.
+fixtures:
+	tests/gymnasium/make_fixtures.sh
+
+clean:
+	$(CARGO) clean
+	rm -rf third_party
