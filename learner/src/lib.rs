@@ -1,2 +1,12 @@
-//! The learner. Its PPO update (networks, advantages, clipped epochs, Adam) is the next piece of
-//! work; until it exists the binary says so instead of pretending to train.
+//! The learner: turns rollouts into a new policy. [`ppo`] holds the update (read it top to
+//! bottom); [`advantage`], [`adam`], [`backward`] and [`reward_scale`] are its parts; [`bench`]
+//! measures it.
+
+pub mod adam;
+pub mod advantage;
+pub mod backward;
+pub mod bench;
+pub mod ppo;
+pub mod reward_scale;
+
+pub use ppo::{EpochGate, EpochReport, KlLimit, Learner, UpdateStats};

@@ -12,10 +12,10 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use mujoco_rs::prelude::*;
+pub use protocol::config::TaskParams;
 use rand::{RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
-use serde::{Deserialize, Serialize};
 
 pub use specs::TASKS;
 
@@ -103,33 +103,6 @@ pub enum ResetNoise {
     /// Reacher: arm qpos += U(−0.1, 0.1); goal drawn from U(−0.2, 0.2)² until ‖goal‖ < 0.2;
     /// qvel += U(−0.005, 0.005) with the goal's velocity zero.
     ReacherGoal,
-}
-
-/// Parameters a task exposes, under Gymnasium's keyword names. In a [`TaskSpec`]'s defaults `None`
-/// means "this task has no such parameter"; in overrides `None` means "keep the default".
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TaskParams {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub forward_reward_weight: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ctrl_cost_weight: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub healthy_reward: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub terminate_when_unhealthy: Option<bool>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub healthy_z_range: Option<(f64, f64)>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub healthy_angle_range: Option<(f64, f64)>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub healthy_state_range: Option<(f64, f64)>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reset_noise_scale: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reward_dist_weight: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reward_control_weight: Option<f64>,
 }
 
 /// A task, declared: everything that differs between the seven environments.

@@ -1,0 +1,172 @@
+//! `learner bench`: the PPO update alone on synthetic data of Hopper's shape, against the f32
+//! matrix-multiply peak nalgebra reaches on this machine, measured in the same run.
+
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+use policy::linalg::{Operand, gemm, gemm_flops};
+use policy::mlp::MlpShape;
+use policy::rollout::Rollout;
+use protocol::config::PpoConfig;
+use rand::{RngExt, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+use serde_json::json;
+
+use crate::ppo::{KlLimit, Learner};
+
+/// Figures of one benchmark case.
+#[derive(Debug, Clone, Copy)]
+pub struct Case {
+    pub update_ms: f64,
+    pub samples_epochs_per_s: f64,
+    pub gflops: f64,
+}
+
+/// A rollout of `len` steps with Hopper's dimensions, random observations and actions, episodes
+/// of 200 steps alternating termination and truncation.
+pub fn synthetic_rollout(len: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Rollout {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut normal =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.sample(StandardNormal)).collect() };
+    let mut r = Rollout::new(0, 0, obs_dim, act_dim);
+    r.obs = normal(len * obs_dim);
+    r.actions = normal(len * act_dim);
+    r.log_probs = r
+        .actions
+        .chunks_exact(act_dim)
+        .map(|a| policy::gaussian::log_prob(&vec![0.0; act_dim], &vec![0.0; act_dim], a))
+        .collect();
+    r.rewards = normal(len);
+    r.terminated = (0..len).map(|t| t % 400 == 199).collect();
+    r.truncated = (0..len).map(|t| t % 400 == 399).collect();
+    let n_trunc = r.truncated.iter().filter(|&&x| x).count();
+    r.final_obs = normal(n_trunc * obs_dim);
+    r.next_obs = normal(obs_dim);
+    r
+}
+
+/// Matrix-multiply FLOPs of one update: per epoch, forward and backward of both networks over
+/// every sample, plus the policy forward of the KL check; plus the value passes before the epochs.
+pub fn update_flops(
+    config: &PpoConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    samples: usize,
+    epochs: usize,
+) -> f64 {
+    let mlp = |shape: &MlpShape, backward: bool| -> f64 {
+        shape
+            .layers()
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                let fwd = gemm_flops(l.outputs, samples, l.inputs);
+                // Backward: dW for every layer, dX for all but the first.
+                if backward {
+                    fwd + if i > 0 { 2.0 * fwd } else { fwd }
+                } else {
+                    fwd
+                }
+            })
+            .sum()
+    };
+    let layout = Learner::new(config, obs_dim, act_dim).layout;
+    let (p, v) = (layout.policy_shape(), layout.value_shape());
+    let per_epoch = mlp(&p, true) + mlp(&v, true) + mlp(&p, false);
+    per_epoch * epochs as f64 + mlp(&v, false)
+}
+
+/// Times the update on a fresh learner; best of `reps`.
+pub fn time_update(config: &PpoConfig, rollout: &Rollout, reps: usize) -> Case {
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let mut learner = Learner::new(config, rollout.obs_dim, rollout.act_dim);
+        let start = Instant::now();
+        let stats = learner.update(std::slice::from_ref(rollout), &mut KlLimit(f64::INFINITY));
+        best = best.min(start.elapsed().as_secs_f64());
+        assert_eq!(stats.epochs_run, config.n_updates_per_iteration);
+    }
+    let epochs = config.n_updates_per_iteration;
+    let flops = update_flops(
+        config,
+        rollout.obs_dim,
+        rollout.act_dim,
+        rollout.len(),
+        epochs,
+    );
+    Case {
+        update_ms: best * 1e3,
+        samples_epochs_per_s: (rollout.len() * epochs) as f64 / best,
+        gflops: flops / best / 1e9,
+    }
+}
+
+/// The best f32 GFLOP/s of the networks' gemm (matrixmultiply, nalgebra's kernel) on square
+/// `n × n` matrices.
+pub fn peak_gflops(n: usize, reps: usize) -> f64 {
+    let a = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f32 * 0.1);
+    let b = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 13) as f32 * 0.1);
+    let mut c = DMatrix::<f32>::zeros(n, n);
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let start = Instant::now();
+        gemm(1.0, Operand::of(&a), Operand::of(&b), 0.0, c.as_mut_slice());
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    std::hint::black_box(&c);
+    gemm_flops(n, n, n) / best / 1e9
+}
+
+/// Runs both cases and prints a human summary and, last, one JSON line.
+pub fn run(reps: usize) {
+    let (obs_dim, act_dim, rollout_len) = (11, 3, 2048);
+    let rollout = synthetic_rollout(rollout_len, obs_dim, act_dim, 7);
+    let base = PpoConfig {
+        rollout_len,
+        n_updates_per_iteration: 10,
+        tanh_acts: std::env::var("BENCH_RELU").is_err(),
+        ..PpoConfig::default()
+    };
+    let batch64 = PpoConfig {
+        batchify: true,
+        batch_size: 64,
+        ..base.clone()
+    };
+    let full = PpoConfig {
+        batchify: false,
+        ..base
+    };
+    let peak = peak_gflops(512, 5);
+    let mb = time_update(&batch64, &rollout, reps);
+    let fb = time_update(&full, &rollout, reps);
+    let fraction = mb.gflops / peak;
+    println!(
+        "PPO update, Hopper shape (obs {obs_dim}, act {act_dim}), rollout {rollout_len}, 10 epochs:\n  \
+         batch 64:   {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
+         full batch: {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
+         peak: the same f32 gemm on 512³ {:.2} GFLOP/s (one core)",
+        mb.update_ms,
+        mb.samples_epochs_per_s,
+        mb.gflops,
+        100.0 * fraction,
+        fb.update_ms,
+        fb.samples_epochs_per_s,
+        fb.gflops,
+        100.0 * fb.gflops / peak,
+        peak
+    );
+    println!(
+        "{}",
+        json!({
+            "gflops": mb.gflops,
+            "peak_gflops": peak,
+            "fraction_of_peak": fraction,
+            "update_ms": mb.update_ms,
+            "samples_epochs_per_s": mb.samples_epochs_per_s,
+            "full_batch_gflops": fb.gflops,
+            "full_batch_fraction_of_peak": fb.gflops / peak,
+            "full_batch_update_ms": fb.update_ms,
+        })
+    );
+}

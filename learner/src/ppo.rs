@@ -1,0 +1,563 @@
+//! The PPO update, top to bottom: normalize observations with the snapshot the rollouts were
+//! collected with, scale rewards, value the states, estimate advantages, then run
+//! `n_updates_per_iteration` epochs of the clipped surrogate with Adam, asking an [`EpochGate`]
+//! after each epoch whether to go on.
+//!
+//! Choices where implementations differ (all documented in README):
+//! - advantages are normalized per minibatch (mean 0, population std 1; with batchify = false the
+//!   minibatch is the whole rollout);
+//! - value loss is ½·mean((V − return)²), no value clipping; the two networks share no parameters,
+//!   so it only moves the value network;
+//! - gradients are clipped by global L2 norm per network (policy incl. log_std, and value), as two
+//!   separate optimizers would;
+//! - approximate KL and clip fraction are measured over the whole rollout after each epoch with
+//!   the (r − 1) − ln r estimator;
+//! - observation statistics are updated with the rollout's raw observations after the update, so a
+//!   rollout is always normalized with the statistics its actor used.
+
+use nalgebra::DMatrix;
+use policy::layout::PolicyLayout;
+use policy::mlp::ForwardCache;
+use policy::normalizer::{ObsStats, RunningMeanStd};
+use policy::rollout::Rollout;
+use policy::snapshot::PolicySnapshot;
+use policy::{Activation, gaussian};
+use protocol::config::{AdvantageCalc, PpoConfig};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64;
+
+use crate::adam::Adam;
+use crate::advantage;
+use crate::backward::backward;
+use crate::reward_scale::RewardScaler;
+
+/// What the learner reports after each epoch; the gate answers whether to run another.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpochReport {
+    /// 0-based iteration (the version of the policy that collected the rollout).
+    pub iteration: u64,
+    /// 1-based epoch just finished.
+    pub epoch: usize,
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+}
+
+/// Decides after each epoch whether the iteration's epochs go on. In one process this is a
+/// [`KlLimit`]; in the distributed runtime the orchestrator answers.
+pub trait EpochGate {
+    fn keep_going(&mut self, report: &EpochReport) -> bool;
+}
+
+/// Stops once approx_kl exceeds the limit (`max_kl_divergence`).
+#[derive(Debug, Clone, Copy)]
+pub struct KlLimit(pub f64);
+
+impl EpochGate for KlLimit {
+    fn keep_going(&mut self, report: &EpochReport) -> bool {
+        report.approx_kl <= self.0
+    }
+}
+
+/// One update's figures (losses are means over the minibatches of the last epoch run).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UpdateStats {
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+    pub epochs_run: usize,
+    /// The gate stopped the epochs before n_updates_per_iteration.
+    pub kl_early_stop: bool,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub lr: f64,
+    /// Mean policy std during the collected rollout.
+    pub std: f64,
+    /// Minibatch steps skipped because the loss or gradient was not finite.
+    pub skipped_steps: usize,
+    pub samples: usize,
+}
+
+/// A minibatch, ready for [`loss_and_grad`]: normalized observations and actions as columns.
+#[derive(Debug, Clone)]
+pub struct Minibatch {
+    pub obs: DMatrix<f32>,
+    pub actions: DMatrix<f32>,
+    pub old_log_probs: Vec<f32>,
+    pub advantages: Vec<f32>,
+    pub returns: Vec<f32>,
+}
+
+/// The parts of the PPO loss of one minibatch.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Loss {
+    pub policy: f64,
+    pub value: f64,
+    pub entropy: f64,
+    /// policy + value − ent_coeff · entropy.
+    pub total: f64,
+}
+
+/// Scratch space of the forward passes, kept between minibatches.
+#[derive(Debug, Clone)]
+pub struct Scratch {
+    policy: ForwardCache,
+    value: ForwardCache,
+}
+
+impl Scratch {
+    pub fn new(layout: &PolicyLayout) -> Scratch {
+        Scratch {
+            policy: ForwardCache::new(layout.obs_dim, 0),
+            value: ForwardCache::new(layout.obs_dim, 0),
+        }
+    }
+}
+
+/// The PPO loss of a minibatch and, when `grad` is given, its gradient w.r.t. every parameter
+/// (log_std's gradient is zero unless `learn_std`).
+pub fn loss_and_grad(
+    layout: &PolicyLayout,
+    params: &[f32],
+    mb: &Minibatch,
+    clip: f64,
+    ent_coeff: f64,
+    learn_std: bool,
+    scratch: &mut Scratch,
+    grad: Option<&mut [f32]>,
+) -> Loss {
+    let batch = mb.obs.ncols();
+    let n = batch as f32;
+    let (act_dim, clip) = (layout.act_dim, clip as f32);
+    let log_std = &params[layout.log_std_range()];
+
+    // Policy: clipped surrogate on r = π(a|s) / π_old(a|s).
+    scratch.policy.input_mut(batch).copy_from(&mb.obs);
+    let policy_shape = layout.policy_shape();
+    policy_shape.forward(&params[layout.policy_range()], &mut scratch.policy);
+    let mean = scratch.policy.output();
+    let mut d_mean = DMatrix::<f32>::zeros(act_dim, batch);
+    let mut d_log_std = vec![0.0f32; act_dim];
+    let inv_std: Vec<f32> = log_std.iter().map(|ls| (-ls).exp()).collect();
+    let mut policy_loss = 0.0f64;
+    for i in 0..batch {
+        let (mu, a) = (mean.column(i), mb.actions.column(i));
+        let log_prob = gaussian::log_prob(mu.as_slice(), log_std, a.as_slice());
+        let ratio = (log_prob - mb.old_log_probs[i]).exp();
+        let adv = mb.advantages[i];
+        let unclipped = -adv * ratio;
+        let clipped = -adv * ratio.clamp(1.0 - clip, 1.0 + clip);
+        policy_loss += unclipped.max(clipped) as f64;
+        // d loss_i / d log_prob_i: the clipped branch is flat in r.
+        let d_log_prob = if unclipped >= clipped {
+            -adv * ratio / n
+        } else {
+            0.0
+        };
+        for j in 0..act_dim {
+            let z = (a[j] - mu[j]) * inv_std[j];
+            d_mean[(j, i)] = d_log_prob * z * inv_std[j];
+            d_log_std[j] += d_log_prob * (z * z - 1.0);
+        }
+    }
+    policy_loss /= batch as f64;
+    let entropy = gaussian::entropy(log_std) as f64;
+
+    // Value: ½ · mean squared error to the returns.
+    scratch.value.input_mut(batch).copy_from(&mb.obs);
+    let value_shape = layout.value_shape();
+    value_shape.forward(&params[layout.value_range()], &mut scratch.value);
+    let values = scratch.value.output();
+    let mut d_value = DMatrix::<f32>::zeros(1, batch);
+    let mut value_loss = 0.0f64;
+    for i in 0..batch {
+        let err = values[(0, i)] - mb.returns[i];
+        value_loss += 0.5 * (err * err) as f64;
+        d_value[(0, i)] = err / n;
+    }
+    value_loss /= batch as f64;
+
+    if let Some(grad) = grad {
+        backward(
+            &policy_shape,
+            &params[layout.policy_range()],
+            &scratch.policy,
+            d_mean,
+            &mut grad[layout.policy_range()],
+        );
+        let g_log_std = &mut grad[layout.log_std_range()];
+        for (g, d) in g_log_std.iter_mut().zip(&d_log_std) {
+            // The entropy bonus −c·Σ log_std contributes −c to each.
+            *g = if learn_std { d - ent_coeff as f32 } else { 0.0 };
+        }
+        backward(
+            &value_shape,
+            &params[layout.value_range()],
+            &scratch.value,
+            d_value,
+            &mut grad[layout.value_range()],
+        );
+    }
+    Loss {
+        policy: policy_loss,
+        value: value_loss,
+        entropy,
+        total: policy_loss + value_loss - ent_coeff * entropy,
+    }
+}
+
+/// Scales `grad[range]` down to an L2 norm of at most `max_norm` (PyTorch's clip_grad_norm_).
+fn clip_norm(grad: &mut [f32], max_norm: f64) {
+    let norm = grad
+        .iter()
+        .map(|&g| (g as f64) * (g as f64))
+        .sum::<f64>()
+        .sqrt();
+    let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 {
+        grad.iter_mut().for_each(|g| *g *= coef as f32);
+    }
+}
+
+/// The learner's whole state: parameters, optimizer, statistics and RNG. Checkpoints hold all of it.
+#[derive(Debug, Clone)]
+pub struct Learner {
+    pub config: PpoConfig,
+    pub layout: PolicyLayout,
+    pub params: Vec<f32>,
+    pub adam: Adam,
+    pub obs_rms: RunningMeanStd,
+    pub reward_scaler: RewardScaler,
+    pub rng: Pcg64,
+    /// Updates done = version of the current policy.
+    pub iteration: u64,
+    /// Environment steps learned from.
+    pub global_step: u64,
+}
+
+impl Learner {
+    pub fn new(config: &PpoConfig, obs_dim: usize, act_dim: usize) -> Learner {
+        let activation = if config.tanh_acts {
+            Activation::Tanh
+        } else {
+            Activation::Relu
+        };
+        let layout = PolicyLayout {
+            obs_dim,
+            act_dim,
+            activation,
+        };
+        // A stream of its own, apart from the environments' and actors' seeds.
+        let mut rng = Pcg64::seed_from_u64(config.seed ^ 0x6c65_6172_6e65_72);
+        let params = layout.init(config.std_start, &mut rng);
+        let mut learner = Learner {
+            config: config.clone(),
+            layout,
+            adam: Adam::new(params.len()),
+            params,
+            obs_rms: RunningMeanStd::new(obs_dim),
+            reward_scaler: RewardScaler::new(config.gamma),
+            rng,
+            iteration: 0,
+            global_step: 0,
+        };
+        learner.set_scheduled_std();
+        learner
+    }
+
+    /// The policy actors should act with now.
+    pub fn snapshot(&self) -> PolicySnapshot {
+        PolicySnapshot {
+            version: self.iteration,
+            layout: self.layout,
+            params: self.params.clone(),
+            obs: self.obs_stats(),
+        }
+    }
+
+    fn obs_stats(&self) -> ObsStats {
+        self.obs_rms.obs_stats(self.config.normalize_obs)
+    }
+
+    /// With a fixed std, the schedule's value for the coming iteration.
+    fn set_scheduled_std(&mut self) {
+        if !self.config.learn_std {
+            let log_std = self.config.std_at(self.iteration).ln() as f32;
+            let range = self.layout.log_std_range();
+            self.params[range].fill(log_std);
+        }
+    }
+
+    /// One PPO update from rollouts collected with the current snapshot (one per environment
+    /// stream, in a fixed order), then the statistics update; returns the update's figures.
+    pub fn update(&mut self, rollouts: &[Rollout], gate: &mut dyn EpochGate) -> UpdateStats {
+        let cfg = self.config.clone();
+        let layout = self.layout;
+        let (obs_dim, act_dim) = (layout.obs_dim, layout.act_dim);
+        let obs_stats = self.obs_stats();
+        let total: usize = rollouts.iter().map(Rollout::len).sum();
+        let std = self.params[layout.log_std_range()]
+            .iter()
+            .map(|ls| ls.exp() as f64)
+            .sum::<f64>()
+            / act_dim as f64;
+
+        // 1. Normalized observations of every step, and of every bootstrap state.
+        let mut obs = DMatrix::<f32>::zeros(obs_dim, total);
+        let mut actions = DMatrix::<f32>::zeros(act_dim, total);
+        let mut old_log_probs = Vec::with_capacity(total);
+        let mut boot_raw: Vec<f32> = Vec::new();
+        let mut offset = 0;
+        for r in rollouts {
+            let cols = offset * obs_dim..(offset + r.len()) * obs_dim;
+            for (out, raw) in obs.as_mut_slice()[cols]
+                .chunks_exact_mut(obs_dim)
+                .zip(r.obs.chunks_exact(obs_dim))
+            {
+                obs_stats.normalize(raw, out);
+            }
+            actions.as_mut_slice()[offset * act_dim..(offset + r.len()) * act_dim]
+                .copy_from_slice(&r.actions);
+            old_log_probs.extend_from_slice(&r.log_probs);
+            boot_raw.extend_from_slice(&r.final_obs);
+            boot_raw.extend_from_slice(&r.next_obs);
+            offset += r.len();
+        }
+        let n_boot = boot_raw.len() / obs_dim;
+        let mut boot = DMatrix::<f32>::zeros(obs_dim, n_boot);
+        for (out, raw) in boot
+            .as_mut_slice()
+            .chunks_exact_mut(obs_dim)
+            .zip(boot_raw.chunks_exact(obs_dim))
+        {
+            obs_stats.normalize(raw, out);
+        }
+
+        // 2. Values of all states in two batched passes.
+        let values = self.values(&obs);
+        let boot_values = self.values(&boot);
+
+        // 3. Rewards scaled per stream, then advantages per stream; returns = A + V.
+        let mut advantages = Vec::with_capacity(total);
+        let (mut offset, mut boot_offset) = (0, 0);
+        for r in rollouts {
+            let n = r.len();
+            let rewards: Vec<f32> = (0..n)
+                .map(|t| {
+                    let done = r.terminated[t] || r.truncated[t];
+                    if cfg.normalize_reward {
+                        self.reward_scaler.scale(r.actor, r.rewards[t], done)
+                    } else {
+                        r.rewards[t]
+                    }
+                })
+                .collect();
+            let v = &values[offset..offset + n];
+            let n_trunc = r.final_obs.len() / obs_dim;
+            let mut trunc_seen = 0;
+            let mut next_values = vec![0.0f32; n];
+            let mut continues = vec![false; n];
+            for t in 0..n {
+                if r.truncated[t] {
+                    // The time limit cut the episode: bootstrap from its final observation, unless
+                    // it also terminated.
+                    if !r.terminated[t] {
+                        next_values[t] = boot_values[boot_offset + trunc_seen];
+                    }
+                    trunc_seen += 1;
+                } else if r.terminated[t] {
+                    next_values[t] = 0.0;
+                } else if t + 1 < n {
+                    next_values[t] = v[t + 1];
+                    continues[t] = true;
+                } else {
+                    next_values[t] = boot_values[boot_offset + n_trunc];
+                }
+            }
+            let adv = match cfg.advantage_calc {
+                AdvantageCalc::Gae => advantage::gae(
+                    &rewards,
+                    v,
+                    &next_values,
+                    &continues,
+                    cfg.gamma,
+                    cfg.gae_lambda,
+                ),
+                AdvantageCalc::Classic => {
+                    advantage::classic(&rewards, v, &next_values, &continues, cfg.gamma)
+                }
+            };
+            advantages.extend(adv);
+            offset += n;
+            boot_offset += n_trunc + 1;
+        }
+        let returns: Vec<f32> = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
+
+        // 4. Epochs of minibatch steps, the gate asked after each.
+        let lr = cfg.lr_at(self.iteration);
+        let batch_size = if cfg.batchify { cfg.batch_size } else { total };
+        let mut scratch = Scratch::new(&layout);
+        let mut grad = vec![0.0f32; self.params.len()];
+        let mut order: Vec<usize> = (0..total).collect();
+        let mut stats = UpdateStats {
+            lr,
+            std,
+            samples: total,
+            ..UpdateStats::default()
+        };
+        for epoch in 1..=cfg.n_updates_per_iteration {
+            shuffle(&mut order, &mut self.rng);
+            let (mut sum_policy, mut sum_value, mut sum_entropy, mut minibatches) =
+                (0.0, 0.0, 0.0, 0);
+            for idx in order.chunks(batch_size) {
+                let mb = gather(idx, &obs, &actions, &old_log_probs, &advantages, &returns);
+                let loss = loss_and_grad(
+                    &layout,
+                    &self.params,
+                    &mb,
+                    cfg.clip,
+                    cfg.ent_coeff,
+                    cfg.learn_std,
+                    &mut scratch,
+                    Some(&mut grad),
+                );
+                if !loss.total.is_finite() || !grad.iter().all(|g| g.is_finite()) {
+                    stats.skipped_steps += 1;
+                    continue;
+                }
+                if cfg.clip_grad {
+                    let split = layout.value_range().start;
+                    let (policy_grad, value_grad) = grad.split_at_mut(split);
+                    clip_norm(policy_grad, cfg.max_grad);
+                    clip_norm(value_grad, cfg.max_grad);
+                }
+                self.adam.step(&mut self.params, &grad, lr);
+                sum_policy += loss.policy;
+                sum_value += loss.value;
+                sum_entropy += loss.entropy;
+                minibatches += 1;
+            }
+            let mb_count = minibatches.max(1) as f64;
+            stats.policy_loss = sum_policy / mb_count;
+            stats.value_loss = sum_value / mb_count;
+            stats.entropy = sum_entropy / mb_count;
+            stats.epochs_run = epoch;
+            let (approx_kl, clip_frac) =
+                self.kl_and_clip_frac(&obs, &actions, &old_log_probs, &mut scratch);
+            stats.approx_kl = approx_kl;
+            stats.clip_frac = clip_frac;
+            let report = EpochReport {
+                iteration: self.iteration,
+                epoch,
+                approx_kl,
+                clip_frac,
+            };
+            if epoch < cfg.n_updates_per_iteration && !gate.keep_going(&report) {
+                stats.kl_early_stop = true;
+                break;
+            }
+        }
+
+        // 5. Statistics for the next policy, and the next iteration's schedule.
+        if cfg.normalize_obs {
+            for r in rollouts {
+                self.obs_rms.update(&r.obs);
+            }
+        }
+        self.global_step += total as u64;
+        self.iteration += 1;
+        self.set_scheduled_std();
+        stats
+    }
+
+    /// V(s) of every column of `obs`.
+    pub fn values(&self, obs: &DMatrix<f32>) -> Vec<f32> {
+        let mut cache = ForwardCache::new(self.layout.obs_dim, obs.ncols());
+        cache.input_mut(obs.ncols()).copy_from(obs);
+        self.layout
+            .value_shape()
+            .forward(&self.params[self.layout.value_range()], &mut cache);
+        cache.output().as_slice().to_vec()
+    }
+
+    /// Approximate KL(π_old ‖ π) by the (r − 1) − ln r estimator and the fraction of ratios outside
+    /// the clip range, over all samples.
+    fn kl_and_clip_frac(
+        &self,
+        obs: &DMatrix<f32>,
+        actions: &DMatrix<f32>,
+        old_log_probs: &[f32],
+        scratch: &mut Scratch,
+    ) -> (f64, f64) {
+        let layout = &self.layout;
+        let n = obs.ncols();
+        scratch.policy.input_mut(n).copy_from(obs);
+        layout
+            .policy_shape()
+            .forward(&self.params[layout.policy_range()], &mut scratch.policy);
+        let mean = scratch.policy.output();
+        let log_std = &self.params[layout.log_std_range()];
+        let new: Vec<f32> = (0..n)
+            .map(|i| {
+                gaussian::log_prob(
+                    mean.column(i).as_slice(),
+                    log_std,
+                    actions.column(i).as_slice(),
+                )
+            })
+            .collect();
+        approx_kl(old_log_probs, &new, self.config.clip)
+    }
+}
+
+/// Mean of (r − 1) − ln r with r = exp(new − old), and the fraction with |r − 1| > clip.
+pub fn approx_kl(old_log_probs: &[f32], new_log_probs: &[f32], clip: f64) -> (f64, f64) {
+    let (mut kl, mut clipped) = (0.0f64, 0usize);
+    for (&old, &new) in old_log_probs.iter().zip(new_log_probs) {
+        let log_ratio = (new - old) as f64;
+        let ratio = log_ratio.exp();
+        kl += (ratio - 1.0) - log_ratio;
+        clipped += ((ratio - 1.0).abs() > clip) as usize;
+    }
+    let n = old_log_probs.len().max(1) as f64;
+    (kl / n, clipped as f64 / n)
+}
+
+fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
+    for i in (1..order.len()).rev() {
+        let j = rng.random_range(0..=i);
+        order.swap(i, j);
+    }
+}
+
+/// The minibatch of columns `idx`, advantages normalized within it.
+fn gather(
+    idx: &[usize],
+    obs: &DMatrix<f32>,
+    actions: &DMatrix<f32>,
+    old_log_probs: &[f32],
+    advantages: &[f32],
+    returns: &[f32],
+) -> Minibatch {
+    let b = idx.len();
+    let (obs_dim, act_dim) = (obs.nrows(), actions.nrows());
+    let mut mb_obs = DMatrix::zeros(obs_dim, b);
+    let mut mb_act = DMatrix::zeros(act_dim, b);
+    for (k, &i) in idx.iter().enumerate() {
+        mb_obs.column_mut(k).copy_from(&obs.column(i));
+        mb_act.column_mut(k).copy_from(&actions.column(i));
+    }
+    let adv: Vec<f32> = idx.iter().map(|&i| advantages[i]).collect();
+    let mean = adv.iter().map(|&a| a as f64).sum::<f64>() / b as f64;
+    let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / b as f64;
+    let std = var.sqrt();
+    Minibatch {
+        obs: mb_obs,
+        actions: mb_act,
+        old_log_probs: idx.iter().map(|&i| old_log_probs[i]).collect(),
+        advantages: adv
+            .iter()
+            .map(|&a| ((a as f64 - mean) / (std + 1e-8)) as f32)
+            .collect(),
+        returns: idx.iter().map(|&i| returns[i]).collect(),
+    }
+}

@@ -1,0 +1,350 @@
+//! The run configuration: every hyperparameter of the reproduction report under its own name, plus
+//! the task and normalization switches. The orchestrator resolves it once (file, then `--set`
+//! overrides) and every process of a run reads the same resolved copy.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// How advantages are estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AdvantageCalc {
+    /// Discounted rewards-to-go minus V (bootstrapped at truncations and at the rollout's cut).
+    Classic,
+    /// Generalized Advantage Estimation with λ = `gae_lambda`.
+    Gae,
+}
+
+/// Parameters a task exposes, under Gymnasium's keyword names. In a task's defaults `None`
+/// means "this task has no such parameter"; in overrides `None` means "keep the default".
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskParams {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub forward_reward_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ctrl_cost_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub healthy_reward: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminate_when_unhealthy: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub healthy_z_range: Option<(f64, f64)>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub healthy_angle_range: Option<(f64, f64)>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub healthy_state_range: Option<(f64, f64)>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset_noise_scale: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_dist_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_control_weight: Option<f64>,
+}
+
+/// PPO run configuration. Every key has a default (ours, see configs/default.toml); a TOML file
+/// and `--set key=value` override them. Unknown keys are errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Task name (Hopper, HalfCheetah, Walker2d, Swimmer, Reacher, InvertedPendulum,
+    /// InvertedDoublePendulum; "-v5" accepted).
+    pub task: String,
+    /// Seed of every RNG of the run (environments, initialization, sampling, minibatches).
+    pub seed: u64,
+    /// Environment steps of the whole run.
+    pub total_timesteps: u64,
+    /// Environment steps collected per iteration (per update).
+    pub rollout_len: usize,
+    /// Time limit of an episode in steps; absent = the task's Gymnasium limit (1000, Reacher 50).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_episode_len: Option<usize>,
+    /// Discount factor, in (0, 1].
+    pub gamma: f64,
+    /// GAE λ, in [0, 1] (used when advantage_calc = "gae").
+    pub gae_lambda: f64,
+    /// PPO epochs over each rollout.
+    pub n_updates_per_iteration: usize,
+    /// Clip range ε of the surrogate objective, > 0.
+    pub clip: f64,
+    /// Initial learning rate of Adam, > 0.
+    pub lr: f64,
+    /// Final learning rate: decays linearly from lr to min_lr over the run (min_lr = lr: constant).
+    pub min_lr: f64,
+    /// Split each epoch into minibatches of batch_size; false = one full-rollout batch.
+    pub batchify: bool,
+    /// Minibatch size when batchify, in [1, rollout_len].
+    pub batch_size: usize,
+    /// Clip each network's gradient to a global L2 norm of max_grad.
+    pub clip_grad: bool,
+    /// Gradient norm limit when clip_grad, > 0.
+    pub max_grad: f64,
+    /// Stop an iteration's epochs once the approximate KL after an epoch exceeds this (> 0; inf =
+    /// never).
+    pub max_kl_divergence: f64,
+    /// Entropy bonus coefficient in the policy loss, ≥ 0.
+    pub ent_coeff: f64,
+    /// "gae" or "classic".
+    pub advantage_calc: AdvantageCalc,
+    /// true: state-independent log-std is learned (initialized to ln std_start); false: fixed std
+    /// decayed linearly from std_start to std_end over the run.
+    pub learn_std: bool,
+    /// Initial standard deviation of the Gaussian policy, > 0.
+    pub std_start: f64,
+    /// Final standard deviation when learn_std = false, > 0.
+    pub std_end: f64,
+    /// tanh activations in both networks; false = ReLU.
+    pub tanh_acts: bool,
+    /// Normalize observations by running mean/variance (clipped to ±10).
+    pub normalize_obs: bool,
+    /// Divide rewards by the running std of the discounted return (clipped to ±10).
+    pub normalize_reward: bool,
+    /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight.
+    pub task_params: TaskParams,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            task: "Hopper".into(),
+            seed: 1,
+            total_timesteps: 1_000_000,
+            rollout_len: 2048,
+            max_episode_len: None,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            n_updates_per_iteration: 10,
+            clip: 0.2,
+            lr: 3e-4,
+            min_lr: 0.0,
+            batchify: true,
+            batch_size: 64,
+            clip_grad: true,
+            max_grad: 0.5,
+            max_kl_divergence: f64::INFINITY,
+            ent_coeff: 0.0,
+            advantage_calc: AdvantageCalc::Gae,
+            learn_std: true,
+            std_start: 1.0,
+            std_end: 1.0,
+            tanh_acts: true,
+            normalize_obs: true,
+            normalize_reward: true,
+            task_params: TaskParams::default(),
+        }
+    }
+}
+
+/// A configuration that cannot be used; the message names the key and what it accepts.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("--set {0}: expected key=value (e.g. --set lr=1e-3)")]
+    SetSyntax(String),
+    #[error("{key} = {value}: {rule}")]
+    Invalid {
+        key: &'static str,
+        value: String,
+        rule: &'static str,
+    },
+}
+
+impl PpoConfig {
+    /// Reads `file` (if any) over the defaults, then applies `sets` ("key=value", TOML values;
+    /// bare words are strings; dotted keys reach tables: task_params.ctrl_cost_weight=0.01), then
+    /// validates.
+    pub fn load(file: Option<&Path>, sets: &[String]) -> Result<PpoConfig, ConfigError> {
+        let mut table = match file {
+            Some(path) => {
+                let origin = path.display().to_string();
+                let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                    path: origin.clone(),
+                    source,
+                })?;
+                parse_table(&text, &origin)?
+            }
+            None => toml::Table::new(),
+        };
+        for set in sets {
+            apply_set(&mut table, set)?;
+        }
+        let origin = match file {
+            Some(path) => path.display().to_string(),
+            None => "config".to_string(),
+        };
+        let config: PpoConfig =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    origin,
+                    message: e.message().to_string(),
+                })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Parses a TOML document (no file, no overrides) and validates it.
+    pub fn from_toml(text: &str) -> Result<PpoConfig, ConfigError> {
+        let config: PpoConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: "config".into(),
+            message: e.message().to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("PpoConfig serializes to TOML")
+    }
+
+    /// Rejects values outside each key's range; NaN is rejected everywhere.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        fn bad(
+            key: &'static str,
+            value: impl std::fmt::Display,
+            rule: &'static str,
+        ) -> ConfigError {
+            ConfigError::Invalid {
+                key,
+                value: value.to_string(),
+                rule,
+            }
+        }
+        let c = self;
+        if c.task.trim().is_empty() {
+            return Err(bad("task", "\"\"", "must name a task, e.g. Hopper"));
+        }
+        if c.rollout_len < 1 {
+            return Err(bad("rollout_len", c.rollout_len, "must be ≥ 1"));
+        }
+        if c.total_timesteps < c.rollout_len as u64 {
+            return Err(bad(
+                "total_timesteps",
+                c.total_timesteps,
+                "must be ≥ rollout_len (one iteration)",
+            ));
+        }
+        if c.max_episode_len == Some(0) {
+            return Err(bad(
+                "max_episode_len",
+                0,
+                "must be ≥ 1 (or absent for the task's limit)",
+            ));
+        }
+        if !(c.gamma > 0.0 && c.gamma <= 1.0) {
+            return Err(bad("gamma", c.gamma, "must be in (0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&c.gae_lambda) {
+            return Err(bad("gae_lambda", c.gae_lambda, "must be in [0, 1]"));
+        }
+        if c.n_updates_per_iteration < 1 {
+            return Err(bad(
+                "n_updates_per_iteration",
+                c.n_updates_per_iteration,
+                "must be ≥ 1",
+            ));
+        }
+        if !(c.clip > 0.0 && c.clip.is_finite()) {
+            return Err(bad("clip", c.clip, "must be a finite number > 0"));
+        }
+        if !(c.lr > 0.0 && c.lr.is_finite()) {
+            return Err(bad("lr", c.lr, "must be a finite number > 0"));
+        }
+        if !(c.min_lr >= 0.0 && c.min_lr <= c.lr) {
+            return Err(bad("min_lr", c.min_lr, "must be in [0, lr]"));
+        }
+        if c.batchify && (c.batch_size < 1 || c.batch_size > c.rollout_len) {
+            return Err(bad(
+                "batch_size",
+                c.batch_size,
+                "must be in [1, rollout_len] when batchify = true",
+            ));
+        }
+        if !(c.max_grad > 0.0 && c.max_grad.is_finite()) {
+            return Err(bad("max_grad", c.max_grad, "must be a finite number > 0"));
+        }
+        if !(c.max_kl_divergence > 0.0) {
+            return Err(bad(
+                "max_kl_divergence",
+                c.max_kl_divergence,
+                "must be > 0 (inf: never stop early)",
+            ));
+        }
+        if !(c.ent_coeff >= 0.0 && c.ent_coeff.is_finite()) {
+            return Err(bad("ent_coeff", c.ent_coeff, "must be a finite number ≥ 0"));
+        }
+        if !(c.std_start > 0.0 && c.std_start.is_finite()) {
+            return Err(bad("std_start", c.std_start, "must be a finite number > 0"));
+        }
+        if !(c.std_end > 0.0 && c.std_end.is_finite()) {
+            return Err(bad("std_end", c.std_end, "must be a finite number > 0"));
+        }
+        Ok(())
+    }
+
+    /// Number of iterations (updates) of the run.
+    pub fn iterations(&self) -> u64 {
+        self.total_timesteps / self.rollout_len as u64
+    }
+
+    /// Linear schedule from `start` (iteration 0) to `end` (last iteration).
+    pub fn anneal(&self, start: f64, end: f64, iteration: u64) -> f64 {
+        let last = self.iterations().saturating_sub(1).max(1) as f64;
+        let frac = (iteration as f64 / last).min(1.0);
+        start + (end - start) * frac
+    }
+
+    /// Adam's learning rate at an iteration (0-based).
+    pub fn lr_at(&self, iteration: u64) -> f64 {
+        self.anneal(self.lr, self.min_lr, iteration)
+    }
+
+    /// The fixed policy std at an iteration when learn_std = false.
+    pub fn std_at(&self, iteration: u64) -> f64 {
+        self.anneal(self.std_start, self.std_end, iteration)
+    }
+}
+
+fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
+    text.parse::<toml::Table>().map_err(|e| ConfigError::Parse {
+        origin: origin.to_string(),
+        message: e.message().to_string(),
+    })
+}
+
+fn apply_set(table: &mut toml::Table, set: &str) -> Result<(), ConfigError> {
+    let (key, value) = set
+        .split_once('=')
+        .ok_or_else(|| ConfigError::SetSyntax(set.to_string()))?;
+    let key = key.trim();
+    if key.is_empty() {
+        return Err(ConfigError::SetSyntax(set.to_string()));
+    }
+    // A TOML value if it parses as one, else the text as a string (so task=Hopper works).
+    let value = match format!("v = {}", value.trim()).parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(value.trim().to_string()),
+    };
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().expect("non-empty key");
+    let mut node = table;
+    for part in parts {
+        node = node
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| ConfigError::Parse {
+                origin: format!("--set {set}"),
+                message: format!("{part} is not a table"),
+            })?;
+    }
+    node.insert(last.to_string(), value);
+    Ok(())
+}
