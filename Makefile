@@ -10,9 +10,10 @@ setup:
 build: setup
 	$(CARGO) build --release --workspace --bins
 
-# The distributed runtime does not exist yet, so the main job today is the task benchmark.
+# The distributed runtime does not exist yet: the main job today is the serial (one-process)
+# PPO run, which trains for real and writes runs/<task>-s<seed>-<time>/.
 up: build
-	target/release/actor bench --task $(TASK)
+	target/release/orchestrator up --serial --task $(TASK)
 
 # Integration tests spawn the real binaries, so build them first.
 test: setup
@@ -24,6 +25,7 @@ lint: setup
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 bench: build
+	target/release/learner bench
 	for t in Hopper Walker2d HalfCheetah Swimmer Reacher InvertedPendulum InvertedDoublePendulum; do \
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 

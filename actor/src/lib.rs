@@ -1,5 +1,7 @@
-//! The actor: owns one MuJoCo environment. Today it holds the Gymnasium-v5 tasks ([`task`]) and the
-//! `actor step` / `actor bench` tools ([`cli`]); the distributed rollout loop arrives with the runtime.
+//! The actor: owns one MuJoCo environment. It holds the Gymnasium-v5 tasks ([`task`]), rollout
+//! collection with a policy snapshot ([`rollout`]) and the `actor step` / `actor bench` tools
+//! ([`cli`]).
 
 pub mod cli;
+pub mod rollout;
 pub mod task;

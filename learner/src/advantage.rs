@@ -54,3 +54,36 @@ pub fn classic(
     }
     advantages
 }
+
+/// `next_values` and `continues` of one stream's steps (see the module doc). `values[t]` is V of
+/// the state before step t, `final_values` V of the final observation of each truncated step in
+/// order, `cut_value` V of the observation after the last step.
+pub fn bootstrap(
+    terminated: &[bool],
+    truncated: &[bool],
+    values: &[f32],
+    final_values: &[f32],
+    cut_value: f32,
+) -> (Vec<f32>, Vec<bool>) {
+    let n = values.len();
+    let mut next_values = vec![0.0f32; n];
+    let mut continues = vec![false; n];
+    let mut truncations = final_values.iter();
+    for t in 0..n {
+        if truncated[t] {
+            let final_value = *truncations
+                .next()
+                .expect("a final observation per truncated step");
+            // A step that both terminated and hit the time limit is terminal: no bootstrap.
+            next_values[t] = if terminated[t] { 0.0 } else { final_value };
+        } else if terminated[t] {
+            next_values[t] = 0.0;
+        } else if t + 1 < n {
+            next_values[t] = values[t + 1];
+            continues[t] = true;
+        } else {
+            next_values[t] = cut_value;
+        }
+    }
+    (next_values, continues)
+}

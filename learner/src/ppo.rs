@@ -97,6 +97,15 @@ pub struct Loss {
     pub total: f64,
 }
 
+/// The hyperparameters of the loss itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossSettings {
+    pub clip: f64,
+    pub ent_coeff: f64,
+    /// Whether log_std gets a gradient.
+    pub learn_std: bool,
+}
+
 /// Scratch space of the forward passes, kept between minibatches.
 #[derive(Debug, Clone)]
 pub struct Scratch {
@@ -119,14 +128,17 @@ pub fn loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
     mb: &Minibatch,
-    clip: f64,
-    ent_coeff: f64,
-    learn_std: bool,
+    settings: LossSettings,
     scratch: &mut Scratch,
     grad: Option<&mut [f32]>,
 ) -> Loss {
     let batch = mb.obs.ncols();
     let n = batch as f32;
+    let LossSettings {
+        clip,
+        ent_coeff,
+        learn_std,
+    } = settings;
     let (act_dim, clip) = (layout.act_dim, clip as f32);
     let log_std = &params[layout.log_std_range()];
 
@@ -247,7 +259,7 @@ impl Learner {
             activation,
         };
         // A stream of its own, apart from the environments' and actors' seeds.
-        let mut rng = Pcg64::seed_from_u64(config.seed ^ 0x6c65_6172_6e65_72);
+        let mut rng = Pcg64::seed_from_u64(config.seed ^ 0x006c_6561_726e_6572);
         let params = layout.init(config.std_start, &mut rng);
         let mut learner = Learner {
             config: config.clone(),
@@ -353,26 +365,13 @@ impl Learner {
                 .collect();
             let v = &values[offset..offset + n];
             let n_trunc = r.final_obs.len() / obs_dim;
-            let mut trunc_seen = 0;
-            let mut next_values = vec![0.0f32; n];
-            let mut continues = vec![false; n];
-            for t in 0..n {
-                if r.truncated[t] {
-                    // The time limit cut the episode: bootstrap from its final observation, unless
-                    // it also terminated.
-                    if !r.terminated[t] {
-                        next_values[t] = boot_values[boot_offset + trunc_seen];
-                    }
-                    trunc_seen += 1;
-                } else if r.terminated[t] {
-                    next_values[t] = 0.0;
-                } else if t + 1 < n {
-                    next_values[t] = v[t + 1];
-                    continues[t] = true;
-                } else {
-                    next_values[t] = boot_values[boot_offset + n_trunc];
-                }
-            }
+            let (next_values, continues) = advantage::bootstrap(
+                &r.terminated,
+                &r.truncated,
+                v,
+                &boot_values[boot_offset..boot_offset + n_trunc],
+                boot_values[boot_offset + n_trunc],
+            );
             let adv = match cfg.advantage_calc {
                 AdvantageCalc::Gae => advantage::gae(
                     &rewards,
@@ -414,9 +413,11 @@ impl Learner {
                     &layout,
                     &self.params,
                     &mb,
-                    cfg.clip,
-                    cfg.ent_coeff,
-                    cfg.learn_std,
+                    LossSettings {
+                        clip: cfg.clip,
+                        ent_coeff: cfg.ent_coeff,
+                        learn_std: cfg.learn_std,
+                    },
                     &mut scratch,
                     Some(&mut grad),
                 );

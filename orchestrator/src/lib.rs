@@ -1,2 +1,7 @@
-//! The orchestrator. Training runs (`orchestrator up`) arrive with the PPO core and the distributed
-//! runtime; until then the binary says so instead of pretending to train.
+//! The orchestrator: resolves a run's configuration and directory and trains. Today it runs the
+//! serial (one-process) runner ([`serial`]); spawning and supervising actor and learner processes
+//! is the distributed runtime's work.
+
+pub mod cli;
+pub mod metrics;
+pub mod serial;

@@ -179,23 +179,21 @@ impl PpoConfig {
             Some(path) => path.display().to_string(),
             None => "config".to_string(),
         };
+        // Through text, so a type error can point at the offending line.
+        let text = toml::to_string(&table).map_err(|e| ConfigError::Parse {
+            origin: origin.clone(),
+            message: e.to_string(),
+        })?;
         let config: PpoConfig =
-            toml::Value::Table(table)
-                .try_into()
-                .map_err(|e: toml::de::Error| ConfigError::Parse {
-                    origin,
-                    message: e.message().to_string(),
-                })?;
+            toml::from_str(&text).map_err(|e| parse_error(&origin, &text, &e, false))?;
         config.validate()?;
         Ok(config)
     }
 
     /// Parses a TOML document (no file, no overrides) and validates it.
     pub fn from_toml(text: &str) -> Result<PpoConfig, ConfigError> {
-        let config: PpoConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            origin: "config".into(),
-            message: e.message().to_string(),
-        })?;
+        let config: PpoConfig =
+            toml::from_str(text).map_err(|e| parse_error("config", text, &e, true))?;
         config.validate()?;
         Ok(config)
     }
@@ -270,7 +268,7 @@ impl PpoConfig {
         if !(c.max_grad > 0.0 && c.max_grad.is_finite()) {
             return Err(bad("max_grad", c.max_grad, "must be a finite number > 0"));
         }
-        if !(c.max_kl_divergence > 0.0) {
+        if c.max_kl_divergence.is_nan() || c.max_kl_divergence <= 0.0 {
             return Err(bad(
                 "max_kl_divergence",
                 c.max_kl_divergence,
@@ -313,10 +311,30 @@ impl PpoConfig {
 }
 
 fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
-    text.parse::<toml::Table>().map_err(|e| ConfigError::Parse {
+    text.parse::<toml::Table>()
+        .map_err(|e| parse_error(origin, text, &e, true))
+}
+
+/// One line: what is wrong, and the line of the document where it is.
+/// `numbered`: `text` is the user's file, so its line numbers mean something to them.
+fn parse_error(origin: &str, text: &str, e: &toml::de::Error, numbered: bool) -> ConfigError {
+    let mut message = e.message().trim().to_string();
+    if let Some(span) = e.span() {
+        let at = span.start.min(text.len());
+        let start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+        let end = text[start..].find('\n').map_or(text.len(), |i| start + i);
+        let line_no = text[..start].matches('\n').count() + 1;
+        let line = text[start..end].trim();
+        message = if numbered {
+            format!("{message} (line {line_no}: `{line}`)")
+        } else {
+            format!("{message} (at `{line}`)")
+        };
+    }
+    ConfigError::Parse {
         origin: origin.to_string(),
-        message: e.message().to_string(),
-    })
+        message,
+    }
 }
 
 fn apply_set(table: &mut toml::Table, set: &str) -> Result<(), ConfigError> {

@@ -1,0 +1,104 @@
+//! Rollout collection: one environment stepped with a policy snapshot, recorded as a [`Rollout`].
+
+use policy::rollout::Rollout;
+use policy::snapshot::{PolicySnapshot, Sampler};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use crate::task::{Env, EnvError};
+
+/// Seeds of actor `index` of a run seeded `run_seed`: (environment reset noise, action sampling).
+/// SplitMix64 over distinct streams, so no two actors or RNGs share a sequence.
+pub fn actor_seeds(run_seed: u64, index: u32) -> (u64, u64) {
+    let mix = |mut z: u64| {
+        z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let base = mix(run_seed ^ mix(index as u64 + 1));
+    (mix(base ^ 1), mix(base ^ 2))
+}
+
+/// Steps one environment with the current snapshot, episode after episode.
+pub struct Collector {
+    env: Env,
+    actor: u32,
+    rng: Pcg64,
+    sampler: Option<Sampler>,
+    obs: Vec<f64>,
+    episode_return: f64,
+    episode_len: u32,
+    action: Vec<f32>,
+    clipped: Vec<f64>,
+}
+
+impl Collector {
+    /// Takes a fresh environment (it is reset here) and the action-sampling seed.
+    pub fn new(mut env: Env, actor: u32, sampling_seed: u64) -> Collector {
+        let obs = env.reset().to_vec();
+        let act_dim = env.act_dim();
+        Collector {
+            env,
+            actor,
+            rng: Pcg64::seed_from_u64(sampling_seed),
+            sampler: None,
+            obs,
+            episode_return: 0.0,
+            episode_len: 0,
+            action: vec![0.0; act_dim],
+            clipped: vec![0.0; act_dim],
+        }
+    }
+
+    pub fn env(&self) -> &Env {
+        &self.env
+    }
+
+    /// The next `steps` steps with `snapshot`'s policy. Sampled actions are clipped to the task's
+    /// bounds before stepping; the log-probability is of the unclipped sample.
+    pub fn collect(
+        &mut self,
+        snapshot: &PolicySnapshot,
+        steps: usize,
+    ) -> Result<Rollout, EnvError> {
+        let (obs_dim, act_dim) = (self.env.obs_dim(), self.env.act_dim());
+        let sampler = self
+            .sampler
+            .get_or_insert_with(|| Sampler::new(&snapshot.layout));
+        let mut r = Rollout::new(self.actor, snapshot.version, obs_dim, act_dim);
+        r.obs.reserve(steps * obs_dim);
+        r.actions.reserve(steps * act_dim);
+        let (low, high) = self.env.action_bounds();
+        let (low, high) = (low.to_vec(), high.to_vec());
+        for _ in 0..steps {
+            r.obs.extend(self.obs.iter().map(|&o| o as f32));
+            let log_prob = sampler.sample(snapshot, &self.obs, &mut self.rng, &mut self.action);
+            for k in 0..act_dim {
+                self.clipped[k] = (self.action[k] as f64).clamp(low[k], high[k]);
+            }
+            let step = self.env.step(&self.clipped)?;
+            r.actions.extend_from_slice(&self.action);
+            r.log_probs.push(log_prob);
+            r.rewards.push(step.reward as f32);
+            r.terminated.push(step.terminated);
+            r.truncated.push(step.truncated);
+            self.episode_return += step.reward;
+            self.episode_len += 1;
+            if step.truncated {
+                r.final_obs.extend(self.env.obs().iter().map(|&o| o as f32));
+            }
+            if step.terminated || step.truncated {
+                r.episode_returns.push(self.episode_return);
+                r.episode_lengths.push(self.episode_len);
+                self.episode_return = 0.0;
+                self.episode_len = 0;
+                self.obs.copy_from_slice(self.env.reset());
+            } else {
+                self.obs.copy_from_slice(self.env.obs());
+            }
+        }
+        r.next_obs.extend(self.obs.iter().map(|&o| o as f32));
+        Ok(r)
+    }
+}

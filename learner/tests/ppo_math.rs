@@ -1,0 +1,282 @@
+//! The learner's math against independent references: finite differences, hand-computed
+//! advantages and Adam, the closed-form Gaussian KL.
+
+use learner::adam::Adam;
+use learner::advantage::{bootstrap, classic, gae};
+use learner::ppo::{LossSettings, Minibatch, Scratch, approx_kl, loss_and_grad};
+use nalgebra::DMatrix;
+use policy::gaussian;
+use policy::layout::PolicyLayout;
+use policy::mlp::Activation;
+use rand::{RngExt, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+
+fn minibatch(
+    layout: &PolicyLayout,
+    params: &[f32],
+    batch: usize,
+    ratio_shift: f32,
+    rng: &mut Pcg64,
+) -> Minibatch {
+    let mut normal = |n: usize, scale: f32| -> Vec<f32> {
+        (0..n)
+            .map(|_| scale * rng.sample::<f32, _>(StandardNormal))
+            .collect()
+    };
+    let obs = DMatrix::from_vec(layout.obs_dim, batch, normal(layout.obs_dim * batch, 1.0));
+    let actions = DMatrix::from_vec(layout.act_dim, batch, normal(layout.act_dim * batch, 1.0));
+    // Old log-probs: the current policy's, shifted so some ratios sit outside the clip range.
+    let mut cache = policy::mlp::ForwardCache::new(layout.obs_dim, batch);
+    cache.input_mut(batch).copy_from(&obs);
+    layout
+        .policy_shape()
+        .forward(&params[layout.policy_range()], &mut cache);
+    let log_std = &params[layout.log_std_range()];
+    let shifts = normal(batch, ratio_shift);
+    let old_log_probs: Vec<f32> = (0..batch)
+        .map(|i| {
+            gaussian::log_prob(
+                cache.output().column(i).as_slice(),
+                log_std,
+                actions.column(i).as_slice(),
+            ) + shifts[i]
+        })
+        .collect();
+    Minibatch {
+        obs,
+        actions,
+        old_log_probs,
+        advantages: normal(batch, 2.0),
+        returns: normal(batch, 3.0),
+    }
+}
+
+/// Central differences of the total loss against the analytic gradient, on parameters drawn
+/// from every group (policy hidden and head layers, log_std, value hidden and head layers).
+fn check_gradient(activation: Activation, ratio_shift: f32, ent_coeff: f64) {
+    let layout = PolicyLayout {
+        obs_dim: 6,
+        act_dim: 2,
+        activation,
+    };
+    let mut rng = Pcg64::seed_from_u64(42);
+    let mut params = layout.init(0.7, &mut rng);
+    for p in params.iter_mut() {
+        *p += 0.05 * rng.sample::<f32, _>(StandardNormal); // break the zero biases and tiny head
+    }
+    let mb = minibatch(&layout, &params, 32, ratio_shift, &mut rng);
+    let mut scratch = Scratch::new(&layout);
+    let mut grad = vec![0.0f32; params.len()];
+    loss_and_grad(
+        &layout,
+        &params,
+        &mb,
+        LossSettings {
+            clip: 0.2,
+            ent_coeff,
+            learn_std: true,
+        },
+        &mut scratch,
+        Some(&mut grad),
+    );
+
+    let p_layers = layout.policy_shape().layers();
+    let v_layers = layout.value_shape().layers();
+    let v0 = layout.value_range().start;
+    let mut picks: Vec<usize> = Vec::new();
+    for l in &p_layers {
+        picks.extend((0..6).map(|k| l.weight + (k * 37) % (l.inputs * l.outputs)));
+        picks.push(l.bias + 1 % l.outputs);
+    }
+    picks.extend(layout.log_std_range());
+    for l in &v_layers {
+        picks.extend((0..6).map(|k| v0 + l.weight + (k * 41) % (l.inputs * l.outputs)));
+        picks.push(v0 + l.bias);
+    }
+    // Small steps where the loss has kinks (ReLU, the clip's corners), so few straddle one.
+    let smooth = activation == Activation::Tanh && ratio_shift == 0.0;
+    let h = if smooth { 1e-2f32 } else { 2e-3 };
+    let mut bad = Vec::new();
+    let settings = LossSettings {
+        clip: 0.2,
+        ent_coeff,
+        learn_std: true,
+    };
+    let mut loss_with = |i: usize, delta: f32| {
+        let mut p = params.clone();
+        p[i] += delta;
+        loss_and_grad(&layout, &p, &mb, settings, &mut scratch, None).total
+    };
+    for &i in &picks {
+        let (lp, lm) = (loss_with(i, h), loss_with(i, -h));
+        let fd = (lp - lm) / (2.0 * h as f64);
+        let an = grad[i] as f64;
+        if (fd - an).abs() > 2e-3 + 3e-2 * an.abs().max(fd.abs()) {
+            bad.push((i, an, fd));
+        }
+    }
+    // ReLU kinks and the clip's corners may sit inside ±h for an odd parameter; nothing more.
+    let allowed = if smooth { 0 } else { picks.len() / 20 };
+    assert!(
+        bad.len() <= allowed,
+        "{activation:?} shift {ratio_shift}: {} of {} differ: {bad:?}",
+        bad.len(),
+        picks.len()
+    );
+    assert!(grad.iter().any(|&g| g != 0.0));
+}
+
+#[test]
+fn gradient_of_the_whole_loss_matches_finite_differences_tanh() {
+    check_gradient(Activation::Tanh, 0.0, 0.0);
+}
+
+#[test]
+fn gradient_with_clipped_ratios_and_entropy_matches_finite_differences() {
+    check_gradient(Activation::Tanh, 0.5, 0.01);
+}
+
+#[test]
+fn gradient_of_the_whole_loss_matches_finite_differences_relu() {
+    check_gradient(Activation::Relu, 0.0, 0.0);
+}
+
+#[test]
+fn clipped_ratios_carry_no_policy_gradient() {
+    // All ratios far above 1 + clip with positive advantages: the surrogate is flat.
+    let layout = PolicyLayout {
+        obs_dim: 4,
+        act_dim: 1,
+        activation: Activation::Tanh,
+    };
+    let mut rng = Pcg64::seed_from_u64(5);
+    let params = layout.init(1.0, &mut rng);
+    let mut mb = minibatch(&layout, &params, 16, 0.0, &mut rng);
+    mb.old_log_probs.iter_mut().for_each(|l| *l -= 3.0); // ratio e³ ≈ 20
+    mb.advantages.iter_mut().for_each(|a| *a = a.abs() + 0.1);
+    let mut grad = vec![0.0; params.len()];
+    loss_and_grad(
+        &layout,
+        &params,
+        &mb,
+        LossSettings {
+            clip: 0.2,
+            ent_coeff: 0.0,
+            learn_std: true,
+        },
+        &mut Scratch::new(&layout),
+        Some(&mut grad),
+    );
+    assert!(grad[layout.policy_range()].iter().all(|&g| g == 0.0));
+    assert!(grad[layout.log_std_range()].iter().all(|&g| g == 0.0));
+    assert!(
+        grad[layout.value_range()].iter().any(|&g| g != 0.0),
+        "the value network still learns"
+    );
+}
+
+#[test]
+fn gae_and_classic_match_hand_computation_across_termination_and_truncation() {
+    // Steps: 0 → 1 (continues), 1 terminates, 2 → 3 (continues), 3 truncated (final obs V = 4),
+    // 4 is the rollout's cut (next obs V = 6).
+    let rewards = [1.0f32, 2.0, 3.0, 4.0, 5.0];
+    let values = [10.0f32, 20.0, 30.0, 40.0, 50.0];
+    let terminated = [false, true, false, false, false];
+    let truncated = [false, false, false, true, false];
+    let (next_values, continues) = bootstrap(&terminated, &truncated, &values, &[4.0], 6.0);
+    assert_eq!(next_values, vec![20.0, 0.0, 40.0, 4.0, 6.0]);
+    assert_eq!(continues, vec![true, false, true, false, false]);
+    let (g, l) = (0.9f64, 0.5f64);
+    let d: Vec<f64> = (0..5)
+        .map(|t| rewards[t] as f64 + g * next_values[t] as f64 - values[t] as f64)
+        .collect();
+    // by hand: d = [9, -18, 9, -32.4, -39.6]
+    let want_gae = [d[0] + g * l * d[1], d[1], d[2] + g * l * d[3], d[3], d[4]];
+    let got = gae(&rewards, &values, &next_values, &continues, g, l);
+    for t in 0..5 {
+        assert!(
+            (got[t] as f64 - want_gae[t]).abs() < 1e-4,
+            "gae t={t}: {} vs {}",
+            got[t],
+            want_gae[t]
+        );
+    }
+    // Rewards-to-go: G4 = 5 + .9·6, G3 = 4 + .9·4, G2 = 3 + .9·G3, G1 = 2, G0 = 1 + .9·G1.
+    let g3 = 4.0 + 0.9 * 4.0;
+    let want_g = [1.0 + 0.9 * 2.0, 2.0, 3.0 + 0.9 * g3, g3, 5.0 + 0.9 * 6.0];
+    let got = classic(&rewards, &values, &next_values, &continues, g);
+    for t in 0..5 {
+        let want = want_g[t] - values[t] as f64;
+        assert!(
+            (got[t] as f64 - want).abs() < 1e-4,
+            "classic t={t}: {} vs {want}",
+            got[t]
+        );
+    }
+    // Classic is GAE with λ = 1.
+    let lambda1 = gae(&rewards, &values, &next_values, &continues, g, 1.0);
+    assert!(got.iter().zip(&lambda1).all(|(a, b)| (a - b).abs() < 1e-4));
+}
+
+#[test]
+fn a_step_that_terminates_at_the_time_limit_is_not_bootstrapped() {
+    let (next_values, _) = bootstrap(&[true], &[true], &[1.0], &[99.0], 7.0);
+    assert_eq!(next_values, vec![0.0]);
+}
+
+#[test]
+fn one_adam_step_matches_hand_computation() {
+    let mut adam = Adam::new(2);
+    let mut params = [1.0f32, -2.0];
+    adam.step(&mut params, &[0.5, -0.1], 0.1);
+    // m̂ = g, v̂ = g²  ⇒  step = lr · g / (|g| + ε)
+    let want = [
+        1.0 - 0.1 * 0.5 / (0.5 + 1e-5),
+        -2.0 + 0.1 * 0.1 / (0.1 + 1e-5),
+    ];
+    for i in 0..2 {
+        assert!(
+            (params[i] as f64 - want[i]).abs() < 1e-6,
+            "{} vs {}",
+            params[i],
+            want[i]
+        );
+    }
+    // Second step, by the formulas: m = β1 m + (1-β1) g, v = β2 v + (1-β2) g², bias-corrected.
+    adam.step(&mut params, &[0.2, 0.3], 0.1);
+    let (b1, b2) = (0.9f64, 0.999f64);
+    let m = (b1 * 0.1 * 0.5 + 0.1 * 0.2) / (1.0 - b1 * b1);
+    let v = (b2 * 0.001 * 0.25 + 0.001 * 0.04) / (1.0 - b2 * b2);
+    let want0 = want[0] - 0.1 * m / (v.sqrt() + 1e-5);
+    assert!(
+        (params[0] as f64 - want0).abs() < 1e-5,
+        "{} vs {want0}",
+        params[0]
+    );
+}
+
+#[test]
+fn approx_kl_estimates_the_closed_form_kl_for_small_shifts() {
+    let mut rng = Pcg64::seed_from_u64(11);
+    let (mean_old, ls_old) = ([0.0f32, 0.3, -0.2], [0.0f32, -0.5, 0.2]);
+    for shift in [0.02f32, 0.05, 0.1] {
+        let mean_new = mean_old.map(|m| m + shift);
+        let ls_new = ls_old.map(|l| l - shift / 2.0);
+        let n = 200_000;
+        let mut old = Vec::with_capacity(n);
+        let mut new = Vec::with_capacity(n);
+        let mut a = [0.0f32; 3];
+        for _ in 0..n {
+            gaussian::sample(&mean_old, &ls_old, &mut rng, &mut a);
+            old.push(gaussian::log_prob(&mean_old, &ls_old, &a));
+            new.push(gaussian::log_prob(&mean_new, &ls_new, &a));
+        }
+        let (est, _) = approx_kl(&old, &new, 0.2);
+        let exact = gaussian::kl(&mean_old, &ls_old, &mean_new, &ls_new);
+        assert!(
+            (est - exact).abs() < 0.08 * exact + 2e-5,
+            "shift {shift}: estimate {est} vs closed form {exact}"
+        );
+    }
+}

@@ -1,0 +1,148 @@
+//! The run directory's `metrics.csv` (one row per iteration) and `summary.json`.
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use anyhow::Context;
+
+/// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
+pub const EPISODE_WINDOW: usize = 100;
+/// `recent_return_mean` is over this many: with 1000-step episodes the 100-episode window spans
+/// 100k steps and lags the policy by as much.
+pub const RECENT_WINDOW: usize = 10;
+
+/// The most recent finished episodes.
+#[derive(Debug, Default, Clone)]
+pub struct EpisodeWindow {
+    episodes: VecDeque<(f64, u32)>,
+    pub total: u64,
+}
+
+impl EpisodeWindow {
+    pub fn push(&mut self, ret: f64, len: u32) {
+        if self.episodes.len() == EPISODE_WINDOW {
+            self.episodes.pop_front();
+        }
+        self.episodes.push_back((ret, len));
+        self.total += 1;
+    }
+
+    /// Mean return of the last `n` finished episodes (NaN before the first ends).
+    pub fn recent_return(&self, n: usize) -> f64 {
+        let recent: Vec<f64> = self.episodes.iter().rev().take(n).map(|e| e.0).collect();
+        if recent.is_empty() {
+            f64::NAN
+        } else {
+            recent.iter().sum::<f64>() / recent.len() as f64
+        }
+    }
+
+    /// (mean return, mean length), NaN before the first episode ends.
+    pub fn means(&self) -> (f64, f64) {
+        if self.episodes.is_empty() {
+            return (f64::NAN, f64::NAN);
+        }
+        let n = self.episodes.len() as f64;
+        let ret = self.episodes.iter().map(|e| e.0).sum::<f64>() / n;
+        let len = self.episodes.iter().map(|e| e.1 as f64).sum::<f64>() / n;
+        (ret, len)
+    }
+}
+
+/// One row of metrics.csv.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct MetricsRow {
+    pub iteration: u64,
+    pub global_step: u64,
+    pub wall_s: f64,
+    pub episode_return_mean: f64,
+    pub episode_length_mean: f64,
+    pub recent_return_mean: f64,
+    pub episodes: u64,
+    pub approx_kl: f64,
+    pub epochs_run: usize,
+    pub clip_frac: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub lr: f64,
+    pub std: f64,
+    pub steps_per_s: f64,
+}
+
+/// Columns whose values depend on the wall clock (left out when comparing runs for determinism).
+pub const WALL_CLOCK_COLUMNS: [&str; 2] = ["wall_s", "steps_per_s"];
+
+impl MetricsRow {
+    pub const HEADER: &'static str = "iteration,global_step,wall_s,episode_return_mean,\
+        episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
+        entropy,lr,std,steps_per_s";
+
+    fn csv(&self) -> String {
+        let r = self;
+        format!(
+            "{},{},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{:.1}",
+            r.iteration,
+            r.global_step,
+            r.wall_s,
+            r.episode_return_mean,
+            r.episode_length_mean,
+            r.recent_return_mean,
+            r.episodes,
+            r.approx_kl,
+            r.epochs_run,
+            r.clip_frac,
+            r.policy_loss,
+            r.value_loss,
+            r.entropy,
+            r.lr,
+            r.std,
+            r.steps_per_s
+        )
+    }
+}
+
+/// Appends rows to metrics.csv, flushed after each so a crash loses nothing written.
+pub struct MetricsWriter {
+    out: BufWriter<File>,
+}
+
+impl MetricsWriter {
+    pub fn create(path: &Path) -> anyhow::Result<MetricsWriter> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        writeln!(out, "{}", MetricsRow::HEADER).context("writing metrics.csv")?;
+        Ok(MetricsWriter { out })
+    }
+
+    pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
+        writeln!(self.out, "{}", row.csv())
+            .and_then(|_| self.out.flush())
+            .context("writing metrics.csv")
+    }
+}
+
+/// summary.json at the end of a run.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    pub task: String,
+    pub seed: u64,
+    pub total_steps: u64,
+    pub iterations: u64,
+    pub wall_s: f64,
+    pub final_episode_return_mean: f64,
+    pub final_episode_length_mean: f64,
+    pub episodes: u64,
+    pub kl_early_stops: u64,
+    pub skipped_updates: u64,
+}
+
+/// Writes `value` as pretty JSON to `path` atomically (temp file, then rename).
+pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(value).context("serializing JSON")?;
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
+}

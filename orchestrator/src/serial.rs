@@ -1,0 +1,141 @@
+//! The serial runner: environment stepping and learning in one process, with the components the
+//! distributed runtime uses (the actor's Collector, the learner's Learner). The in-process
+//! baseline every distributed result is compared with.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actor::rollout::{Collector, actor_seeds};
+use actor::task::{Env, EnvOptions, find_task};
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use learner::{KlLimit, Learner};
+use protocol::config::PpoConfig;
+
+use crate::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic};
+
+/// What a finished serial run reports.
+#[derive(Debug, Clone)]
+pub struct SerialOutcome {
+    pub run_dir: PathBuf,
+    pub summary: Summary,
+}
+
+/// Trains `config` in one process, writing config.toml, metrics.csv and summary.json to `run_dir`
+/// (which must not hold a run already).
+pub fn run(
+    config: &PpoConfig,
+    run_dir: &Path,
+    assets: Option<&Path>,
+) -> anyhow::Result<SerialOutcome> {
+    let spec = find_task(&config.task)?;
+    let (env_seed, sampling_seed) = actor_seeds(config.seed, 0);
+    let options = EnvOptions {
+        assets: assets.map(Path::to_path_buf),
+        seed: env_seed,
+        zero_reset_noise: false,
+        max_episode_len: config.max_episode_len,
+        params: config.task_params,
+    };
+    let env = Env::new(spec, &options)?;
+    let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
+    let mut collector = Collector::new(env, 0, sampling_seed);
+    let mut learner = Learner::new(config, obs_dim, act_dim);
+
+    std::fs::write(run_dir.join("config.toml"), config.to_toml())
+        .with_context(|| format!("writing {}/config.toml", run_dir.display()))?;
+    let mut metrics = MetricsWriter::create(&run_dir.join("metrics.csv"))?;
+
+    let iterations = config.iterations();
+    let progress = progress_bar(iterations);
+    let mut episodes = EpisodeWindow::default();
+    let mut gate = KlLimit(config.max_kl_divergence);
+    let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
+    let start = Instant::now();
+    for iteration in 1..=iterations {
+        let iteration_start = Instant::now();
+        let snapshot = learner.snapshot();
+        let rollout = collector.collect(&snapshot, config.rollout_len)?;
+        for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
+            episodes.push(ret, len);
+        }
+        let stats = learner.update(std::slice::from_ref(&rollout), &mut gate);
+        kl_early_stops += stats.kl_early_stop as u64;
+        skipped_updates += stats.skipped_steps as u64;
+        if stats.kl_early_stop {
+            tracing::debug!(
+                iteration,
+                epoch = stats.epochs_run,
+                kl = stats.approx_kl,
+                "KL early stop"
+            );
+        }
+        let (ret, len) = episodes.means();
+        let row = MetricsRow {
+            iteration,
+            global_step: learner.global_step,
+            wall_s: start.elapsed().as_secs_f64(),
+            episode_return_mean: ret,
+            episode_length_mean: len,
+            recent_return_mean: episodes.recent_return(crate::metrics::RECENT_WINDOW),
+            episodes: episodes.total,
+            approx_kl: stats.approx_kl,
+            epochs_run: stats.epochs_run,
+            clip_frac: stats.clip_frac,
+            policy_loss: stats.policy_loss,
+            value_loss: stats.value_loss,
+            entropy: stats.entropy,
+            lr: stats.lr,
+            std: stats.std,
+            steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
+        };
+        metrics.write(&row)?;
+        report_progress(&progress, &row, iterations);
+    }
+    progress.finish_and_clear();
+    let (ret, len) = episodes.means();
+    let summary = Summary {
+        task: spec.gym_id(),
+        seed: config.seed,
+        total_steps: learner.global_step,
+        iterations,
+        wall_s: start.elapsed().as_secs_f64(),
+        final_episode_return_mean: ret,
+        final_episode_length_mean: len,
+        episodes: episodes.total,
+        kl_early_stops,
+        skipped_updates,
+    };
+    write_json_atomic(&run_dir.join("summary.json"), &summary)?;
+    Ok(SerialOutcome {
+        run_dir: run_dir.to_path_buf(),
+        summary,
+    })
+}
+
+fn progress_bar(iterations: u64) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(iterations);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] it {pos}/{len} {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+fn report_progress(bar: &ProgressBar, row: &MetricsRow, iterations: u64) {
+    let line = format!(
+        "step {} return {:.1} kl {:.4} {:.0} steps/s",
+        row.global_step, row.episode_return_mean, row.approx_kl, row.steps_per_s
+    );
+    if bar.is_hidden() {
+        tracing::info!(iteration = row.iteration, of = iterations, "{line}");
+    } else {
+        bar.set_position(row.iteration);
+        bar.set_message(line);
+    }
+}

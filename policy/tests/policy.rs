@@ -1,0 +1,201 @@
+//! The policy's parts against independent references.
+
+use policy::gaussian;
+use policy::layout::{HIDDEN, PolicyLayout};
+use policy::mlp::{Activation, ForwardCache, fast_tanh};
+use policy::normalizer::RunningMeanStd;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+#[test]
+fn fast_tanh_is_within_a_few_ulp_of_tanh() {
+    let mut worst: f64 = 0.0;
+    for i in -200_000..=200_000 {
+        let x = i as f32 * 1e-4; // [-20, 20]
+        worst = worst.max((fast_tanh(x) as f64 - (x as f64).tanh()).abs());
+    }
+    assert!(worst < 5e-7, "max error {worst:e}");
+    assert!(fast_tanh(f32::NAN).is_nan());
+    assert_eq!(fast_tanh(f32::INFINITY), 1.0);
+}
+
+#[test]
+fn layout_is_policy_then_log_std_then_value() {
+    let layout = PolicyLayout {
+        obs_dim: 11,
+        act_dim: 3,
+        activation: Activation::Tanh,
+    };
+    let policy = 11 * HIDDEN + HIDDEN + HIDDEN * HIDDEN + HIDDEN + HIDDEN * 3 + 3;
+    let value = 11 * HIDDEN + HIDDEN + HIDDEN * HIDDEN + HIDDEN + HIDDEN + 1;
+    assert_eq!(layout.policy_range(), 0..policy);
+    assert_eq!(layout.log_std_range(), policy..policy + 3);
+    assert_eq!(layout.value_range(), policy + 3..policy + 3 + value);
+    let relu = PolicyLayout {
+        activation: Activation::Relu,
+        ..layout
+    };
+    assert_ne!(layout.layout_hash(), relu.layout_hash());
+}
+
+#[test]
+fn initialization_is_orthogonal_with_the_documented_gains() {
+    let layout = PolicyLayout {
+        obs_dim: 11,
+        act_dim: 3,
+        activation: Activation::Tanh,
+    };
+    let params = layout.init(0.5, &mut Pcg64::seed_from_u64(3));
+    assert!(
+        params[layout.log_std_range()]
+            .iter()
+            .all(|&ls| (ls - 0.5f32.ln()).abs() < 1e-7)
+    );
+    let check = |shape: policy::mlp::MlpShape, base: usize, gains: [f64; 3]| {
+        for (layer, gain) in shape.layers().iter().zip(gains) {
+            let w = nalgebra::DMatrix::from_fn(layer.outputs, layer.inputs, |i, j| {
+                params[base + layer.weight + i + j * layer.outputs] as f64
+            });
+            // Orthonormal rows or columns, whichever are fewer, scaled by the gain.
+            let gram = if layer.outputs <= layer.inputs {
+                &w * w.transpose()
+            } else {
+                w.transpose() * &w
+            };
+            let eye = nalgebra::DMatrix::<f64>::identity(gram.nrows(), gram.ncols()) * gain * gain;
+            assert!(
+                (gram - eye).abs().max() < 1e-5,
+                "layer {layer:?} not orthogonal with gain {gain}"
+            );
+            let bias = &params[base + layer.bias..base + layer.bias + layer.outputs];
+            assert!(bias.iter().all(|&b| b == 0.0));
+        }
+    };
+    let s2 = 2f64.sqrt();
+    check(layout.policy_shape(), 0, [s2, s2, 0.01]);
+    check(
+        layout.value_shape(),
+        layout.value_range().start,
+        [s2, s2, 1.0],
+    );
+}
+
+#[test]
+fn batched_forward_equals_a_per_sample_reference() {
+    for activation in [Activation::Tanh, Activation::Relu] {
+        let layout = PolicyLayout {
+            obs_dim: 5,
+            act_dim: 2,
+            activation,
+        };
+        let mut params = layout.init(1.0, &mut Pcg64::seed_from_u64(1));
+        // Non-zero biases, so their broadcast is checked too.
+        for (i, p) in params.iter_mut().enumerate() {
+            *p += ((i % 7) as f32 - 3.0) * 0.01;
+        }
+        let shape = layout.policy_shape();
+        let batch = 9;
+        let mut cache = ForwardCache::new(5, batch);
+        let x: Vec<f32> = (0..5 * batch)
+            .map(|i| ((i * 37 % 19) as f32 - 9.0) * 0.2)
+            .collect();
+        cache.input_mut(batch).as_mut_slice().copy_from_slice(&x);
+        shape.forward(&params, &mut cache);
+        for s in 0..batch {
+            let mut h: Vec<f64> = x[s * 5..s * 5 + 5].iter().map(|&v| v as f64).collect();
+            let layers = shape.layers();
+            for (li, l) in layers.iter().enumerate() {
+                let mut out = vec![0.0f64; l.outputs];
+                for (o, value) in out.iter_mut().enumerate() {
+                    *value = params[l.bias + o] as f64
+                        + (0..l.inputs)
+                            .map(|i| params[l.weight + o + i * l.outputs] as f64 * h[i])
+                            .sum::<f64>();
+                    if li + 1 < layers.len() {
+                        *value = match activation {
+                            Activation::Tanh => value.tanh(),
+                            Activation::Relu => value.max(0.0),
+                        };
+                    }
+                }
+                h = out;
+            }
+            for (o, want) in h.iter().enumerate() {
+                let got = cache.output()[(o, s)] as f64;
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "{activation:?} sample {s} out {o}: {got} vs {want}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gaussian_log_prob_and_entropy_match_the_formulas() {
+    let (mean, log_std, a) = ([0.5f32, -1.0], [0.1f32, -0.3], [0.2f32, -0.4]);
+    let mut want = 0.0f64;
+    for i in 0..2 {
+        let sd = (log_std[i] as f64).exp();
+        want += -((a[i] - mean[i]) as f64).powi(2) / (2.0 * sd * sd)
+            - sd.ln()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    }
+    assert!((gaussian::log_prob(&mean, &log_std, &a) as f64 - want).abs() < 1e-6);
+    let h: f64 = log_std
+        .iter()
+        .map(|&ls| 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln() + ls as f64)
+        .sum();
+    assert!((gaussian::entropy(&log_std) as f64 - h).abs() < 1e-6);
+}
+
+#[test]
+fn sampling_has_the_policy_mean_and_std() {
+    let mut rng = Pcg64::seed_from_u64(9);
+    let (mean, log_std) = ([1.5f32], [0.4f32.ln()]);
+    let mut a = [0.0f32];
+    let n = 100_000;
+    let (mut s, mut s2) = (0.0f64, 0.0f64);
+    for _ in 0..n {
+        gaussian::sample(&mean, &log_std, &mut rng, &mut a);
+        s += a[0] as f64;
+        s2 += (a[0] as f64).powi(2);
+    }
+    let m = s / n as f64;
+    let sd = (s2 / n as f64 - m * m).sqrt();
+    assert!(
+        (m - 1.5).abs() < 0.01 && (sd - 0.4).abs() < 0.01,
+        "mean {m}, std {sd}"
+    );
+}
+
+#[test]
+fn running_mean_std_merges_batches_like_one_pass() {
+    let data: Vec<f32> = (0..300)
+        .map(|i| ((i * 53 % 101) as f32) * 0.1 - 3.0)
+        .collect();
+    let mut rms = RunningMeanStd::new(3);
+    for chunk in data.chunks(3 * 17) {
+        rms.update(chunk);
+    }
+    for d in 0..3 {
+        let col: Vec<f64> = data.iter().skip(d).step_by(3).map(|&x| x as f64).collect();
+        let n = col.len() as f64;
+        let mean = col.iter().sum::<f64>() / n;
+        let var = col.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        // The 1e-4 prior count shifts the figures by ~1e-6.
+        assert!(
+            (rms.mean[d] - mean).abs() < 1e-4 && (rms.var[d] - var).abs() < 1e-3,
+            "dim {d}"
+        );
+    }
+    let stats = rms.obs_stats(true);
+    let mut out = [0.0f32; 3];
+    stats.normalize(&[1e6, -1e6, rms.mean[2] as f32], &mut out);
+    assert_eq!(
+        &out[..2],
+        &[10.0, -10.0],
+        "normalized observations are clipped to ±10"
+    );
+    assert!(out[2].abs() < 1e-5);
+}

@@ -1,0 +1,216 @@
+//! Every validation rule of PpoConfig, the file + --set resolution, and the shipped configs.
+
+use std::path::Path;
+
+use protocol::config::{AdvantageCalc, ConfigError, PpoConfig};
+
+fn invalid(sets: &[&str]) -> String {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    match PpoConfig::load(None, &sets) {
+        Ok(c) => panic!("{sets:?} was accepted: {c:?}"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn each_out_of_range_value_is_rejected_naming_its_key() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["batch_size=0"], "batch_size"),
+        (&["batch_size=4096", "rollout_len=2048"], "batch_size"),
+        (&["gamma=0"], "gamma"),
+        (&["gamma=1.01"], "gamma"),
+        (&["gamma=nan"], "gamma"),
+        (&["gae_lambda=-0.1"], "gae_lambda"),
+        (&["gae_lambda=1.5"], "gae_lambda"),
+        (&["clip=0"], "clip"),
+        (&["clip=-0.2"], "clip"),
+        (&["lr=0"], "lr"),
+        (&["lr=-1e-3"], "lr"),
+        (&["lr=nan"], "lr"),
+        (&["lr=1e-4", "min_lr=1e-3"], "min_lr"),
+        (&["min_lr=-1"], "min_lr"),
+        (&["std_start=0"], "std_start"),
+        (&["std_start=inf"], "std_start"),
+        (&["std_end=-0.1"], "std_end"),
+        (&["max_grad=0"], "max_grad"),
+        (&["max_kl_divergence=0"], "max_kl_divergence"),
+        (&["max_kl_divergence=nan"], "max_kl_divergence"),
+        (&["ent_coeff=-0.01"], "ent_coeff"),
+        (&["ent_coeff=nan"], "ent_coeff"),
+        (&["n_updates_per_iteration=0"], "n_updates_per_iteration"),
+        (&["rollout_len=0"], "rollout_len"),
+        (
+            &["total_timesteps=100", "rollout_len=2048"],
+            "total_timesteps",
+        ),
+        (&["max_episode_len=0"], "max_episode_len"),
+        (&["task=\"\""], "task"),
+    ];
+    for (sets, key) in cases {
+        let msg = invalid(sets);
+        assert!(msg.starts_with(&format!("{key} = ")), "{sets:?}: {msg}");
+        assert!(
+            msg.contains("must"),
+            "{sets:?}: message should say what is allowed: {msg}"
+        );
+    }
+}
+
+#[test]
+fn unknown_keys_wrong_types_and_unknown_advantage_calc_are_rejected() {
+    let msg = invalid(&["learning_rate=1e-3"]);
+    assert!(msg.contains("learning_rate"), "{msg}");
+    let msg = invalid(&["rollout_len=\"long\""]);
+    assert!(
+        msg.contains("rollout_len") || msg.contains("integer"),
+        "{msg}"
+    );
+    let msg = invalid(&["advantage_calc=td"]);
+    assert!(
+        msg.contains("td") && msg.contains("classic") && msg.contains("gae"),
+        "{msg}"
+    );
+    let msg = invalid(&["task_params.healthy_z_rnge=[0.1, 0.2]"]);
+    assert!(msg.contains("healthy_z_rnge"), "{msg}");
+    assert!(matches!(
+        PpoConfig::load(None, &["lr".into()]),
+        Err(ConfigError::SetSyntax(_))
+    ));
+}
+
+#[test]
+fn batch_size_is_free_when_batchify_is_off() {
+    let c = PpoConfig::load(None, &["batchify=false".into(), "batch_size=999999".into()])
+        .expect("valid");
+    assert!(!c.batchify);
+}
+
+#[test]
+fn sets_override_the_file_and_reach_tables() {
+    let dir = std::env::temp_dir().join(format!("ppo-config-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let file = dir.join("c.toml");
+    std::fs::write(
+        &file,
+        "lr = 1e-3\nrollout_len = 1024\n[task_params]\nctrl_cost_weight = 0.5\n",
+    )
+    .expect("write");
+    let sets = vec![
+        "lr=2e-3".to_string(),
+        "task=Walker2d".to_string(),
+        "advantage_calc=\"classic\"".to_string(),
+        "task_params.healthy_reward=2".to_string(),
+        "max_kl_divergence=inf".to_string(),
+    ];
+    let c = PpoConfig::load(Some(&file), &sets).expect("valid");
+    assert_eq!(
+        (c.lr, c.rollout_len, c.task.as_str()),
+        (2e-3, 1024, "Walker2d")
+    );
+    assert_eq!(c.advantage_calc, AdvantageCalc::Classic);
+    assert_eq!(c.task_params.ctrl_cost_weight, Some(0.5));
+    assert_eq!(c.task_params.healthy_reward, Some(2.0));
+    assert!(c.max_kl_divergence.is_infinite());
+    // The resolved config round-trips through TOML (it is written to the run dir).
+    assert_eq!(PpoConfig::from_toml(&c.to_toml()).expect("round trip"), c);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn missing_and_broken_files_are_clear_errors() {
+    let msg = PpoConfig::load(Some(Path::new("/nonexistent/c.toml")), &[])
+        .expect_err("missing")
+        .to_string();
+    assert!(msg.contains("/nonexistent/c.toml"), "{msg}");
+    let dir = std::env::temp_dir().join(format!("ppo-config-broken-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let file = dir.join("broken.toml");
+    std::fs::write(&file, "lr = = 3\n").expect("write");
+    let msg = PpoConfig::load(Some(&file), &[])
+        .expect_err("broken")
+        .to_string();
+    assert!(msg.contains("broken.toml"), "{msg}");
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn shipped_configs_load_and_say_what_the_report_says() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let load = |name: &str| {
+        PpoConfig::load(Some(&root.join(name)), &[]).unwrap_or_else(|e| panic!("{name}: {e}"))
+    };
+    let default = load("default.toml");
+    assert_eq!(
+        default,
+        PpoConfig::default(),
+        "configs/default.toml must equal the built-in defaults"
+    );
+    let paper = load("paper.toml");
+    assert_eq!(
+        (
+            paper.rollout_len,
+            paper.lr,
+            paper.min_lr,
+            paper.n_updates_per_iteration
+        ),
+        (2048, 3e-4, 3e-4, 10)
+    );
+    assert_eq!(
+        (
+            paper.batchify,
+            paper.batch_size,
+            paper.gamma,
+            paper.gae_lambda
+        ),
+        (true, 64, 0.99, 0.95)
+    );
+    assert_eq!(
+        (paper.learn_std, paper.tanh_acts, paper.clip),
+        (true, true, 0.2)
+    );
+    let opt = load("optimized.toml");
+    assert_eq!(
+        (
+            opt.rollout_len,
+            opt.lr,
+            opt.min_lr,
+            opt.n_updates_per_iteration
+        ),
+        (4096, 5e-3, 1e-4, 10)
+    );
+    assert_eq!(
+        (opt.batchify, opt.gamma, opt.gae_lambda),
+        (false, 0.99, 0.98)
+    );
+    assert_eq!(
+        (
+            opt.learn_std,
+            opt.std_start,
+            opt.std_end,
+            opt.tanh_acts,
+            opt.clip
+        ),
+        (false, 0.25, 0.01, false, 0.2)
+    );
+}
+
+#[test]
+fn schedules_run_linearly_from_start_to_end() {
+    let c = PpoConfig::load(
+        None,
+        &[
+            "total_timesteps=10240".into(),
+            "rollout_len=1024".into(),
+            "lr=1e-3".into(),
+            "min_lr=1e-4".into(),
+            "learn_std=false".into(),
+            "std_start=0.5".into(),
+            "std_end=0.1".into(),
+        ],
+    )
+    .expect("valid");
+    assert_eq!(c.iterations(), 10);
+    assert!((c.lr_at(0) - 1e-3).abs() < 1e-12 && (c.lr_at(9) - 1e-4).abs() < 1e-12);
+    assert!((c.std_at(0) - 0.5).abs() < 1e-12 && (c.std_at(9) - 0.1).abs() < 1e-12);
+    assert!((c.lr_at(3) - (1e-3 + (1e-4 - 1e-3) * 3.0 / 9.0)).abs() < 1e-12);
+}

@@ -1,0 +1,249 @@
+//! `orchestrator up --serial`, the real binary: learning, determinism, the run directory, errors.
+
+use std::process::{Command, Output};
+
+use integration_tests::{TempDir, bin, field, read_metrics};
+
+fn up(args: &[&str]) -> Output {
+    Command::new(bin("orchestrator"))
+        .arg("up")
+        .args(args)
+        .output()
+        .expect("run orchestrator")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn inverted_pendulum_is_solved_within_100k_steps() {
+    let tmp = TempDir::new("ip-learns");
+    let run = tmp.path().join("run");
+    let out = up(&[
+        "--serial",
+        "--task",
+        "InvertedPendulum",
+        "--total-steps",
+        "100000",
+        "--run-dir",
+        run.to_str().expect("utf8"),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (header, rows) = read_metrics(&run.join("metrics.csv"));
+    let last = rows.last().expect("rows");
+    assert!(field(&header, last, "global_step") <= 100_000.0);
+    // recent_return_mean: the last 10 episodes (the 100-episode window spans 100k steps of
+    // 1000-step episodes, so it trails the policy by the whole budget).
+    let recent = field(&header, last, "recent_return_mean");
+    assert!(
+        recent >= 950.0,
+        "InvertedPendulum recent return {recent} < 950"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).expect("summary"))
+            .expect("json");
+    for key in [
+        "total_steps",
+        "wall_s",
+        "final_episode_return_mean",
+        "kl_early_stops",
+    ] {
+        assert!(summary.get(key).is_some(), "summary.json lacks {key}");
+    }
+    let columns = [
+        "iteration",
+        "global_step",
+        "wall_s",
+        "episode_return_mean",
+        "episode_length_mean",
+        "approx_kl",
+        "epochs_run",
+        "clip_frac",
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "lr",
+        "std",
+        "steps_per_s",
+    ];
+    for c in columns {
+        assert!(header.iter().any(|h| h == c), "metrics.csv lacks {c}");
+    }
+}
+
+fn small_run(dir: &std::path::Path, seed: &str) -> (Vec<String>, Vec<Vec<String>>) {
+    let out = up(&[
+        "--serial",
+        "--task",
+        "Hopper",
+        "--seed",
+        seed,
+        "--total-steps",
+        "4096",
+        "--set",
+        "rollout_len=1024",
+        "--set",
+        "batch_size=128",
+        "--set",
+        "max_kl_divergence=0.02",
+        "--run-dir",
+        dir.to_str().expect("utf8"),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    read_metrics(&dir.join("metrics.csv"))
+}
+
+#[test]
+fn the_same_seed_gives_identical_metrics_apart_from_wall_clock() {
+    let tmp = TempDir::new("determinism");
+    let (h1, a) = small_run(&tmp.path().join("a"), "7");
+    let (_, b) = small_run(&tmp.path().join("b"), "7");
+    let (_, c) = small_run(&tmp.path().join("c"), "8");
+    let keep: Vec<usize> = (0..h1.len())
+        .filter(|&i| !["wall_s", "steps_per_s"].contains(&h1[i].as_str()))
+        .collect();
+    let strip = |rows: &[Vec<String>]| -> Vec<Vec<String>> {
+        rows.iter()
+            .map(|r| keep.iter().map(|&i| r[i].clone()).collect())
+            .collect()
+    };
+    assert_eq!(a.len(), 4);
+    assert_eq!(strip(&a), strip(&b), "same seed, different metrics");
+    assert_ne!(strip(&a), strip(&c), "different seeds, same metrics");
+}
+
+#[test]
+fn the_resolved_config_is_written_to_the_run_dir() {
+    let tmp = TempDir::new("config-written");
+    let run = tmp.path().join("run");
+    let out = up(&[
+        "--serial",
+        "--config",
+        &integration_tests::repo_root()
+            .join("configs/optimized.toml")
+            .display()
+            .to_string(),
+        "--task",
+        "Swimmer",
+        "--total-steps",
+        "4096",
+        "--set",
+        "rollout_len=2048",
+        "--set",
+        "gamma=0.9999",
+        "--run-dir",
+        run.to_str().expect("utf8"),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = std::fs::read_to_string(run.join("config.toml")).expect("config.toml");
+    let config = protocol::config::PpoConfig::from_toml(&text).expect("valid config.toml");
+    assert_eq!(
+        (
+            config.task.as_str(),
+            config.gamma,
+            config.rollout_len,
+            config.lr
+        ),
+        ("Swimmer", 0.9999, 2048, 5e-3)
+    );
+    assert!(!config.learn_std && !config.tanh_acts);
+}
+
+#[test]
+fn bad_input_is_a_one_line_error_with_exit_code_2() {
+    let tmp = TempDir::new("bad-input");
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().expect("utf8");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["--serial", "--task", "Humanoid", "--run-dir", run_s],
+            "unknown task 'Humanoid'",
+        ),
+        (
+            vec!["--serial", "--set", "gamma=2", "--run-dir", run_s],
+            "gamma = 2",
+        ),
+        (
+            vec!["--serial", "--set", "lerning_rate=1", "--run-dir", run_s],
+            "lerning_rate",
+        ),
+        (
+            vec![
+                "--serial",
+                "--config",
+                "/nonexistent/x.toml",
+                "--run-dir",
+                run_s,
+            ],
+            "/nonexistent/x.toml",
+        ),
+        (
+            vec![
+                "--serial",
+                "--set",
+                "task_params.healthy_z_range=[1,2]",
+                "--task",
+                "Reacher",
+                "--run-dir",
+                run_s,
+            ],
+            "has no parameter",
+        ),
+        (vec!["--task", "Hopper", "--run-dir", run_s], "--serial"),
+    ];
+    for (args, needle) in cases {
+        let out = up(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
+        let err = stderr(&out);
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}
+
+#[test]
+fn an_existing_run_is_never_overwritten() {
+    let tmp = TempDir::new("no-overwrite");
+    let run = tmp.path().join("run");
+    std::fs::create_dir_all(&run).expect("dir");
+    std::fs::write(run.join("metrics.csv"), "precious").expect("write");
+    let out = up(&[
+        "--serial",
+        "--task",
+        "Hopper",
+        "--total-steps",
+        "2048",
+        "--run-dir",
+        run.to_str().expect("utf8"),
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("already holds files"),
+        "{}",
+        stderr(&out)
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("metrics.csv")).expect("read"),
+        "precious"
+    );
+}
+
+#[test]
+fn a_run_dir_that_cannot_be_created_is_a_clear_error() {
+    let tmp = TempDir::new("bad-dir");
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, "").expect("write");
+    let out = up(&[
+        "--serial",
+        "--task",
+        "Hopper",
+        "--run-dir",
+        file.join("run").to_str().expect("utf8"),
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("cannot create run dir"),
+        "{}",
+        stderr(&out)
+    );
+}
