@@ -17,11 +17,21 @@ use crate::task::{Env, EnvError, EnvOptions, find_task};
 #[command(
     name = "actor",
     version,
-    about = "Actor process: owns one Gymnasium-v5 MuJoCo environment"
+    about = "Actor process: owns one Gymnasium-v5 MuJoCo environment",
+    long_about = "Actor process: owns one Gymnasium-v5 MuJoCo environment.\n\n\
+        `actor --run ID` joins a live run (started by `orchestrator up`) and collects for it;\n\
+        without --index the orchestrator assigns one. `actor step` and `actor bench` work alone.",
+    args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
+    /// Join this live run as an actor.
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Actor index within the run [default: assigned by the orchestrator].
+    #[arg(long, requires = "run")]
+    pub index: Option<u32>,
     #[command(subcommand)]
-    pub command: Command,
+    pub command: Option<Command>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -95,9 +105,22 @@ impl From<anyhow::Error> for Failure {
 
 /// Runs the parsed command line and reports a failure on stderr.
 pub fn main_with(cli: Cli) -> ExitCode {
-    let result = match cli.command {
-        Command::Step(args) => step(&args),
-        Command::Bench(args) => bench(&args),
+    let result = match (cli.command, cli.run) {
+        (Some(Command::Step(args)), _) => step(&args),
+        (Some(Command::Bench(args)), _) => bench(&args),
+        (None, Some(run)) => {
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                )
+                .with_writer(std::io::stderr)
+                .init();
+            crate::process::run(&run, cli.index).map_err(Failure::from)
+        }
+        (None, None) => Err(Failure::usage(anyhow::anyhow!(
+            "pass --run ID to join a run, or a subcommand (step, bench); see --help"
+        ))),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

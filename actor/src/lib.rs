@@ -1,7 +1,8 @@
 //! The actor: owns one MuJoCo environment. It holds the Gymnasium-v5 tasks ([`task`]), rollout
-//! collection with a policy snapshot ([`rollout`]) and the `actor step` / `actor bench` tools
-//! ([`cli`]).
+//! collection with a policy snapshot ([`rollout`]), the actor process of a run ([`process`]) and the
+//! `actor step` / `actor bench` tools ([`cli`]).
 
 pub mod cli;
+pub mod process;
 pub mod rollout;
 pub mod task;

@@ -6,7 +6,9 @@ pub mod adam;
 pub mod advantage;
 pub mod backward;
 pub mod bench;
+pub mod checkpoint;
 pub mod ppo;
+pub mod process;
 pub mod reward_scale;
 
 pub use ppo::{EpochGate, EpochReport, KlLimit, Learner, UpdateStats};

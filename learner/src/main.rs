@@ -1,11 +1,20 @@
+use std::process::ExitCode;
+
 use clap::{Parser, Subcommand};
 
-/// Learner process: turns rollouts into a new policy (PPO).
+/// Learner process: gathers trajectory chunks, computes advantages, runs the PPO epochs and
+/// publishes weights. Started by `orchestrator up`, which passes --run.
 #[derive(Parser, Debug)]
-#[command(name = "learner", version)]
+#[command(name = "learner", version, args_conflicts_with_subcommands = true)]
 struct Cli {
+    /// The run to join (its orchestrator must be running).
+    #[arg(long)]
+    run: Option<String>,
+    /// Start from the run directory's checkpoint.
+    #[arg(long)]
+    resume: bool,
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -19,15 +28,38 @@ enum Command {
     },
 }
 
-fn main() -> std::process::ExitCode {
-    match Cli::parse().command {
-        Command::Bench { reps } => {
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match (cli.command, cli.run) {
+        (Some(Command::Bench { reps }), _) => {
             if reps == 0 {
                 eprintln!("learner: error: --reps must be ≥ 1");
-                return std::process::ExitCode::from(2);
+                return ExitCode::from(2);
             }
             learner::bench::run(reps);
+            ExitCode::SUCCESS
+        }
+        (None, Some(run)) => {
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                )
+                .with_writer(std::io::stderr)
+                .init();
+            match learner::process::run(&run, cli.resume) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("learner: error: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+        (None, None) => {
+            eprintln!(
+                "learner: error: pass --run ID (started by `orchestrator up`), or `learner bench`"
+            );
+            ExitCode::from(2)
         }
     }
-    std::process::ExitCode::SUCCESS
 }

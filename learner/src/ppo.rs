@@ -231,7 +231,7 @@ fn clip_norm(grad: &mut [f32], max_norm: f64) {
 }
 
 /// The learner's whole state: parameters, optimizer, statistics and RNG. Checkpoints hold all of it.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Learner {
     pub config: PpoConfig,
     pub layout: PolicyLayout,

@@ -1,4 +1,6 @@
-//! `orchestrator up`: resolve the configuration and the run directory, then train.
+//! `orchestrator up | attach | clean`: resolve the configuration and the run directory, then
+//! train (distributed, or `--serial` in one process); add actors to a live run; remove what dead
+//! runs left in shared memory.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -19,19 +21,38 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Start a training run.
+    /// Start a training run: a learner and N actor processes (or --serial: one process).
     Up(UpArgs),
+    /// Add actors to a live run; the run's orchestrator spawns and supervises them.
+    Attach(AttachArgs),
+    /// Remove shared-memory resources that dead processes left behind (any run).
+    Clean,
+}
+
+#[derive(Args, Debug)]
+pub struct AttachArgs {
+    /// The live run's id (printed by `up`, and in its run dir's run.json).
+    #[arg(long)]
+    pub run: String,
+    /// How many actors to add.
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub actors: u32,
 }
 
 #[derive(Args, Debug)]
 pub struct UpArgs {
     /// Run environment stepping and learning in this one process (the in-process baseline).
-    /// Today the only mode: the distributed runtime (--actors N) is the next piece of work.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["actors", "name", "resume"])]
     pub serial: bool,
-    /// Number of actor processes (distributed runtime; not built yet).
+    /// Number of actor processes [default: 2].
     #[arg(long, value_name = "N")]
-    pub actors: Option<usize>,
+    pub actors: Option<u32>,
+    /// Run id: names the run's shared-memory services [default: <task>-s<seed>-<unix time>].
+    #[arg(long, value_name = "ID")]
+    pub name: Option<String>,
+    /// Continue the stopped run in this run dir (its config.toml, run.json and checkpoint).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "task", "seed", "run_dir", "name"])]
+    pub resume: Option<PathBuf>,
     /// Task (Hopper, HalfCheetah, Walker2d, Swimmer, Reacher, InvertedPendulum,
     /// InvertedDoublePendulum); overrides the config's `task`.
     #[arg(long)]
@@ -79,7 +100,10 @@ pub fn main_with(cli: Cli) -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match cli.command {
+        Command::Up(args) if args.serial => up_serial(&args),
         Command::Up(args) => up(&args),
+        Command::Attach(args) => attach(&args),
+        Command::Clean => clean(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -108,18 +132,7 @@ pub fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
     Ok(config)
 }
 
-fn up(args: &UpArgs) -> Result<(), Failure> {
-    if !args.serial {
-        return Err(usage(anyhow::anyhow!(
-            "the distributed runtime (actor and learner processes) is not built yet; \
-             run in one process with --serial"
-        )));
-    }
-    if args.actors.is_some() {
-        return Err(usage(anyhow::anyhow!(
-            "--actors needs the distributed runtime; drop it with --serial"
-        )));
-    }
+fn up_serial(args: &UpArgs) -> Result<(), Failure> {
     let config = resolve_config(args).map_err(usage)?;
     let run_dir = match &args.run_dir {
         Some(dir) => dir.clone(),
@@ -142,12 +155,210 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-fn default_run_dir(config: &PpoConfig) -> PathBuf {
+fn default_run_id(config: &PpoConfig) -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    PathBuf::from("runs").join(format!("{}-s{}-{secs}", config.task, config.seed))
+    format!("{}-s{}-{secs}", config.task, config.seed)
+}
+
+fn default_run_dir(config: &PpoConfig) -> PathBuf {
+    PathBuf::from("runs").join(default_run_id(config))
+}
+
+/// run.json: what `--resume` and `attach` need to find a run again.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct RunInfo {
+    run: String,
+    actors: u32,
+    assets: Option<PathBuf>,
+}
+
+fn up(args: &UpArgs) -> Result<(), Failure> {
+    let (config, run, run_dir, actors, assets, resume) = match &args.resume {
+        Some(dir) => {
+            let info_path = dir.join("run.json");
+            let text = std::fs::read_to_string(&info_path).map_err(|e| {
+                usage(anyhow::anyhow!(
+                    "{} cannot be read ({e}); is {} a run dir?",
+                    info_path.display(),
+                    dir.display()
+                ))
+            })?;
+            let info: RunInfo = serde_json::from_str(&text)
+                .map_err(|e| usage(anyhow::anyhow!("{} is damaged: {e}", info_path.display())))?;
+            let mut sets = Vec::new();
+            if let Some(n) = args.total_steps {
+                sets.push(format!("total_timesteps={n}"));
+            }
+            let config = PpoConfig::load(Some(&dir.join("config.toml")), &sets).map_err(usage)?;
+            if !learner::checkpoint::path_in(dir).exists() {
+                return Err(usage(anyhow::anyhow!(
+                    "{} has no checkpoint.bin to resume from",
+                    dir.display()
+                )));
+            }
+            let actors = args.actors.unwrap_or(info.actors);
+            let assets = args.assets.clone().or(info.assets);
+            (config, info.run, dir.clone(), actors, assets, true)
+        }
+        None => {
+            let config = resolve_config(args).map_err(usage)?;
+            let run = args.name.clone().unwrap_or_else(|| default_run_id(&config));
+            let run_dir = args
+                .run_dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("runs").join(&run));
+            (
+                config,
+                run,
+                run_dir,
+                args.actors.unwrap_or(2),
+                args.assets.clone(),
+                false,
+            )
+        }
+    };
+    if !protocol::wire::valid_run_id(&run) {
+        return Err(usage(anyhow::anyhow!(
+            "run id '{run}': use 1–64 letters, digits, '-' or '_'"
+        )));
+    }
+    if actors == 0 || actors as usize > config.max_actors {
+        return Err(usage(anyhow::anyhow!(
+            "--actors {actors}: must be in [1, max_actors = {}] (raise max_actors with --set)",
+            config.max_actors
+        )));
+    }
+    let spec = actor::task::find_task(&config.task).map_err(usage)?;
+    let probe = actor::task::Env::new(
+        spec,
+        &actor::task::EnvOptions {
+            assets: assets.clone(),
+            params: config.task_params,
+            ..Default::default()
+        },
+    )
+    .map_err(usage)?;
+    if !resume {
+        prepare_run_dir(&run_dir).map_err(usage)?;
+        std::fs::write(run_dir.join("config.toml"), config.to_toml()).map_err(|e| {
+            usage(anyhow::anyhow!(
+                "writing {}/config.toml: {e}",
+                run_dir.display()
+            ))
+        })?;
+        let info = RunInfo {
+            run: run.clone(),
+            actors,
+            assets: assets.clone(),
+        };
+        crate::metrics::write_json_atomic(&run_dir.join("run.json"), &info).map_err(usage)?;
+    }
+    let run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
+    println!("run: {run}\nrun dir: {}", run_dir.display());
+    let plan = crate::runtime::RunPlan {
+        run,
+        run_dir,
+        config,
+        actors,
+        assets,
+        obs_dim: probe.obs_dim(),
+        act_dim: probe.act_dim(),
+        resume,
+    };
+    let runtime = crate::runtime::Runtime::new(plan).map_err(|e| {
+        let code = if e
+            .downcast_ref::<transport::TransportError>()
+            .is_some_and(|t| matches!(t, transport::TransportError::RunExists { .. }))
+        {
+            2
+        } else {
+            1
+        };
+        Failure { code, error: e }
+    })?;
+    let s = runtime.run().map_err(|error| Failure { code: 1, error })?;
+    println!(
+        "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts{}",
+        s.task,
+        s.total_steps,
+        s.wall_s,
+        s.final_episode_return_mean,
+        s.kl_early_stops,
+        s.actor_restarts,
+        s.learner_restarts,
+        if s.completed {
+            ""
+        } else {
+            " (stopped early; continue with --resume)"
+        }
+    );
+    if s.completed {
+        Ok(())
+    } else {
+        Err(Failure {
+            code: 1,
+            error: anyhow::anyhow!("the run did not complete"),
+        })
+    }
+}
+
+fn attach(args: &AttachArgs) -> Result<(), Failure> {
+    use protocol::wire::{Request, Response, Role, build_id};
+    if args.actors == 0 {
+        return Err(usage(anyhow::anyhow!("--actors must be ≥ 1")));
+    }
+    let ports = transport::ClientPorts::open(&args.run).map_err(usage)?;
+    let hello = Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        build_id: build_id(),
+        role: Role::Attacher,
+        pid: std::process::id(),
+    };
+    match ports.request(&hello).map_err(|e| Failure {
+        code: 1,
+        error: e.into(),
+    })? {
+        Response::Welcome { .. } => {}
+        Response::Refused { reason } => {
+            return Err(usage(anyhow::anyhow!("the run refused: {reason}")));
+        }
+        other => {
+            return Err(Failure {
+                code: 1,
+                error: anyhow::anyhow!("unexpected answer: {other:?}"),
+            });
+        }
+    }
+    match ports
+        .request(&Request::Attach {
+            actors: args.actors,
+        })
+        .map_err(|e| Failure {
+            code: 1,
+            error: e.into(),
+        })? {
+        Response::Attached { indices } => {
+            println!("attached actors {indices:?} to run {}", args.run);
+            Ok(())
+        }
+        Response::Refused { reason } => Err(usage(anyhow::anyhow!("the run refused: {reason}"))),
+        other => Err(Failure {
+            code: 1,
+            error: anyhow::anyhow!("unexpected answer: {other:?}"),
+        }),
+    }
+}
+
+fn clean() -> Result<(), Failure> {
+    let removed = transport::cleanup_stale().map_err(|e| Failure {
+        code: 1,
+        error: e.into(),
+    })?;
+    println!("removed the stale resources of {removed} dead iceoryx2 node(s)");
+    Ok(())
 }
 
 /// Creates the run directory; one that already holds files is refused so no run is overwritten.

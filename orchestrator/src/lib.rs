@@ -4,4 +4,5 @@
 
 pub mod cli;
 pub mod metrics;
+pub mod runtime;
 pub mod serial;

@@ -70,6 +70,19 @@ pub struct MetricsRow {
     pub lr: f64,
     pub std: f64,
     pub steps_per_s: f64,
+    /// Columns of the distributed runtime (absent in serial runs).
+    #[serde(flatten)]
+    pub runtime: Option<RuntimeColumns>,
+}
+
+/// metrics.csv columns only the distributed runtime has.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct RuntimeColumns {
+    pub actors_alive: u32,
+    pub chunks_received: u64,
+    pub chunks_stale: u64,
+    /// Largest (learner version − chunk version) among the chunks used.
+    pub policy_lag: u64,
 }
 
 /// Columns whose values depend on the wall clock (left out when comparing runs for determinism).
@@ -79,10 +92,19 @@ impl MetricsRow {
     pub const HEADER: &'static str = "iteration,global_step,wall_s,episode_return_mean,\
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
         entropy,lr,std,steps_per_s";
+    pub const RUNTIME_HEADER: &'static str =
+        ",actors_alive,chunks_received,chunks_stale,policy_lag";
 
     fn csv(&self) -> String {
         let r = self;
-        format!(
+        let runtime = match &r.runtime {
+            Some(c) => format!(
+                ",{},{},{},{}",
+                c.actors_alive, c.chunks_received, c.chunks_stale, c.policy_lag
+            ),
+            None => String::new(),
+        };
+        let base = format!(
             "{},{},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{:.1}",
             r.iteration,
             r.global_step,
@@ -100,7 +122,8 @@ impl MetricsRow {
             r.lr,
             r.std,
             r.steps_per_s
-        )
+        );
+        base + &runtime
     }
 }
 
@@ -110,11 +133,29 @@ pub struct MetricsWriter {
 }
 
 impl MetricsWriter {
-    pub fn create(path: &Path) -> anyhow::Result<MetricsWriter> {
+    /// A new metrics.csv; `runtime`: with the distributed runtime's columns.
+    pub fn create(path: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
-        writeln!(out, "{}", MetricsRow::HEADER).context("writing metrics.csv")?;
+        let extra = if runtime {
+            MetricsRow::RUNTIME_HEADER
+        } else {
+            ""
+        };
+        writeln!(out, "{}{extra}", MetricsRow::HEADER).context("writing metrics.csv")?;
+        out.flush().context("writing metrics.csv")?;
         Ok(MetricsWriter { out })
+    }
+
+    /// Continues an existing metrics.csv (a resumed run).
+    pub fn append(path: &Path) -> anyhow::Result<MetricsWriter> {
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        Ok(MetricsWriter {
+            out: BufWriter::new(file),
+        })
     }
 
     pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {

@@ -45,7 +45,7 @@ pub fn run(
 
     std::fs::write(run_dir.join("config.toml"), config.to_toml())
         .with_context(|| format!("writing {}/config.toml", run_dir.display()))?;
-    let mut metrics = MetricsWriter::create(&run_dir.join("metrics.csv"))?;
+    let mut metrics = MetricsWriter::create(&run_dir.join("metrics.csv"), false)?;
 
     let iterations = config.iterations();
     let progress = progress_bar(iterations);
@@ -89,6 +89,7 @@ pub fn run(
             lr: stats.lr,
             std: stats.std,
             steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
+            runtime: None,
         };
         metrics.write(&row)?;
         report_progress(&progress, &row, iterations);

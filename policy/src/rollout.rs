@@ -46,4 +46,22 @@ impl Rollout {
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }
+
+    /// Appends `next`, which must continue this stretch (same environment, starting where this
+    /// one's next_obs left off).
+    pub fn append(&mut self, next: &Rollout) {
+        self.obs.extend_from_slice(&next.obs);
+        self.actions.extend_from_slice(&next.actions);
+        self.log_probs.extend_from_slice(&next.log_probs);
+        self.rewards.extend_from_slice(&next.rewards);
+        self.terminated.extend_from_slice(&next.terminated);
+        self.truncated.extend_from_slice(&next.truncated);
+        self.final_obs.extend_from_slice(&next.final_obs);
+        self.next_obs.clone_from(&next.next_obs);
+        self.episode_returns
+            .extend_from_slice(&next.episode_returns);
+        self.episode_lengths
+            .extend_from_slice(&next.episode_lengths);
+        self.policy_version = self.policy_version.min(next.policy_version);
+    }
 }

@@ -100,6 +100,16 @@ pub struct PpoConfig {
     pub normalize_obs: bool,
     /// Divide rewards by the running std of the discounted return (clipped to ±10).
     pub normalize_reward: bool,
+    /// Steps per trajectory chunk an actor publishes (distributed runtime).
+    pub chunk_len: usize,
+    /// Chunks collected with a policy older than this many versions are dropped (0: only the
+    /// current policy's; actors then collect a fixed share per iteration and wait, which keeps runs
+    /// deterministic; > 0: actors collect continuously, overlapping collection with learning).
+    pub max_policy_lag: u64,
+    /// Write a checkpoint every this many iterations (distributed runtime; the final one always).
+    pub checkpoint_every: u64,
+    /// Most actors a run can hold at once (sizes the shared-memory services).
+    pub max_actors: usize,
     /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight.
     pub task_params: TaskParams,
 }
@@ -131,6 +141,10 @@ impl Default for PpoConfig {
             tanh_acts: true,
             normalize_obs: true,
             normalize_reward: true,
+            chunk_len: 512,
+            max_policy_lag: 0,
+            checkpoint_every: 1,
+            max_actors: 64,
             task_params: TaskParams::default(),
         }
     }
@@ -283,6 +297,15 @@ impl PpoConfig {
         }
         if !(c.std_end > 0.0 && c.std_end.is_finite()) {
             return Err(bad("std_end", c.std_end, "must be a finite number > 0"));
+        }
+        if c.chunk_len < 1 {
+            return Err(bad("chunk_len", c.chunk_len, "must be ≥ 1"));
+        }
+        if c.checkpoint_every < 1 {
+            return Err(bad("checkpoint_every", c.checkpoint_every, "must be ≥ 1"));
+        }
+        if !(1..=1024).contains(&c.max_actors) {
+            return Err(bad("max_actors", c.max_actors, "must be in [1, 1024]"));
         }
         Ok(())
     }

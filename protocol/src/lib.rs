@@ -1,9 +1,10 @@
 //! Wire contract between the actor, learner and orchestrator processes: the run configuration
-//! every process reads ([`config`]) and the protocol version. The service names and `#[repr(C)]`
-//! chunk and weight headers arrive with the distributed runtime.
+//! every process reads ([`config`]), and the service names, `#[repr(C)]` headers and control
+//! messages of the topics between them ([`wire`]).
 
 pub mod config;
+pub mod wire;
 
 /// Bumped on any change to a wire type or service name; processes of different versions refuse
 /// to talk.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;

@@ -1,0 +1,86 @@
+//! Checkpoints: the learner's whole state in one file, written atomically (temp file, fsync,
+//! rename) and checked on reading (magic, length, checksum), so a crash mid-write never leaves a
+//! half checkpoint behind and a damaged file is refused with a clear error.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::ppo::Learner;
+
+const MAGIC: &[u8; 8] = b"PPOCKPT1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error(
+        "cannot write checkpoint {path}: {source} (is the disk full or the run dir read-only?)"
+    )]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot read checkpoint {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "{path} is not a valid checkpoint ({why}); restore it from a backup or start a new run"
+    )]
+    Corrupt { path: PathBuf, why: String },
+}
+
+/// The checkpoint of a run directory.
+pub fn path_in(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoint.bin")
+}
+
+pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
+    let body = bincode::serde::encode_to_vec(learner, bincode::config::standard())
+        .expect("learner state encodes");
+    let tmp = path.with_extension("bin.tmp");
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(MAGIC)?;
+        f.write_all(&(body.len() as u64).to_le_bytes())?;
+        f.write_all(&protocol::wire::fnv1a(&body).to_le_bytes())?;
+        f.write_all(&body)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    write().map_err(|source| {
+        let _ = std::fs::remove_file(&tmp);
+        CheckpointError::Write {
+            path: path.to_path_buf(),
+            source,
+        }
+    })
+}
+
+pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let corrupt = |why: &str| CheckpointError::Corrupt {
+        path: path.to_path_buf(),
+        why: why.to_string(),
+    };
+    if bytes.len() < 24 || &bytes[..8] != MAGIC {
+        return Err(corrupt("no checkpoint header"));
+    }
+    let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+    let sum = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
+    let body = &bytes[24..];
+    if body.len() != len {
+        return Err(corrupt(&format!(
+            "truncated: {} of {len} bytes",
+            body.len()
+        )));
+    }
+    if protocol::wire::fnv1a(body) != sum {
+        return Err(corrupt("checksum mismatch"));
+    }
+    bincode::serde::decode_from_slice(body, bincode::config::standard())
+        .map(|(learner, _)| learner)
+        .map_err(|e| corrupt(&e.to_string()))
+}

@@ -1,0 +1,295 @@
+//! What crosses between processes: service names, the `#[repr(C)]` headers of the float topics
+//! (trajectory chunks, weights) and the bincode control messages.
+//!
+//! Float payloads are `[f32]` slices in shared memory whose layout the header fully determines
+//! ([`ChunkLayout`], [`WeightsLayout`]); they are never serialized.
+
+use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
+
+use crate::PROTOCOL_VERSION;
+
+/// Identifies this build's wire contract: the protocol version, the package version and the sizes
+/// of the headers. Two processes with different ids refuse each other.
+pub fn build_id() -> u64 {
+    let text = format!(
+        "{PROTOCOL_VERSION}/{}/{}/{}",
+        env!("CARGO_PKG_VERSION"),
+        std::mem::size_of::<ChunkHeader>(),
+        std::mem::size_of::<WeightsHeader>()
+    );
+    fnv1a(text.as_bytes())
+}
+
+/// FNV-1a, 64 bit: a stable fingerprint (not a security measure).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
+/// Service names of run `run` (an id of `[A-Za-z0-9_-]`, checked by [`valid_run_id`]).
+pub mod services {
+    /// Trajectory chunks, actors → learner (pub/sub `[f32]` + [`super::ChunkHeader`]).
+    pub fn chunks(run: &str) -> String {
+        format!("ppo/{run}/chunks")
+    }
+    /// Policy snapshots, learner → actors (pub/sub `[f32]` + [`super::WeightsHeader`], history 1).
+    pub fn weights(run: &str) -> String {
+        format!("ppo/{run}/weights")
+    }
+    /// Requests to the orchestrator (request/response of bincode [`super::Request`] /
+    /// [`super::Response`]).
+    pub fn control(run: &str) -> String {
+        format!("ppo/{run}/control")
+    }
+    /// Wakes the learner: a chunk or a control response is waiting.
+    pub fn learner_wake(run: &str) -> String {
+        format!("ppo/{run}/wake/learner")
+    }
+    /// Wakes actors and other clients: new weights or a control response.
+    pub fn actor_wake(run: &str) -> String {
+        format!("ppo/{run}/wake/actors")
+    }
+    /// Wakes the orchestrator: a control request is waiting.
+    pub fn orchestrator_wake(run: &str) -> String {
+        format!("ppo/{run}/wake/orchestrator")
+    }
+}
+
+/// A run id is 1–64 characters of letters, digits, `-` and `_` (it becomes part of file names).
+pub fn valid_run_id(run: &str) -> bool {
+    !run.is_empty()
+        && run.len() <= 64
+        && run
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+/// Header of one trajectory chunk. The payload is laid out as [`ChunkLayout`] says.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("ppo::ChunkHeader")]
+#[repr(C)]
+pub struct ChunkHeader {
+    pub protocol_version: u32,
+    pub actor: u32,
+    pub build_id: u64,
+    /// [`crate::config`]-independent fingerprint of the policy layout the chunk was collected with.
+    pub layout_hash: u64,
+    /// Random per actor process start: tells a restarted actor's chunks from its predecessor's.
+    pub actor_instance: u64,
+    /// The learner process whose weights were used, and their version.
+    pub learner_instance: u64,
+    pub policy_version: u64,
+    /// 0, 1, 2, … per actor instance.
+    pub seq: u64,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    pub steps: u32,
+    pub truncations: u32,
+    pub episodes: u32,
+    pub _reserved: u32,
+    /// The collection round (iteration) this chunk belongs to.
+    pub round: u64,
+}
+
+/// Offsets of a chunk's arrays in its `[f32]` payload, in this order: obs (steps × obs_dim),
+/// actions (steps × act_dim), log_probs, rewards, terminated (0/1), truncated (0/1) (steps each),
+/// final_obs (truncations × obs_dim), next_obs (obs_dim), episode_returns, episode_lengths
+/// (episodes each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkLayout {
+    pub obs: usize,
+    pub actions: usize,
+    pub log_probs: usize,
+    pub rewards: usize,
+    pub terminated: usize,
+    pub truncated: usize,
+    pub final_obs: usize,
+    pub next_obs: usize,
+    pub episode_returns: usize,
+    pub episode_lengths: usize,
+    pub len: usize,
+}
+
+impl ChunkLayout {
+    pub fn of(h: &ChunkHeader) -> ChunkLayout {
+        let (t, o, a) = (h.steps as usize, h.obs_dim as usize, h.act_dim as usize);
+        let obs = 0;
+        let actions = obs + t * o;
+        let log_probs = actions + t * a;
+        let rewards = log_probs + t;
+        let terminated = rewards + t;
+        let truncated = terminated + t;
+        let final_obs = truncated + t;
+        let next_obs = final_obs + h.truncations as usize * o;
+        let episode_returns = next_obs + o;
+        let episode_lengths = episode_returns + h.episodes as usize;
+        let len = episode_lengths + h.episodes as usize;
+        ChunkLayout {
+            obs,
+            actions,
+            log_probs,
+            rewards,
+            terminated,
+            truncated,
+            final_obs,
+            next_obs,
+            episode_returns,
+            episode_lengths,
+            len,
+        }
+    }
+}
+
+/// Header of a policy snapshot. Payload: params (param_count), obs mean (obs_dim), obs 1/std
+/// (obs_dim).
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("ppo::WeightsHeader")]
+#[repr(C)]
+pub struct WeightsHeader {
+    pub protocol_version: u32,
+    /// 1 = tanh, 2 = ReLU.
+    pub activation: u32,
+    pub build_id: u64,
+    pub layout_hash: u64,
+    /// Random per learner process start; versions restart from a checkpoint with a new instance.
+    pub learner_instance: u64,
+    pub policy_version: u64,
+    /// Steps each actor collects with this version before waiting for the next (synchronous mode);
+    /// 0 = collect continuously (max_policy_lag > 0).
+    pub steps_per_actor: u64,
+    pub param_count: u64,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    /// 1 when observations are normalized.
+    pub normalize_obs: u32,
+    pub _reserved: u32,
+    /// The collection round (iteration) actors collect for with this snapshot.
+    pub round: u64,
+}
+
+impl WeightsHeader {
+    pub fn payload_len(&self) -> usize {
+        self.param_count as usize + 2 * self.obs_dim as usize
+    }
+}
+
+/// Who is saying hello.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Role {
+    Learner,
+    /// `index: None` asks the orchestrator for a free index (an actor started by hand).
+    Actor {
+        index: Option<u32>,
+    },
+    /// `orchestrator attach`.
+    Attacher,
+}
+
+/// Figures of one iteration the learner reports; the orchestrator writes them to metrics.csv.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct IterationReport {
+    pub iteration: u64,
+    pub global_step: u64,
+    pub episode_returns: Vec<f64>,
+    pub episode_lengths: Vec<u32>,
+    pub approx_kl: f64,
+    pub epochs_run: u32,
+    pub clip_frac: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub lr: f64,
+    pub std: f64,
+    pub kl_early_stop: bool,
+    pub skipped_steps: u32,
+    /// Chunks used, chunks dropped as too old, and per actor index the chunks used.
+    pub chunks_received: u64,
+    pub chunks_stale: u64,
+    pub chunks_per_actor: Vec<(u32, u64)>,
+    /// Largest (learner version − chunk version) among the chunks used.
+    pub policy_lag: u64,
+    pub steps_collected: u64,
+    /// Seconds the update took and the whole iteration took.
+    pub update_s: f64,
+    pub iteration_s: f64,
+}
+
+/// Requests to the orchestrator's control service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Request {
+    Hello {
+        protocol_version: u32,
+        build_id: u64,
+        role: Role,
+        pid: u32,
+    },
+    /// After each epoch: may the learner run another?
+    Epoch {
+        iteration: u64,
+        epoch: u32,
+        approx_kl: f64,
+        clip_frac: f64,
+    },
+    /// After each iteration (and its checkpoint, when due).
+    Iteration(IterationReport),
+    /// The learner reached total_timesteps and wrote the final model and checkpoint.
+    Finished { global_step: u64 },
+    /// Add actors to the run, supervised by the running orchestrator.
+    Attach { actors: u32 },
+}
+
+/// The run as every process needs it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSpec {
+    pub run: String,
+    pub run_dir: String,
+    /// The resolved configuration as TOML (`PpoConfig::to_toml`).
+    pub config_toml: String,
+    /// The task's observation and action sizes.
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    /// Folder with the model files, when the orchestrator was given one.
+    pub assets: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Response {
+    /// Hello accepted; for an actor, its index; the actors the run has now.
+    Welcome {
+        spec: RunSpec,
+        actor_index: Option<u32>,
+        actors: u32,
+    },
+    Refused {
+        reason: String,
+    },
+    /// Answer to Epoch.
+    Continue(bool),
+    /// Answer to Iteration: actors alive now (the next quota is split among them) and whether the
+    /// run is stopping (the learner then writes its final checkpoint and exits).
+    Ack {
+        actors: u32,
+        stop: bool,
+    },
+    Attached {
+        indices: Vec<u32>,
+    },
+}
+
+/// bincode with the standard configuration (control messages only).
+pub fn encode<T: Serialize>(value: &T) -> Vec<u8> {
+    bincode::serde::encode_to_vec(value, bincode::config::standard())
+        .expect("control messages encode")
+}
+
+/// Decodes a control message; `None` for bytes that are not one (a peer of another build).
+pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Option<T> {
+    bincode::serde::decode_from_slice(bytes, bincode::config::standard())
+        .ok()
+        .map(|(v, _)| v)
+}
