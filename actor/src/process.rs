@@ -67,8 +67,17 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
     let instance = instance_id();
     let mut current: Option<ReceivedWeights> = None;
     let (mut round_steps, mut seq) = (0u64, 0u64);
+    let mut idle_since: Option<std::time::Instant> = None;
     tracing::info!(index, run, "actor joined");
     loop {
+        // Idle for a while: make sure the run still exists (its orchestrator may be gone).
+        if idle_since.is_some_and(|t| t.elapsed() > Duration::from_secs(2)) {
+            if !ports.orchestrator_alive() {
+                tracing::info!("the run's orchestrator is gone; exiting");
+                return Ok(());
+            }
+            idle_since = Some(std::time::Instant::now());
+        }
         if ports.termination_requested() {
             return Ok(());
         }
@@ -95,6 +104,7 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
             Ok(None) => {}
         }
         let Some(w) = &current else {
+            idle_since.get_or_insert_with(std::time::Instant::now);
             if ports.wait(Duration::from_millis(200))? == Wake::Terminate {
                 return Ok(());
             }
@@ -103,6 +113,7 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
         let share = w.header.steps_per_actor;
         if share > 0 && round_steps >= share {
             // This round's share is done: sleep until new weights or a new round.
+            idle_since.get_or_insert_with(std::time::Instant::now);
             if ports.wait(Duration::from_millis(500))? == Wake::Terminate {
                 return Ok(());
             }
@@ -113,6 +124,7 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
         } else {
             config.chunk_len as u64
         };
+        idle_since = None;
         let rollout = collector.collect(&w.snapshot, n as usize)?;
         let header = ChunkHeader {
             actor: index,

@@ -5,9 +5,30 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use policy::layout::PolicyLayout;
+use policy::normalizer::RunningMeanStd;
+use protocol::config::PpoConfig;
+use rand_pcg::Pcg64;
+
+use crate::adam::Adam;
 use crate::ppo::Learner;
+use crate::reward_scale::RewardScaler;
 
 const MAGIC: &[u8; 8] = b"PPOCKPT1";
+
+/// The stored form: the configuration as TOML (it has optional keys, which bincode cannot skip).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Stored {
+    config_toml: String,
+    layout: PolicyLayout,
+    params: Vec<f32>,
+    adam: Adam,
+    obs_rms: RunningMeanStd,
+    reward_scaler: RewardScaler,
+    rng: Pcg64,
+    iteration: u64,
+    global_step: u64,
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -35,7 +56,19 @@ pub fn path_in(run_dir: &Path) -> PathBuf {
 }
 
 pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
-    let body = bincode::serde::encode_to_vec(learner, bincode::config::standard())
+    let l = learner.clone();
+    let stored = Stored {
+        config_toml: l.config.to_toml(),
+        layout: l.layout,
+        params: l.params,
+        adam: l.adam,
+        obs_rms: l.obs_rms,
+        reward_scaler: l.reward_scaler,
+        rng: l.rng,
+        iteration: l.iteration,
+        global_step: l.global_step,
+    };
+    let body = bincode::serde::encode_to_vec(&stored, bincode::config::standard())
         .expect("learner state encodes");
     let tmp = path.with_extension("bin.tmp");
     let write = || -> std::io::Result<()> {
@@ -80,7 +113,26 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     if protocol::wire::fnv1a(body) != sum {
         return Err(corrupt("checksum mismatch"));
     }
-    bincode::serde::decode_from_slice(body, bincode::config::standard())
-        .map(|(learner, _)| learner)
-        .map_err(|e| corrupt(&e.to_string()))
+    let (s, _): (Stored, usize) =
+        bincode::serde::decode_from_slice(body, bincode::config::standard())
+            .map_err(|e| corrupt(&e.to_string()))?;
+    let config = PpoConfig::from_toml(&s.config_toml)
+        .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
+    if s.params.len() != s.layout.param_count()
+        || s.adam.m.len() != s.params.len()
+        || s.obs_rms.dim() != s.layout.obs_dim
+    {
+        return Err(corrupt("sizes do not match its layout"));
+    }
+    Ok(Learner {
+        config,
+        layout: s.layout,
+        params: s.params,
+        adam: s.adam,
+        obs_rms: s.obs_rms,
+        reward_scaler: s.reward_scaler,
+        rng: s.rng,
+        iteration: s.iteration,
+        global_step: s.global_step,
+    })
 }

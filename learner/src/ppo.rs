@@ -123,7 +123,8 @@ impl Scratch {
 }
 
 /// The PPO loss of a minibatch and, when `grad` is given, its gradient w.r.t. every parameter
-/// (log_std's gradient is zero unless `learn_std`).
+/// (log_std's gradient is zero unless `learn_std`). The two networks share nothing, so the value
+/// network's pass runs on a second core while the policy's runs on this one.
 pub fn loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
@@ -132,6 +133,50 @@ pub fn loss_and_grad(
     scratch: &mut Scratch,
     grad: Option<&mut [f32]>,
 ) -> Loss {
+    let split = layout.value_range().start;
+    let (policy_grad, value_grad) = match grad {
+        Some(g) => {
+            let (p, v) = g.split_at_mut(split);
+            (Some(p), Some(v))
+        }
+        None => (None, None),
+    };
+    let Scratch { policy, value } = scratch;
+    let ((policy_loss, entropy), value_loss) = if mb.obs.ncols() >= PARALLEL_MIN_BATCH {
+        std::thread::scope(|s| {
+            let v = s.spawn(|| value_loss_and_grad(layout, params, mb, value, value_grad));
+            let p = policy_loss_and_grad(layout, params, mb, settings, policy, policy_grad);
+            (p, v.join().expect("value pass"))
+        })
+    } else {
+        let p = policy_loss_and_grad(layout, params, mb, settings, policy, policy_grad);
+        (
+            p,
+            value_loss_and_grad(layout, params, mb, value, value_grad),
+        )
+    };
+    Loss {
+        policy: policy_loss,
+        value: value_loss,
+        entropy,
+        total: policy_loss + value_loss - settings.ent_coeff * entropy,
+    }
+}
+
+/// Minibatches at least this large run the two networks on two threads (below it, the thread
+/// costs more than it saves).
+pub const PARALLEL_MIN_BATCH: usize = 32;
+
+/// Clipped surrogate on r = π(a|s) / π_old(a|s); returns (loss, entropy). `grad` covers the
+/// policy MLP and log_std.
+fn policy_loss_and_grad(
+    layout: &PolicyLayout,
+    params: &[f32],
+    mb: &Minibatch,
+    settings: LossSettings,
+    cache: &mut ForwardCache,
+    grad: Option<&mut [f32]>,
+) -> (f64, f64) {
     let batch = mb.obs.ncols();
     let n = batch as f32;
     let LossSettings {
@@ -141,16 +186,14 @@ pub fn loss_and_grad(
     } = settings;
     let (act_dim, clip) = (layout.act_dim, clip as f32);
     let log_std = &params[layout.log_std_range()];
-
-    // Policy: clipped surrogate on r = π(a|s) / π_old(a|s).
-    scratch.policy.input_mut(batch).copy_from(&mb.obs);
-    let policy_shape = layout.policy_shape();
-    policy_shape.forward(&params[layout.policy_range()], &mut scratch.policy);
-    let mean = scratch.policy.output();
+    cache.input_mut(batch).copy_from(&mb.obs);
+    let shape = layout.policy_shape();
+    shape.forward(&params[layout.policy_range()], cache);
+    let mean = cache.output();
     let mut d_mean = DMatrix::<f32>::zeros(act_dim, batch);
     let mut d_log_std = vec![0.0f32; act_dim];
     let inv_std: Vec<f32> = log_std.iter().map(|ls| (-ls).exp()).collect();
-    let mut policy_loss = 0.0f64;
+    let mut loss = 0.0f64;
     for i in 0..batch {
         let (mu, a) = (mean.column(i), mb.actions.column(i));
         let log_prob = gaussian::log_prob(mu.as_slice(), log_std, a.as_slice());
@@ -158,7 +201,7 @@ pub fn loss_and_grad(
         let adv = mb.advantages[i];
         let unclipped = -adv * ratio;
         let clipped = -adv * ratio.clamp(1.0 - clip, 1.0 + clip);
-        policy_loss += unclipped.max(clipped) as f64;
+        loss += unclipped.max(clipped) as f64;
         // d loss_i / d log_prob_i: the clipped branch is flat in r.
         let d_log_prob = if unclipped >= clipped {
             -adv * ratio / n
@@ -171,50 +214,48 @@ pub fn loss_and_grad(
             d_log_std[j] += d_log_prob * (z * z - 1.0);
         }
     }
-    policy_loss /= batch as f64;
+    loss /= batch as f64;
     let entropy = gaussian::entropy(log_std) as f64;
-
-    // Value: ½ · mean squared error to the returns.
-    scratch.value.input_mut(batch).copy_from(&mb.obs);
-    let value_shape = layout.value_shape();
-    value_shape.forward(&params[layout.value_range()], &mut scratch.value);
-    let values = scratch.value.output();
-    let mut d_value = DMatrix::<f32>::zeros(1, batch);
-    let mut value_loss = 0.0f64;
-    for i in 0..batch {
-        let err = values[(0, i)] - mb.returns[i];
-        value_loss += 0.5 * (err * err) as f64;
-        d_value[(0, i)] = err / n;
-    }
-    value_loss /= batch as f64;
-
     if let Some(grad) = grad {
         backward(
-            &policy_shape,
+            &shape,
             &params[layout.policy_range()],
-            &scratch.policy,
+            cache,
             d_mean,
             &mut grad[layout.policy_range()],
         );
-        let g_log_std = &mut grad[layout.log_std_range()];
-        for (g, d) in g_log_std.iter_mut().zip(&d_log_std) {
+        for (g, d) in grad[layout.log_std_range()].iter_mut().zip(&d_log_std) {
             // The entropy bonus −c·Σ log_std contributes −c to each.
             *g = if learn_std { d - ent_coeff as f32 } else { 0.0 };
         }
-        backward(
-            &value_shape,
-            &params[layout.value_range()],
-            &scratch.value,
-            d_value,
-            &mut grad[layout.value_range()],
-        );
     }
-    Loss {
-        policy: policy_loss,
-        value: value_loss,
-        entropy,
-        total: policy_loss + value_loss - ent_coeff * entropy,
+    (loss, entropy)
+}
+
+/// ½ · mean squared error to the returns. `grad` covers the value MLP alone.
+fn value_loss_and_grad(
+    layout: &PolicyLayout,
+    params: &[f32],
+    mb: &Minibatch,
+    cache: &mut ForwardCache,
+    grad: Option<&mut [f32]>,
+) -> f64 {
+    let batch = mb.obs.ncols();
+    cache.input_mut(batch).copy_from(&mb.obs);
+    let shape = layout.value_shape();
+    shape.forward(&params[layout.value_range()], cache);
+    let values = cache.output();
+    let mut d_value = DMatrix::<f32>::zeros(1, batch);
+    let mut loss = 0.0f64;
+    for i in 0..batch {
+        let err = values[(0, i)] - mb.returns[i];
+        loss += 0.5 * (err * err) as f64;
+        d_value[(0, i)] = err / batch as f32;
     }
+    if let Some(grad) = grad {
+        backward(&shape, &params[layout.value_range()], cache, d_value, grad);
+    }
+    loss / batch as f64
 }
 
 /// Scales `grad[range]` down to an L2 norm of at most `max_norm` (PyTorch's clip_grad_norm_).
@@ -231,7 +272,7 @@ fn clip_norm(grad: &mut [f32], max_norm: f64) {
 }
 
 /// The learner's whole state: parameters, optimizer, statistics and RNG. Checkpoints hold all of it.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Learner {
     pub config: PpoConfig,
     pub layout: PolicyLayout,

@@ -168,6 +168,12 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
                 return shutdown(&ports, &learner, &ckpt);
             }
             ports.refresh()?;
+            if last_chunk.elapsed() > Duration::from_secs(2) && !ports.orchestrator_alive() {
+                bail!(
+                    "the run's orchestrator is gone; the last checkpoint is in {}",
+                    run_dir.display()
+                );
+            }
             if last_chunk.elapsed() > Duration::from_secs(5) {
                 // An actor died or gave up mid-round: ask the others for the rest.
                 let contributors = pending.get(&round).map_or(0, |cs| {
@@ -193,15 +199,21 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
         let chunks = pending.remove(&round).unwrap_or_default();
         let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
         let mut policy_lag = 0;
-        let (mut returns, mut lengths) = (Vec::new(), Vec::new());
         for c in &chunks {
             *per_actor.entry(c.header.actor).or_default() += 1;
             policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
-            returns.extend_from_slice(&c.rollout.episode_returns);
-            lengths.extend_from_slice(&c.rollout.episode_lengths);
         }
         let chunks_received = chunks.len() as u64;
         let streams = assemble(chunks);
+        // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
+        let returns: Vec<f64> = streams
+            .iter()
+            .flat_map(|s| s.episode_returns.iter().copied())
+            .collect();
+        let lengths: Vec<u32> = streams
+            .iter()
+            .flat_map(|s| s.episode_lengths.iter().copied())
+            .collect();
         let steps_collected: usize = streams.iter().map(Rollout::len).sum();
 
         // 2. Update; the orchestrator decides after each epoch.

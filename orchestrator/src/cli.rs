@@ -27,6 +27,9 @@ pub enum Command {
     Attach(AttachArgs),
     /// Remove shared-memory resources that dead processes left behind (any run).
     Clean,
+    /// Distributed vs serial env-steps/s on one config, 1M-step wall time, and the chunk
+    /// topic's latency and throughput; the last line is JSON.
+    Bench(crate::bench::BenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -104,6 +107,9 @@ pub fn main_with(cli: Cli) -> ExitCode {
         Command::Up(args) => up(&args),
         Command::Attach(args) => attach(&args),
         Command::Clean => clean(),
+        Command::Bench(args) => {
+            crate::bench::run(&args).map_err(|error| Failure { code: 1, error })
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,6 +2,7 @@
 //! serial (one-process) runner ([`serial`]); spawning and supervising actor and learner processes
 //! is the distributed runtime's work.
 
+pub mod bench;
 pub mod cli;
 pub mod metrics;
 pub mod runtime;

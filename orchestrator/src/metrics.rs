@@ -83,6 +83,8 @@ pub struct RuntimeColumns {
     pub chunks_stale: u64,
     /// Largest (learner version − chunk version) among the chunks used.
     pub policy_lag: u64,
+    /// Seconds of the iteration the learner spent in the update (the rest: gathering chunks).
+    pub update_s: f64,
 }
 
 /// Columns whose values depend on the wall clock (left out when comparing runs for determinism).
@@ -93,14 +95,14 @@ impl MetricsRow {
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
         entropy,lr,std,steps_per_s";
     pub const RUNTIME_HEADER: &'static str =
-        ",actors_alive,chunks_received,chunks_stale,policy_lag";
+        ",actors_alive,chunks_received,chunks_stale,policy_lag,update_s";
 
     fn csv(&self) -> String {
         let r = self;
         let runtime = match &r.runtime {
             Some(c) => format!(
-                ",{},{},{},{}",
-                c.actors_alive, c.chunks_received, c.chunks_stale, c.policy_lag
+                ",{},{},{},{},{:.4}",
+                c.actors_alive, c.chunks_received, c.chunks_stale, c.policy_lag, c.update_s
             ),
             None => String::new(),
         };

@@ -633,6 +633,7 @@ impl Runtime {
                 chunks_received: r.chunks_received,
                 chunks_stale: r.chunks_stale,
                 policy_lag: r.policy_lag,
+                update_s: r.update_s,
             }),
         };
         self.metrics.write(&row)?;

@@ -70,7 +70,8 @@ pub struct PpoConfig {
     pub clip: f64,
     /// Initial learning rate of Adam, > 0.
     pub lr: f64,
-    /// Final learning rate: decays linearly from lr to min_lr over the run (min_lr = lr: constant).
+    /// Final learning rate: decays linearly from lr toward min_lr over the run (min_lr = lr:
+    /// constant).
     pub min_lr: f64,
     /// Split each epoch into minibatches of batch_size; false = one full-rollout batch.
     pub batchify: bool,
@@ -315,10 +316,11 @@ impl PpoConfig {
         self.total_timesteps / self.rollout_len as u64
     }
 
-    /// Linear schedule from `start` (iteration 0) to `end` (last iteration).
+    /// Linear schedule from `start` at iteration 0 toward `end`, which it reaches when the run
+    /// ends (as CleanRL anneals): iteration i of N gets start + (end − start) · i / N, so the last
+    /// update still moves when end = 0.
     pub fn anneal(&self, start: f64, end: f64, iteration: u64) -> f64 {
-        let last = self.iterations().saturating_sub(1).max(1) as f64;
-        let frac = (iteration as f64 / last).min(1.0);
+        let frac = (iteration as f64 / self.iterations().max(1) as f64).min(1.0);
         start + (end - start) * frac
     }
 

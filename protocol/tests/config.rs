@@ -210,7 +210,12 @@ fn schedules_run_linearly_from_start_to_end() {
     )
     .expect("valid");
     assert_eq!(c.iterations(), 10);
-    assert!((c.lr_at(0) - 1e-3).abs() < 1e-12 && (c.lr_at(9) - 1e-4).abs() < 1e-12);
-    assert!((c.std_at(0) - 0.5).abs() < 1e-12 && (c.std_at(9) - 0.1).abs() < 1e-12);
-    assert!((c.lr_at(3) - (1e-3 + (1e-4 - 1e-3) * 3.0 / 9.0)).abs() < 1e-12);
+    // Iteration i of 10 gets start + (end − start) · i / 10.
+    assert!((c.lr_at(0) - 1e-3).abs() < 1e-12 && (c.lr_at(9) - (1e-3 - 9e-4 * 0.9)).abs() < 1e-12);
+    assert!((c.std_at(0) - 0.5).abs() < 1e-12 && (c.std_at(9) - (0.5 - 0.4 * 0.9)).abs() < 1e-12);
+    assert!((c.lr_at(3) - (1e-3 + (1e-4 - 1e-3) * 0.3)).abs() < 1e-12);
+    assert!(
+        (c.lr_at(10) - 1e-4).abs() < 1e-12,
+        "reached when the run ends"
+    );
 }

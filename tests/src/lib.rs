@@ -145,3 +145,78 @@ pub fn field(header: &[String], row: &[String], column: &str) -> f64 {
         .parse()
         .unwrap_or_else(|e| panic!("{column} = {:?}: {e}", row[i]))
 }
+
+/// iceoryx2's files on this machine (shared memory and its /tmp/iceoryx2 tree), minus the one
+/// global management segment it keeps for the machine's lifetime.
+pub fn iceoryx_files() -> std::collections::BTreeSet<PathBuf> {
+    let mut files = std::collections::BTreeSet::new();
+    let mut walk = vec![PathBuf::from("/tmp/iceoryx2")];
+    while let Some(dir) = walk.pop() {
+        if let Ok(entries) = std::fs::read_dir(&dir) {
+            for e in entries.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    walk.push(p)
+                } else {
+                    files.insert(p);
+                }
+            }
+        }
+    }
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with("iox2_") && !name.ends_with("global_mgmt") {
+                files.insert(e.path());
+            }
+        }
+    }
+    files
+}
+
+/// A unique run id for one test.
+pub fn run_id(name: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("t-{name}-{}-{nanos}", std::process::id())
+}
+
+/// A child process killed (with its group of one) when dropped: a test's watchdog.
+pub struct Guarded(pub std::process::Child);
+
+impl Guarded {
+    /// Waits up to `limit` for the child to exit; kills it and panics past that.
+    pub fn wait_for(&mut self, limit: std::time::Duration) -> std::process::ExitStatus {
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(status) = self.0.try_wait().expect("try_wait") {
+                return status;
+            }
+            if start.elapsed() > limit {
+                let _ = self.0.kill();
+                panic!("watchdog: process still running after {limit:?}");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Guarded {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// Kills every process whose command line contains `pattern` (pkill -f), with `signal`.
+pub fn pkill(signal: &str, pattern: &str) -> bool {
+    std::process::Command::new("pkill")
+        .args([signal, "-f", pattern])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
+}

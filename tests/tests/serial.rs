@@ -190,7 +190,29 @@ fn bad_input_is_a_one_line_error_with_exit_code_2() {
             ],
             "has no parameter",
         ),
-        (vec!["--task", "Hopper", "--run-dir", run_s], "--serial"),
+        (
+            vec!["--task", "Hopper", "--actors", "0", "--run-dir", run_s],
+            "--actors 0",
+        ),
+        (
+            vec!["--task", "Hopper", "--actors", "100000", "--run-dir", run_s],
+            "max_actors",
+        ),
+        (
+            vec!["--serial", "--actors", "2", "--run-dir", run_s],
+            "cannot be used with",
+        ),
+        (
+            vec![
+                "--task",
+                "Hopper",
+                "--name",
+                "bad name!",
+                "--run-dir",
+                run_s,
+            ],
+            "run id",
+        ),
     ];
     for (args, needle) in cases {
         let out = up(&args);

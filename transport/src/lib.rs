@@ -138,10 +138,14 @@ impl Waiter {
     }
 }
 
-fn node(role: &str) -> Result<Node<Svc>, TransportError> {
-    // iceoryx2 warns on every start that it runs with its default config; IOX2_LOG_LEVEL=Info
-    // brings its messages back.
+/// iceoryx2 warns on every start that it runs with its default config; IOX2_LOG_LEVEL=Info
+/// brings its messages back.
+fn quiet() {
     set_log_level_from_env_or(LogLevel::Error);
+}
+
+fn node(role: &str) -> Result<Node<Svc>, TransportError> {
+    quiet();
     let name = NodeName::new(role).map_err(iox)?;
     NodeBuilder::new().name(&name).create::<Svc>().map_err(iox)
 }
@@ -166,6 +170,12 @@ struct Services {
 }
 
 impl Services {
+    /// Whether the run's orchestrator is still there (after clearing dead nodes' registrations).
+    fn orchestrator_alive(&self, node: &Node<Svc>) -> bool {
+        let _ = node.try_cleanup_dead_nodes();
+        self.control.dynamic_config().number_of_servers() > 0
+    }
+
     fn create(node: &Node<Svc>, run: &str, limits: &Limits) -> Result<Services, TransportError> {
         let n = limits.max_actors;
         let nodes = n + 8;
@@ -493,6 +503,11 @@ impl LearnerPorts {
     pub fn termination_requested(&self) -> bool {
         self.node.wait(Duration::ZERO).is_err()
     }
+
+    /// Whether the run's orchestrator is still there.
+    pub fn orchestrator_alive(&self) -> bool {
+        self._services.orchestrator_alive(&self.node)
+    }
 }
 
 fn decode_chunk(
@@ -680,6 +695,11 @@ impl ActorPorts {
         self.node.wait(Duration::ZERO).is_err()
     }
 
+    /// Whether the run's orchestrator is still there.
+    pub fn orchestrator_alive(&self) -> bool {
+        self._services.orchestrator_alive(&self.node)
+    }
+
     /// Publishes `r` as one chunk and wakes the learner.
     pub fn publish_chunk(
         &self,
@@ -857,6 +877,7 @@ pub fn check_hello(protocol_version: u32, peer_build: u64) -> Result<(), String>
 
 /// Removes stale resources of dead nodes on this machine (any run); returns how many nodes.
 pub fn cleanup_stale() -> Result<usize, TransportError> {
+    quiet();
     let mut removed = 0;
     let mut dead = Vec::new();
     Node::<Svc>::list(Config::global_config(), |state| {

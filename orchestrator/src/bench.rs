@@ -1,0 +1,252 @@
+//! `orchestrator bench`: the distributed runtime against the serial runner on the same config in
+//! the same run, and the chunk topic's latency and throughput. Prints figures; the last line is
+//! one JSON object.
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use policy::layout::PolicyLayout;
+use policy::rollout::Rollout;
+use protocol::config::PpoConfig;
+use protocol::wire::ChunkHeader;
+use serde_json::json;
+use transport::{ActorPorts, LearnerPorts, Limits, OrchestratorPorts};
+
+/// Arguments of `orchestrator bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Config of both runs.
+    #[arg(long, default_value = "configs/paper.toml")]
+    pub config: std::path::PathBuf,
+    /// Task of both runs.
+    #[arg(long, default_value = "Hopper")]
+    pub task: String,
+    /// Steps of the distributed run (1M: the wall time of a full benchmark run).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: u64,
+    /// Steps of the serial run (its rate is steady long before 1M).
+    #[arg(long, default_value_t = 200_000)]
+    pub serial_steps: u64,
+    /// Actor processes of the distributed run.
+    #[arg(long, default_value_t = 2)]
+    pub actors: u32,
+    /// Chunks timed for latency (and sent for throughput).
+    #[arg(long, default_value_t = 1000)]
+    pub chunks: usize,
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted[i]
+}
+
+/// A Hopper-shaped chunk of `steps` steps.
+fn synthetic_chunk(steps: usize, obs_dim: usize, act_dim: usize) -> Rollout {
+    let mut r = Rollout::new(0, 0, obs_dim, act_dim);
+    r.obs = (0..steps * obs_dim).map(|i| i as f32 * 1e-3).collect();
+    r.actions = vec![0.1; steps * act_dim];
+    r.log_probs = vec![-1.0; steps];
+    r.rewards = vec![1.0; steps];
+    r.terminated = vec![false; steps];
+    r.truncated = vec![false; steps];
+    r.next_obs = vec![0.0; obs_dim];
+    r
+}
+
+/// (p50 µs, p99 µs, chunks/s, MB/s) of 2048-step chunks from an actor thread to a learner
+/// thread through the run's real services and ports, in this process.
+pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
+    let (obs_dim, act_dim, steps) = (11, 3, 2048);
+    let run = format!("bench-{}", std::process::id());
+    let config = PpoConfig {
+        rollout_len: steps,
+        chunk_len: steps,
+        ..PpoConfig::default()
+    };
+    let layout = PolicyLayout {
+        obs_dim,
+        act_dim,
+        activation: policy::Activation::Tanh,
+    };
+    let limits = Limits::of(&config, &layout);
+    let _owner = OrchestratorPorts::create(&run, &limits)?;
+    let (ready_tx, ready_rx) = mpsc::channel::<()>();
+    let (got_tx, got_rx) = mpsc::channel::<Instant>();
+    let run_l = run.clone();
+    let learner = std::thread::spawn(move || -> anyhow::Result<()> {
+        let ports = LearnerPorts::open(&run_l, 1)?;
+        ready_rx.recv().context("actor thread")?; // the actor's publisher exists
+        ports.refresh()?;
+        got_tx.send(Instant::now()).ok();
+        let mut received = 0;
+        while received < 2 * chunks {
+            ports.wait(Duration::from_millis(100))?;
+            for c in ports.receive_chunks(&layout)? {
+                c.map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                received += 1;
+                got_tx.send(Instant::now()).ok();
+            }
+        }
+        Ok(())
+    });
+    let ports = ActorPorts::open(&run)?;
+    ready_tx.send(()).ok();
+    got_rx
+        .recv_timeout(Duration::from_secs(10))
+        .context("learner thread did not start")?;
+    let chunk = synthetic_chunk(steps, obs_dim, act_dim);
+    let header = ChunkHeader {
+        layout_hash: layout.layout_hash(),
+        learner_instance: 1,
+        ..ChunkHeader::default()
+    };
+    // Latency: one chunk at a time, publish call to received and decoded.
+    let mut latencies = Vec::with_capacity(chunks);
+    for seq in 0..chunks {
+        let start = Instant::now();
+        ports.publish_chunk(
+            &chunk,
+            ChunkHeader {
+                seq: seq as u64,
+                ..header
+            },
+        )?;
+        let got = got_rx
+            .recv_timeout(Duration::from_secs(10))
+            .context("chunk not received")?;
+        latencies.push(got.duration_since(start).as_secs_f64() * 1e6);
+    }
+    // Throughput: back to back.
+    let start = Instant::now();
+    for seq in 0..chunks {
+        ports.publish_chunk(
+            &chunk,
+            ChunkHeader {
+                seq: (chunks + seq) as u64,
+                ..header
+            },
+        )?;
+    }
+    for _ in 0..chunks {
+        got_rx
+            .recv_timeout(Duration::from_secs(10))
+            .context("chunk not received")?;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    learner
+        .join()
+        .map_err(|_| anyhow::anyhow!("learner thread panicked"))??;
+    latencies.sort_by(f64::total_cmp);
+    let bytes = protocol::wire::ChunkLayout::of(&ChunkHeader {
+        steps: steps as u32,
+        obs_dim: obs_dim as u32,
+        act_dim: act_dim as u32,
+        ..ChunkHeader::default()
+    })
+    .len as f64
+        * 4.0;
+    let rate = chunks as f64 / secs;
+    Ok((
+        percentile(&latencies, 0.5),
+        percentile(&latencies, 0.99),
+        rate,
+        rate * bytes / 1e6,
+    ))
+}
+
+/// Runs `orchestrator up` (this executable) to completion; returns summary.json.
+fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
+    let exe = std::env::current_exe().context("this executable")?;
+    let status = Command::new(exe)
+        .arg("up")
+        .args(args)
+        .arg("--run-dir")
+        .arg(dir)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .status()
+        .context("running orchestrator up")?;
+    if !status.success() {
+        bail!("orchestrator up {args:?} failed ({status})");
+    }
+    let text = std::fs::read_to_string(dir.join("summary.json")).context("summary.json")?;
+    Ok(serde_json::from_str(&text)?)
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let tmp = std::env::temp_dir().join(format!("ppo-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    let config = args.config.display().to_string();
+    let common = |steps: u64| {
+        vec![
+            "--config".to_string(),
+            config.clone(),
+            "--task".into(),
+            args.task.clone(),
+            "--total-steps".into(),
+            steps.to_string(),
+        ]
+    };
+
+    let mut serial_args = common(args.serial_steps);
+    serial_args.push("--serial".into());
+    let serial = run_up(&serial_args, &tmp.join("serial"))?;
+    let serial_sps = serial["total_steps"].as_f64().unwrap_or(0.0)
+        / serial["wall_s"].as_f64().unwrap_or(f64::NAN);
+
+    let mut dist_args = common(args.steps);
+    dist_args.extend([
+        "--actors".into(),
+        args.actors.to_string(),
+        "--name".into(),
+        format!("bench-up-{}", std::process::id()),
+    ]);
+    let dist = run_up(&dist_args, &tmp.join("distributed"))?;
+    let dist_wall = dist["wall_s"].as_f64().unwrap_or(f64::NAN);
+    let dist_steps = dist["total_steps"].as_f64().unwrap_or(0.0);
+    let dist_sps = dist_steps / dist_wall;
+
+    let (p50, p99, chunks_per_s, mb_per_s) = chunk_topic(args.chunks)?;
+    let _ = std::fs::remove_dir_all(&tmp);
+
+    println!(
+        "{task}, {config}:\n  serial runner:       {serial_sps:.0} env-steps/s ({} steps)\n  \
+         distributed, {a} actors: {dist_sps:.0} env-steps/s, {dist_steps:.0} steps in {dist_wall:.1} s, \
+         return {:.1}\n  speed-up: {:.2}x\n  \
+         2048-step chunk ({:.0} KB): latency p50 {p50:.0} µs, p99 {p99:.0} µs; \
+         throughput {chunks_per_s:.0} chunks/s ({mb_per_s:.0} MB/s)",
+        args.serial_steps,
+        dist["final_episode_return_mean"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        dist_sps / serial_sps,
+        mb_per_s / chunks_per_s * 1e3,
+        task = args.task,
+        a = args.actors,
+    );
+    println!(
+        "{}",
+        json!({
+            "task": args.task,
+            "config": config,
+            "serial_steps_per_s": serial_sps,
+            "distributed_steps_per_s": dist_sps,
+            "speedup": dist_sps / serial_sps,
+            "distributed_steps": dist_steps,
+            "distributed_wall_s": dist_wall,
+            "distributed_return": dist["final_episode_return_mean"],
+            "chunk_latency_p50_us": p50,
+            "chunk_latency_p99_us": p99,
+            "chunks_per_s": chunks_per_s,
+            "chunk_mb_per_s": mb_per_s,
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,336 @@
+//! The distributed runtime: `orchestrator up` spawning the real learner and actor binaries, each
+//! test with its own run id, a watchdog and a config that runs in seconds on 2 cores. The tests
+//! take a lock so they run one at a time (two runs at once would starve a 2-core machine).
+
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use integration_tests::{Guarded, TempDir, bin, field, iceoryx_files, pkill, read_metrics, run_id};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+const WATCHDOG: Duration = Duration::from_secs(120);
+
+struct Run {
+    id: String,
+    dir: std::path::PathBuf,
+    _tmp: TempDir,
+}
+
+impl Run {
+    fn new(name: &str) -> Run {
+        let tmp = TempDir::new(name);
+        let dir = tmp.path().join("run");
+        Run {
+            id: run_id(name),
+            dir,
+            _tmp: tmp,
+        }
+    }
+
+    fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
+        let mut cmd = Command::new(bin("orchestrator"));
+        cmd.args([
+            "up",
+            "--task",
+            "Hopper",
+            "--actors",
+            &actors.to_string(),
+            "--total-steps",
+            &total.to_string(),
+        ])
+        .args([
+            "--name",
+            &self.id,
+            "--run-dir",
+            self.dir.to_str().expect("utf8"),
+        ])
+        .args([
+            "--set",
+            "rollout_len=1024",
+            "--set",
+            "chunk_len=256",
+            "--set",
+            "batch_size=256",
+        ])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(self.dir.with_extension("log")).expect("log file"));
+        Guarded(cmd.spawn().expect("spawn orchestrator"))
+    }
+
+    fn summary(&self) -> serde_json::Value {
+        let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
+        serde_json::from_str(&text).expect("summary json")
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.with_extension("log")).unwrap_or_default()
+    }
+
+    /// Waits until metrics.csv has at least `rows` rows.
+    fn wait_rows(&self, rows: usize) {
+        let start = Instant::now();
+        while start.elapsed() < WATCHDOG {
+            if let Ok(text) = std::fs::read_to_string(self.dir.join("metrics.csv"))
+                && text.lines().count() > rows
+            {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        panic!("metrics.csv never reached {rows} rows:\n{}", self.log());
+    }
+}
+
+fn lock() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[test]
+fn a_learner_and_one_actor_exchange_chunks_and_weights() {
+    let _one = lock();
+    let run = Run::new("one-actor");
+    let mut child = run.start(1, 3 * 1024, &[]);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    assert_eq!(rows.len(), 3);
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(field(&header, row, "iteration") as usize, i + 1);
+        assert_eq!(field(&header, row, "global_step") as usize, (i + 1) * 1024);
+        assert_eq!(
+            field(&header, row, "chunks_received"),
+            4.0,
+            "1024 steps in 256-step chunks"
+        );
+        assert_eq!(field(&header, row, "policy_lag"), 0.0);
+    }
+    let s = run.summary();
+    assert_eq!(s["chunks_per_actor"]["0"], 12);
+    assert_eq!(s["completed"], true);
+}
+
+#[test]
+fn up_with_two_actors_trains_and_leaves_no_shared_memory() {
+    let _one = lock();
+    let before = iceoryx_files();
+    let run = Run::new("two-actors");
+    let mut child = run.start(2, 20 * 1024, &[]);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    assert_eq!(rows.len(), 20, "one row per iteration");
+    let last = rows.last().expect("rows");
+    assert_eq!(field(&header, last, "global_step"), 20.0 * 1024.0);
+    assert_eq!(field(&header, last, "actors_alive"), 2.0);
+    let s = run.summary();
+    let (c0, c1) = (
+        s["chunks_per_actor"]["0"].as_u64().unwrap_or(0),
+        s["chunks_per_actor"]["1"].as_u64().unwrap_or(0),
+    );
+    assert!(c0 >= 20 && c1 >= 20, "both actors contributed: {c0}, {c1}");
+    assert_eq!(
+        s["iterations"], 20,
+        "the policy version advanced every iteration"
+    );
+    assert!(run.dir.join("checkpoint.bin").is_file());
+    // The policy learned something: Hopper's random policy scores ~20.
+    assert!(field(&header, last, "episode_return_mean") > 50.0);
+    let leftover: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    assert!(
+        leftover.is_empty(),
+        "iceoryx2 files left behind: {leftover:?}"
+    );
+}
+
+#[test]
+fn a_tiny_max_kl_divergence_stops_epochs_early_and_is_recorded() {
+    let _one = lock();
+    let run = Run::new("kl-stop");
+    let mut child = run.start(2, 4 * 1024, &["--set", "max_kl_divergence=1e-7"]);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    for row in &rows {
+        assert_eq!(
+            field(&header, row, "epochs_run"),
+            1.0,
+            "every iteration stops after its first epoch"
+        );
+    }
+    assert_eq!(run.summary()["kl_early_stops"], 4);
+    assert!(
+        run.log().contains("KL early stop"),
+        "the orchestrator logs each early stop"
+    );
+}
+
+#[test]
+fn an_actor_attached_mid_run_contributes() {
+    let _one = lock();
+    let run = Run::new("attach");
+    let mut child = run.start(1, 40 * 1024, &[]);
+    run.wait_rows(2);
+    let out = Command::new(bin("orchestrator"))
+        .args(["attach", "--run", &run.id, "--actors", "1"])
+        .output()
+        .expect("attach");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("attached actors [1]"));
+    // And one started by hand in another shell.
+    let mut by_hand = Guarded(
+        Command::new(bin("actor"))
+            .args(["--run", &run.id])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("actor"),
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    by_hand.wait_for(Duration::from_secs(20));
+    let s = run.summary();
+    assert!(
+        s["chunks_per_actor"]["1"].as_u64().unwrap_or(0) > 0,
+        "the attached actor contributed: {s}"
+    );
+    assert!(
+        s["chunks_per_actor"]["2"].as_u64().unwrap_or(0) > 0,
+        "the hand-started actor contributed: {s}"
+    );
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    assert!(
+        rows.iter()
+            .any(|r| field(&header, r, "actors_alive") >= 2.0)
+    );
+}
+
+#[test]
+fn attaching_to_a_run_that_does_not_exist_is_a_clear_error() {
+    let out = Command::new(bin("orchestrator"))
+        .args(["attach", "--run", "no-such-run-xyz", "--actors", "1"])
+        .output()
+        .expect("attach");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no run 'no-such-run-xyz' is live"), "{err}");
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_run_completes() {
+    let _one = lock();
+    let run = Run::new("kill-actor");
+    let mut child = run.start(2, 30 * 1024, &[]);
+    run.wait_rows(3);
+    assert!(
+        pkill("-KILL", &format!("actor --run {} --index 0", run.id)),
+        "actor 0 not found"
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["actor_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert_eq!(s["completed"], true);
+    assert!(
+        run.log().contains("actor 0 exited"),
+        "the restart is logged"
+    );
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint() {
+    let _one = lock();
+    let run = Run::new("kill-learner");
+    let mut child = run.start(2, 30 * 1024, &[]);
+    run.wait_rows(3);
+    assert!(
+        pkill("-KILL", &format!("learner --run {}", run.id)),
+        "learner not found"
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["learner_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let steps: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert!(
+        steps.windows(2).all(|w| w[1] > w[0]),
+        "global_step must rise monotonically: {steps:?}"
+    );
+    assert_eq!(*steps.last().expect("rows"), 30.0 * 1024.0);
+}
+
+#[test]
+fn same_seed_and_actor_count_give_identical_metrics() {
+    let _one = lock();
+    let strip = |run: &Run| {
+        let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+        let keep: Vec<usize> = (0..header.len())
+            .filter(|&i| !["wall_s", "steps_per_s"].contains(&header[i].as_str()))
+            .collect();
+        rows.iter()
+            .map(|r| keep.iter().map(|&i| r[i].clone()).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    };
+    let a = Run::new("det-a");
+    assert!(
+        a.start(2, 6 * 1024, &["--seed", "5"])
+            .wait_for(WATCHDOG)
+            .success(),
+        "{}",
+        a.log()
+    );
+    let b = Run::new("det-b");
+    assert!(
+        b.start(2, 6 * 1024, &["--seed", "5"])
+            .wait_for(WATCHDOG)
+            .success(),
+        "{}",
+        b.log()
+    );
+    assert_eq!(strip(&a), strip(&b));
+}
+
+#[test]
+fn a_second_up_with_the_name_of_a_live_run_is_refused() {
+    let _one = lock();
+    let run = Run::new("live-name");
+    let mut child = run.start(1, 40 * 1024, &[]);
+    run.wait_rows(1);
+    let other = TempDir::new("live-name-2");
+    let out = Command::new(bin("orchestrator"))
+        .args([
+            "up",
+            "--task",
+            "Hopper",
+            "--name",
+            &run.id,
+            "--run-dir",
+            other.path().join("r").to_str().expect("utf8"),
+        ])
+        .output()
+        .expect("second up");
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already live"));
+    pkill(
+        "-TERM",
+        &format!(
+            "orchestrator up --task Hopper --actors 1 --total-steps 40960 --name {}",
+            run.id
+        ),
+    );
+    let status = child.wait_for(WATCHDOG);
+    assert!(!status.success(), "a stopped run is not a completed one");
+    assert!(
+        run.dir.join("checkpoint.bin").is_file(),
+        "SIGTERM leaves a checkpoint to resume from"
+    );
+    assert_eq!(run.summary()["completed"], false);
+}
