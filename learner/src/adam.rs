@@ -26,17 +26,43 @@ impl Adam {
 
     pub fn step(&mut self, params: &mut [f32], grad: &[f32], lr: f64) {
         self.t += 1;
-        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
-        let bias1 = 1.0 - self.beta1.powi(self.t as i32);
-        let bias2 = 1.0 - self.beta2.powi(self.t as i32);
-        let step = (lr / bias1) as f32;
-        let bias2_sqrt = bias2.sqrt() as f32;
-        let eps = self.eps as f32;
-        for i in 0..params.len() {
-            let g = grad[i];
-            self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
-            self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
-            params[i] -= step * self.m[i] / (self.v[i].sqrt() / bias2_sqrt + eps);
-        }
+        step_slices(
+            self.beta1,
+            self.beta2,
+            self.eps,
+            self.t,
+            lr,
+            params,
+            grad,
+            &mut self.m,
+            &mut self.v,
+        );
+    }
+}
+
+/// Adam step number `t` (1-based) on matching slices of parameters, gradient and moments.
+#[allow(clippy::too_many_arguments)]
+pub fn step_slices(
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    t: u64,
+    lr: f64,
+    params: &mut [f32],
+    grad: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) {
+    let (b1, b2) = (beta1 as f32, beta2 as f32);
+    let bias1 = 1.0 - beta1.powi(t as i32);
+    let bias2 = 1.0 - beta2.powi(t as i32);
+    let step = (lr / bias1) as f32;
+    let bias2_sqrt = bias2.sqrt() as f32;
+    let eps = eps as f32;
+    for i in 0..params.len() {
+        let g = grad[i];
+        m[i] = b1 * m[i] + (1.0 - b1) * g;
+        v[i] = b2 * v[i] + (1.0 - b2) * g * g;
+        params[i] -= step * m[i] / (v[i].sqrt() / bias2_sqrt + eps);
     }
 }

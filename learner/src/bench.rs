@@ -103,19 +103,28 @@ pub fn time_update(config: &PpoConfig, rollout: &Rollout, reps: usize) -> Case {
 }
 
 /// The best f32 GFLOP/s of the networks' gemm (matrixmultiply, nalgebra's kernel) on square
-/// `n × n` matrices.
-pub fn peak_gflops(n: usize, reps: usize) -> f64 {
+/// `n × n` matrices, with `threads` threads each multiplying their own (the update runs its two
+/// networks on two threads, so its peak is the two-thread one).
+pub fn peak_gflops(n: usize, reps: usize, threads: usize) -> f64 {
     let a = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f32 * 0.1);
     let b = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 13) as f32 * 0.1);
-    let mut c = DMatrix::<f32>::zeros(n, n);
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let start = Instant::now();
-        gemm(1.0, Operand::of(&a), Operand::of(&b), 0.0, c.as_mut_slice());
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                s.spawn(|| {
+                    let mut c = DMatrix::<f32>::zeros(n, n);
+                    for _ in 0..4 {
+                        gemm(1.0, Operand::of(&a), Operand::of(&b), 0.0, c.as_mut_slice());
+                    }
+                    std::hint::black_box(&c);
+                });
+            }
+        });
         best = best.min(start.elapsed().as_secs_f64());
     }
-    std::hint::black_box(&c);
-    gemm_flops(n, n, n) / best / 1e9
+    4.0 * threads as f64 * gemm_flops(n, n, n) / best / 1e9
 }
 
 /// Runs both cases and prints a human summary and, last, one JSON line.
@@ -137,7 +146,8 @@ pub fn run(reps: usize) {
         batchify: false,
         ..base
     };
-    let peak = peak_gflops(512, 5);
+    let peak_one = peak_gflops(512, 5, 1);
+    let peak = peak_gflops(512, 5, 2);
     let mb = time_update(&batch64, &rollout, reps);
     let fb = time_update(&full, &rollout, reps);
     let fraction = mb.gflops / peak;
@@ -145,7 +155,7 @@ pub fn run(reps: usize) {
         "PPO update, Hopper shape (obs {obs_dim}, act {act_dim}), rollout {rollout_len}, 10 epochs:\n  \
          batch 64:   {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
          full batch: {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
-         peak: the same f32 gemm on 512³ {:.2} GFLOP/s (one core)",
+         peak: the same f32 gemm on 512³, two threads {:.2} GFLOP/s (one thread {:.2})",
         mb.update_ms,
         mb.samples_epochs_per_s,
         mb.gflops,
@@ -154,13 +164,15 @@ pub fn run(reps: usize) {
         fb.samples_epochs_per_s,
         fb.gflops,
         100.0 * fb.gflops / peak,
-        peak
+        peak,
+        peak_one
     );
     println!(
         "{}",
         json!({
             "gflops": mb.gflops,
             "peak_gflops": peak,
+            "peak_gflops_one_thread": peak_one,
             "fraction_of_peak": fraction,
             "update_ms": mb.update_ms,
             "samples_epochs_per_s": mb.samples_epochs_per_s,

@@ -123,8 +123,8 @@ impl Scratch {
 }
 
 /// The PPO loss of a minibatch and, when `grad` is given, its gradient w.r.t. every parameter
-/// (log_std's gradient is zero unless `learn_std`). The two networks share nothing, so the value
-/// network's pass runs on a second core while the policy's runs on this one.
+/// (log_std's gradient is zero unless `learn_std`): the policy part and the value part, which share
+/// nothing (in [`Learner::update`] they run on two cores).
 pub fn loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
@@ -134,6 +134,7 @@ pub fn loss_and_grad(
     grad: Option<&mut [f32]>,
 ) -> Loss {
     let split = layout.value_range().start;
+    let (policy_params, value_params) = params.split_at(split);
     let (policy_grad, value_grad) = match grad {
         Some(g) => {
             let (p, v) = g.split_at_mut(split);
@@ -141,34 +142,32 @@ pub fn loss_and_grad(
         }
         None => (None, None),
     };
-    let Scratch { policy, value } = scratch;
-    let ((policy_loss, entropy), value_loss) = if mb.obs.ncols() >= PARALLEL_MIN_BATCH {
-        std::thread::scope(|s| {
-            let v = s.spawn(|| value_loss_and_grad(layout, params, mb, value, value_grad));
-            let p = policy_loss_and_grad(layout, params, mb, settings, policy, policy_grad);
-            (p, v.join().expect("value pass"))
-        })
-    } else {
-        let p = policy_loss_and_grad(layout, params, mb, settings, policy, policy_grad);
-        (
-            p,
-            value_loss_and_grad(layout, params, mb, value, value_grad),
-        )
-    };
+    let (policy, entropy) = policy_loss_and_grad(
+        layout,
+        policy_params,
+        mb,
+        settings,
+        &mut scratch.policy,
+        policy_grad,
+    );
+    let value = value_loss_and_grad(
+        layout,
+        value_params,
+        &mb.obs,
+        &mb.returns,
+        &mut scratch.value,
+        value_grad,
+    );
     Loss {
-        policy: policy_loss,
-        value: value_loss,
+        policy,
+        value,
         entropy,
-        total: policy_loss + value_loss - settings.ent_coeff * entropy,
+        total: policy + value - settings.ent_coeff * entropy,
     }
 }
 
-/// Minibatches at least this large run the two networks on two threads (below it, the thread
-/// costs more than it saves).
-pub const PARALLEL_MIN_BATCH: usize = 32;
-
-/// Clipped surrogate on r = π(a|s) / π_old(a|s); returns (loss, entropy). `grad` covers the
-/// policy MLP and log_std.
+/// Clipped surrogate on r = π(a|s) / π_old(a|s); returns (loss, entropy). `params` and `grad`
+/// are the `[policy MLP | log_std]` prefix of the flat vector.
 fn policy_loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
@@ -232,28 +231,30 @@ fn policy_loss_and_grad(
     (loss, entropy)
 }
 
-/// ½ · mean squared error to the returns. `grad` covers the value MLP alone.
+/// ½ · mean squared error of V(obs) to `returns`. `params` and `grad` are the value MLP's part of
+/// the flat vector.
 fn value_loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
-    mb: &Minibatch,
+    obs: &DMatrix<f32>,
+    returns: &[f32],
     cache: &mut ForwardCache,
     grad: Option<&mut [f32]>,
 ) -> f64 {
-    let batch = mb.obs.ncols();
-    cache.input_mut(batch).copy_from(&mb.obs);
+    let batch = obs.ncols();
+    cache.input_mut(batch).copy_from(obs);
     let shape = layout.value_shape();
-    shape.forward(&params[layout.value_range()], cache);
+    shape.forward(params, cache);
     let values = cache.output();
     let mut d_value = DMatrix::<f32>::zeros(1, batch);
     let mut loss = 0.0f64;
     for i in 0..batch {
-        let err = values[(0, i)] - mb.returns[i];
+        let err = values[(0, i)] - returns[i];
         loss += 0.5 * (err * err) as f64;
         d_value[(0, i)] = err / batch as f32;
     }
     if let Some(grad) = grad {
-        backward(&shape, &params[layout.value_range()], cache, d_value, grad);
+        backward(&shape, params, cache, d_value, grad);
     }
     loss / batch as f64
 }
@@ -432,72 +433,150 @@ impl Learner {
         }
         let returns: Vec<f32> = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
 
-        // 4. Epochs of minibatch steps, the gate asked after each.
+        // 4. Epochs of minibatch steps, the gate asked after each. The networks share no
+        // parameters and their gradients are clipped apart, so the value network trains on a
+        // second thread over the same minibatches, one epoch at a time behind the gate: the
+        // result is what one thread would compute, in about half the time on two cores.
         let lr = cfg.lr_at(self.iteration);
         let batch_size = if cfg.batchify { cfg.batch_size } else { total };
-        let mut scratch = Scratch::new(&layout);
-        let mut grad = vec![0.0f32; self.params.len()];
+        let epochs = cfg.n_updates_per_iteration;
         let mut order: Vec<usize> = (0..total).collect();
+        let orders: Vec<Vec<usize>> = (0..epochs)
+            .map(|_| {
+                shuffle(&mut order, &mut self.rng);
+                order.clone()
+            })
+            .collect();
+        let settings = LossSettings {
+            clip: cfg.clip,
+            ent_coeff: cfg.ent_coeff,
+            learn_std: cfg.learn_std,
+        };
+        let split = layout.value_range().start;
+        let adam = AdamSettings {
+            beta1: self.adam.beta1,
+            beta2: self.adam.beta2,
+            eps: self.adam.eps,
+            t0: self.adam.t,
+            lr,
+        };
+        let (policy_params, value_params) = self.params.split_at_mut(split);
+        let (policy_m, value_m) = self.adam.m.split_at_mut(split);
+        let (policy_v, value_v) = self.adam.v.split_at_mut(split);
+        let gate_state = (
+            std::sync::Mutex::new(EpochPermit {
+                allowed: 1,
+                stopped: false,
+            }),
+            std::sync::Condvar::new(),
+        );
         let mut stats = UpdateStats {
             lr,
             std,
             samples: total,
             ..UpdateStats::default()
         };
-        for epoch in 1..=cfg.n_updates_per_iteration {
-            shuffle(&mut order, &mut self.rng);
-            let (mut sum_policy, mut sum_value, mut sum_entropy, mut minibatches) =
-                (0.0, 0.0, 0.0, 0);
-            for idx in order.chunks(batch_size) {
-                let mb = gather(idx, &obs, &actions, &old_log_probs, &advantages, &returns);
-                let loss = loss_and_grad(
+        let clip_grad = cfg.clip_grad.then_some(cfg.max_grad);
+        let (steps, value_stats) = std::thread::scope(|s| {
+            let (orders, obs, returns, gate_state) = (&orders, &obs, &returns, &gate_state);
+            let value = s.spawn(move || {
+                let mut cache = ForwardCache::new(obs_dim, 0);
+                let mut grad = vec![0.0f32; value_params.len()];
+                let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0usize);
+                for (e, ord) in orders.iter().enumerate() {
+                    if !EpochPermit::wait(gate_state, e + 1) {
+                        break;
+                    }
+                    let (mut sum, mut n) = (0.0, 0usize);
+                    for idx in ord.chunks(batch_size) {
+                        k += 1;
+                        let (mb_obs, mb_returns) = gather_value(idx, obs, returns);
+                        let loss = value_loss_and_grad(
+                            &layout,
+                            value_params,
+                            &mb_obs,
+                            &mb_returns,
+                            &mut cache,
+                            Some(&mut grad),
+                        );
+                        if !loss.is_finite() || !grad.iter().all(|g| g.is_finite()) {
+                            skipped += 1;
+                            continue;
+                        }
+                        if let Some(max) = clip_grad {
+                            clip_norm(&mut grad, max);
+                        }
+                        adam.step(k, value_params, &grad, value_m, value_v);
+                        sum += loss;
+                        n += 1;
+                    }
+                    last_loss = sum / n.max(1) as f64;
+                }
+                (last_loss, skipped)
+            });
+            let mut cache = ForwardCache::new(obs_dim, 0);
+            let mut grad = vec![0.0f32; policy_params.len()];
+            let mut k = 0u64;
+            for (e, ord) in orders.iter().enumerate() {
+                let epoch = e + 1;
+                let (mut sum_policy, mut sum_entropy, mut n) = (0.0, 0.0, 0usize);
+                for idx in ord.chunks(batch_size) {
+                    k += 1;
+                    let mb = gather(idx, obs, &actions, &old_log_probs, &advantages);
+                    let (loss, entropy) = policy_loss_and_grad(
+                        &layout,
+                        policy_params,
+                        &mb,
+                        settings,
+                        &mut cache,
+                        Some(&mut grad),
+                    );
+                    if !loss.is_finite() || !grad.iter().all(|g| g.is_finite()) {
+                        stats.skipped_steps += 1;
+                        continue;
+                    }
+                    if let Some(max) = clip_grad {
+                        clip_norm(&mut grad, max);
+                    }
+                    adam.step(k, policy_params, &grad, policy_m, policy_v);
+                    sum_policy += loss;
+                    sum_entropy += entropy;
+                    n += 1;
+                }
+                stats.policy_loss = sum_policy / n.max(1) as f64;
+                stats.entropy = sum_entropy / n.max(1) as f64;
+                stats.epochs_run = epoch;
+                let (approx_kl, clip_frac) = kl_and_clip_frac(
                     &layout,
-                    &self.params,
-                    &mb,
-                    LossSettings {
-                        clip: cfg.clip,
-                        ent_coeff: cfg.ent_coeff,
-                        learn_std: cfg.learn_std,
-                    },
-                    &mut scratch,
-                    Some(&mut grad),
+                    policy_params,
+                    obs,
+                    &actions,
+                    &old_log_probs,
+                    cfg.clip,
+                    &mut cache,
                 );
-                if !loss.total.is_finite() || !grad.iter().all(|g| g.is_finite()) {
-                    stats.skipped_steps += 1;
-                    continue;
+                stats.approx_kl = approx_kl;
+                stats.clip_frac = clip_frac;
+                let report = EpochReport {
+                    iteration: self.iteration,
+                    epoch,
+                    approx_kl,
+                    clip_frac,
+                };
+                let go = epoch < epochs && gate.keep_going(&report);
+                if epoch < epochs && !go {
+                    stats.kl_early_stop = true;
                 }
-                if cfg.clip_grad {
-                    let split = layout.value_range().start;
-                    let (policy_grad, value_grad) = grad.split_at_mut(split);
-                    clip_norm(policy_grad, cfg.max_grad);
-                    clip_norm(value_grad, cfg.max_grad);
+                EpochPermit::decide(gate_state, go.then_some(epoch + 1));
+                if !go {
+                    break;
                 }
-                self.adam.step(&mut self.params, &grad, lr);
-                sum_policy += loss.policy;
-                sum_value += loss.value;
-                sum_entropy += loss.entropy;
-                minibatches += 1;
             }
-            let mb_count = minibatches.max(1) as f64;
-            stats.policy_loss = sum_policy / mb_count;
-            stats.value_loss = sum_value / mb_count;
-            stats.entropy = sum_entropy / mb_count;
-            stats.epochs_run = epoch;
-            let (approx_kl, clip_frac) =
-                self.kl_and_clip_frac(&obs, &actions, &old_log_probs, &mut scratch);
-            stats.approx_kl = approx_kl;
-            stats.clip_frac = clip_frac;
-            let report = EpochReport {
-                iteration: self.iteration,
-                epoch,
-                approx_kl,
-                clip_frac,
-            };
-            if epoch < cfg.n_updates_per_iteration && !gate.keep_going(&report) {
-                stats.kl_early_stop = true;
-                break;
-            }
-        }
+            (k, value.join().expect("the value network's thread"))
+        });
+        self.adam.t += steps;
+        stats.value_loss = value_stats.0;
+        stats.skipped_steps += value_stats.1;
 
         // 5. Statistics for the next policy, and the next iteration's schedule.
         if cfg.normalize_obs {
@@ -520,34 +599,89 @@ impl Learner {
             .forward(&self.params[self.layout.value_range()], &mut cache);
         cache.output().as_slice().to_vec()
     }
+}
 
-    /// Approximate KL(π_old ‖ π) by the (r − 1) − ln r estimator and the fraction of ratios outside
-    /// the clip range, over all samples.
-    fn kl_and_clip_frac(
-        &self,
-        obs: &DMatrix<f32>,
-        actions: &DMatrix<f32>,
-        old_log_probs: &[f32],
-        scratch: &mut Scratch,
-    ) -> (f64, f64) {
-        let layout = &self.layout;
-        let n = obs.ncols();
-        scratch.policy.input_mut(n).copy_from(obs);
-        layout
-            .policy_shape()
-            .forward(&self.params[layout.policy_range()], &mut scratch.policy);
-        let mean = scratch.policy.output();
-        let log_std = &self.params[layout.log_std_range()];
-        let new: Vec<f32> = (0..n)
-            .map(|i| {
-                gaussian::log_prob(
-                    mean.column(i).as_slice(),
-                    log_std,
-                    actions.column(i).as_slice(),
-                )
-            })
-            .collect();
-        approx_kl(old_log_probs, &new, self.config.clip)
+/// Approximate KL(π_old ‖ π) by the (r − 1) − ln r estimator and the fraction of ratios outside
+/// the clip range, over all samples; `params` is the `[policy MLP | log_std]` prefix.
+fn kl_and_clip_frac(
+    layout: &PolicyLayout,
+    params: &[f32],
+    obs: &DMatrix<f32>,
+    actions: &DMatrix<f32>,
+    old_log_probs: &[f32],
+    clip: f64,
+    cache: &mut ForwardCache,
+) -> (f64, f64) {
+    let n = obs.ncols();
+    cache.input_mut(n).copy_from(obs);
+    layout
+        .policy_shape()
+        .forward(&params[layout.policy_range()], cache);
+    let mean = cache.output();
+    let log_std = &params[layout.log_std_range()];
+    let new: Vec<f32> = (0..n)
+        .map(|i| {
+            gaussian::log_prob(
+                mean.column(i).as_slice(),
+                log_std,
+                actions.column(i).as_slice(),
+            )
+        })
+        .collect();
+    approx_kl(old_log_probs, &new, clip)
+}
+
+/// Which epochs the value network's thread may run: the policy side grants epoch e + 1 after
+/// the gate passed epoch e.
+struct EpochPermit {
+    allowed: usize,
+    stopped: bool,
+}
+
+impl EpochPermit {
+    /// Blocks until `epoch` is allowed (true) or the epochs stopped (false).
+    fn wait(state: &(std::sync::Mutex<EpochPermit>, std::sync::Condvar), epoch: usize) -> bool {
+        let mut p = state.0.lock().unwrap_or_else(|e| e.into_inner());
+        while p.allowed < epoch && !p.stopped {
+            p = state.1.wait(p).unwrap_or_else(|e| e.into_inner());
+        }
+        p.allowed >= epoch
+    }
+
+    /// Grants `next` (or stops, with `None`).
+    fn decide(state: &(std::sync::Mutex<EpochPermit>, std::sync::Condvar), next: Option<usize>) {
+        let mut p = state.0.lock().unwrap_or_else(|e| e.into_inner());
+        match next {
+            Some(e) => p.allowed = e,
+            None => p.stopped = true,
+        }
+        state.1.notify_all();
+    }
+}
+
+/// Adam's constants for one update; each thread steps its own slices with step k = t0 + k.
+#[derive(Debug, Clone, Copy)]
+struct AdamSettings {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    t0: u64,
+    lr: f64,
+}
+
+impl AdamSettings {
+    fn step(&self, k: u64, params: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) {
+        crate::adam::step_slices(
+            self.beta1,
+            self.beta2,
+            self.eps,
+            self.t0 + k,
+            self.lr,
+            params,
+            grad,
+            m,
+            v,
+        );
     }
 }
 
@@ -571,14 +705,13 @@ fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
     }
 }
 
-/// The minibatch of columns `idx`, advantages normalized within it.
+/// The policy's minibatch of columns `idx`, advantages normalized within it (no returns).
 fn gather(
     idx: &[usize],
     obs: &DMatrix<f32>,
     actions: &DMatrix<f32>,
     old_log_probs: &[f32],
     advantages: &[f32],
-    returns: &[f32],
 ) -> Minibatch {
     let b = idx.len();
     let (obs_dim, act_dim) = (obs.nrows(), actions.nrows());
@@ -600,6 +733,15 @@ fn gather(
             .iter()
             .map(|&a| ((a as f64 - mean) / (std + 1e-8)) as f32)
             .collect(),
-        returns: idx.iter().map(|&i| returns[i]).collect(),
+        returns: Vec::new(),
     }
+}
+
+/// The value network's minibatch: observations and returns of columns `idx`.
+fn gather_value(idx: &[usize], obs: &DMatrix<f32>, returns: &[f32]) -> (DMatrix<f32>, Vec<f32>) {
+    let mut mb_obs = DMatrix::zeros(obs.nrows(), idx.len());
+    for (k, &i) in idx.iter().enumerate() {
+        mb_obs.column_mut(k).copy_from(&obs.column(i));
+    }
+    (mb_obs, idx.iter().map(|&i| returns[i]).collect())
 }

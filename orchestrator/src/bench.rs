@@ -36,6 +36,9 @@ pub struct BenchArgs {
     /// Chunks timed for latency (and sent for throughput).
     #[arg(long, default_value_t = 1000)]
     pub chunks: usize,
+    /// Only the chunk topic's latency and throughput (no training runs).
+    #[arg(long)]
+    pub chunks_only: bool,
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -180,6 +183,17 @@ fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    if args.chunks_only {
+        let (p50, p99, chunks_per_s, mb_per_s) = chunk_topic(args.chunks)?;
+        println!(
+            "2048-step chunk: latency p50 {p50:.0} µs, p99 {p99:.0} µs; {chunks_per_s:.0} chunks/s ({mb_per_s:.0} MB/s)"
+        );
+        println!(
+            "{}",
+            json!({"chunk_latency_p50_us": p50, "chunk_latency_p99_us": p99, "chunks_per_s": chunks_per_s, "chunk_mb_per_s": mb_per_s})
+        );
+        return Ok(());
+    }
     let tmp = std::env::temp_dir().join(format!("ppo-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp)?;
@@ -201,47 +215,62 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let serial_sps = serial["total_steps"].as_f64().unwrap_or(0.0)
         / serial["wall_s"].as_f64().unwrap_or(f64::NAN);
 
-    let mut dist_args = common(args.steps);
-    dist_args.extend([
-        "--actors".into(),
-        args.actors.to_string(),
-        "--name".into(),
-        format!("bench-up-{}", std::process::id()),
-    ]);
-    let dist = run_up(&dist_args, &tmp.join("distributed"))?;
-    let dist_wall = dist["wall_s"].as_f64().unwrap_or(f64::NAN);
-    let dist_steps = dist["total_steps"].as_f64().unwrap_or(0.0);
-    let dist_sps = dist_steps / dist_wall;
-
+    // Synchronous (max_policy_lag 0, deterministic), then overlapped (lag 1: actors collect the
+    // next rollout while the learner trains on this one).
+    let mut dist = Vec::new();
+    for lag in [0u64, 1] {
+        let mut a = common(args.steps);
+        a.extend([
+            "--actors".into(),
+            args.actors.to_string(),
+            "--name".into(),
+            format!("bench-up-{}-{lag}", std::process::id()),
+            "--set".into(),
+            format!("max_policy_lag={lag}"),
+        ]);
+        let summary = run_up(&a, &tmp.join(format!("distributed-{lag}")))?;
+        let wall = summary["wall_s"].as_f64().unwrap_or(f64::NAN);
+        let steps = summary["total_steps"].as_f64().unwrap_or(0.0);
+        let ret = summary["final_episode_return_mean"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        dist.push((steps / wall, steps, wall, ret));
+    }
     let (p50, p99, chunks_per_s, mb_per_s) = chunk_topic(args.chunks)?;
     let _ = std::fs::remove_dir_all(&tmp);
 
+    let [
+        (sync_sps, sync_steps, sync_wall, sync_ret),
+        (lag_sps, lag_steps, lag_wall, lag_ret),
+    ] = [dist[0], dist[1]];
     println!(
-        "{task}, {config}:\n  serial runner:       {serial_sps:.0} env-steps/s ({} steps)\n  \
-         distributed, {a} actors: {dist_sps:.0} env-steps/s, {dist_steps:.0} steps in {dist_wall:.1} s, \
-         return {:.1}\n  speed-up: {:.2}x\n  \
+        "{task}, {config}:\n  serial runner:          {serial_sps:.0} env-steps/s ({} steps)\n  \
+         distributed, lag 0:     {sync_sps:.0} env-steps/s ({:.2}x), {sync_steps:.0} steps in {sync_wall:.1} s, return {sync_ret:.1}\n  \
+         distributed, lag 1:     {lag_sps:.0} env-steps/s ({:.2}x), {lag_steps:.0} steps in {lag_wall:.1} s, return {lag_ret:.1}\n  \
          2048-step chunk ({:.0} KB): latency p50 {p50:.0} µs, p99 {p99:.0} µs; \
          throughput {chunks_per_s:.0} chunks/s ({mb_per_s:.0} MB/s)",
         args.serial_steps,
-        dist["final_episode_return_mean"]
-            .as_f64()
-            .unwrap_or(f64::NAN),
-        dist_sps / serial_sps,
+        sync_sps / serial_sps,
+        lag_sps / serial_sps,
         mb_per_s / chunks_per_s * 1e3,
         task = args.task,
-        a = args.actors,
     );
     println!(
         "{}",
         json!({
             "task": args.task,
             "config": config,
+            "actors": args.actors,
             "serial_steps_per_s": serial_sps,
-            "distributed_steps_per_s": dist_sps,
-            "speedup": dist_sps / serial_sps,
-            "distributed_steps": dist_steps,
-            "distributed_wall_s": dist_wall,
-            "distributed_return": dist["final_episode_return_mean"],
+            "distributed_steps_per_s": sync_sps,
+            "speedup": sync_sps / serial_sps,
+            "distributed_wall_s": sync_wall,
+            "distributed_return": sync_ret,
+            "overlapped_steps_per_s": lag_sps,
+            "overlapped_speedup": lag_sps / serial_sps,
+            "overlapped_wall_s": lag_wall,
+            "overlapped_return": lag_ret,
+            "distributed_steps": sync_steps,
             "chunk_latency_p50_us": p50,
             "chunk_latency_p99_us": p99,
             "chunks_per_s": chunks_per_s,

@@ -88,7 +88,7 @@ pub struct RuntimeColumns {
 }
 
 /// Columns whose values depend on the wall clock (left out when comparing runs for determinism).
-pub const WALL_CLOCK_COLUMNS: [&str; 2] = ["wall_s", "steps_per_s"];
+pub const WALL_CLOCK_COLUMNS: [&str; 3] = ["wall_s", "steps_per_s", "update_s"];
 
 impl MetricsRow {
     pub const HEADER: &'static str = "iteration,global_step,wall_s,episode_return_mean,\

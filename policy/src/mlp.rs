@@ -149,12 +149,20 @@ impl MlpShape {
             for column in out.as_mut_slice().chunks_exact_mut(layer.outputs) {
                 column.copy_from_slice(bias);
             }
-            let w = Operand::new(
-                &params[layer.weight..layer.bias],
-                layer.outputs,
-                layer.inputs,
-            );
-            gemm(1.0, w, Operand::of(input), 1.0, out.as_mut_slice());
+            let w = &params[layer.weight..layer.bias];
+            if batch == 1 {
+                // One sample (an actor's step): out += W · x as column axpys, which vectorize;
+                // a gemm's packing would cost more than the product.
+                let out = out.as_mut_slice();
+                for (column, &x) in w.chunks_exact(layer.outputs).zip(input.as_slice()) {
+                    for (o, &wi) in out.iter_mut().zip(column) {
+                        *o += wi * x;
+                    }
+                }
+            } else {
+                let w = Operand::new(w, layer.outputs, layer.inputs);
+                gemm(1.0, w, Operand::of(input), 1.0, out.as_mut_slice());
+            }
             if i + 1 < layers.len() {
                 let act = self.activation;
                 out.apply(|x| *x = act.apply(*x));

@@ -62,9 +62,10 @@ impl Sampler {
         rng: &mut (impl Rng + ?Sized),
         action: &mut [f32],
     ) -> f32 {
-        let mean = self.mean(snapshot, obs).to_vec();
+        self.mean(snapshot, obs);
+        let mean = self.cache.output().as_slice();
         let log_std = snapshot.log_std();
-        gaussian::sample(&mean, log_std, rng, action);
-        gaussian::log_prob(&mean, log_std, action)
+        gaussian::sample(mean, log_std, rng, action);
+        gaussian::log_prob(mean, log_std, action)
     }
 }

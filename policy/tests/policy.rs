@@ -120,11 +120,23 @@ fn batched_forward_equals_a_per_sample_reference() {
                 }
                 h = out;
             }
+            // The one-sample path (an actor's step) too.
+            let mut single = ForwardCache::new(5, 1);
+            single
+                .input_mut(1)
+                .as_mut_slice()
+                .copy_from_slice(&x[s * 5..s * 5 + 5]);
+            shape.forward(&params, &mut single);
             for (o, want) in h.iter().enumerate() {
                 let got = cache.output()[(o, s)] as f64;
                 assert!(
                     (got - want).abs() < 1e-5,
                     "{activation:?} sample {s} out {o}: {got} vs {want}"
+                );
+                let one = single.output()[(o, 0)] as f64;
+                assert!(
+                    (one - want).abs() < 1e-5,
+                    "{activation:?} batch-1 sample {s} out {o}: {one} vs {want}"
                 );
             }
         }

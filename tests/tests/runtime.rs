@@ -268,7 +268,7 @@ fn same_seed_and_actor_count_give_identical_metrics() {
     let strip = |run: &Run| {
         let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
         let keep: Vec<usize> = (0..header.len())
-            .filter(|&i| !["wall_s", "steps_per_s"].contains(&header[i].as_str()))
+            .filter(|&i| !["wall_s", "steps_per_s", "update_s"].contains(&header[i].as_str()))
             .collect();
         rows.iter()
             .map(|r| keep.iter().map(|&i| r[i].clone()).collect::<Vec<_>>())

@@ -580,6 +580,15 @@ fn decode_chunk(
     })
 }
 
+/// Writes `values` into `dst`; they must be exactly as many (a rollout's arrays agree with the
+/// header computed from them).
+fn fill(dst: &mut [std::mem::MaybeUninit<f32>], values: impl ExactSizeIterator<Item = f32>) {
+    assert_eq!(dst.len(), values.len(), "chunk segment length");
+    for (d, v) in dst.iter_mut().zip(values) {
+        d.write(v);
+    }
+}
+
 /// Weights as an actor receives them.
 #[derive(Debug, Clone)]
 pub struct ReceivedWeights {
@@ -716,21 +725,49 @@ impl ActorPorts {
         let l = ChunkLayout::of(&header);
         let mut sample = self.chunks.loan_slice_uninit(l.len).map_err(iox)?;
         *sample.user_header_mut() = header;
+        // Segment by segment into shared memory: plain copies, which vectorize.
+        let payload = sample.payload_mut();
         let flag = |b: &bool| if *b { 1.0 } else { 0.0 };
-        let mut values = r
-            .obs
-            .iter()
-            .copied()
-            .chain(r.actions.iter().copied())
-            .chain(r.log_probs.iter().copied())
-            .chain(r.rewards.iter().copied())
-            .chain(r.terminated.iter().map(flag))
-            .chain(r.truncated.iter().map(flag))
-            .chain(r.final_obs.iter().copied())
-            .chain(r.next_obs.iter().copied())
-            .chain(r.episode_returns.iter().map(|&x| x as f32))
-            .chain(r.episode_lengths.iter().map(|&n| n as f32));
-        let sample = sample.write_from_fn(|_| values.next().unwrap_or(0.0));
+        fill(&mut payload[l.obs..l.actions], r.obs.iter().copied());
+        fill(
+            &mut payload[l.actions..l.log_probs],
+            r.actions.iter().copied(),
+        );
+        fill(
+            &mut payload[l.log_probs..l.rewards],
+            r.log_probs.iter().copied(),
+        );
+        fill(
+            &mut payload[l.rewards..l.terminated],
+            r.rewards.iter().copied(),
+        );
+        fill(
+            &mut payload[l.terminated..l.truncated],
+            r.terminated.iter().map(flag),
+        );
+        fill(
+            &mut payload[l.truncated..l.final_obs],
+            r.truncated.iter().map(flag),
+        );
+        fill(
+            &mut payload[l.final_obs..l.next_obs],
+            r.final_obs.iter().copied(),
+        );
+        fill(
+            &mut payload[l.next_obs..l.episode_returns],
+            r.next_obs.iter().copied(),
+        );
+        fill(
+            &mut payload[l.episode_returns..l.episode_lengths],
+            r.episode_returns.iter().map(|&x| x as f32),
+        );
+        fill(
+            &mut payload[l.episode_lengths..l.len],
+            r.episode_lengths.iter().map(|&n| n as f32),
+        );
+        // SAFETY: the segments above cover 0..l.len, the whole loaned slice, and each `fill`
+        // wrote every element of its segment (the rollout's arrays have the header's lengths).
+        let sample = unsafe { sample.assume_init() };
         sample.send().map_err(iox)?;
         self.notify_learner.notify().map_err(iox)?;
         Ok(())
