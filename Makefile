@@ -10,10 +10,9 @@ setup:
 build: setup
 	$(CARGO) build --release --workspace --bins
 
-# The distributed runtime does not exist yet: the main job today is the serial (one-process)
-# PPO run, which trains for real and writes runs/<task>-s<seed>-<time>/.
+# The main job: PPO with a learner and two actor processes; writes runs/<task>-s<seed>-<time>/.
 up: build
-	target/release/orchestrator up --serial --task $(TASK)
+	target/release/orchestrator up --actors 2 --task $(TASK)
 
 # Integration tests spawn the real binaries, so build them first.
 test: setup
@@ -26,6 +25,7 @@ lint: setup
 
 bench: build
 	target/release/learner bench
+	target/release/orchestrator bench --config configs/paper.toml
 	for t in Hopper Walker2d HalfCheetah Swimmer Reacher InvertedPendulum InvertedDoublePendulum; do \
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 

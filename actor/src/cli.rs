@@ -109,13 +109,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
         (Some(Command::Step(args)), _) => step(&args),
         (Some(Command::Bench(args)), _) => bench(&args),
         (None, Some(run)) => {
-            tracing_subscriber::fmt()
-                .with_env_filter(
-                    tracing_subscriber::EnvFilter::try_from_default_env()
-                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-                )
-                .with_writer(std::io::stderr)
-                .init();
+            transport::init_logging();
             crate::process::run(&run, cli.index).map_err(Failure::from)
         }
         (None, None) => Err(Failure::usage(anyhow::anyhow!(

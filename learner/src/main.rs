@@ -40,13 +40,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         (None, Some(run)) => {
-            tracing_subscriber::fmt()
-                .with_env_filter(
-                    tracing_subscriber::EnvFilter::try_from_default_env()
-                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-                )
-                .with_writer(std::io::stderr)
-                .init();
+            transport::init_logging();
             match learner::process::run(&run, cli.resume) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {

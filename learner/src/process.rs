@@ -135,6 +135,7 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
         let iteration_start = Instant::now();
         // 1. Gather round `round`.
         let mut last_chunk = Instant::now();
+        let mut last_alive_check = Instant::now();
         loop {
             for received in ports.receive_chunks(&layout)? {
                 match received {
@@ -162,17 +163,29 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
             if have >= config.rollout_len {
                 break;
             }
-            if ports.wait(Duration::from_millis(20))? == Wake::Terminate
+            // Chunks wake us; the timeout only paces connection refreshes for joining actors, so
+            // it grows while nothing arrives (idle: < 1% of a core).
+            let idle = last_chunk.elapsed();
+            let timeout = if idle > Duration::from_secs(1) {
+                250
+            } else {
+                20
+            };
+            if ports.wait(Duration::from_millis(timeout))? == Wake::Terminate
                 || ports.termination_requested()
             {
                 return shutdown(&ports, &learner, &ckpt);
             }
             ports.refresh()?;
-            if last_chunk.elapsed() > Duration::from_secs(2) && !ports.orchestrator_alive() {
-                bail!(
-                    "the run's orchestrator is gone; the last checkpoint is in {}",
-                    run_dir.display()
-                );
+            if idle > Duration::from_secs(2) && last_alive_check.elapsed() > Duration::from_secs(1)
+            {
+                last_alive_check = Instant::now();
+                if !ports.orchestrator_alive() {
+                    bail!(
+                        "the run's orchestrator is gone; the last checkpoint is in {}",
+                        run_dir.display()
+                    );
+                }
             }
             if last_chunk.elapsed() > Duration::from_secs(5) {
                 // An actor died or gave up mid-round: ask the others for the rest.

@@ -95,13 +95,7 @@ fn usage(error: impl Into<anyhow::Error>) -> Failure {
 }
 
 pub fn main_with(cli: Cli) -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    transport::init_logging();
     let result = match cli.command {
         Command::Up(args) if args.serial => up_serial(&args),
         Command::Up(args) => up(&args),
@@ -288,11 +282,11 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
     let s = runtime.run().map_err(|error| Failure { code: 1, error })?;
     println!(
         "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts{}",
-        s.task,
-        s.total_steps,
-        s.wall_s,
-        s.final_episode_return_mean,
-        s.kl_early_stops,
+        s.base.task,
+        s.base.total_steps,
+        s.base.wall_s,
+        s.base.final_episode_return_mean,
+        s.base.kl_early_stops,
         s.actor_restarts,
         s.learner_restarts,
         if s.completed {

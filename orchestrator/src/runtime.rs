@@ -18,7 +18,9 @@ use protocol::config::PpoConfig;
 use protocol::wire::{IterationReport, Request, Response, Role, RunSpec};
 use transport::{OrchestratorPorts, Wake, check_hello};
 
-use crate::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, write_json_atomic};
+use crate::metrics::{
+    EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, Summary, write_json_atomic,
+};
 
 /// A restart loop gives up after this many restarts within [`CRASH_WINDOW`].
 pub const MAX_RESTARTS: usize = 5;
@@ -42,16 +44,9 @@ pub struct RunPlan {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RuntimeSummary {
     pub run: String,
-    pub task: String,
-    pub seed: u64,
-    pub total_steps: u64,
-    pub iterations: u64,
-    pub wall_s: f64,
-    pub final_episode_return_mean: f64,
-    pub final_episode_length_mean: f64,
-    pub episodes: u64,
-    pub kl_early_stops: u64,
-    pub skipped_updates: u64,
+    /// The fields a serial run's summary has.
+    #[serde(flatten)]
+    pub base: Summary,
     pub chunks_per_actor: BTreeMap<u32, u64>,
     pub chunks_stale: u64,
     pub actor_restarts: u64,
@@ -212,16 +207,18 @@ impl Runtime {
         std::fs::create_dir_all(plan.run_dir.join("logs")).context("creating the logs dir")?;
         let summary = RuntimeSummary {
             run: plan.run.clone(),
-            task: plan.config.task.clone(),
-            seed: plan.config.seed,
-            total_steps: last_global_step,
-            iterations: last_iteration,
-            wall_s: 0.0,
-            final_episode_return_mean: f64::NAN,
-            final_episode_length_mean: f64::NAN,
-            episodes: 0,
-            kl_early_stops: 0,
-            skipped_updates: 0,
+            base: Summary {
+                task: plan.config.task.clone(),
+                seed: plan.config.seed,
+                total_steps: last_global_step,
+                iterations: last_iteration,
+                wall_s: 0.0,
+                final_episode_return_mean: f64::NAN,
+                final_episode_length_mean: f64::NAN,
+                episodes: 0,
+                kl_early_stops: 0,
+                skipped_updates: 0,
+            },
             chunks_per_actor: BTreeMap::new(),
             chunks_stale: 0,
             actor_restarts: 0,
@@ -354,11 +351,11 @@ impl Runtime {
         }
         self.stop_actors();
         self.summary.completed = self.finished;
-        self.summary.wall_s = self.wall_offset + self.started.elapsed().as_secs_f64();
+        self.summary.base.wall_s = self.wall_offset + self.started.elapsed().as_secs_f64();
         let (ret, len) = self.episodes.means();
-        self.summary.final_episode_return_mean = ret;
-        self.summary.final_episode_length_mean = len;
-        self.summary.episodes = self.episodes.total;
+        self.summary.base.final_episode_return_mean = ret;
+        self.summary.base.final_episode_length_mean = len;
+        self.summary.base.episodes = self.episodes.total;
         write_json_atomic(&self.plan.run_dir.join("summary.json"), &self.summary)?;
         self.ports.cleanup_dead_nodes();
         Ok(self.summary)
@@ -521,7 +518,7 @@ impl Runtime {
             } => {
                 let go = approx_kl <= self.plan.config.max_kl_divergence;
                 if !go && self.epoch_stop_iterations.insert(iteration) {
-                    self.summary.kl_early_stops += 1;
+                    self.summary.base.kl_early_stops += 1;
                     tracing::info!(
                         iteration,
                         epoch,
@@ -605,9 +602,9 @@ impl Runtime {
             *self.summary.chunks_per_actor.entry(actor).or_default() += n;
         }
         self.summary.chunks_stale += r.chunks_stale;
-        self.summary.skipped_updates += r.skipped_steps as u64;
-        self.summary.total_steps = r.global_step;
-        self.summary.iterations = r.iteration;
+        self.summary.base.skipped_updates += r.skipped_steps as u64;
+        self.summary.base.total_steps = r.global_step;
+        self.summary.base.iterations = r.iteration;
         self.last_iteration = r.iteration;
         self.last_global_step = r.global_step;
         let (ret, len) = self.episodes.means();

@@ -294,7 +294,7 @@ fn same_seed_and_actor_count_give_identical_metrics() {
 }
 
 #[test]
-fn a_second_up_with_the_name_of_a_live_run_is_refused() {
+fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_completes() {
     let _one = lock();
     let run = Run::new("live-name");
     let mut child = run.start(1, 40 * 1024, &[]);
@@ -333,4 +333,39 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused() {
         "SIGTERM leaves a checkpoint to resume from"
     );
     assert_eq!(run.summary()["completed"], false);
+    let (_, before) = read_metrics(&run.dir.join("metrics.csv"));
+
+    // `up --resume D` continues it to the end, appending to metrics.csv.
+    let total = (before.len() as u64 + 3) * 1024;
+    let mut resumed = Guarded(
+        Command::new(bin("orchestrator"))
+            .args([
+                "up",
+                "--resume",
+                run.dir.to_str().expect("utf8"),
+                "--total-steps",
+                &total.to_string(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("resume"),
+    );
+    assert!(
+        resumed.wait_for(WATCHDOG).success(),
+        "resume failed; see {}/logs",
+        run.dir.display()
+    );
+    let (header, after) = read_metrics(&run.dir.join("metrics.csv"));
+    assert!(after.len() > before.len(), "the resumed run appended rows");
+    let steps: Vec<f64> = after
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert!(
+        steps.windows(2).all(|w| w[1] > w[0]),
+        "global_step rises across the resume: {steps:?}"
+    );
+    assert_eq!(*steps.last().expect("rows"), total as f64);
+    assert_eq!(run.summary()["completed"], true);
 }

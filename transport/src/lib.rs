@@ -340,6 +340,28 @@ impl ControlClient {
     }
 }
 
+/// A control client and a waiter on `wake`: what every process but the orchestrator needs to ask
+/// the orchestrator and sleep until it answers.
+fn client_side(
+    services: &Services,
+    wake: &EventService,
+) -> Result<(ControlClient, Waiter), TransportError> {
+    let control = ControlClient::new(services)?;
+    let waiter = Waiter::new(wake.listener_builder().create().map_err(iox)?)?;
+    Ok((control, waiter))
+}
+
+/// Every process of a run logs to stderr the same way; RUST_LOG filters (default info).
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// How long a process waits for the orchestrator to answer one request.
 pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(60);
 
@@ -406,14 +428,7 @@ impl LearnerPorts {
             .notifier_builder()
             .create()
             .map_err(iox)?;
-        let control = ControlClient::new(&services)?;
-        let waiter = Waiter::new(
-            services
-                .learner_wake
-                .listener_builder()
-                .create()
-                .map_err(iox)?,
-        )?;
+        let (control, waiter) = client_side(&services, &services.learner_wake)?;
         Ok(LearnerPorts {
             node,
             _services: services,
@@ -632,14 +647,7 @@ impl ActorPorts {
             .notifier_builder()
             .create()
             .map_err(iox)?;
-        let control = ControlClient::new(&services)?;
-        let waiter = Waiter::new(
-            services
-                .actor_wake
-                .listener_builder()
-                .create()
-                .map_err(iox)?,
-        )?;
+        let (control, waiter) = client_side(&services, &services.actor_wake)?;
         Ok(ActorPorts {
             node,
             _services: services,
@@ -790,14 +798,7 @@ impl ClientPorts {
     pub fn open(run: &str) -> Result<ClientPorts, TransportError> {
         let node = node("client")?;
         let services = Services::open(&node, run)?;
-        let control = ControlClient::new(&services)?;
-        let waiter = Waiter::new(
-            services
-                .actor_wake
-                .listener_builder()
-                .create()
-                .map_err(iox)?,
-        )?;
+        let (control, waiter) = client_side(&services, &services.actor_wake)?;
         Ok(ClientPorts {
             _node: node,
             _services: services,
