@@ -1,6 +1,6 @@
-//! The orchestrator: resolves a run's configuration and directory and trains. Today it runs the
-//! serial (one-process) runner ([`serial`]); spawning and supervising actor and learner processes
-//! is the distributed runtime's work.
+//! The orchestrator: resolves a run's configuration and directory, then spawns and supervises the
+//! learner and actor processes ([`runtime`]) or runs everything in one process ([`serial`]).
+//! [`metrics`] writes the run dir's files; [`bench`] measures the runtime.
 
 pub mod bench;
 pub mod cli;
