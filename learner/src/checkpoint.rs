@@ -32,14 +32,12 @@ struct Stored {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error(
-        "cannot write checkpoint {path}: {source} (is the disk full or the run dir read-only?)"
-    )]
+    #[error("cannot write checkpoint {path} (is the disk full or the run dir read-only?)")]
     Write {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("cannot read checkpoint {path}: {source}")]
+    #[error("cannot read checkpoint {path}")]
     Read {
         path: PathBuf,
         source: std::io::Error,
@@ -135,4 +133,20 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         iteration: s.iteration,
         global_step: s.global_step,
     })
+}
+
+/// The model file of a run directory.
+pub fn model_path_in(run_dir: &Path) -> PathBuf {
+    run_dir.join("model.safetensors")
+}
+
+/// Writes the learner's current policy as `model.safetensors` (see [`policy::export`]).
+pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::ModelError> {
+    let info = policy::export::ModelInfo {
+        task: learner.config.task.clone(),
+        policy_version: learner.iteration,
+        global_step: learner.global_step,
+        config_hash: protocol::wire::fnv1a(learner.config.to_toml().as_bytes()),
+    };
+    policy::export::save_model(path, &learner.snapshot(), &learner.obs_rms, &info)
 }

@@ -286,9 +286,17 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
     finish(&ports, &learner, &ckpt)
 }
 
-/// The run ended: final checkpoint, then tell the orchestrator.
+/// model.safetensors beside the checkpoint.
+fn save_model(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
+    let dir = ckpt.parent().unwrap_or(Path::new("."));
+    checkpoint::save_model(learner, &checkpoint::model_path_in(dir))?;
+    Ok(())
+}
+
+/// The run ended: final checkpoint and model, then tell the orchestrator.
 fn finish(ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     checkpoint::save(learner, ckpt)?;
+    save_model(learner, ckpt)?;
     ports.request(&Request::Finished {
         global_step: learner.global_step,
     })?;
@@ -298,6 +306,7 @@ fn finish(ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Resul
 /// SIGINT/SIGTERM: write a final checkpoint so the run can be resumed.
 fn shutdown(_ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     checkpoint::save(learner, ckpt)?;
+    save_model(learner, ckpt)?;
     tracing::info!(
         iteration = learner.iteration,
         "terminated; checkpoint written"

@@ -25,6 +25,9 @@ pub enum Command {
     Up(UpArgs),
     /// Add actors to a live run; the run's orchestrator spawns and supervises them.
     Attach(AttachArgs),
+    /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
+    /// is JSON with return_mean, return_std, length_mean, episodes.
+    Eval(crate::eval::EvalArgs),
     /// Remove shared-memory resources that dead processes left behind (any run).
     Clean,
     /// Distributed vs serial env-steps/s on one config, 1M-step wall time, and the chunk
@@ -100,6 +103,9 @@ pub fn main_with(cli: Cli) -> ExitCode {
         Command::Up(args) if args.serial => up_serial(&args),
         Command::Up(args) => up(&args),
         Command::Attach(args) => attach(&args),
+        Command::Eval(args) => crate::eval::run(&args)
+            .map(|r| crate::eval::print(&r))
+            .map_err(usage),
         Command::Clean => clean(),
         Command::Bench(args) => {
             crate::bench::run(&args).map_err(|error| Failure { code: 1, error })

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod eval;
 pub mod metrics;
 pub mod runtime;
 pub mod serial;

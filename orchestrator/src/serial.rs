@@ -108,6 +108,7 @@ pub fn run(
         kl_early_stops,
         skipped_updates,
     };
+    learner::checkpoint::save_model(&learner, &learner::checkpoint::model_path_in(run_dir))?;
     write_json_atomic(&run_dir.join("summary.json"), &summary)?;
     Ok(SerialOutcome {
         run_dir: run_dir.to_path_buf(),

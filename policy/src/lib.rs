@@ -4,6 +4,7 @@
 //! learner ([`rollout`]) and the snapshot the learner publishes ([`snapshot`]). Gradients are the
 //! learner's business; nothing here computes them.
 
+pub mod export;
 pub mod gaussian;
 pub mod layout;
 pub mod linalg;

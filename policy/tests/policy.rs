@@ -211,3 +211,97 @@ fn running_mean_std_merges_batches_like_one_pass() {
     );
     assert!(out[2].abs() < 1e-5);
 }
+
+#[test]
+fn model_file_round_trips_and_reads_as_pytorch_linear_layers() {
+    use policy::export::{ModelInfo, load_model, save_model};
+    use policy::snapshot::{PolicySnapshot, Sampler};
+    use safetensors::SafeTensors;
+
+    let layout = PolicyLayout {
+        obs_dim: 5,
+        act_dim: 2,
+        activation: Activation::Tanh,
+    };
+    let mut params = layout.init(0.3, &mut Pcg64::seed_from_u64(4));
+    for (i, p) in params.iter_mut().enumerate() {
+        *p += ((i % 5) as f32 - 2.0) * 0.02;
+    }
+    let mut rms = RunningMeanStd::new(5);
+    rms.update(&(0..50).map(|i| (i % 7) as f32 * 0.3).collect::<Vec<_>>());
+    let snapshot = PolicySnapshot {
+        version: 7,
+        layout,
+        params,
+        obs: rms.obs_stats(true),
+    };
+    let info = ModelInfo {
+        task: "Hopper".into(),
+        policy_version: 7,
+        global_step: 1234,
+        config_hash: 0xabc,
+    };
+    let path = std::env::temp_dir().join(format!("ppo-model-{}.safetensors", std::process::id()));
+    save_model(&path, &snapshot, &rms, &info).expect("save");
+    let (loaded, loaded_rms, loaded_info) = load_model(&path).expect("load");
+    assert_eq!(loaded, snapshot, "the snapshot survives the file exactly");
+    assert_eq!(loaded_rms, rms);
+    assert_eq!(loaded_info, info);
+
+    // Independently of our layout: the tensors as a PyTorch user sees them, y = W x + b with W
+    // [out, in] row-major, tanh between layers, obs normalized by mean/var.
+    let bytes = std::fs::read(&path).expect("read");
+    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
+    let f32s = |name: &str| -> Vec<f32> {
+        st.tensor(name)
+            .expect(name)
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+            .collect()
+    };
+    let f64s = |name: &str| -> Vec<f64> {
+        st.tensor(name)
+            .expect(name)
+            .data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8")))
+            .collect()
+    };
+    let obs = [0.5f64, -1.0, 2.0, 0.1, -0.3];
+    let (mean, var) = (f64s("obs_norm.mean"), f64s("obs_norm.var"));
+    let mut h: Vec<f64> = (0..5)
+        .map(|i| ((obs[i] - mean[i]) / (var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0))
+        .collect();
+    for (k, last) in [(0, false), (2, false), (4, true)] {
+        let w = f32s(&format!("policy.{k}.weight"));
+        let b = f32s(&format!("policy.{k}.bias"));
+        let shape = st
+            .tensor(&format!("policy.{k}.weight"))
+            .expect("w")
+            .shape()
+            .to_vec();
+        let (out, inp) = (shape[0], shape[1]);
+        h = (0..out)
+            .map(|o| {
+                let y = b[o] as f64 + (0..inp).map(|i| w[o * inp + i] as f64 * h[i]).sum::<f64>();
+                if last { y } else { y.tanh() }
+            })
+            .collect();
+    }
+    let ours = Sampler::new(&layout).mean(&snapshot, &obs).to_vec();
+    for (a, b) in ours.iter().zip(&h) {
+        assert!(
+            (*a as f64 - b).abs() < 1e-5,
+            "ours {a} vs PyTorch layout {b}"
+        );
+    }
+    assert_eq!(f32s("log_std"), snapshot.log_std());
+    assert_eq!(
+        st.tensor("value.4.weight").expect("value head").shape(),
+        &[1, 64]
+    );
+    std::fs::write(&path, b"not a model").expect("write");
+    assert!(load_model(&path).is_err(), "a damaged file is refused");
+    let _ = std::fs::remove_file(&path);
+}

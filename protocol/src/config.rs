@@ -154,7 +154,7 @@ impl Default for PpoConfig {
 /// A configuration that cannot be used; the message names the key and what it accepts.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+    #[error("cannot read config file {path}")]
     Read {
         path: String,
         source: std::io::Error,

@@ -133,6 +133,10 @@ fn up_with_two_actors_trains_and_leaves_no_shared_memory() {
         "the policy version advanced every iteration"
     );
     assert!(run.dir.join("checkpoint.bin").is_file());
+    assert!(
+        run.dir.join("model.safetensors").is_file(),
+        "the final model is written"
+    );
     // The policy learned something: Hopper's random policy scores ~20.
     assert!(field(&header, last, "episode_return_mean") > 50.0);
     let leftover: Vec<_> = iceoryx_files().difference(&before).cloned().collect();

@@ -1,0 +1,286 @@
+//! The model file every run writes (`D/model.safetensors`), in PyTorch's `nn.Linear` layout so a
+//! PyTorch user loads it with the `safetensors` package alone.
+//!
+//! Tensors (f32 unless noted):
+//! - `policy.{0,2,4}.weight` `[out, in]` and `policy.{0,2,4}.bias` `[out]`: the policy MLP, as an
+//!   `nn.Sequential(Linear, Tanh|ReLU, Linear, Tanh|ReLU, Linear)` whose output is the action mean;
+//! - `log_std` `[act_dim]`: the state-independent log standard deviation;
+//! - `value.{0,2,4}.weight` / `.bias`: the value MLP, same shape with one output;
+//! - `obs_norm.mean`, `obs_norm.var` `[obs_dim]` and `obs_norm.count` `[1]` (f64): observations are
+//!   fed as `clip((obs − mean) / sqrt(var + 1e-8), −10, 10)` when metadata `normalize_obs` is
+//!   "true".
+//!
+//! Metadata (strings): `format` ("ppo-iox/1"), `task`, `obs_dim`, `act_dim`, `activation`
+//! ("tanh" | "relu"), `normalize_obs`, `policy_version`, `global_step`, `config_hash`.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::layout::PolicyLayout;
+use crate::mlp::{Activation, MlpShape};
+use crate::normalizer::RunningMeanStd;
+use crate::snapshot::PolicySnapshot;
+
+pub const FORMAT: &str = "ppo-iox/1";
+
+/// What a model file holds besides the tensors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub task: String,
+    pub policy_version: u64,
+    pub global_step: u64,
+    pub config_hash: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("cannot write model {path}")]
+    Write {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("cannot read model {path}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path} is not a model file of this project ({why})")]
+    Invalid { path: String, why: String },
+}
+
+fn le_bytes_f32(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// The MLP's layers as PyTorch `[out, in]` row-major weights and biases.
+fn torch_layers(shape: &MlpShape, params: &[f32]) -> Vec<(Vec<f32>, Vec<f32>, usize, usize)> {
+    shape
+        .layers()
+        .iter()
+        .map(|l| {
+            // Ours: (o, i) at o + i·out (column-major); PyTorch's: o·in + i.
+            let mut w = vec![0.0f32; l.outputs * l.inputs];
+            for o in 0..l.outputs {
+                for i in 0..l.inputs {
+                    w[o * l.inputs + i] = params[l.weight + o + i * l.outputs];
+                }
+            }
+            (
+                w,
+                params[l.bias..l.bias + l.outputs].to_vec(),
+                l.outputs,
+                l.inputs,
+            )
+        })
+        .collect()
+}
+
+/// Writes `snapshot` (its parameters) and the observation statistics to `path`, atomically.
+pub fn save_model(
+    path: &Path,
+    snapshot: &PolicySnapshot,
+    obs_rms: &RunningMeanStd,
+    info: &ModelInfo,
+) -> Result<(), ModelError> {
+    let layout = &snapshot.layout;
+    let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (prefix, shape, range) in [
+        ("policy", layout.policy_shape(), layout.policy_range()),
+        ("value", layout.value_shape(), layout.value_range()),
+    ] {
+        for (k, (w, b, out, inp)) in torch_layers(&shape, &snapshot.params[range])
+            .into_iter()
+            .enumerate()
+        {
+            owned.push((
+                format!("{prefix}.{}.weight", 2 * k),
+                Dtype::F32,
+                vec![out, inp],
+                le_bytes_f32(&w),
+            ));
+            owned.push((
+                format!("{prefix}.{}.bias", 2 * k),
+                Dtype::F32,
+                vec![out],
+                le_bytes_f32(&b),
+            ));
+        }
+    }
+    owned.push((
+        "log_std".into(),
+        Dtype::F32,
+        vec![layout.act_dim],
+        le_bytes_f32(snapshot.log_std()),
+    ));
+    let f64s = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    owned.push((
+        "obs_norm.mean".into(),
+        Dtype::F64,
+        vec![layout.obs_dim],
+        f64s(&obs_rms.mean),
+    ));
+    owned.push((
+        "obs_norm.var".into(),
+        Dtype::F64,
+        vec![layout.obs_dim],
+        f64s(&obs_rms.var),
+    ));
+    owned.push((
+        "obs_norm.count".into(),
+        Dtype::F64,
+        vec![1],
+        f64s(&[obs_rms.count]),
+    ));
+    let views: Vec<(String, TensorView<'_>)> = owned
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                TensorView::new(*d, s.clone(), b).expect("shape matches bytes"),
+            )
+        })
+        .collect();
+    let activation = match layout.activation {
+        Activation::Tanh => "tanh",
+        Activation::Relu => "relu",
+    };
+    let metadata: HashMap<String, String> = [
+        ("format", FORMAT.to_string()),
+        ("task", info.task.clone()),
+        ("obs_dim", layout.obs_dim.to_string()),
+        ("act_dim", layout.act_dim.to_string()),
+        ("activation", activation.to_string()),
+        ("normalize_obs", snapshot.obs.enabled.to_string()),
+        ("policy_version", info.policy_version.to_string()),
+        ("global_step", info.global_step.to_string()),
+        ("config_hash", format!("{:016x}", info.config_hash)),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Write {
+        path: path.display().to_string(),
+        source: std::io::Error::other(e.to_string()),
+    })?;
+    let tmp = path.with_extension("safetensors.tmp");
+    std::fs::write(&tmp, &bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|source| ModelError::Write {
+            path: path.display().to_string(),
+            source,
+        })
+}
+
+/// Reads a model file back into a snapshot (and its statistics and info).
+pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelInfo), ModelError> {
+    let p = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Read {
+        path: p.clone(),
+        source,
+    })?;
+    let invalid = |why: String| ModelError::Invalid {
+        path: p.clone(),
+        why,
+    };
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| invalid(e.to_string()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let get = |k: &str| {
+        meta.get(k)
+            .cloned()
+            .ok_or_else(|| invalid(format!("no metadata key {k}")))
+    };
+    if get("format")? != FORMAT {
+        return Err(invalid(format!(
+            "format {:?}, expected {FORMAT}",
+            meta.get("format")
+        )));
+    }
+    let num = |k: &str| -> Result<u64, ModelError> {
+        get(k)?
+            .parse::<u64>()
+            .map_err(|_| invalid(format!("metadata {k} is not a number")))
+    };
+    let activation = match get("activation")?.as_str() {
+        "tanh" => Activation::Tanh,
+        "relu" => Activation::Relu,
+        other => return Err(invalid(format!("unknown activation {other}"))),
+    };
+    let layout = PolicyLayout {
+        obs_dim: num("obs_dim")? as usize,
+        act_dim: num("act_dim")? as usize,
+        activation,
+    };
+    let tensors = SafeTensors::deserialize(&bytes).map_err(|e| invalid(e.to_string()))?;
+    let read = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, ModelError> {
+        let t = tensors
+            .tensor(name)
+            .map_err(|_| invalid(format!("no tensor {name}")))?;
+        if t.dtype() != dtype || t.shape() != shape {
+            return Err(invalid(format!(
+                "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                t.dtype(),
+                t.shape()
+            )));
+        }
+        Ok(t.data().to_vec())
+    };
+    let f32s = |b: Vec<u8>| {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect::<Vec<f32>>()
+    };
+    let f64s = |b: Vec<u8>| {
+        b.chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect::<Vec<f64>>()
+    };
+    let mut params = vec![0.0f32; layout.param_count()];
+    for (prefix, shape, range) in [
+        ("policy", layout.policy_shape(), layout.policy_range()),
+        ("value", layout.value_shape(), layout.value_range()),
+    ] {
+        let base = range.start;
+        for (k, l) in shape.layers().iter().enumerate() {
+            let w = f32s(read(
+                &format!("{prefix}.{}.weight", 2 * k),
+                Dtype::F32,
+                &[l.outputs, l.inputs],
+            )?);
+            let b = f32s(read(
+                &format!("{prefix}.{}.bias", 2 * k),
+                Dtype::F32,
+                &[l.outputs],
+            )?);
+            for o in 0..l.outputs {
+                for i in 0..l.inputs {
+                    params[base + l.weight + o + i * l.outputs] = w[o * l.inputs + i];
+                }
+            }
+            params[base + l.bias..base + l.bias + l.outputs].copy_from_slice(&b);
+        }
+    }
+    let log_std = f32s(read("log_std", Dtype::F32, &[layout.act_dim])?);
+    params[layout.log_std_range()].copy_from_slice(&log_std);
+    let obs_rms = RunningMeanStd {
+        mean: f64s(read("obs_norm.mean", Dtype::F64, &[layout.obs_dim])?),
+        var: f64s(read("obs_norm.var", Dtype::F64, &[layout.obs_dim])?),
+        count: f64s(read("obs_norm.count", Dtype::F64, &[1])?)[0],
+    };
+    let normalize = get("normalize_obs")? == "true";
+    let info = ModelInfo {
+        task: get("task")?,
+        policy_version: num("policy_version")?,
+        global_step: num("global_step")?,
+        config_hash: u64::from_str_radix(&get("config_hash")?, 16)
+            .map_err(|_| invalid("config_hash".into()))?,
+    };
+    let snapshot = PolicySnapshot {
+        version: info.policy_version,
+        layout,
+        params,
+        obs: obs_rms.obs_stats(normalize),
+    };
+    Ok((snapshot, obs_rms, info))
+}
