@@ -280,3 +280,29 @@ fn approx_kl_estimates_the_closed_form_kl_for_small_shifts() {
         );
     }
 }
+
+#[test]
+fn a_non_finite_loss_skips_the_step_and_keeps_the_weights() {
+    use learner::{KlLimit, Learner};
+    use protocol::config::PpoConfig;
+    let config = PpoConfig {
+        rollout_len: 256,
+        batch_size: 64,
+        normalize_reward: false,
+        ..PpoConfig::default()
+    };
+    let mut rollout = learner::bench::synthetic_rollout(256, 11, 3, 1);
+    rollout.rewards[10] = f32::NAN; // poisons the advantages of its episode
+    let mut l = Learner::new(&config, 11, 3);
+    let before = l.params.clone();
+    let stats = l.update(std::slice::from_ref(&rollout), &mut KlLimit(f64::INFINITY));
+    assert!(
+        stats.skipped_steps > 0,
+        "non-finite minibatches are counted"
+    );
+    assert!(
+        l.params.iter().all(|p| p.is_finite()),
+        "no NaN reaches the weights"
+    );
+    assert_ne!(l.params, before, "finite minibatches still step");
+}

@@ -199,12 +199,15 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
                 sets.push(format!("total_timesteps={n}"));
             }
             let config = PpoConfig::load(Some(&dir.join("config.toml")), &sets).map_err(usage)?;
-            if !learner::checkpoint::path_in(dir).exists() {
+            let ckpt = learner::checkpoint::path_in(dir);
+            if !ckpt.exists() {
                 return Err(usage(anyhow::anyhow!(
                     "{} has no checkpoint.bin to resume from",
                     dir.display()
                 )));
             }
+            // Refuse a damaged checkpoint here, before any process starts.
+            learner::checkpoint::load(&ckpt).map_err(usage)?;
             let actors = args.actors.unwrap_or(info.actors);
             let assets = args.assets.clone().or(info.assets);
             (config, info.run, dir.clone(), actors, assets, true)

@@ -373,3 +373,101 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
     assert_eq!(*steps.last().expect("rows"), total as f64);
     assert_eq!(run.summary()["completed"], true);
 }
+
+#[test]
+fn a_peer_of_another_protocol_version_is_refused_and_the_run_goes_on() {
+    use protocol::wire::{Request, Response, Role, build_id};
+    let _one = lock();
+    let run = Run::new("old-peer");
+    let mut child = run.start(1, 12 * 1024, &[]);
+    run.wait_rows(1);
+    let ports = transport::ClientPorts::open(&run.id).expect("open the run");
+    let hello = Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION + 1,
+        build_id: build_id(),
+        role: Role::Actor { index: None },
+        pid: std::process::id(),
+    };
+    match ports.request(&hello).expect("an answer") {
+        Response::Refused { reason } => assert!(reason.contains("protocol version"), "{reason}"),
+        other => panic!("a peer of another protocol version was let in: {other:?}"),
+    }
+    drop(ports);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(
+        run.summary()["completed"],
+        true,
+        "the run was not disturbed"
+    );
+}
+
+#[test]
+fn a_damaged_checkpoint_is_refused_on_resume_and_kept() {
+    let _one = lock();
+    let run = Run::new("bad-ckpt");
+    assert!(
+        run.start(1, 2 * 1024, &[]).wait_for(WATCHDOG).success(),
+        "{}",
+        run.log()
+    );
+    let ckpt = run.dir.join("checkpoint.bin");
+    let bytes = std::fs::read(&ckpt).expect("checkpoint");
+    std::fs::write(&ckpt, &bytes[..bytes.len() / 2]).expect("truncate");
+    let out = Command::new(bin("orchestrator"))
+        .args([
+            "up",
+            "--resume",
+            run.dir.to_str().expect("utf8"),
+            "--total-steps",
+            "8192",
+        ])
+        .output()
+        .expect("resume");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("not a valid checkpoint") && err.contains("truncated"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&ckpt).expect("still there").len(),
+        bytes.len() / 2,
+        "nothing overwritten"
+    );
+}
+
+#[test]
+fn clean_removes_what_a_sigkilled_run_left_behind() {
+    let _one = lock();
+    let before = iceoryx_files();
+    let run = Run::new("sigkill-all");
+    let mut child = run.start(2, 200 * 1024, &[]);
+    run.wait_rows(1);
+    // Everything of the run at once, as a crash or the OOM killer would.
+    let _ = child.0.kill();
+    let _ = child.0.wait();
+    assert!(
+        pkill("-KILL", &format!("run {}", run.id)),
+        "the learner and actors were running"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(
+        !iceoryx_files()
+            .difference(&before)
+            .collect::<Vec<_>>()
+            .is_empty(),
+        "the run left files behind"
+    );
+    let out = Command::new(bin("orchestrator"))
+        .arg("clean")
+        .output()
+        .expect("clean");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("removed the stale resources of"));
+    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "left after clean: {left:?}");
+}
