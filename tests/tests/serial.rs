@@ -41,62 +41,38 @@ fn inverted_pendulum_is_solved_within_100k_steps() {
         "InvertedPendulum recent return {recent} < 950"
     );
     // The exported model, evaluated deterministically, balances too.
-    let out = Command::new(bin("orchestrator"))
-        .args([
-            "eval",
-            "--run",
-            run.to_str().expect("utf8"),
-            "--episodes",
-            "3",
-        ])
-        .output()
-        .expect("eval");
+    let eval = |args: &[&str]| {
+        Command::new(bin("orchestrator"))
+            .arg("eval")
+            .args(args)
+            .output()
+            .expect("run eval")
+    };
+    let out = eval(&["--run", run.to_str().expect("utf8"), "--episodes", "3"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = String::from_utf8(out.stdout).expect("utf8");
-    let eval: serde_json::Value =
+    let result: serde_json::Value =
         serde_json::from_str(text.lines().last().expect("json line")).expect("json");
-    assert_eq!(eval["episodes"], 3);
-    assert!(eval["length_mean"].as_f64().is_some() && eval["return_std"].as_f64().is_some());
+    assert_eq!(result["episodes"], 3);
+    assert!(result["length_mean"].as_f64().is_some() && result["return_std"].as_f64().is_some());
     assert!(
-        eval["return_mean"].as_f64().expect("return_mean") >= 950.0,
-        "{eval}"
+        result["return_mean"].as_f64().expect("return_mean") >= 950.0,
+        "{result}"
     );
     // A model for another task, and a file that is not a model, are refused.
-    let model = run.join("model.safetensors");
-    let out = Command::new(bin("orchestrator"))
-        .args([
-            "eval",
-            "--model",
-            model.to_str().expect("utf8"),
-            "--task",
-            "Hopper",
-        ])
-        .output()
-        .expect("eval");
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        stderr(&out).contains("was trained on InvertedPendulum"),
-        "{}",
-        stderr(&out)
-    );
     let bad = tmp.path().join("bad.safetensors");
     std::fs::write(&bad, "garbage").expect("write");
-    let out = Command::new(bin("orchestrator"))
-        .args([
-            "eval",
-            "--model",
-            bad.to_str().expect("utf8"),
-            "--task",
-            "Hopper",
-        ])
-        .output()
-        .expect("eval");
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        stderr(&out).contains("not a model file"),
-        "{}",
-        stderr(&out)
-    );
+    for (model, needle) in [
+        (
+            run.join("model.safetensors"),
+            "was trained on InvertedPendulum",
+        ),
+        (bad, "not a model file"),
+    ] {
+        let out = eval(&["--model", model.to_str().expect("utf8"), "--task", "Hopper"]);
+        assert_eq!(out.status.code(), Some(2));
+        assert!(stderr(&out).contains(needle), "{}", stderr(&out));
+    }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).expect("summary"))
             .expect("json");
