@@ -171,7 +171,8 @@ fn a_tiny_max_kl_divergence_stops_epochs_early_and_is_recorded() {
 fn an_actor_attached_mid_run_contributes() {
     let _one = lock();
     let run = Run::new("attach");
-    let mut child = run.start(1, 40 * 1024, &[]);
+    // Long enough (60 iterations) that both newcomers join well before the end on a busy machine.
+    let mut child = run.start(1, 60 * 1024, &[]);
     run.wait_rows(2);
     let out = Command::new(bin("orchestrator"))
         .args(["attach", "--run", &run.id, "--actors", "1"])
