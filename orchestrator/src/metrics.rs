@@ -87,9 +87,6 @@ pub struct RuntimeColumns {
     pub update_s: f64,
 }
 
-/// Columns whose values depend on the wall clock (left out when comparing runs for determinism).
-pub const WALL_CLOCK_COLUMNS: [&str; 3] = ["wall_s", "steps_per_s", "update_s"];
-
 impl MetricsRow {
     pub const HEADER: &'static str = "iteration,global_step,wall_s,episode_return_mean,\
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\

@@ -61,7 +61,6 @@ pub struct Limits {
     pub chunk_buffer: usize,
     /// Expected floats of one chunk (the publisher grows past it by powers of two).
     pub chunk_floats: usize,
-    pub weights_floats: usize,
 }
 
 impl Limits {
@@ -74,7 +73,6 @@ impl Limits {
             max_actors: config.max_actors,
             chunk_buffer: 2 * chunks_per_round + 2,
             chunk_floats: config.chunk_len * (o + a + 4) + o + 64,
-            weights_floats: layout.param_count() + 2 * o,
         }
     }
 
