@@ -350,7 +350,9 @@ impl Runtime {
             }
         }
         self.stop_actors();
-        self.summary.completed = self.finished;
+        // Finished also follows a stop request mid-run; only the last iteration completes a run.
+        self.summary.completed =
+            self.finished && self.last_iteration >= self.plan.config.iterations();
         self.summary.base.wall_s = self.wall_offset + self.started.elapsed().as_secs_f64();
         let (ret, len) = self.episodes.means();
         self.summary.base.final_episode_return_mean = ret;
