@@ -15,14 +15,6 @@ use transport::{ActorPorts, ReceivedWeights, Wake};
 use crate::rollout::{Collector, actor_seeds};
 use crate::task::{Env, EnvOptions, find_task};
 
-fn instance_id() -> u64 {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0);
-    protocol::wire::fnv1a(format!("actor/{nanos}/{}", std::process::id()).as_bytes())
-}
-
 /// Joins run `run` as actor `index` (or one the orchestrator assigns) and collects until the run
 /// ends or a termination signal arrives.
 pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
@@ -64,7 +56,7 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
         );
     }
     let mut collector = Collector::new(env, index, sampling_seed);
-    let instance = instance_id();
+    let instance = protocol::wire::instance_id("actor");
     let mut current: Option<ReceivedWeights> = None;
     let (mut round_steps, mut seq) = (0u64, 0u64);
     let mut idle_since: Option<std::time::Instant> = None;

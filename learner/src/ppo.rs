@@ -74,7 +74,6 @@ pub struct UpdateStats {
     pub std: f64,
     /// Minibatch steps skipped because the loss or gradient was not finite.
     pub skipped_steps: usize,
-    pub samples: usize,
 }
 
 /// A minibatch, ready for [`loss_and_grad`]: normalized observations and actions as columns.
@@ -473,7 +472,6 @@ impl Learner {
         let mut stats = UpdateStats {
             lr,
             std,
-            samples: total,
             ..UpdateStats::default()
         };
         let clip_grad = cfg.clip_grad.then_some(cfg.max_grad);

@@ -49,15 +49,6 @@ impl EpochGate for RemoteGate<'_> {
     }
 }
 
-/// A process-unique id for this learner (its snapshots and the chunks collected with them).
-fn instance_id() -> u64 {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0);
-    protocol::wire::fnv1a(format!("{nanos}/{}", std::process::id()).as_bytes()) | 1
-}
-
 /// Chunks of one round, in actor-index order, consecutive chunks of one actor process joined.
 pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
     // Instance order: first arrival, so a restarted actor's stretch follows its predecessor's.
@@ -94,7 +85,7 @@ fn quota(rollout_len: usize, actors: u32) -> u64 {
 
 /// Runs the learner of run `run` until the run ends. `resume`: start from the run's checkpoint.
 pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
-    let instance = instance_id();
+    let instance = protocol::wire::instance_id("learner");
     let ports = LearnerPorts::open(run, instance)?;
     let hello = Request::Hello {
         protocol_version: PROTOCOL_VERSION,
@@ -174,7 +165,7 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
             if ports.wait(Duration::from_millis(timeout))? == Wake::Terminate
                 || ports.termination_requested()
             {
-                return shutdown(&ports, &learner, &ckpt);
+                return shutdown(&learner, &ckpt);
             }
             ports.refresh()?;
             if idle > Duration::from_secs(2) && last_alive_check.elapsed() > Duration::from_secs(1)
@@ -304,7 +295,7 @@ fn finish(ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Resul
 }
 
 /// SIGINT/SIGTERM: write a final checkpoint so the run can be resumed.
-fn shutdown(_ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
+fn shutdown(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     checkpoint::save(learner, ckpt)?;
     save_model(learner, ckpt)?;
     tracing::info!(

@@ -31,6 +31,16 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
     h
 }
 
+/// A fresh, non-zero id for one process start of `role` (an actor or learner instance): a header's
+/// default 0 never matches a live process.
+pub fn instance_id(role: &str) -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    fnv1a(format!("{role}/{nanos}/{}", std::process::id()).as_bytes()) | 1
+}
+
 /// Service names of run `run` (an id of `[A-Za-z0-9_-]`, checked by [`valid_run_id`]).
 pub mod services {
     /// Trajectory chunks, actors → learner (pub/sub `[f32]` + [`super::ChunkHeader`]).
