@@ -8,3 +8,4 @@ pub mod eval;
 pub mod metrics;
 pub mod runtime;
 pub mod serial;
+pub mod tensorboard;

@@ -7,6 +7,8 @@ use std::path::Path;
 
 use anyhow::Context;
 
+use crate::tensorboard::{EventWriter, Scalar};
+
 /// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
 pub const EPISODE_WINDOW: usize = 100;
 /// `recent_return_mean` is over this many: with 1000-step episodes the 100-episode window spans
@@ -126,15 +128,18 @@ impl MetricsRow {
     }
 }
 
-/// Appends rows to metrics.csv, flushed after each so a crash loses nothing written.
+/// Appends rows to the run dir's metrics.csv and to TensorBoard event files in its `tb/`, each
+/// flushed after every row so a crash loses nothing written.
 pub struct MetricsWriter {
     out: BufWriter<File>,
+    events: EventWriter,
 }
 
 impl MetricsWriter {
-    /// A new metrics.csv; `runtime`: with the distributed runtime's columns.
-    pub fn create(path: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
-        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    /// A new metrics.csv in `run_dir`; `runtime`: with the distributed runtime's columns.
+    pub fn create(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
+        let path = run_dir.join("metrics.csv");
+        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
         let extra = if runtime {
             MetricsRow::RUNTIME_HEADER
@@ -143,25 +148,55 @@ impl MetricsWriter {
         };
         writeln!(out, "{}{extra}", MetricsRow::HEADER).context("writing metrics.csv")?;
         out.flush().context("writing metrics.csv")?;
-        Ok(MetricsWriter { out })
+        let events = EventWriter::create(&run_dir.join("tb"))?;
+        Ok(MetricsWriter { out, events })
     }
 
-    /// Continues an existing metrics.csv (a resumed run).
-    pub fn append(path: &Path) -> anyhow::Result<MetricsWriter> {
+    /// Continues the metrics.csv of a resumed run (and starts a new event file beside the old).
+    pub fn append(run_dir: &Path) -> anyhow::Result<MetricsWriter> {
+        let path = run_dir.join("metrics.csv");
         let file = std::fs::OpenOptions::new()
             .append(true)
-            .open(path)
+            .open(&path)
             .with_context(|| format!("opening {}", path.display()))?;
+        let events = EventWriter::create(&run_dir.join("tb"))?;
         Ok(MetricsWriter {
             out: BufWriter::new(file),
+            events,
         })
     }
 
     pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
         writeln!(self.out, "{}", row.csv())
             .and_then(|_| self.out.flush())
-            .context("writing metrics.csv")
+            .context("writing metrics.csv")?;
+        let columns = serde_json::to_value(row).context("metrics row")?;
+        let columns = columns.as_object().context("metrics row is a record")?;
+        let tags: Vec<(String, f32)> = columns
+            .iter()
+            .filter(|(name, _)| name.as_str() != "global_step")
+            .filter_map(|(name, v)| Some((tensorboard_tag(name), v.as_f64()? as f32)))
+            .filter(|(_, v)| v.is_finite())
+            .collect();
+        let scalars: Vec<Scalar<'_>> = tags
+            .iter()
+            .map(|(tag, value)| Scalar { tag, value: *value })
+            .collect();
+        self.events.scalars(row.global_step, &scalars)
     }
+}
+
+/// TensorBoard groups charts by the tag's prefix (as CleanRL's charts/ and losses/).
+pub fn tensorboard_tag(column: &str) -> String {
+    let group = match column {
+        "approx_kl" | "epochs_run" | "clip_frac" | "policy_loss" | "value_loss" | "entropy" => {
+            "losses"
+        }
+        "actors_alive" | "chunks_received" | "chunks_stale" | "policy_lag" | "update_s"
+        | "steps_per_s" | "wall_s" | "iteration" => "runtime",
+        _ => "charts",
+    };
+    format!("{group}/{column}")
 }
 
 /// summary.json at the end of a run.

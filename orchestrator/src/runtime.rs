@@ -200,9 +200,9 @@ impl Runtime {
         let (metrics, last_iteration, last_global_step, wall_offset) =
             if plan.resume && metrics_path.exists() {
                 let (it, step, wall) = last_row(&metrics_path)?;
-                (MetricsWriter::append(&metrics_path)?, it, step, wall)
+                (MetricsWriter::append(&plan.run_dir)?, it, step, wall)
             } else {
-                (MetricsWriter::create(&metrics_path, true)?, 0, 0, 0.0)
+                (MetricsWriter::create(&plan.run_dir, true)?, 0, 0, 0.0)
             };
         std::fs::create_dir_all(plan.run_dir.join("logs")).context("creating the logs dir")?;
         let summary = RuntimeSummary {

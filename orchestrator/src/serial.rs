@@ -45,7 +45,7 @@ pub fn run(
 
     std::fs::write(run_dir.join("config.toml"), config.to_toml())
         .with_context(|| format!("writing {}/config.toml", run_dir.display()))?;
-    let mut metrics = MetricsWriter::create(&run_dir.join("metrics.csv"), false)?;
+    let mut metrics = MetricsWriter::create(run_dir, false)?;
 
     let iterations = config.iterations();
     let progress = progress_bar(iterations);

@@ -220,3 +220,182 @@ pub fn pkill(signal: &str, pattern: &str) -> bool {
         .map(|s| s.success())
         .unwrap_or(false)
 }
+
+/// CRC-32C, bit by bit from the Castagnoli polynomial (independent of the writer's table crate).
+fn crc32c_bitwise(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0x82f6_3b78
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+fn masked(crc: u32) -> u32 {
+    ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8)
+}
+
+/// A protocol-buffer field: (number, varint or fixed value, length-delimited bytes).
+fn proto_fields(mut b: &[u8]) -> Vec<(u64, u64, Vec<u8>)> {
+    fn varint(b: &mut &[u8]) -> u64 {
+        let (mut v, mut shift) = (0u64, 0);
+        loop {
+            let byte = b[0];
+            *b = &b[1..];
+            v |= ((byte & 0x7f) as u64) << shift;
+            if byte & 0x80 == 0 {
+                return v;
+            }
+            shift += 7;
+        }
+    }
+    let mut fields = Vec::new();
+    while !b.is_empty() {
+        let key = varint(&mut b);
+        let (number, wire) = (key >> 3, key & 7);
+        match wire {
+            0 => fields.push((number, varint(&mut b), Vec::new())),
+            1 => {
+                fields.push((
+                    number,
+                    u64::from_le_bytes(b[..8].try_into().expect("8")),
+                    Vec::new(),
+                ));
+                b = &b[8..];
+            }
+            2 => {
+                let n = varint(&mut b) as usize;
+                fields.push((number, 0, b[..n].to_vec()));
+                b = &b[n..];
+            }
+            5 => {
+                fields.push((
+                    number,
+                    u32::from_le_bytes(b[..4].try_into().expect("4")) as u64,
+                    Vec::new(),
+                ));
+                b = &b[4..];
+            }
+            w => panic!("unexpected wire type {w}"),
+        }
+    }
+    fields
+}
+
+/// One TensorBoard event: its step, file_version (the first event) and scalars.
+#[derive(Debug)]
+pub struct Event {
+    pub step: u64,
+    pub file_version: Option<String>,
+    pub scalars: Vec<(String, f32)>,
+}
+
+/// Every event of every `events.out.tfevents.*` file in `dir`, in file-name order, with every
+/// record's length and data CRC checked.
+pub fn read_events(dir: &Path) -> Vec<Event> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.expect("dir entry").path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().contains("tfevents"))
+        })
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "no event file in {}", dir.display());
+    let mut events = Vec::new();
+    for file in files {
+        let bytes = std::fs::read(&file).expect("event file");
+        let mut b = &bytes[..];
+        while !b.is_empty() {
+            let len_bytes = &b[..8];
+            let len = u64::from_le_bytes(len_bytes.try_into().expect("8")) as usize;
+            let len_crc = u32::from_le_bytes(b[8..12].try_into().expect("4"));
+            assert_eq!(len_crc, masked(crc32c_bitwise(len_bytes)), "length CRC");
+            let data = &b[12..12 + len];
+            let data_crc = u32::from_le_bytes(b[12 + len..16 + len].try_into().expect("4"));
+            assert_eq!(data_crc, masked(crc32c_bitwise(data)), "data CRC");
+            b = &b[16 + len..];
+            let mut event = Event {
+                step: 0,
+                file_version: None,
+                scalars: Vec::new(),
+            };
+            for (number, value, bytes) in proto_fields(data) {
+                match number {
+                    2 => event.step = value,
+                    3 => event.file_version = Some(String::from_utf8(bytes).expect("utf8")),
+                    5 => {
+                        for (n, _, v) in proto_fields(&bytes) {
+                            assert_eq!(n, 1, "Summary.value");
+                            let (mut tag, mut x) = (String::new(), f32::NAN);
+                            for (n, value, bytes) in proto_fields(&v) {
+                                match n {
+                                    1 => tag = String::from_utf8(bytes).expect("utf8"),
+                                    2 => x = f32::from_bits(value as u32),
+                                    _ => {}
+                                }
+                            }
+                            event.scalars.push((tag, x));
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            events.push(event);
+        }
+    }
+    events
+}
+
+/// The run's TensorBoard events hold every metrics.csv row: one event per row at its global_step,
+/// with a `group/column` scalar for each finite column.
+pub fn assert_events_match_metrics(run_dir: &Path) {
+    let (header, rows) = read_metrics(&run_dir.join("metrics.csv"));
+    let events = read_events(&run_dir.join("tb"));
+    let versions: Vec<&Event> = events.iter().filter(|e| e.file_version.is_some()).collect();
+    assert!(!versions.is_empty());
+    assert!(
+        versions
+            .iter()
+            .all(|e| e.file_version.as_deref() == Some("brain.Event:2"))
+    );
+    let scalar_events: Vec<&Event> = events.iter().filter(|e| !e.scalars.is_empty()).collect();
+    assert_eq!(scalar_events.len(), rows.len(), "one event per metrics row");
+    for (row, event) in rows.iter().zip(&scalar_events) {
+        assert_eq!(event.step as f64, field(&header, row, "global_step"));
+        for column in header.iter().filter(|c| c.as_str() != "global_step") {
+            let want = field(&header, row, column);
+            let got = event
+                .scalars
+                .iter()
+                .find(|(tag, _)| tag.rsplit('/').next() == Some(column.as_str()))
+                .map(|s| s.1);
+            if !want.is_finite() {
+                assert!(
+                    got.is_none(),
+                    "{column}: non-finite {want} written as {got:?}"
+                );
+                continue;
+            }
+            let got =
+                got.unwrap_or_else(|| panic!("no scalar for {column} at step {}", event.step));
+            // metrics.csv rounds the wall-clock columns; the rest are written in full.
+            let tol = match column.as_str() {
+                "wall_s" | "steps_per_s" | "update_s" => 0.051 + 1e-6 * want.abs(),
+                _ => 0.0,
+            };
+            assert!(
+                (got as f64 - (want as f32) as f64).abs() <= tol,
+                "{column} at step {}: {got} in tb, {want} in metrics.csv",
+                event.step
+            );
+        }
+    }
+}

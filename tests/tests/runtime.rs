@@ -108,6 +108,7 @@ fn a_learner_and_one_actor_exchange_chunks_and_weights() {
     let s = run.summary();
     assert_eq!(s["chunks_per_actor"]["0"], 12);
     assert_eq!(s["completed"], true);
+    integration_tests::assert_events_match_metrics(&run.dir);
 }
 
 #[test]
@@ -373,6 +374,8 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
     );
     assert_eq!(*steps.last().expect("rows"), total as f64);
     assert_eq!(run.summary()["completed"], true);
+    // The resume wrote a second event file; together they hold every row once.
+    integration_tests::assert_events_match_metrics(&run.dir);
 }
 
 #[test]

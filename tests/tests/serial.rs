@@ -147,6 +147,14 @@ fn the_same_seed_gives_identical_metrics_apart_from_wall_clock() {
 }
 
 #[test]
+fn tensorboard_events_hold_every_metrics_row() {
+    let tmp = TempDir::new("tensorboard");
+    let (_, rows) = small_run(&tmp.path().join("a"), "3");
+    assert_eq!(rows.len(), 4);
+    integration_tests::assert_events_match_metrics(&tmp.path().join("a"));
+}
+
+#[test]
 fn the_resolved_config_is_written_to_the_run_dir() {
     let tmp = TempDir::new("config-written");
     let run = tmp.path().join("run");
