@@ -238,7 +238,7 @@ fn crc32c_bitwise(bytes: &[u8]) -> u32 {
 }
 
 fn masked(crc: u32) -> u32 {
-    ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8)
+    crc.rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
 /// A protocol-buffer field: (number, varint or fixed value, length-delimited bytes).
