@@ -28,6 +28,8 @@ pub enum Command {
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::eval::EvalArgs),
+    /// Draw learning curves of runs (one panel per task, mean ± std over seeds per config) to PNG.
+    Plot(crate::plot::PlotArgs),
     /// Remove shared-memory resources that dead processes left behind (any run).
     Clean,
     /// Distributed vs serial env-steps/s on one config, 1M-step wall time, and the chunk
@@ -106,6 +108,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
         Command::Eval(args) => crate::eval::run(&args)
             .map(|r| crate::eval::print(&r))
             .map_err(usage),
+        Command::Plot(args) => crate::plot::run(&args).map_err(usage),
         Command::Clean => clean(),
         Command::Bench(args) => {
             crate::bench::run(&args).map_err(|error| Failure { code: 1, error })

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod cli;
 pub mod eval;
 pub mod metrics;
+pub mod plot;
 pub mod runtime;
 pub mod serial;
 pub mod tensorboard;

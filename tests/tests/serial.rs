@@ -155,6 +155,54 @@ fn tensorboard_events_hold_every_metrics_row() {
 }
 
 #[test]
+fn plot_draws_one_panel_per_task_and_refuses_what_is_not_a_run() {
+    let tmp = TempDir::new("plot");
+    let runs = tmp.path().join("default");
+    small_run(&runs.join("Hopper-s1"), "1");
+    small_run(&runs.join("Hopper-s2"), "2");
+    let png = tmp.path().join("fig.png");
+    let dir = |name: &str| runs.join(name).to_str().expect("utf8").to_string();
+    let out = Command::new(bin("orchestrator"))
+        .args(["plot", &dir("Hopper-s1"), &dir("Hopper-s2"), "--out"])
+        .arg(&png)
+        .output()
+        .expect("plot");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let bytes = std::fs::read(&png).expect("png written");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "a PNG file");
+    let (w, h) = (
+        u32::from_be_bytes(bytes[16..20].try_into().expect("4")),
+        u32::from_be_bytes(bytes[20..24].try_into().expect("4")),
+    );
+    assert_eq!((w, h), (430, 340), "one task: one panel");
+
+    // Not a run dir, and a column that does not exist: one-line errors, exit 2, nothing written.
+    let missing = Command::new(bin("orchestrator"))
+        .args(["plot", tmp.path().to_str().expect("utf8"), "--out"])
+        .arg(tmp.path().join("no.png"))
+        .output()
+        .expect("plot");
+    assert_eq!(missing.status.code(), Some(2), "{}", stderr(&missing));
+    assert!(
+        stderr(&missing).contains("is not a run directory"),
+        "{}",
+        stderr(&missing)
+    );
+    let column = Command::new(bin("orchestrator"))
+        .args(["plot", &dir("Hopper-s1"), "--metric", "reward", "--out"])
+        .arg(tmp.path().join("no.png"))
+        .output()
+        .expect("plot");
+    assert_eq!(column.status.code(), Some(2));
+    assert!(
+        stderr(&column).contains("no column reward"),
+        "{}",
+        stderr(&column)
+    );
+    assert!(!tmp.path().join("no.png").exists());
+}
+
+#[test]
 fn the_resolved_config_is_written_to_the_run_dir() {
     let tmp = TempDir::new("config-written");
     let run = tmp.path().join("run");

@@ -1,0 +1,306 @@
+//! `orchestrator plot`: learning curves as the report draws them — one panel per task,
+//! episode_return_mean against global_step, the mean over seeds with a ± std band per config.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, anyhow, bail};
+use plotters::prelude::*;
+use protocol::config::PpoConfig;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlotArgs {
+    /// Run directories (each with config.toml and metrics.csv). Runs are grouped into panels by
+    /// task and into curves by the name of their parent directory (runs/suite/default/Hopper-s1
+    /// is config "default"), or by LABEL when given as LABEL=DIR.
+    #[arg(required = true, value_name = "DIR")]
+    pub runs: Vec<String>,
+    /// The PNG file to write.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// The metrics.csv column on the y axis.
+    #[arg(long, default_value = "episode_return_mean")]
+    pub metric: String,
+    /// A TrueType font for the labels [default: $PPO_FONT, else DejaVu Sans from the system].
+    #[arg(long, value_name = "FILE")]
+    pub font: Option<PathBuf>,
+}
+
+/// One run's curve: (global_step, value) with NaN rows (before the first episode) left out.
+#[derive(Debug, Clone)]
+pub struct Curve {
+    pub task: String,
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Mean and population std over curves at `n` evenly spaced steps up to the shortest run's end,
+/// each curve linearly interpolated (and held flat before its first point).
+pub fn mean_std(curves: &[&Curve], n: usize) -> Vec<(f64, f64, f64)> {
+    let end = curves
+        .iter()
+        .filter_map(|c| c.points.last().map(|p| p.0))
+        .fold(f64::INFINITY, f64::min);
+    if !end.is_finite() || n < 2 {
+        return Vec::new();
+    }
+    (0..n)
+        .map(|i| {
+            let x = end * i as f64 / (n - 1) as f64;
+            let ys: Vec<f64> = curves.iter().map(|c| interpolate(&c.points, x)).collect();
+            let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+            let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / ys.len() as f64;
+            (x, mean, var.sqrt())
+        })
+        .collect()
+}
+
+fn interpolate(points: &[(f64, f64)], x: f64) -> f64 {
+    match points.iter().position(|p| p.0 >= x) {
+        None => points.last().map_or(f64::NAN, |p| p.1),
+        Some(0) => points[0].1,
+        Some(i) => {
+            let ((x0, y0), (x1, y1)) = (points[i - 1], points[i]);
+            y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+        }
+    }
+}
+
+/// Reads a run dir's task (from config.toml) and its curve of `metric`.
+pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Curve> {
+    let config = PpoConfig::load(Some(&dir.join("config.toml")), &[])
+        .with_context(|| format!("{} is not a run directory", dir.display()))?;
+    let task = actor::task::find_task(&config.task)?.name.to_string();
+    let path = dir.join("metrics.csv");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let column = |name: &str| {
+        header.iter().position(|h| *h == name).ok_or_else(|| {
+            anyhow!(
+                "{} has no column {name}; columns: {}",
+                path.display(),
+                header.join(", ")
+            )
+        })
+    };
+    let (step_col, metric_col) = (column("global_step")?, column(metric)?);
+    let mut points = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let fields: Vec<&str> = line.split(',').collect();
+        let parse = |c: usize| -> anyhow::Result<f64> {
+            fields.get(c).and_then(|f| f.parse().ok()).with_context(|| {
+                format!("{} line {}: unreadable row {line:?}", path.display(), i + 2)
+            })
+        };
+        let (x, y) = (parse(step_col)?, parse(metric_col)?);
+        if y.is_finite() {
+            points.push((x, y));
+        }
+    }
+    if points.is_empty() {
+        bail!("{} has no finite {metric} yet", path.display());
+    }
+    Ok(Curve {
+        task,
+        label,
+        points,
+    })
+}
+
+fn load_font(explicit: Option<&Path>) -> anyhow::Result<()> {
+    let candidates: Vec<PathBuf> = match explicit {
+        Some(p) => vec![p.to_path_buf()],
+        None => std::env::var_os("PPO_FONT")
+            .map(PathBuf::from)
+            .into_iter()
+            .chain(
+                [
+                    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+                    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+                    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+                    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+                ]
+                .map(PathBuf::from),
+            )
+            .collect(),
+    };
+    let Some(path) = candidates.iter().find(|p| p.is_file()) else {
+        bail!(
+            "no font for the labels (looked at {}); install fonts-dejavu-core or pass --font FILE.ttf",
+            candidates
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into()))
+        .map_err(|_| anyhow!("{} is not a TrueType font", path.display()))
+}
+
+/// Config colours, in the order configs first appear.
+const COLORS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
+    let mut curves = Vec::new();
+    for spec in &args.runs {
+        let (label, dir) = match spec.split_once('=') {
+            Some((label, dir)) => (label.to_string(), PathBuf::from(dir)),
+            None => {
+                let dir = PathBuf::from(spec);
+                let label = dir
+                    .canonicalize()
+                    .ok()
+                    .and_then(|d| d.parent().and_then(|p| p.file_name()).map(|n| n.to_owned()))
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| "runs".to_string());
+                (label, dir)
+            }
+        };
+        curves.push(read_curve(&dir, label, &args.metric)?);
+    }
+    load_font(args.font.as_deref())?;
+    draw(&curves, &args.metric, &args.out)?;
+    println!(
+        "wrote {} ({} runs, {} tasks)",
+        args.out.display(),
+        curves.len(),
+        curves
+            .iter()
+            .map(|c| &c.task)
+            .collect::<std::collections::BTreeSet<_>>()
+            .len()
+    );
+    Ok(())
+}
+
+fn draw(curves: &[Curve], metric: &str, out: &Path) -> anyhow::Result<()> {
+    let mut labels: Vec<&str> = Vec::new();
+    for c in curves {
+        if !labels.contains(&c.label.as_str()) {
+            labels.push(&c.label);
+        }
+    }
+    let mut tasks: BTreeMap<&str, Vec<&Curve>> = BTreeMap::new();
+    for c in curves {
+        tasks.entry(&c.task).or_default().push(c);
+    }
+    let cols = tasks.len().min(4);
+    let rows = tasks.len().div_ceil(cols);
+    let (width, height) = (430 * cols as u32, 340 * rows as u32);
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
+    let root = BitMapBackend::new(out, (width, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(e)?;
+    let panels = root.split_evenly((rows, cols));
+    for (panel, (task, runs)) in panels.iter().zip(&tasks) {
+        let mut series = Vec::new();
+        for (i, label) in labels.iter().enumerate() {
+            let group: Vec<&Curve> = runs.iter().copied().filter(|c| c.label == *label).collect();
+            if !group.is_empty() {
+                series.push((i, *label, group.len(), mean_std(&group, 200)));
+            }
+        }
+        let points = series.iter().flat_map(|s| s.3.iter());
+        let (mut lo, mut hi, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY, 0f64);
+        for &(x, m, s) in points {
+            lo = lo.min(m - s);
+            hi = hi.max(m + s);
+            xmax = xmax.max(x);
+        }
+        let pad = ((hi - lo) * 0.05).max(1e-3);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(*task, ("sans-serif", 20))
+            .margin(8)
+            .x_label_area_size(38)
+            .y_label_area_size(58)
+            .build_cartesian_2d(0f64..xmax.max(1.0), (lo - pad)..(hi + pad))
+            .map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc("global_step")
+            .y_desc(metric)
+            .x_labels(5)
+            .x_label_formatter(&|x| {
+                if *x >= 1e6 {
+                    format!("{:.1}M", x / 1e6)
+                } else {
+                    format!("{:.0}k", x / 1e3)
+                }
+            })
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style(("sans-serif", 13))
+            .light_line_style(RGBColor(242, 242, 242))
+            .draw()
+            .map_err(e)?;
+        for (i, label, seeds, stats) in &series {
+            let color = COLORS[i % COLORS.len()];
+            let band: Vec<(f64, f64)> = stats
+                .iter()
+                .map(|p| (p.0, p.1 + p.2))
+                .chain(stats.iter().rev().map(|p| (p.0, p.1 - p.2)))
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
+                .map_err(e)?;
+            chart
+                .draw_series(LineSeries::new(
+                    stats.iter().map(|p| (p.0, p.1)),
+                    color.stroke_width(2),
+                ))
+                .map_err(e)?
+                .label(format!("{label} ({seeds} seeds)"))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK.mix(0.4))
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(e)?;
+    }
+    root.present().map_err(e)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn curve(points: &[(f64, f64)]) -> Curve {
+        Curve {
+            task: "Hopper".into(),
+            label: "x".into(),
+            points: points.to_vec(),
+        }
+    }
+
+    #[test]
+    fn mean_and_std_interpolate_each_seed_onto_one_grid() {
+        let a = curve(&[(0.0, 0.0), (10.0, 10.0)]);
+        let b = curve(&[(5.0, 30.0), (20.0, 30.0)]);
+        let stats = mean_std(&[&a, &b], 3);
+        // The grid ends at the shorter run (10); b is flat at 30.
+        assert_eq!(stats.len(), 3);
+        assert_eq!(stats[0], (0.0, 15.0, 15.0));
+        assert_eq!(stats[1], (5.0, 17.5, 12.5));
+        assert_eq!(stats[2], (10.0, 20.0, 10.0));
+    }
+}
