@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use protocol::config::PpoConfig;
 
@@ -136,6 +137,12 @@ pub fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
         sets.push(format!("total_timesteps={n}"));
     }
     let config = PpoConfig::load(args.config.as_deref(), &sets)?;
+    if let Some(file) = &args.config {
+        for name in PpoConfig::per_task_names(file)? {
+            actor::task::find_task(&name)
+                .with_context(|| format!("{}: [per_task.{name}] names no task", file.display()))?;
+        }
+    }
     let spec = actor::task::find_task(&config.task)?;
     spec.resolve_params(&config.task_params)?;
     Ok(config)

@@ -2,6 +2,7 @@
 //! the task and normalization switches. The orchestrator resolves it once (file, then `--set`
 //! overrides) and every process of a run reads the same resolved copy.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -172,37 +173,61 @@ pub enum ConfigError {
 }
 
 impl PpoConfig {
-    /// Reads `file` (if any) over the defaults, then applies `sets` ("key=value", TOML values;
-    /// bare words are strings; dotted keys reach tables: task_params.ctrl_cost_weight=0.01), then
-    /// validates.
+    /// Reads `file` (if any) over the defaults, then the file's `[per_task.<task>]` table for the
+    /// run's task, then applies `sets` ("key=value", TOML values; bare words are strings; dotted
+    /// keys reach tables: task_params.ctrl_cost_weight=0.01), then validates. Every per-task
+    /// table is checked, not only the run's.
     pub fn load(file: Option<&Path>, sets: &[String]) -> Result<PpoConfig, ConfigError> {
+        let origin = match file {
+            Some(path) => path.display().to_string(),
+            None => "config".to_string(),
+        };
         let mut table = match file {
             Some(path) => {
-                let origin = path.display().to_string();
                 let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
                     path: origin.clone(),
                     source,
                 })?;
                 parse_table(&text, &origin)?
             }
-            None => toml::Table::new(),
+            // The shipped default, with its per-task tables, is the built-in one.
+            None => parse_table(DEFAULT_TOML, "configs/default.toml (built in)")?,
         };
+        let per_task = take_per_task(&mut table, &origin)?;
         for set in sets {
             apply_set(&mut table, set)?;
         }
-        let origin = match file {
-            Some(path) => path.display().to_string(),
-            None => "config".to_string(),
+        let task = match table.get("task") {
+            Some(toml::Value::String(t)) => t.clone(),
+            _ => PpoConfig::default().task,
         };
-        // Through text, so a type error can point at the offending line.
-        let text = toml::to_string(&table).map_err(|e| ConfigError::Parse {
-            origin: origin.clone(),
-            message: e.to_string(),
+        let mut chosen = None;
+        for (name, overrides) in &per_task {
+            let mut merged = table.clone();
+            merge(&mut merged, overrides);
+            for set in sets {
+                apply_set(&mut merged, set)?;
+            }
+            let config = from_table(&merged, &format!("{origin} [{PER_TASK}.{name}]"))?;
+            if task_key(name) == task_key(&task) {
+                chosen = Some(config);
+            }
+        }
+        match chosen {
+            Some(config) => Ok(config),
+            None => from_table(&table, &origin),
+        }
+    }
+
+    /// The task names of a config file's `[per_task.<task>]` tables (none without a file).
+    pub fn per_task_names(file: &Path) -> Result<Vec<String>, ConfigError> {
+        let origin = file.display().to_string();
+        let text = std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
+            path: origin.clone(),
+            source,
         })?;
-        let config: PpoConfig =
-            toml::from_str(&text).map_err(|e| parse_error(&origin, &text, &e, false))?;
-        config.validate()?;
-        Ok(config)
+        let mut table = parse_table(&text, &origin)?;
+        Ok(take_per_task(&mut table, &origin)?.into_keys().collect())
     }
 
     /// Parses a TOML document (no file, no overrides) and validates it.
@@ -333,6 +358,76 @@ impl PpoConfig {
     pub fn std_at(&self, iteration: u64) -> f64 {
         self.anneal(self.std_start, self.std_end, iteration)
     }
+}
+
+/// configs/default.toml, built in: `up` without `--config` uses it, per-task tables included.
+pub const DEFAULT_TOML: &str = include_str!("../../configs/default.toml");
+
+/// The table of per-task overrides in a config file: `[per_task.Swimmer]` applies when the
+/// run's task is Swimmer (case-insensitive, "-v5" accepted); `--set` still wins over it.
+pub const PER_TASK: &str = "per_task";
+
+/// A task name as compared: lower case, without Gymnasium's "-v5" suffix.
+pub fn task_key(name: &str) -> String {
+    let lower = name.trim().to_ascii_lowercase();
+    lower.strip_suffix("-v5").unwrap_or(&lower).to_string()
+}
+
+fn take_per_task(
+    table: &mut toml::Table,
+    origin: &str,
+) -> Result<BTreeMap<String, toml::Table>, ConfigError> {
+    let bad = |message: String| ConfigError::Parse {
+        origin: origin.to_string(),
+        message,
+    };
+    let Some(value) = table.remove(PER_TASK) else {
+        return Ok(BTreeMap::new());
+    };
+    let toml::Value::Table(entries) = value else {
+        return Err(bad(format!(
+            "`{PER_TASK}` must be tables such as [{PER_TASK}.Swimmer]"
+        )));
+    };
+    let mut out = BTreeMap::new();
+    for (name, entry) in entries {
+        let toml::Value::Table(entry) = entry else {
+            return Err(bad(format!(
+                "`{PER_TASK}.{name}` must be a table of config keys ([{PER_TASK}.{name}])"
+            )));
+        };
+        if entry.contains_key("task") || entry.contains_key(PER_TASK) {
+            return Err(bad(format!(
+                "[{PER_TASK}.{name}] may not set `task` or `{PER_TASK}`"
+            )));
+        }
+        out.insert(name, entry);
+    }
+    Ok(out)
+}
+
+/// Overrides `base` with `overrides`, key by key inside tables (task_params).
+fn merge(base: &mut toml::Table, overrides: &toml::Table) {
+    for (key, value) in overrides {
+        match (base.get_mut(key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(key.clone(), value.clone());
+            }
+        }
+    }
+}
+
+/// A config from a table, through text so a type error can point at the offending line.
+fn from_table(table: &toml::Table, origin: &str) -> Result<PpoConfig, ConfigError> {
+    let text = toml::to_string(table).map_err(|e| ConfigError::Parse {
+        origin: origin.to_string(),
+        message: e.to_string(),
+    })?;
+    let config: PpoConfig =
+        toml::from_str(&text).map_err(|e| parse_error(origin, &text, &e, false))?;
+    config.validate()?;
+    Ok(config)
 }
 
 fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {

@@ -145,6 +145,23 @@ fn shipped_configs_load_and_say_what_the_report_says() {
         PpoConfig::default(),
         "configs/default.toml must equal the built-in defaults"
     );
+    // Its per-task tables are part of the built-in default too.
+    for task in [
+        "Swimmer",
+        "HalfCheetah",
+        "InvertedDoublePendulum",
+        "Walker2d",
+    ] {
+        let sets = [format!("task={task}")];
+        let from_file = PpoConfig::load(Some(&root.join("default.toml")), &sets).expect(task);
+        assert_eq!(
+            PpoConfig::load(None, &sets).expect(task),
+            from_file,
+            "{task}"
+        );
+    }
+    let swimmer = PpoConfig::load(None, &["task=Swimmer".to_string()]).expect("swimmer");
+    assert_eq!(swimmer.gamma, 0.9999);
     let paper = load("paper.toml");
     assert_eq!(
         (
@@ -218,4 +235,69 @@ fn schedules_run_linearly_from_start_to_end() {
         (c.lr_at(10) - 1e-4).abs() < 1e-12,
         "reached when the run ends"
     );
+}
+
+#[test]
+fn per_task_tables_apply_to_their_task_only_and_sets_still_win() {
+    let dir = std::env::temp_dir().join(format!("ppo-config-per-task-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let file = dir.join("c.toml");
+    std::fs::write(
+        &file,
+        "lr = 1e-3\n[task_params]\nctrl_cost_weight = 0.5\n\
+         [per_task.Swimmer]\ngamma = 0.9999\nlr = 2e-3\n\
+         [per_task.Swimmer.task_params]\nforward_reward_weight = 2.0\n\
+         [per_task.hopper-v5]\nclip = 0.1\n",
+    )
+    .expect("write");
+    let load = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        PpoConfig::load(Some(&file), &sets)
+    };
+    let swimmer = load(&["task=swimmer-v5"]).expect("valid");
+    assert_eq!(
+        (swimmer.gamma, swimmer.lr, swimmer.clip),
+        (0.9999, 2e-3, 0.2)
+    );
+    // Tables merge key by key: the file's ctrl_cost_weight stays.
+    assert_eq!(swimmer.task_params.ctrl_cost_weight, Some(0.5));
+    assert_eq!(swimmer.task_params.forward_reward_weight, Some(2.0));
+    let hopper = load(&["task=Hopper"]).expect("valid");
+    assert_eq!((hopper.gamma, hopper.lr, hopper.clip), (0.99, 1e-3, 0.1));
+    let walker = load(&["task=Walker2d"]).expect("valid");
+    assert_eq!((walker.gamma, walker.lr, walker.clip), (0.99, 1e-3, 0.2));
+    assert_eq!(walker.task_params.forward_reward_weight, None);
+    let set_wins = load(&["task=Swimmer", "gamma=0.98"]).expect("valid");
+    assert_eq!((set_wins.gamma, set_wins.lr), (0.98, 2e-3));
+    assert_eq!(
+        PpoConfig::per_task_names(&file).expect("names"),
+        ["Swimmer", "hopper-v5"]
+    );
+    // The written config has no per_task table: it is the resolved config of one run.
+    assert!(!swimmer.to_toml().contains("per_task"));
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn every_per_task_table_is_checked_even_for_other_tasks() {
+    let dir = std::env::temp_dir().join(format!("ppo-config-per-task-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let check = |body: &str, want: &str| {
+        let file = dir.join("bad.toml");
+        std::fs::write(&file, body).expect("write");
+        let msg = PpoConfig::load(Some(&file), &["task=Hopper".to_string()])
+            .expect_err(body)
+            .to_string();
+        assert!(msg.contains(want), "{body:?}: {msg}");
+    };
+    check("[per_task.Swimmer]\nlerning_rate = 1\n", "per_task.Swimmer");
+    check("[per_task.Swimmer]\ngamma = 2.0\n", "gamma");
+    check("[per_task.Swimmer]\ngamma = \"high\"\n", "per_task.Swimmer");
+    check("per_task = 3\n", "[per_task.Swimmer]");
+    check("[per_task]\nSwimmer = 3\n", "per_task.Swimmer");
+    check(
+        "[per_task.Swimmer]\ntask = \"Hopper\"\n",
+        "may not set `task`",
+    );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
 }

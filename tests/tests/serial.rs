@@ -244,7 +244,18 @@ fn bad_input_is_a_one_line_error_with_exit_code_2() {
     let tmp = TempDir::new("bad-input");
     let run = tmp.path().join("run");
     let run_s = run.to_str().expect("utf8");
+    let per_task = tmp.path().join("per_task.toml");
+    std::fs::write(&per_task, "[per_task.Humanoid]\ngamma = 0.9\n").expect("write");
+    let per_task_s = per_task.to_str().expect("utf8");
     let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["--serial", "--config", per_task_s, "--run-dir", run_s],
+            "[per_task.Humanoid] names no task",
+        ),
+        (
+            vec!["--serial", "--set", "lr=nan", "--run-dir", run_s],
+            "lr",
+        ),
         (
             vec!["--serial", "--task", "Humanoid", "--run-dir", run_s],
             "unknown task 'Humanoid'",

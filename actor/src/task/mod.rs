@@ -229,11 +229,10 @@ fn param_fields(p: &TaskParams) -> [(&'static str, bool); 10] {
 
 /// Looks a task up by `Hopper` or `Hopper-v5`, case-insensitive.
 pub fn find_task(name: &str) -> Result<&'static TaskSpec, EnvError> {
-    let lower = name.trim().to_ascii_lowercase();
-    let short = lower.strip_suffix("-v5").unwrap_or(&lower);
+    let key = protocol::config::task_key(name);
     TASKS
         .iter()
-        .find(|t| t.name.to_ascii_lowercase() == short)
+        .find(|t| t.name.to_ascii_lowercase() == key)
         .ok_or_else(|| EnvError::UnknownTask {
             name: name.to_string(),
             known: TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "),
