@@ -297,3 +297,35 @@ fn missing_model_file_says_to_run_setup() {
         "{msg}"
     );
 }
+
+#[test]
+fn an_unstable_simulation_ends_the_episode_truncated_on_finite_numbers() {
+    // A reset state of ±1e8 blows the simulation up on the first step: MuJoCo flags a bad
+    // qacc and resets itself (or the state overflows), which must not pass as a transition.
+    for task in ["Hopper", "HalfCheetah", "InvertedDoublePendulum"] {
+        let params = TaskParams {
+            reset_noise_scale: Some(1e8),
+            ..TaskParams::default()
+        };
+        let options = EnvOptions {
+            seed: 3,
+            params,
+            ..EnvOptions::default()
+        };
+        let mut e = Env::new(find_task(task).expect("task"), &options).expect("env");
+        e.reset();
+        let good = e.obs().to_vec();
+        let step = e.step(&vec![0.5; e.act_dim()]).expect("step");
+        assert!(step.unstable, "{task}: a 1e8 state is unstable");
+        assert!(step.truncated && !step.terminated, "{task}: {step:?}");
+        assert_eq!(step.reward, 0.0, "{task}");
+        assert_eq!(e.obs(), &good[..], "{task}: the last good observation");
+        assert!(e.reward_info().iter().all(|(_, v)| *v == 0.0));
+        // The next episode is ordinary.
+        let mut calm =
+            Env::new(find_task(task).expect("task"), &EnvOptions::default()).expect("env");
+        calm.reset();
+        let step = calm.step(&vec![0.1; calm.act_dim()]).expect("step");
+        assert!(!step.unstable && step.reward.is_finite(), "{task}");
+    }
+}

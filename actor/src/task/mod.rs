@@ -301,6 +301,10 @@ pub struct Step {
     pub terminated: bool,
     /// The time limit ended the episode: bootstrap from the final observation.
     pub truncated: bool,
+    /// The simulation became unstable (MuJoCo flagged a bad qpos/qvel/qacc and reset itself, or
+    /// the state is not finite). The episode is truncated with reward 0 and `obs()` is the last
+    /// good observation, so no non-finite number reaches the learner; reset the env next.
+    pub unstable: bool,
 }
 
 /// Index ranges resolved against the model, and body ids resolved by name.
@@ -347,6 +351,8 @@ pub struct Env {
     action_low: Vec<f64>,
     action_high: Vec<f64>,
     obs: Vec<f64>,
+    /// The observation before the last step, kept to end an unstable episode on a good state.
+    prev_obs: Vec<f64>,
     qpos0: Vec<f64>,
     rng: Pcg64,
     zero_reset_noise: bool,
@@ -435,6 +441,7 @@ impl Env {
             action_low,
             action_high,
             obs: Vec::new(),
+            prev_obs: Vec::new(),
             qpos0,
             rng: Pcg64::seed_from_u64(options.seed),
             zero_reset_noise: options.zero_reset_noise,
@@ -558,12 +565,19 @@ impl Env {
             });
         }
         let x_before = self.data.qpos()[0];
+        let bad_before = self.bad_state_warnings();
+        self.prev_obs.clone_from(&self.obs);
         self.data.ctrl_mut().copy_from_slice(action);
         for _ in 0..self.spec.frame_skip {
             self.data.step();
         }
         self.data.rne_post_constraint();
         self.write_obs();
+        if self.bad_state_warnings() != bad_before
+            || !self.obs.iter().all(|x| x.abs() <= f32::MAX as f64)
+        {
+            return Ok(self.unstable_step());
+        }
 
         let healthy = self.is_healthy();
         let terminated = !healthy && self.params.terminate_when_unhealthy.unwrap_or(true);
@@ -574,11 +588,48 @@ impl Env {
             reward += value;
         }
         self.elapsed += 1;
+        if !reward.is_finite() {
+            return Ok(self.unstable_step());
+        }
         Ok(Step {
             reward,
             terminated,
             truncated: self.elapsed >= self.max_episode_len,
+            unstable: false,
         })
+    }
+
+    /// MuJoCo's count of bad-qpos/qvel/qacc events: it resets the state when one happens.
+    fn bad_state_warnings(&self) -> i64 {
+        let w = self.data.warning();
+        [
+            MjtWarning::mjWARN_BADQPOS,
+            MjtWarning::mjWARN_BADQVEL,
+            MjtWarning::mjWARN_BADQACC,
+        ]
+        .iter()
+        .map(|&k| w[k as usize].number as i64)
+        .sum()
+    }
+
+    fn unstable_step(&mut self) -> Step {
+        tracing::warn!(
+            task = self.spec.name,
+            step = self.elapsed,
+            "the simulation became unstable (bad qpos/qvel/qacc or a non-finite state); \
+             ending the episode as truncated at its last good observation"
+        );
+        std::mem::swap(&mut self.obs, &mut self.prev_obs);
+        for (_, value) in &mut self.reward_info {
+            *value = 0.0;
+        }
+        self.elapsed += 1;
+        Step {
+            reward: 0.0,
+            terminated: false,
+            truncated: true,
+            unstable: true,
+        }
     }
 
     fn term_value(&self, term: Term, action: &[f64], x_before: f64, healthy: bool) -> f64 {
