@@ -32,7 +32,10 @@ struct Stored {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("cannot write checkpoint {path} (is the disk full or the run dir read-only?)")]
+    #[error(
+        "cannot write checkpoint {path} (is the disk full or the run dir read-only?); the previous \
+         checkpoint is intact: free space, then `orchestrator up --resume` the run dir"
+    )]
     Write {
         path: PathBuf,
         source: std::io::Error,

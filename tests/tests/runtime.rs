@@ -229,6 +229,17 @@ fn a_killed_actor_is_restarted_and_the_run_completes() {
     let run = Run::new("kill-actor");
     let mut child = run.start(2, 30 * 1024, &[]);
     run.wait_rows(3);
+    // While it runs: its shared memory and sockets are owner-only (iceoryx2 without its
+    // `dev_permissions` feature), so another user can neither read nor inject trajectories.
+    use std::os::unix::fs::PermissionsExt;
+    let files = iceoryx_files();
+    assert!(!files.is_empty());
+    for f in &files {
+        if let Ok(meta) = std::fs::metadata(f) {
+            let mode = meta.permissions().mode() & 0o777;
+            assert_eq!(mode & 0o066, 0, "{} is mode {mode:o}", f.display());
+        }
+    }
     assert!(
         pkill("-KILL", &format!("actor --run {} --index 0", run.id)),
         "actor 0 not found"
@@ -265,6 +276,40 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         steps.windows(2).all(|w| w[1] > w[0]),
         "global_step must rise monotonically: {steps:?}"
     );
+    assert_eq!(*steps.last().expect("rows"), 30.0 * 1024.0);
+}
+
+#[test]
+fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
+    let _one = lock();
+    let run = Run::new("disk-full");
+    let mut child = run.start(2, 30 * 1024, &[]);
+    run.wait_rows(2);
+    // The next checkpoint's temp file leads to /dev/full: its write fails with ENOSPC, as on a
+    // full disk. The learner must fail loudly, keep the last checkpoint, and resume from it.
+    let tmp = run.dir.join("checkpoint.bin.tmp");
+    let start = Instant::now();
+    while std::os::unix::fs::symlink("/dev/full", &tmp).is_err() {
+        assert!(start.elapsed() < WATCHDOG, "could not plant the full disk");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["learner_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert_eq!(s["completed"], true);
+    let learner_log =
+        std::fs::read_to_string(run.dir.join("logs/learner.log")).expect("learner.log");
+    assert!(
+        learner_log.contains("cannot write checkpoint") && learner_log.contains("No space left"),
+        "{learner_log}"
+    );
+    assert!(!tmp.exists(), "the failed temp file is removed");
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let steps: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert!(steps.windows(2).all(|w| w[1] > w[0]), "{steps:?}");
     assert_eq!(*steps.last().expect("rows"), 30.0 * 1024.0);
 }
 
