@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the benchmark: tasks × seeds of one config with `orchestrator up --actors 2`, one run at a
 # time (a 2-core machine runs one 2-actor run well), then evaluates each final model and writes
-# OUT/results.md. Resumable: a run whose summary.json says completed is skipped.
+# OUT/results.md and OUT/returns.png. Resumable: a run whose summary.json says completed is skipped.
 #
 #   scripts/suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS]
 #   scripts/suite.sh configs/default.toml runs/suite/default
@@ -61,3 +61,8 @@ for task in tasks:
 (out / "results.md").write_text(f"Config: `{config}`\n\n" + "\n".join(rows) + "\n")
 print((out / "results.md").read_text())
 PY
+dirs=()
+for task in $tasks; do
+  for d in "$out/$task"-s*; do [ -f "$d/metrics.csv" ] && dirs+=("$d"); done
+done
+if [ "${#dirs[@]}" -gt 0 ]; then "$bin" plot "${dirs[@]}" --out "$out/returns.png" || true; fi

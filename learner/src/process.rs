@@ -7,7 +7,7 @@
 //! actor-index order, so runs are deterministic. With max_policy_lag > 0 the learner releases the
 //! next round as soon as a round is complete, so actors collect while it trains.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -121,6 +121,9 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
     ports.publish_weights(&learner.snapshot(), round, share)?;
     let mut pending: BTreeMap<u64, Vec<ReceivedChunk>> = BTreeMap::new();
     let (mut stale, mut invalid) = (0u64, 0u64);
+    // The last chunk seq of each actor process: a chunk is used at most once, even if a
+    // transport (or a future network bridge) delivered it twice.
+    let mut last_seq: HashMap<u64, u64> = HashMap::new();
 
     while learner.iteration < iterations {
         let iteration_start = Instant::now();
@@ -137,6 +140,19 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
                     Ok(c) => {
                         last_chunk = Instant::now();
                         let h = &c.header;
+                        if last_seq
+                            .get(&h.actor_instance)
+                            .is_some_and(|&last| h.seq <= last)
+                        {
+                            invalid += 1;
+                            tracing::warn!(
+                                actor = h.actor,
+                                seq = h.seq,
+                                "duplicate chunk (seq not after the last); dropped"
+                            );
+                            continue;
+                        }
+                        last_seq.insert(h.actor_instance, h.seq);
                         if h.learner_instance != instance
                             || h.policy_version + lag < learner.iteration
                             || h.round < round

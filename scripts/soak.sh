@@ -1,0 +1,167 @@
+#!/usr/bin/env bash
+# Soaks of the distributed runtime (minutes each; not part of `make test`).
+#
+#   scripts/soak.sh chaos  [OUT] [TOTAL_STEPS]   # 4 actors on Hopper; SIGKILLs actors every 6-10 s
+#                                                #   and the learner twice; then the same run
+#                                                #   without faults. Default 4M steps (~3 min each).
+#   scripts/soak.sh memory [OUT] [TOTAL_STEPS]   # 2 actors, 10M steps; RSS of every process
+#                                                #   sampled every 10 s, start vs end.
+#
+# Each prints its figures and ends with PASS or FAIL (exit 1). Build first: make build.
+set -euo pipefail
+mode=${1:?usage: soak.sh chaos|memory [OUT] [TOTAL_STEPS]}
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+bin="$root/target/release/orchestrator"
+[ -x "$bin" ] || { echo "soak: build first (make build)" >&2; exit 1; }
+stamp=$(date +%s)
+
+iox_files() { { find /tmp/iceoryx2 -type f -o -type s 2>/dev/null; ls /dev/shm 2>/dev/null | grep '^iox2_' | grep -v global_mgmt; } | sort; }
+
+# Waits for the orchestrator $1 to exit; returns its status.
+wait_run() { local s=0; wait "$1" || s=$?; return $s; }
+
+check_run() { # DIR -> prints figures; fails on a broken invariant
+  python3 - "$1" <<'PY'
+import csv, glob, json, re, sys
+d = sys.argv[1]
+s = json.load(open(f"{d}/summary.json"))
+cfg = open(f"{d}/config.toml").read()
+key = lambda k: int(re.search(rf"^{k} = (\d+)", cfg, re.M).group(1))
+rollout, total, chunk = key("rollout_len"), key("total_timesteps"), key("chunk_len")
+actors = json.load(open(f"{d}/run.json"))["actors"]
+rows = list(csv.DictReader(open(f"{d}/metrics.csv")))
+steps = [int(r["global_step"]) for r in rows]
+its = [int(r["iteration"]) for r in rows]
+sizes = [b - a for a, b in zip([0] + steps, steps)]
+gaps = sum(b - a - 1 for a, b in zip(its, its[1:]))
+logs = "".join(open(f).read() for f in glob.glob(f"{d}/logs/learner*.log"))
+bad = []
+if not s["completed"]: bad.append("not completed")
+if s["iterations"] != total // rollout: bad.append(f"{s['iterations']} iterations, want {total // rollout}")
+if any(b <= a for a, b in zip(steps, steps[1:])): bad.append("global_step not strictly rising")
+if any(b <= a for a, b in zip(its, its[1:])): bad.append("an iteration has two rows")
+# A row after a gap covers the missing iterations too; otherwise each iteration is one rollout
+# (a round that stalled on a dead actor may be topped up to at most actors x chunk_len more).
+per = [n / (b - a) for n, a, b in zip(sizes, [0] + its, its)]
+if any(p < rollout or p > rollout + actors * chunk for p in per):
+    bad.append(f"iteration sizes outside [{rollout}, {rollout + actors * chunk}]: {sorted(set(per))}")
+if "duplicate chunk" in logs: bad.append("the learner saw a duplicate chunk")
+print(json.dumps({"dir": d, "final_return": round(s["final_episode_return_mean"], 1),
+                  "wall_s": round(s["wall_s"], 1), "iterations": s["iterations"],
+                  "global_step": steps[-1], "steps_beyond_rollouts": steps[-1] - rollout * its[-1],
+                  "rows_missing": gaps, "actor_restarts": s["actor_restarts"],
+                  "learner_restarts": s["learner_restarts"], "iterations_redone": s["iterations_redone"],
+                  "chunks_stale": s["chunks_stale"], "actors_given_up": s["actors_given_up"]}))
+if bad:
+    print("FAIL: " + "; ".join(bad)); sys.exit(1)
+PY
+}
+
+case "$mode" in
+chaos)
+  out=${2:-"$root/runs/soak/chaos-$stamp"}
+  total=${3:-4000000}
+  mkdir -p "$out"
+  before=$(iox_files)
+  name="chaos-$stamp"
+  "$bin" up --actors 4 --task Hopper --seed 1 --total-steps "$total" --name "$name" \
+    --run-dir "$out/faults" >"$out/faults.out" 2>&1 &
+  run=$!
+  actor_kills=0; learner_kills=0; declare -A recent
+  start=$(date +%s)
+  while kill -0 "$run" 2>/dev/null; do
+    sleep $((6 + RANDOM % 5))
+    step=$(tail -n 1 "$out/faults/metrics.csv" 2>/dev/null | cut -d, -f2)
+    [[ "$step" =~ ^[0-9]+$ ]] || step=0
+    # The learner at 1/3 and 2/3 of the run.
+    if { [ "$learner_kills" -eq 0 ] && [ "$step" -gt $((total / 3)) ]; } ||
+       { [ "$learner_kills" -eq 1 ] && [ "$step" -gt $((2 * total / 3)) ]; }; then
+      if pkill -KILL -f "learner --run $name" ; then
+        learner_kills=$((learner_kills + 1)); echo "soak: t=$(( $(date +%s) - start ))s SIGKILL learner"
+      fi
+      continue
+    fi
+    # A random actor, at most 3 times a minute each (the orchestrator gives up at 5).
+    k=$((RANDOM % 4)); now=$(date +%s)
+    times=(${recent[$k]:-}); keep=()
+    for t in "${times[@]}"; do [ $((now - t)) -lt 60 ] && keep+=("$t"); done
+    [ "${#keep[@]}" -ge 3 ] && { recent[$k]="${keep[*]}"; continue; }
+    if pkill -KILL -f "actor --run $name --index $k\$" ; then
+      actor_kills=$((actor_kills + 1)); keep+=("$now"); echo "soak: t=$((now - start))s SIGKILL actor $k"
+    fi
+    recent[$k]="${keep[*]}"
+  done
+  status=0; wait_run "$run" || status=$?
+  fault_s=$(( $(date +%s) - start ))
+  sleep 2
+  after=$(iox_files)
+  leftover=$(comm -13 <(echo "$before") <(echo "$after") | grep -c . || true)
+  echo "soak: faulted run exited $status after ${fault_s}s: $actor_kills actor kills, $learner_kills learner kills; $leftover new iceoryx2 files left"
+  fail=0
+  [ "$status" -eq 0 ] || fail=1
+  [ "$leftover" -eq 0 ] || { echo "FAIL: iceoryx2 files left behind:"; comm -13 <(echo "$before") <(echo "$after"); fail=1; }
+  check_run "$out/faults" || fail=1
+  python3 - "$out/faults/summary.json" "$actor_kills" "$learner_kills" <<'PY' || fail=1
+import json, sys
+s = json.load(open(sys.argv[1])); a, l = int(sys.argv[2]), int(sys.argv[3])
+ok = s["actor_restarts"] == a and s["learner_restarts"] == l
+print(f"soak: restarts counted {s['actor_restarts']} actor / {s['learner_restarts']} learner for {a} / {l} kills: {'ok' if ok else 'MISMATCH'}")
+sys.exit(0 if ok else 1)
+PY
+  logged=$(grep -c "exited (signal: 9" "$out/faults.out" || true)
+  echo "soak: kills logged by the orchestrator: $logged"
+  [ "$logged" -eq $((actor_kills + learner_kills)) ] || { echo "FAIL: $logged kills logged, $((actor_kills + learner_kills)) made"; fail=1; }
+  # The same run without faults.
+  "$bin" up --actors 4 --task Hopper --seed 1 --total-steps "$total" --name "clean-$stamp" \
+    --run-dir "$out/clean" >"$out/clean.out" 2>&1 || fail=1
+  check_run "$out/clean" || fail=1
+  python3 - "$out/faults/summary.json" "$out/clean/summary.json" <<'PY' || fail=1
+import json, sys
+f, c = (json.load(open(p)) for p in sys.argv[1:3])
+rf, rc = f["final_episode_return_mean"], c["final_episode_return_mean"]
+# Faults make the run another sample of the same training (as another seed would be): Hopper's
+# seed-to-seed spread at these lengths is ~5-10% of the mean, so 20% is "within noise".
+ok = abs(rf - rc) <= 0.2 * abs(rc)
+print(f"soak: final return with faults {rf:.1f}, without {rc:.1f} ({(rf - rc) / rc * 100:+.1f}%); "
+      f"wall {f['wall_s']:.0f}s vs {c['wall_s']:.0f}s; iterations redone {f['iterations_redone']}: "
+      f"{'within noise' if ok else 'OUTSIDE NOISE'}")
+sys.exit(0 if ok else 1)
+PY
+  [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
+  ;;
+memory)
+  out=${2:-"$root/runs/soak/memory-$stamp"}
+  total=${3:-10000000}
+  mkdir -p "$out"
+  name="memsoak-$stamp"
+  "$bin" up --actors 2 --task Hopper --seed 1 --total-steps "$total" --name "$name" \
+    --run-dir "$out/run" >"$out/run.out" 2>&1 &
+  run=$!
+  echo "t_s,orchestrator_kb,learner_kb,actor0_kb,actor1_kb" >"$out/rss.csv"
+  rss() { local p; p=$(pgrep -f "$1" | head -n 1); [ -n "$p" ] && awk '/VmRSS/ {print $2}' "/proc/$p/status" 2>/dev/null || echo 0; }
+  start=$(date +%s)
+  while kill -0 "$run" 2>/dev/null; do
+    sleep 10
+    echo "$(( $(date +%s) - start )),$(awk '/VmRSS/ {print $2}' "/proc/$run/status" 2>/dev/null || echo 0),$(rss "learner --run $name"),$(rss "actor --run $name --index 0\$"),$(rss "actor --run $name --index 1\$")" >>"$out/rss.csv"
+  done
+  status=0; wait_run "$run" || status=$?
+  fail=0
+  [ "$status" -eq 0 ] || fail=1
+  check_run "$out/run" || fail=1
+  python3 - "$out/rss.csv" <<'PY' || fail=1
+import csv, sys
+rows = [r for r in csv.DictReader(open(sys.argv[1])) if all(int(v) > 0 for v in r.values())]
+if len(rows) < 4: print("FAIL: too few RSS samples"); sys.exit(1)
+start, end = rows[1], rows[-1]  # skip the first sample: start-up
+ok = True
+for p in ["orchestrator_kb", "learner_kb", "actor0_kb", "actor1_kb"]:
+    a, b = int(start[p]), int(end[p]); peak = max(int(r[p]) for r in rows[1:])
+    flat = b <= a * 1.05 + 2048
+    ok &= flat
+    print(f"soak: {p[:-3]:12} RSS {a/1024:7.1f} MB at {start['t_s']} s -> {b/1024:7.1f} MB at {end['t_s']} s (peak {peak/1024:.1f}): {'flat' if flat else 'GROWS'}")
+sys.exit(0 if ok else 1)
+PY
+  [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
+  ;;
+*) echo "usage: soak.sh chaos|memory [OUT] [TOTAL_STEPS]" >&2; exit 2 ;;
+esac
