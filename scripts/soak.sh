@@ -15,7 +15,7 @@ bin="$root/target/release/orchestrator"
 [ -x "$bin" ] || { echo "soak: build first (make build)" >&2; exit 1; }
 stamp=$(date +%s)
 
-iox_files() { { find /tmp/iceoryx2 -type f -o -type s 2>/dev/null; ls /dev/shm 2>/dev/null | grep '^iox2_' | grep -v global_mgmt; } | sort; }
+iox_files() { { find /tmp/iceoryx2 -type f -o -type s 2>/dev/null; ls /dev/shm 2>/dev/null | grep '^iox2_' | grep -v global_mgmt; } | sort || true; }
 
 # Waits for the orchestrator $1 to exit; returns its status.
 wait_run() { local s=0; wait "$1" || s=$?; return $s; }

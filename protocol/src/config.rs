@@ -203,14 +203,25 @@ impl PpoConfig {
         };
         let mut chosen = None;
         for (name, overrides) in &per_task {
-            let mut merged = table.clone();
-            merge(&mut merged, overrides);
-            for set in sets {
-                apply_set(&mut merged, set)?;
-            }
-            let config = from_table(&merged, &format!("{origin} [{PER_TASK}.{name}]"))?;
+            let origin = format!("{origin} [{PER_TASK}.{name}]");
             if task_key(name) == task_key(&task) {
-                chosen = Some(config);
+                let mut merged = table.clone();
+                merge(&mut merged, overrides);
+                for set in sets {
+                    apply_set(&mut merged, set)?;
+                }
+                chosen = Some(from_table(&merged, &origin)?);
+            } else {
+                // Another task's table: its keys, types and ranges, over the built-in defaults
+                // (this run's own total_timesteps or --set must not make it fail).
+                let mut merged = toml::Table::try_from(PpoConfig::default()).map_err(|e| {
+                    ConfigError::Parse {
+                        origin: origin.clone(),
+                        message: e.to_string(),
+                    }
+                })?;
+                merge(&mut merged, overrides);
+                from_table(&merged, &origin)?;
             }
         }
         match chosen {
