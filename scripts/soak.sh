@@ -3,7 +3,8 @@
 #
 #   scripts/soak.sh chaos  [OUT] [TOTAL_STEPS]   # 4 actors on Hopper; SIGKILLs actors every 6-10 s
 #                                                #   and the learner twice; then the same run
-#                                                #   without faults. Default 4M steps (~3 min each).
+#                                                #   without faults on seeds 1-3. Default 4M steps
+#                                                #   (~3.5 min per run, ~13 min in all).
 #   scripts/soak.sh memory [OUT] [TOTAL_STEPS]   # 2 actors, 10M steps; RSS of every process
 #                                                #   sampled every 10 s, start vs end.
 #
@@ -111,20 +112,27 @@ PY
   logged=$(grep -c "exited (signal: 9" "$out/faults.out" || true)
   echo "soak: kills logged by the orchestrator: $logged"
   [ "$logged" -eq $((actor_kills + learner_kills)) ] || { echo "FAIL: $logged kills logged, $((actor_kills + learner_kills)) made"; fail=1; }
-  # The same run without faults.
-  "$bin" up --actors 4 --task Hopper --seed 1 --total-steps "$total" --name "clean-$stamp" \
-    --run-dir "$out/clean" >"$out/clean.out" 2>&1 || fail=1
-  check_run "$out/clean" || fail=1
-  python3 - "$out/faults/summary.json" "$out/clean/summary.json" <<'PY' || fail=1
-import json, sys
-f, c = (json.load(open(p)) for p in sys.argv[1:3])
-rf, rc = f["final_episode_return_mean"], c["final_episode_return_mean"]
-# Faults make the run another sample of the same training (as another seed would be): Hopper's
-# seed-to-seed spread at these lengths is ~5-10% of the mean, so 20% is "within noise".
-ok = abs(rf - rc) <= 0.2 * abs(rc)
-print(f"soak: final return with faults {rf:.1f}, without {rc:.1f} ({(rf - rc) / rc * 100:+.1f}%); "
-      f"wall {f['wall_s']:.0f}s vs {c['wall_s']:.0f}s; iterations redone {f['iterations_redone']}: "
-      f"{'within noise' if ok else 'OUTSIDE NOISE'}")
+  # The same run without faults, on seeds 1-3: faults make a run another sample of the same
+  # training (as another seed is), and Hopper's final return varies a lot from seed to seed.
+  for seed in 1 2 3; do
+    "$bin" up --actors 4 --task Hopper --seed "$seed" --total-steps "$total" \
+      --name "clean-$stamp-s$seed" --run-dir "$out/clean-s$seed" >"$out/clean-s$seed.out" 2>&1 || fail=1
+    check_run "$out/clean-s$seed" || fail=1
+  done
+  python3 - "$out" <<'PY' || fail=1
+import json, statistics, sys
+out = sys.argv[1]
+f = json.load(open(f"{out}/faults/summary.json"))
+clean = [json.load(open(f"{out}/clean-s{s}/summary.json")) for s in (1, 2, 3)]
+rf = f["final_episode_return_mean"]
+rc = [c["final_episode_return_mean"] for c in clean]
+lo, hi = min(rc), max(rc)
+margin = 0.1 * statistics.mean(rc)
+ok = lo - margin <= rf <= hi + margin
+print(f"soak: final return with faults {rf:.1f} (seed 1); without faults, seeds 1-3: "
+      f"{', '.join(f'{r:.1f}' for r in rc)} (mean {statistics.mean(rc):.1f} ± {statistics.pstdev(rc):.1f}); "
+      f"wall {f['wall_s']:.0f}s against {clean[0]['wall_s']:.0f}s for seed 1 without faults: "
+      f"{'within noise' if ok else 'OUTSIDE NOISE'} (the clean seeds' range ± 10% of their mean)")
 sys.exit(0 if ok else 1)
 PY
   [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }

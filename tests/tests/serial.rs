@@ -257,6 +257,20 @@ fn bad_input_is_a_one_line_error_with_exit_code_2() {
             "lr",
         ),
         (
+            vec!["--serial", "--set", "clip=inf", "--run-dir", run_s],
+            "clip",
+        ),
+        (
+            vec!["--serial", "--set", "batch_size=4096", "--run-dir", run_s],
+            "batch_size",
+        ),
+        (
+            // A config path that cannot be read as a file (root reads any file, so a directory
+            // stands in for an unreadable one).
+            vec!["--serial", "--config", "/tmp", "--run-dir", run_s],
+            "/tmp",
+        ),
+        (
             vec!["--serial", "--task", "Humanoid", "--run-dir", run_s],
             "unknown task 'Humanoid'",
         ),
