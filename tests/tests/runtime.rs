@@ -68,6 +68,21 @@ impl Run {
         std::fs::read_to_string(self.dir.with_extension("log")).unwrap_or_default()
     }
 
+    /// metrics.csv's global_step rises strictly, row by row (across restarts and resumes), and
+    /// ends at `total`.
+    fn assert_steps_rise_to(&self, total: u64) {
+        let (header, rows) = read_metrics(&self.dir.join("metrics.csv"));
+        let steps: Vec<f64> = rows
+            .iter()
+            .map(|r| field(&header, r, "global_step"))
+            .collect();
+        assert!(
+            steps.windows(2).all(|w| w[1] > w[0]),
+            "global_step must rise strictly: {steps:?}"
+        );
+        assert_eq!(*steps.last().expect("rows"), total as f64);
+    }
+
     /// Waits until metrics.csv has at least `rows` rows.
     fn wait_rows(&self, rows: usize) {
         let start = Instant::now();
@@ -267,16 +282,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
     let s = run.summary();
     assert!(s["learner_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
-    let steps: Vec<f64> = rows
-        .iter()
-        .map(|r| field(&header, r, "global_step"))
-        .collect();
-    assert!(
-        steps.windows(2).all(|w| w[1] > w[0]),
-        "global_step must rise monotonically: {steps:?}"
-    );
-    assert_eq!(*steps.last().expect("rows"), 30.0 * 1024.0);
+    run.assert_steps_rise_to(30 * 1024);
 }
 
 #[test]
@@ -304,13 +310,7 @@ fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
         "{learner_log}"
     );
     assert!(!tmp.exists(), "the failed temp file is removed");
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
-    let steps: Vec<f64> = rows
-        .iter()
-        .map(|r| field(&header, r, "global_step"))
-        .collect();
-    assert!(steps.windows(2).all(|w| w[1] > w[0]), "{steps:?}");
-    assert_eq!(*steps.last().expect("rows"), 30.0 * 1024.0);
+    run.assert_steps_rise_to(30 * 1024);
 }
 
 #[test]
@@ -407,17 +407,9 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
         "resume failed; see {}/logs",
         run.dir.display()
     );
-    let (header, after) = read_metrics(&run.dir.join("metrics.csv"));
+    let (_, after) = read_metrics(&run.dir.join("metrics.csv"));
     assert!(after.len() > before.len(), "the resumed run appended rows");
-    let steps: Vec<f64> = after
-        .iter()
-        .map(|r| field(&header, r, "global_step"))
-        .collect();
-    assert!(
-        steps.windows(2).all(|w| w[1] > w[0]),
-        "global_step rises across the resume: {steps:?}"
-    );
-    assert_eq!(*steps.last().expect("rows"), total as f64);
+    run.assert_steps_rise_to(total);
     assert_eq!(run.summary()["completed"], true);
     // The resume wrote a second event file; together they hold every row once.
     integration_tests::assert_events_match_metrics(&run.dir);
