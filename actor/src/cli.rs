@@ -105,13 +105,13 @@ impl From<anyhow::Error> for Failure {
 
 /// Runs the parsed command line and reports a failure on stderr.
 pub fn main_with(cli: Cli) -> ExitCode {
+    transport::init_logging();
+    // SAFETY: first thing in main; no thread and no model exist yet.
+    unsafe { crate::task::route_mujoco_log() };
     let result = match (cli.command, cli.run) {
         (Some(Command::Step(args)), _) => step(&args),
         (Some(Command::Bench(args)), _) => bench(&args),
-        (None, Some(run)) => {
-            transport::init_logging();
-            crate::process::run(&run, cli.index).map_err(Failure::from)
-        }
+        (None, Some(run)) => crate::process::run(&run, cli.index).map_err(Failure::from),
         (None, None) => Err(Failure::usage(anyhow::anyhow!(
             "pass --run ID to join a run, or a subcommand (step, bench); see --help"
         ))),

@@ -102,6 +102,8 @@ fn usage(error: impl Into<anyhow::Error>) -> Failure {
 
 pub fn main_with(cli: Cli) -> ExitCode {
     transport::init_logging();
+    // SAFETY: first thing in main; no thread and no model exist yet.
+    unsafe { actor::task::route_mujoco_log() };
     let result = match cli.command {
         Command::Up(args) if args.serial => up_serial(&args),
         Command::Up(args) => up(&args),

@@ -227,6 +227,39 @@ fn param_fields(p: &TaskParams) -> [(&'static str, bool); 10] {
     ]
 }
 
+/// Routes MuJoCo's messages (its warnings, e.g. of an unstable simulation or a deprecated model
+/// attribute) into this process's log instead of MUJOCO_LOG.TXT in the working directory.
+///
+/// # Safety
+/// Call it first in `main`, before any thread exists or any model is loaded: it writes MuJoCo's
+/// global log handler.
+pub unsafe fn route_mujoco_log() {
+    use mujoco_rs::wrappers::mj_logging::{MjLogMessage, MjtLogLevel};
+    fn handler(m: &MjLogMessage) {
+        // MuJoCo formats its own text in ASCII; anything else is dropped rather than panicking
+        // across the FFI boundary.
+        let text = std::panic::catch_unwind(|| {
+            let body = m.body().unwrap_or_default();
+            format!(
+                "{}{}{body}",
+                m.subject(),
+                if body.is_empty() { "" } else { ": " }
+            )
+        })
+        .unwrap_or_else(|_| "(a message that is not UTF-8)".to_string());
+        match m.level() {
+            MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{text}"),
+            MjtLogLevel::mjLOG_WARNING => tracing::warn!(target: "mujoco", "{text}"),
+            // Its info messages are compile timings of every model load: debug detail here.
+            MjtLogLevel::mjLOG_INFO | MjtLogLevel::mjLOG_DEBUG => {
+                tracing::debug!(target: "mujoco", "{text}")
+            }
+        }
+    }
+    // SAFETY: the caller guarantees no other thread uses MuJoCo yet.
+    unsafe { mujoco_rs::logging::set_log_handler(handler) }
+}
+
 /// Looks a task up by `Hopper` or `Hopper-v5`, case-insensitive.
 pub fn find_task(name: &str) -> Result<&'static TaskSpec, EnvError> {
     let key = protocol::config::task_key(name);
