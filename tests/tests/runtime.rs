@@ -314,7 +314,7 @@ fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
 }
 
 #[test]
-fn same_seed_and_actor_count_give_identical_metrics() {
+fn same_seed_and_actor_count_give_identical_metrics_alone_or_beside_another_run() {
     let _one = lock();
     let strip = |run: &Run| {
         let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
@@ -342,6 +342,18 @@ fn same_seed_and_actor_count_give_identical_metrics() {
         b.log()
     );
     assert_eq!(strip(&a), strip(&b));
+    // Two runs side by side on one machine don't meet: the same run beside another (different
+    // seed, same actor count) gives the same metrics as alone. Any crossed chunk or weights
+    // would change them.
+    let c = Run::new("det-c");
+    let other = Run::new("det-other");
+    let mut c_child = c.start(2, 6 * 1024, &["--seed", "5"]);
+    let mut other_child = other.start(2, 6 * 1024, &["--seed", "6"]);
+    assert!(c_child.wait_for(WATCHDOG).success(), "{}", c.log());
+    assert!(other_child.wait_for(WATCHDOG).success(), "{}", other.log());
+    assert_eq!(strip(&a), strip(&c), "a run beside another changed");
+    assert_ne!(strip(&c), strip(&other));
+    assert_eq!(other.summary()["completed"], true);
 }
 
 #[test]
