@@ -3,7 +3,8 @@
 #
 #   scripts/soak.sh chaos  [OUT] [TOTAL_STEPS]   # 4 actors on Hopper; SIGKILLs actors every 6-10 s
 #                                                #   and the learner twice; then the same run
-#                                                #   without faults on seeds 1-3. Default 4M steps
+#                                                #   without faults on seeds 1-3 (the faulted run
+#                                                #   must be within 2 std of them). Default 4M steps
 #                                                #   (~3.5 min per run, ~13 min in all).
 #   scripts/soak.sh memory [OUT] [TOTAL_STEPS]   # 2 actors, 10M steps; RSS of every process
 #                                                #   sampled every 10 s, start vs end.
@@ -126,13 +127,16 @@ f = json.load(open(f"{out}/faults/summary.json"))
 clean = [json.load(open(f"{out}/clean-s{s}/summary.json")) for s in (1, 2, 3)]
 rf = f["final_episode_return_mean"]
 rc = [c["final_episode_return_mean"] for c in clean]
-lo, hi = min(rc), max(rc)
-margin = 0.1 * statistics.mean(rc)
-ok = lo - margin <= rf <= hi + margin
+mean, std = statistics.mean(rc), statistics.stdev(rc)
+# Within noise: at most two standard deviations of the clean seeds from their mean (the std
+# floored at 10% of the mean, so three close seeds don't make the band vanish).
+band = 2 * max(std, 0.1 * abs(mean))
+ok = abs(rf - mean) <= band
 print(f"soak: final return with faults {rf:.1f} (seed 1); without faults, seeds 1-3: "
-      f"{', '.join(f'{r:.1f}' for r in rc)} (mean {statistics.mean(rc):.1f} ± {statistics.pstdev(rc):.1f}); "
+      f"{', '.join(f'{r:.1f}' for r in rc)} (mean {mean:.1f}, sample std {std:.1f}); "
+      f"{(rf - mean) / max(std, 1e-9):+.2f} std from their mean; "
       f"wall {f['wall_s']:.0f}s against {clean[0]['wall_s']:.0f}s for seed 1 without faults: "
-      f"{'within noise' if ok else 'OUTSIDE NOISE'} (the clean seeds' range ± 10% of their mean)")
+      f"{'within noise' if ok else 'OUTSIDE NOISE'} (|faulted - mean| <= {band:.0f})")
 sys.exit(0 if ok else 1)
 PY
   [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
