@@ -67,7 +67,8 @@ pub struct UpArgs {
     #[arg(long)]
     pub task: Option<String>,
     /// TOML config file (configs/default.toml, configs/paper.toml, configs/optimized.toml);
-    /// without it the built-in defaults (= configs/default.toml).
+    /// without it configs/default.toml, built in. A file's [per_task.<task>] table applies when
+    /// the run's task matches; --set wins over both.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Override any config key, e.g. --set lr=1e-3 --set task_params.ctrl_cost_weight=0.01.
