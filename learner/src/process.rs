@@ -121,9 +121,7 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
     ports.publish_weights(&learner.snapshot(), round, share)?;
     let mut pending: BTreeMap<u64, Vec<ReceivedChunk>> = BTreeMap::new();
     let (mut stale, mut invalid) = (0u64, 0u64);
-    // The last chunk seq of each actor process: a chunk is used at most once, even if a
-    // transport (or a future network bridge) delivered it twice.
-    let mut last_seq: HashMap<u64, u64> = HashMap::new();
+    let mut seqs = ChunkSeqs::default();
 
     while learner.iteration < iterations {
         let iteration_start = Instant::now();
@@ -140,10 +138,7 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
                     Ok(c) => {
                         last_chunk = Instant::now();
                         let h = &c.header;
-                        if last_seq
-                            .get(&h.actor_instance)
-                            .is_some_and(|&last| h.seq <= last)
-                        {
+                        if !seqs.accept(h.actor_instance, h.seq) {
                             invalid += 1;
                             tracing::warn!(
                                 actor = h.actor,
@@ -152,7 +147,6 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
                             );
                             continue;
                         }
-                        last_seq.insert(h.actor_instance, h.seq);
                         if h.learner_instance != instance
                             || h.policy_version + lag < learner.iteration
                             || h.round < round
@@ -293,6 +287,24 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
     finish(&ports, &learner, &ckpt)
 }
 
+/// The last chunk seq of each actor process: a chunk is used at most once, even if a transport
+/// (or a future network bridge) delivered it twice or out of order.
+#[derive(Debug, Default)]
+pub struct ChunkSeqs(HashMap<u64, u64>);
+
+impl ChunkSeqs {
+    /// True for a chunk whose seq comes after every earlier one of its actor process.
+    pub fn accept(&mut self, actor_instance: u64, seq: u64) -> bool {
+        match self.0.get(&actor_instance) {
+            Some(&last) if seq <= last => false,
+            _ => {
+                self.0.insert(actor_instance, seq);
+                true
+            }
+        }
+    }
+}
+
 /// model.safetensors beside the checkpoint.
 fn save_model(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     let dir = ckpt.parent().unwrap_or(Path::new("."));
@@ -319,4 +331,23 @@ fn shutdown(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
         "terminated; checkpoint written"
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ChunkSeqs;
+
+    #[test]
+    fn a_chunk_seq_is_accepted_once_per_actor_process() {
+        let mut seqs = ChunkSeqs::default();
+        assert!(seqs.accept(7, 0));
+        assert!(seqs.accept(7, 1));
+        assert!(!seqs.accept(7, 1), "the same chunk again");
+        assert!(!seqs.accept(7, 0), "an older chunk");
+        assert!(
+            seqs.accept(8, 0),
+            "another actor process (a restart) starts over"
+        );
+        assert!(seqs.accept(7, 5), "gaps are fine: chunks of other rounds");
+    }
 }
