@@ -85,7 +85,10 @@ pub fn time_update(config: &PpoConfig, rollout: &Rollout, reps: usize) -> Case {
         let start = Instant::now();
         let stats = learner.update(std::slice::from_ref(rollout), &mut KlLimit(f64::INFINITY));
         best = best.min(start.elapsed().as_secs_f64());
-        assert_eq!(stats.epochs_run, config.n_updates_per_iteration);
+        assert_eq!(
+            stats.figures.epochs_run as usize,
+            config.n_updates_per_iteration
+        );
     }
     let epochs = config.n_updates_per_iteration;
     let flops = update_flops(

@@ -23,6 +23,8 @@ use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
 use policy::{Activation, gaussian};
 use protocol::config::{AdvantageCalc, PpoConfig};
+/// One update's figures; a wire type, as the learner process reports it.
+pub use protocol::wire::UpdateStats;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -56,24 +58,6 @@ impl EpochGate for KlLimit {
     fn keep_going(&mut self, report: &EpochReport) -> bool {
         report.approx_kl <= self.0
     }
-}
-
-/// One update's figures (losses are means over the minibatches of the last epoch run).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct UpdateStats {
-    pub approx_kl: f64,
-    pub clip_frac: f64,
-    pub epochs_run: usize,
-    /// The gate stopped the epochs before n_updates_per_iteration.
-    pub kl_early_stop: bool,
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub lr: f64,
-    /// Mean policy std during the collected rollout.
-    pub std: f64,
-    /// Minibatch steps skipped because the loss or gradient was not finite.
-    pub skipped_steps: usize,
 }
 
 /// A minibatch, ready for [`loss_and_grad`]: normalized observations and actions as columns.
@@ -469,11 +453,8 @@ impl Learner {
             }),
             std::sync::Condvar::new(),
         );
-        let mut stats = UpdateStats {
-            lr,
-            std,
-            ..UpdateStats::default()
-        };
+        let mut stats = UpdateStats::default();
+        (stats.figures.lr, stats.figures.std) = (lr, std);
         let clip_grad = cfg.clip_grad.then_some(cfg.max_grad);
         let (steps, value_stats) = std::thread::scope(|s| {
             let (orders, obs, returns, gate_state) = (&orders, &obs, &returns, &gate_state);
@@ -541,9 +522,9 @@ impl Learner {
                     sum_entropy += entropy;
                     n += 1;
                 }
-                stats.policy_loss = sum_policy / n.max(1) as f64;
-                stats.entropy = sum_entropy / n.max(1) as f64;
-                stats.epochs_run = epoch;
+                stats.figures.policy_loss = sum_policy / n.max(1) as f64;
+                stats.figures.entropy = sum_entropy / n.max(1) as f64;
+                stats.figures.epochs_run = epoch as u32;
                 let (approx_kl, clip_frac) = kl_and_clip_frac(
                     &layout,
                     policy_params,
@@ -553,8 +534,8 @@ impl Learner {
                     cfg.clip,
                     &mut cache,
                 );
-                stats.approx_kl = approx_kl;
-                stats.clip_frac = clip_frac;
+                stats.figures.approx_kl = approx_kl;
+                stats.figures.clip_frac = clip_frac;
                 let report = EpochReport {
                     iteration: self.iteration,
                     epoch,
@@ -573,8 +554,8 @@ impl Learner {
             (k, value.join().expect("the value network's thread"))
         });
         self.adam.t += steps;
-        stats.value_loss = value_stats.0;
-        stats.skipped_steps += value_stats.1;
+        stats.figures.value_loss = value_stats.0;
+        stats.skipped_steps += value_stats.1 as u32;
 
         // 5. Statistics for the next policy, and the next iteration's schedule.
         if cfg.normalize_obs {

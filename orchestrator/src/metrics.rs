@@ -7,6 +7,8 @@ use std::path::Path;
 
 use anyhow::Context;
 
+use protocol::wire::UpdateFigures;
+
 use crate::tensorboard::{EventWriter, Scalar};
 
 /// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
@@ -63,14 +65,9 @@ pub struct MetricsRow {
     pub episode_length_mean: f64,
     pub recent_return_mean: f64,
     pub episodes: u64,
-    pub approx_kl: f64,
-    pub epochs_run: usize,
-    pub clip_frac: f64,
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub lr: f64,
-    pub std: f64,
+    /// approx_kl, epochs_run, clip_frac, policy_loss, value_loss, entropy, lr, std.
+    #[serde(flatten)]
+    pub update: UpdateFigures,
     pub steps_per_s: f64,
     /// Columns of the distributed runtime (absent in serial runs).
     #[serde(flatten)]
@@ -97,7 +94,7 @@ impl MetricsRow {
         ",actors_alive,chunks_received,chunks_stale,policy_lag,update_s";
 
     fn csv(&self) -> String {
-        let r = self;
+        let (r, u) = (self, &self.update);
         let runtime = match &r.runtime {
             Some(c) => format!(
                 ",{},{},{},{},{:.4}",
@@ -114,14 +111,14 @@ impl MetricsRow {
             r.episode_length_mean,
             r.recent_return_mean,
             r.episodes,
-            r.approx_kl,
-            r.epochs_run,
-            r.clip_frac,
-            r.policy_loss,
-            r.value_loss,
-            r.entropy,
-            r.lr,
-            r.std,
+            u.approx_kl,
+            u.epochs_run,
+            u.clip_frac,
+            u.policy_loss,
+            u.value_loss,
+            u.entropy,
+            u.lr,
+            u.std,
             r.steps_per_s
         );
         base + &runtime

@@ -604,7 +604,7 @@ impl Runtime {
             *self.summary.chunks_per_actor.entry(actor).or_default() += n;
         }
         self.summary.chunks_stale += r.chunks_stale;
-        self.summary.base.skipped_updates += r.skipped_steps as u64;
+        self.summary.base.skipped_updates += r.update.skipped_steps as u64;
         self.summary.base.total_steps = r.global_step;
         self.summary.base.iterations = r.iteration;
         self.last_iteration = r.iteration;
@@ -618,14 +618,7 @@ impl Runtime {
             episode_length_mean: len,
             recent_return_mean: self.episodes.recent_return(RECENT_WINDOW),
             episodes: self.episodes.total,
-            approx_kl: r.approx_kl,
-            epochs_run: r.epochs_run as usize,
-            clip_frac: r.clip_frac,
-            policy_loss: r.policy_loss,
-            value_loss: r.value_loss,
-            entropy: r.entropy,
-            lr: r.lr,
-            std: r.std,
+            update: r.update.figures,
             steps_per_s: r.steps_collected as f64 / r.iteration_s.max(1e-9),
             runtime: Some(crate::metrics::RuntimeColumns {
                 actors_alive: self.actors_alive(),
@@ -642,7 +635,7 @@ impl Runtime {
             self.plan.config.iterations(),
             r.global_step,
             ret,
-            r.approx_kl,
+            r.update.figures.approx_kl,
             row.steps_per_s,
             self.actors_alive()
         );

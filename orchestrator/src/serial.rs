@@ -66,8 +66,8 @@ pub fn run(
         if stats.kl_early_stop {
             tracing::debug!(
                 iteration,
-                epoch = stats.epochs_run,
-                kl = stats.approx_kl,
+                epoch = stats.figures.epochs_run,
+                kl = stats.figures.approx_kl,
                 "KL early stop"
             );
         }
@@ -80,14 +80,7 @@ pub fn run(
             episode_length_mean: len,
             recent_return_mean: episodes.recent_return(crate::metrics::RECENT_WINDOW),
             episodes: episodes.total,
-            approx_kl: stats.approx_kl,
-            epochs_run: stats.epochs_run,
-            clip_frac: stats.clip_frac,
-            policy_loss: stats.policy_loss,
-            value_loss: stats.value_loss,
-            entropy: stats.entropy,
-            lr: stats.lr,
-            std: stats.std,
+            update: stats.figures,
             steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
             runtime: None,
         };
@@ -132,7 +125,7 @@ fn progress_bar(iterations: u64) -> ProgressBar {
 fn report_progress(bar: &ProgressBar, row: &MetricsRow, iterations: u64) {
     let line = format!(
         "step {} return {:.1} kl {:.4} {:.0} steps/s",
-        row.global_step, row.episode_return_mean, row.approx_kl, row.steps_per_s
+        row.global_step, row.episode_return_mean, row.update.approx_kl, row.steps_per_s
     );
     if bar.is_hidden() {
         tracing::info!(iteration = row.iteration, of = iterations, "{line}");

@@ -200,13 +200,11 @@ pub enum Role {
     Attacher,
 }
 
-/// Figures of one iteration the learner reports; the orchestrator writes them to metrics.csv.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct IterationReport {
-    pub iteration: u64,
-    pub global_step: u64,
-    pub episode_returns: Vec<f64>,
-    pub episode_lengths: Vec<u32>,
+/// The figures of one PPO update that are metrics.csv columns, in their column order. Losses are
+/// means over the minibatches of the last epoch run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateFigures {
+    /// Approximate KL of the last epoch run, over the whole rollout.
     pub approx_kl: f64,
     pub epochs_run: u32,
     pub clip_frac: f64,
@@ -214,9 +212,28 @@ pub struct IterationReport {
     pub value_loss: f64,
     pub entropy: f64,
     pub lr: f64,
+    /// Mean policy std during the collected rollout.
     pub std: f64,
+}
+
+/// What one PPO update returns: its figures, and what the run's summary counts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub figures: UpdateFigures,
+    /// The gate stopped the epochs before n_updates_per_iteration.
     pub kl_early_stop: bool,
+    /// Minibatch steps skipped because the loss or gradient was not finite.
     pub skipped_steps: u32,
+}
+
+/// Figures of one iteration the learner reports; the orchestrator writes them to metrics.csv.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct IterationReport {
+    pub iteration: u64,
+    pub global_step: u64,
+    pub episode_returns: Vec<f64>,
+    pub episode_lengths: Vec<u32>,
+    pub update: UpdateStats,
     /// Chunks used, chunks dropped as too old, and per actor index the chunks used.
     pub chunks_received: u64,
     pub chunks_stale: u64,
