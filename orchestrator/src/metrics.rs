@@ -9,7 +9,7 @@ use anyhow::Context;
 
 use protocol::wire::UpdateFigures;
 
-use crate::tensorboard::{EventWriter, Scalar};
+use crate::tensorboard::EventWriter;
 
 /// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
 pub const EPISODE_WINDOW: usize = 100;
@@ -169,22 +169,19 @@ impl MetricsWriter {
             .context("writing metrics.csv")?;
         let columns = serde_json::to_value(row).context("metrics row")?;
         let columns = columns.as_object().context("metrics row is a record")?;
-        let tags: Vec<(String, f32)> = columns
+        // NaN (no episode finished yet) serializes as null and is left out.
+        let scalars: Vec<(String, f32)> = columns
             .iter()
             .filter(|(name, _)| name.as_str() != "global_step")
             .filter_map(|(name, v)| Some((tensorboard_tag(name), v.as_f64()? as f32)))
             .filter(|(_, v)| v.is_finite())
-            .collect();
-        let scalars: Vec<Scalar<'_>> = tags
-            .iter()
-            .map(|(tag, value)| Scalar { tag, value: *value })
             .collect();
         self.events.scalars(row.global_step, &scalars)
     }
 }
 
 /// TensorBoard groups charts by the tag's prefix (as CleanRL's charts/ and losses/).
-pub fn tensorboard_tag(column: &str) -> String {
+fn tensorboard_tag(column: &str) -> String {
     let group = match column {
         "approx_kl" | "epochs_run" | "clip_frac" | "policy_loss" | "value_loss" | "entropy" => {
             "losses"

@@ -23,12 +23,6 @@ pub fn masked_crc32c(bytes: &[u8]) -> u32 {
     crc.rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
-/// One scalar: a tag and its value.
-pub struct Scalar<'a> {
-    pub tag: &'a str,
-    pub value: f32,
-}
-
 /// Appends events to a new `events.out.tfevents.*` file in a directory.
 pub struct EventWriter {
     out: BufWriter<File>,
@@ -61,18 +55,15 @@ impl EventWriter {
         Ok(writer)
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// One event at `step` holding `scalars`, flushed so a crash loses nothing written.
-    pub fn scalars(&mut self, step: u64, scalars: &[Scalar<'_>]) -> anyhow::Result<()> {
+    /// One event at `step` holding `scalars` (tag, value), flushed so a crash loses nothing
+    /// written.
+    pub fn scalars(&mut self, step: u64, scalars: &[(String, f32)]) -> anyhow::Result<()> {
         let mut summary = Vec::new();
-        for s in scalars {
+        for (tag, x) in scalars {
             let mut value = Vec::new();
-            put_bytes(&mut value, 1, s.tag.as_bytes());
+            put_bytes(&mut value, 1, tag.as_bytes());
             put_key(&mut value, 2, 5);
-            value.extend_from_slice(&s.value.to_le_bytes());
+            value.extend_from_slice(&x.to_le_bytes());
             put_bytes(&mut summary, 1, &value);
         }
         let mut event = Vec::new();
