@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use protocol::config::PpoConfig;
 
@@ -139,13 +138,11 @@ pub fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
     if let Some(n) = args.total_steps {
         sets.push(format!("total_timesteps={n}"));
     }
-    let config = PpoConfig::load(args.config.as_deref(), &sets)?;
-    if let Some(file) = &args.config {
-        for name in PpoConfig::per_task_names(file)? {
-            actor::task::find_task(&name)
-                .with_context(|| format!("{}: [per_task.{name}] names no task", file.display()))?;
-        }
-    }
+    let config = PpoConfig::load_checking_tasks(args.config.as_deref(), &sets, &|name| {
+        actor::task::find_task(name)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    })?;
     let spec = actor::task::find_task(&config.task)?;
     spec.resolve_params(&config.task_params)?;
     Ok(config)

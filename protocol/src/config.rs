@@ -178,6 +178,16 @@ impl PpoConfig {
     /// keys reach tables: task_params.ctrl_cost_weight=0.01), then validates. Every per-task
     /// table is checked, not only the run's.
     pub fn load(file: Option<&Path>, sets: &[String]) -> Result<PpoConfig, ConfigError> {
+        PpoConfig::load_checking_tasks(file, sets, &|_| Ok(()))
+    }
+
+    /// [`PpoConfig::load`], with each `[per_task.<task>]` name also passed to `check_task`,
+    /// whose error (the task names are not this crate's to know) becomes the load's error.
+    pub fn load_checking_tasks(
+        file: Option<&Path>,
+        sets: &[String],
+        check_task: &dyn Fn(&str) -> Result<(), String>,
+    ) -> Result<PpoConfig, ConfigError> {
         let origin = match file {
             Some(path) => path.display().to_string(),
             None => "config".to_string(),
@@ -201,8 +211,19 @@ impl PpoConfig {
             Some(toml::Value::String(t)) => t.clone(),
             _ => PpoConfig::default().task,
         };
+        // Another task's table is checked over the built-in defaults: keys, types and ranges
+        // (this run's own total_timesteps or --set must not make it fail).
+        let defaults =
+            toml::Table::try_from(PpoConfig::default()).map_err(|e| ConfigError::Parse {
+                origin: origin.clone(),
+                message: e.to_string(),
+            })?;
         let mut chosen = None;
         for (name, overrides) in &per_task {
+            check_task(name).map_err(|why| ConfigError::Parse {
+                origin: origin.clone(),
+                message: format!("[{PER_TASK}.{name}] names no task: {why}"),
+            })?;
             let origin = format!("{origin} [{PER_TASK}.{name}]");
             if task_key(name) == task_key(&task) {
                 let mut merged = table.clone();
@@ -212,14 +233,7 @@ impl PpoConfig {
                 }
                 chosen = Some(from_table(&merged, &origin)?);
             } else {
-                // Another task's table: its keys, types and ranges, over the built-in defaults
-                // (this run's own total_timesteps or --set must not make it fail).
-                let mut merged = toml::Table::try_from(PpoConfig::default()).map_err(|e| {
-                    ConfigError::Parse {
-                        origin: origin.clone(),
-                        message: e.to_string(),
-                    }
-                })?;
+                let mut merged = defaults.clone();
                 merge(&mut merged, overrides);
                 from_table(&merged, &origin)?;
             }
@@ -228,17 +242,6 @@ impl PpoConfig {
             Some(config) => Ok(config),
             None => from_table(&table, &origin),
         }
-    }
-
-    /// The task names of a config file's `[per_task.<task>]` tables (none without a file).
-    pub fn per_task_names(file: &Path) -> Result<Vec<String>, ConfigError> {
-        let origin = file.display().to_string();
-        let text = std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
-            path: origin.clone(),
-            source,
-        })?;
-        let mut table = parse_table(&text, &origin)?;
-        Ok(take_per_task(&mut table, &origin)?.into_keys().collect())
     }
 
     /// Parses a TOML document (no file, no overrides) and validates it.

@@ -269,9 +269,25 @@ fn per_task_tables_apply_to_their_task_only_and_sets_still_win() {
     assert_eq!(walker.task_params.forward_reward_weight, None);
     let set_wins = load(&["task=Swimmer", "gamma=0.98"]).expect("valid");
     assert_eq!((set_wins.gamma, set_wins.lr), (0.98, 2e-3));
-    assert_eq!(
-        PpoConfig::per_task_names(&file).expect("names"),
-        ["Swimmer", "hopper-v5"]
+    let names = std::cell::RefCell::new(Vec::new());
+    PpoConfig::load_checking_tasks(Some(&file), &[], &|name| {
+        names.borrow_mut().push(name.to_string());
+        Ok(())
+    })
+    .expect("valid");
+    assert_eq!(names.into_inner(), ["Swimmer", "hopper-v5"]);
+    let refused = PpoConfig::load_checking_tasks(Some(&file), &[], &|name| {
+        if name == "Swimmer" {
+            Err("no such task".into())
+        } else {
+            Ok(())
+        }
+    })
+    .expect_err("a table naming no task")
+    .to_string();
+    assert!(
+        refused.contains("[per_task.Swimmer] names no task: no such task"),
+        "{refused}"
     );
     // The written config has no per_task table: it is the resolved config of one run.
     assert!(!swimmer.to_toml().contains("per_task"));
