@@ -599,18 +599,14 @@ impl Env {
         }
         let x_before = self.data.qpos()[0];
         let bad_before = self.bad_state_warnings();
-        self.prev_obs.clone_from(&self.obs);
+        // The observation before this step stays in prev_obs (a swap, not a copy).
+        std::mem::swap(&mut self.obs, &mut self.prev_obs);
         self.data.ctrl_mut().copy_from_slice(action);
         for _ in 0..self.spec.frame_skip {
             self.data.step();
         }
         self.data.rne_post_constraint();
         self.write_obs();
-        if self.bad_state_warnings() != bad_before
-            || !self.obs.iter().all(|x| x.abs() <= f32::MAX as f64)
-        {
-            return Ok(self.unstable_step());
-        }
 
         let healthy = self.is_healthy();
         let terminated = !healthy && self.params.terminate_when_unhealthy.unwrap_or(true);
@@ -620,10 +616,13 @@ impl Env {
             self.reward_info[i].1 = value;
             reward += value;
         }
-        self.elapsed += 1;
-        if !reward.is_finite() {
+        if self.bad_state_warnings() != bad_before
+            || !reward.is_finite()
+            || !self.obs.iter().all(|x| x.abs() <= f32::MAX as f64)
+        {
             return Ok(self.unstable_step());
         }
+        self.elapsed += 1;
         Ok(Step {
             reward,
             terminated,
