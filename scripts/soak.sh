@@ -19,9 +19,6 @@ stamp=$(date +%s)
 
 iox_files() { { find /tmp/iceoryx2 -type f -o -type s 2>/dev/null; ls /dev/shm 2>/dev/null | grep '^iox2_' | grep -v global_mgmt; } | sort || true; }
 
-# Waits for the orchestrator $1 to exit; returns its status.
-wait_run() { local s=0; wait "$1" || s=$?; return $s; }
-
 check_run() { # DIR -> prints figures; fails on a broken invariant
   python3 - "$1" <<'PY'
 import csv, glob, json, re, sys
@@ -93,7 +90,7 @@ chaos)
     fi
     recent[$k]="${keep[*]}"
   done
-  status=0; wait_run "$run" || status=$?
+  status=0; wait "$run" || status=$?
   fault_s=$(( $(date +%s) - start ))
   sleep 2
   after=$(iox_files)
@@ -156,7 +153,7 @@ memory)
     sleep 10
     echo "$(( $(date +%s) - start )),$(awk '/VmRSS/ {print $2}' "/proc/$run/status" 2>/dev/null || echo 0),$(rss "learner --run $name"),$(rss "actor --run $name --index 0\$"),$(rss "actor --run $name --index 1\$")" >>"$out/rss.csv"
   done
-  status=0; wait_run "$run" || status=$?
+  status=0; wait "$run" || status=$?
   fail=0
   [ "$status" -eq 0 ] || fail=1
   check_run "$out/run" || fail=1
