@@ -30,6 +30,10 @@ pub struct Cli {
     /// Actor index within the run [default: assigned by the orchestrator].
     #[arg(long, requires = "run")]
     pub index: Option<u32>,
+    /// The run token [default: $PPO_RUN_TOKEN, else runs/<ID>/token]; `up` writes it into the
+    /// run dir (owner-only).
+    #[arg(long, value_name = "FILE", requires = "run")]
+    pub token_file: Option<std::path::PathBuf>,
     #[command(subcommand)]
     pub command: Option<Command>,
 }
@@ -111,7 +115,9 @@ pub fn main_with(cli: Cli) -> ExitCode {
     let result = match (cli.command, cli.run) {
         (Some(Command::Step(args)), _) => step(&args),
         (Some(Command::Bench(args)), _) => bench(&args),
-        (None, Some(run)) => crate::process::run(&run, cli.index).map_err(Failure::from),
+        (None, Some(run)) => {
+            crate::process::run(&run, cli.index, cli.token_file.as_deref()).map_err(Failure::from)
+        }
         (None, None) => Err(Failure::usage(anyhow::anyhow!(
             "pass --run ID to join a run, or a subcommand (step, bench); see --help"
         ))),

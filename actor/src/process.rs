@@ -1,31 +1,37 @@
-//! `actor --run ID [--index K]`: the actor process. It owns one environment, acts with the newest
-//! weights, and publishes chunks of `chunk_len` steps tagged with the policy version used; newer
-//! weights are taken at chunk boundaries. Each round it collects the share the weights ask for
-//! (`steps_per_actor`), then waits for the next round.
+//! `actor --run ID [--index K]`: the actor process. It joins the run with a Hello (the run token,
+//! its instance), owns one environment, acts with the newest weights, and publishes chunks of
+//! `chunk_len` steps tagged with the policy version used; newer weights are taken at chunk
+//! boundaries. Each round it collects the share the weights ask for (`steps_per_actor`), then
+//! waits for the next round. A heartbeat between chunks keeps its lease; it exits when evicted,
+//! when the run stops, or when the orchestrator is gone.
 
-use std::path::PathBuf;
-use std::time::Duration;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
-use protocol::wire::{ChunkHeader, Request, Response, Role, build_id};
-use transport::{ActorPorts, ReceivedWeights, Wake};
+use protocol::wire::{ChunkHeader, Request, Response, Role, RunSpec, build_id};
+use transport::{ActorLink, ActorPorts, Beat, ClientPorts, Control, ReceivedWeights, Side, Wake};
 
 use crate::rollout::{Collector, actor_seeds};
 use crate::task::{Env, EnvOptions, find_task};
 
 /// Joins run `run` as actor `index` (or one the orchestrator assigns) and collects until the run
-/// ends or a termination signal arrives.
-pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
-    let ports = ActorPorts::open(run)?;
+/// ends, this actor is evicted, or a termination signal arrives.
+pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::Result<()> {
+    let control = ClientPorts::open(run, Side::Actor)?;
+    let token = protocol::token::find(token_file, run).map_err(anyhow::Error::msg)?;
+    let instance = protocol::wire::instance_id("actor");
     let hello = Request::Hello {
         protocol_version: PROTOCOL_VERSION,
         build_id: build_id(),
+        token,
         role: Role::Actor { index },
+        instance,
         pid: std::process::id(),
     };
-    let (spec, index) = match ports.request(&hello)? {
+    let (spec, index) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {
             spec,
             actor_index: Some(i),
@@ -35,6 +41,14 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
         other => bail!("unexpected answer to hello: {other:?}"),
     };
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
+    let collector = collector(&config, &spec, index)?;
+    // Data ports only once welcomed: a refused actor never touches a topic.
+    let ports = ActorPorts::join(control)?;
+    tracing::info!(index, run, "actor joined");
+    collect(&ports, &config, &spec, index, instance, collector)
+}
+
+fn collector(config: &PpoConfig, spec: &RunSpec, index: u32) -> anyhow::Result<Collector> {
     let task = find_task(&config.task)?;
     let (env_seed, sampling_seed) = actor_seeds(config.seed, index);
     let options = EnvOptions {
@@ -55,25 +69,40 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
             spec.act_dim
         );
     }
-    let mut collector = Collector::new(env, index, sampling_seed);
-    let instance = protocol::wire::instance_id("actor");
+    Ok(Collector::new(env, index, sampling_seed))
+}
+
+/// The actor's loop over any transport.
+fn collect(
+    link: &impl ActorLink,
+    config: &PpoConfig,
+    spec: &RunSpec,
+    index: u32,
+    instance: u64,
+    mut collector: Collector,
+) -> anyhow::Result<()> {
+    let lease = Duration::from_secs_f64(config.lease_s);
+    let beat_every = config.heartbeat_every();
+    let mut last_beat = Instant::now();
     let mut current: Option<ReceivedWeights> = None;
     let (mut round_steps, mut seq) = (0u64, 0u64);
-    let mut idle_since: Option<std::time::Instant> = None;
-    tracing::info!(index, run, "actor joined");
     loop {
-        // Idle for a while: make sure the run still exists (its orchestrator may be gone).
-        if idle_since.is_some_and(|t| t.elapsed() > Duration::from_secs(2)) {
-            if !ports.orchestrator_alive() {
-                tracing::info!("the run's orchestrator is gone; exiting");
-                return Ok(());
-            }
-            idle_since = Some(std::time::Instant::now());
-        }
-        if ports.termination_requested() {
+        if link.termination_requested() {
             return Ok(());
         }
-        match ports.latest_weights() {
+        if last_beat.elapsed() >= beat_every {
+            last_beat = Instant::now();
+            match link.heartbeat(instance, lease) {
+                Ok(Beat::Lease { stop: false, .. }) => {}
+                Ok(Beat::Lease { stop: true, .. }) => return Ok(()),
+                Ok(Beat::Evicted(reason)) => bail!("actor {index} was evicted: {reason}"),
+                Err(e) => {
+                    tracing::info!("the run's orchestrator is unreachable ({e}); exiting");
+                    return Ok(());
+                }
+            }
+        }
+        match link.latest_weights() {
             Err(why) => bail!("refusing the run's weights: {why}"),
             Ok(Some(w)) => {
                 let (o, a) = (w.snapshot.layout.obs_dim, w.snapshot.layout.act_dim);
@@ -95,28 +124,22 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
             }
             Ok(None) => {}
         }
-        let Some(w) = &current else {
-            idle_since.get_or_insert_with(std::time::Instant::now);
-            if ports.wait(Duration::from_millis(200))? == Wake::Terminate {
+        let share = current.as_ref().map_or(0, |w| w.header.steps_per_actor);
+        let Some(w) = current
+            .as_ref()
+            .filter(|_| share == 0 || round_steps < share)
+        else {
+            // No weights yet, or this round's share is done: sleep until new weights.
+            if link.wait(beat_every.min(Duration::from_millis(500)))? == Wake::Terminate {
                 return Ok(());
             }
             continue;
         };
-        let share = w.header.steps_per_actor;
-        if share > 0 && round_steps >= share {
-            // This round's share is done: sleep until new weights or a new round.
-            idle_since.get_or_insert_with(std::time::Instant::now);
-            if ports.wait(Duration::from_millis(500))? == Wake::Terminate {
-                return Ok(());
-            }
-            continue;
-        }
         let n = if share > 0 {
             (share - round_steps).min(config.chunk_len as u64)
         } else {
             config.chunk_len as u64
         };
-        idle_since = None;
         let rollout = collector.collect(&w.snapshot, n as usize)?;
         let header = ChunkHeader {
             actor: index,
@@ -128,7 +151,7 @@ pub fn run(run: &str, index: Option<u32>) -> anyhow::Result<()> {
             round: w.header.round,
             ..ChunkHeader::default()
         };
-        ports.publish_chunk(&rollout, header)?;
+        link.publish_chunk(&rollout, header)?;
         seq += 1;
         round_steps += n;
     }

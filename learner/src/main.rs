@@ -13,6 +13,9 @@ struct Cli {
     /// Start from the run directory's checkpoint.
     #[arg(long)]
     resume: bool,
+    /// The run token [default: $PPO_RUN_TOKEN, which `orchestrator up` sets].
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -41,7 +44,7 @@ fn main() -> ExitCode {
         }
         (None, Some(run)) => {
             transport::init_logging();
-            match learner::process::run(&run, cli.resume) {
+            match learner::process::run(&run, cli.resume, cli.token_file.as_deref()) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("learner: error: {e:#}");

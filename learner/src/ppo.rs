@@ -315,6 +315,13 @@ impl Learner {
         self.obs_rms.obs_stats(self.config.normalize_obs)
     }
 
+    /// Re-plans the lr and std schedules over a new run length (a resumed run extended with a
+    /// larger total_timesteps): iteration i of the new N gets the schedules' value at i/N.
+    pub fn replan(&mut self, total_timesteps: u64) {
+        self.config.total_timesteps = total_timesteps;
+        self.set_scheduled_std();
+    }
+
     /// With a fixed std, the schedule's value for the coming iteration.
     fn set_scheduled_std(&mut self) {
         if !self.config.learn_std {

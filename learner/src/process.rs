@@ -1,11 +1,16 @@
-//! `learner --run ID`: the learner process. It gathers a round of chunks, runs the PPO update
-//! (asking the orchestrator after each epoch whether to go on), checkpoints, reports the
-//! iteration and publishes the next weights.
+//! `learner --run ID`: the learner process. It joins the run (Hello with the run token), gathers
+//! a round of chunks, runs the PPO update (asking the orchestrator after each epoch whether to go
+//! on), checkpoints, reports the iteration and publishes the next weights.
 //!
 //! Rounds: round r is the rollout of iteration r. With max_policy_lag = 0 every actor collects
 //! `ceil(rollout_len / actors)` steps with the newest weights and waits; the batch is assembled in
-//! actor-index order, so runs are deterministic. With max_policy_lag > 0 the learner releases the
-//! next round as soon as a round is complete, so actors collect while it trains.
+//! actor-index order and cut to exactly rollout_len steps, so runs are deterministic. With
+//! max_policy_lag > 0 the learner releases the next round as soon as a round is complete, so
+//! actors collect while it trains.
+//!
+//! Chunks are admitted only from live members (the orchestrator's membership, refreshed by this
+//! learner's heartbeats) and only for a round the learner can use; everything else is counted as
+//! stale or invalid. When a member is evicted mid-round its share goes to the others at once.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -15,34 +20,56 @@ use anyhow::{Context, bail};
 use policy::rollout::Rollout;
 use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
-use protocol::wire::{IterationReport, Request, Response, Role, build_id};
-use transport::{LearnerPorts, ReceivedChunk, TransportError, Wake};
+use protocol::wire::{IterationReport, Member, Request, Response, Role, build_id};
+use transport::{
+    Beat, ChunkRules, ClientPorts, Control, LearnerLink, LearnerPorts, ReceivedChunk, Side,
+    TransportError, Wake,
+};
 
 use crate::checkpoint;
 use crate::ppo::{EpochGate, EpochReport, Learner};
 
-/// Asks the orchestrator after each epoch; an unreachable orchestrator stops the epochs.
-struct RemoteGate<'a> {
-    ports: &'a LearnerPorts,
-    failure: Option<TransportError>,
+/// Why the epochs stopped other than by the orchestrator's decision.
+enum GateFailure {
+    Terminated,
+    Evicted(String),
+    Transport(TransportError),
 }
 
-impl EpochGate for RemoteGate<'_> {
+/// Asks the orchestrator after each epoch; a termination signal or an unreachable orchestrator
+/// stops the epochs.
+struct RemoteGate<'a, L: LearnerLink> {
+    link: &'a L,
+    instance: u64,
+    timeout: Duration,
+    failure: Option<GateFailure>,
+}
+
+impl<L: LearnerLink> EpochGate for RemoteGate<'_, L> {
     fn keep_going(&mut self, r: &EpochReport) -> bool {
+        if self.link.termination_requested() {
+            self.failure = Some(GateFailure::Terminated);
+            return false;
+        }
         let req = Request::Epoch {
+            instance: self.instance,
             iteration: r.iteration,
             epoch: r.epoch as u32,
             approx_kl: r.approx_kl,
             clip_frac: r.clip_frac,
         };
-        match self.ports.request(&req) {
+        match self.link.request(&req, self.timeout) {
             Ok(Response::Continue(go)) => go,
+            Ok(Response::Evicted { reason }) => {
+                self.failure = Some(GateFailure::Evicted(reason));
+                false
+            }
             Ok(other) => {
                 tracing::warn!("unexpected answer to an epoch report: {other:?}");
                 true
             }
             Err(e) => {
-                self.failure = Some(e);
+                self.failure = Some(GateFailure::Transport(e));
                 false
             }
         }
@@ -79,21 +106,39 @@ pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
     streams
 }
 
-fn quota(rollout_len: usize, actors: u32) -> u64 {
-    rollout_len.div_ceil(actors.max(1) as usize) as u64
+/// Cuts streams (in order) to exactly `len` steps in all: the tail past it is dropped, so every
+/// iteration trains on rollout_len samples whatever the actor count.
+pub fn trim(mut streams: Vec<Rollout>, len: usize) -> Vec<Rollout> {
+    let mut left = len;
+    streams.retain_mut(|s| {
+        if left == 0 {
+            return false;
+        }
+        s.truncate(left);
+        left -= s.len();
+        true
+    });
+    streams
+}
+
+fn quota(rollout_len: usize, actors: usize) -> u64 {
+    rollout_len.div_ceil(actors.max(1)) as u64
 }
 
 /// Runs the learner of run `run` until the run ends. `resume`: start from the run's checkpoint.
-pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
+pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result<()> {
+    let control = ClientPorts::open(run, Side::Learner)?;
+    let token = protocol::token::find(token_file, run).map_err(anyhow::Error::msg)?;
     let instance = protocol::wire::instance_id("learner");
-    let ports = LearnerPorts::open(run, instance)?;
     let hello = Request::Hello {
         protocol_version: PROTOCOL_VERSION,
         build_id: build_id(),
+        token,
         role: Role::Learner,
+        instance,
         pid: std::process::id(),
     };
-    let (spec, mut actors) = match ports.request(&hello)? {
+    let (spec, actors) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome { spec, actors, .. } => (spec, actors),
         Response::Refused { reason } => bail!("the orchestrator refused this learner: {reason}"),
         other => bail!("unexpected answer to hello: {other:?}"),
@@ -101,116 +146,70 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
     let run_dir = PathBuf::from(&spec.run_dir);
     let ckpt = checkpoint::path_in(&run_dir);
-    let mut learner = if resume && ckpt.exists() {
-        let l = checkpoint::load(&ckpt)?;
+    let learner = if resume && ckpt.exists() {
+        let mut l = checkpoint::load(&ckpt)?;
         tracing::info!(
             iteration = l.iteration,
             global_step = l.global_step,
             "resumed from {}",
             ckpt.display()
         );
+        if l.config.total_timesteps != config.total_timesteps {
+            tracing::info!(
+                "total_timesteps {} → {}: the lr and std schedules are re-planned over {} iterations",
+                l.config.total_timesteps,
+                config.total_timesteps,
+                config.iterations()
+            );
+            l.replan(config.total_timesteps);
+        }
         l
     } else {
         Learner::new(&config, spec.obs_dim as usize, spec.act_dim as usize)
     };
-    let layout = learner.layout;
-    let lag = config.max_policy_lag;
-    let iterations = config.iterations();
-    let mut round = learner.iteration;
-    let mut share = quota(config.rollout_len, actors);
-    ports.publish_weights(&learner.snapshot(), round, share)?;
-    let mut pending: BTreeMap<u64, Vec<ReceivedChunk>> = BTreeMap::new();
-    let (mut stale, mut invalid) = (0u64, 0u64);
-    let mut seqs = ChunkSeqs::default();
+    // Data ports only once welcomed: a refused learner never touches a topic.
+    let ports = LearnerPorts::join(control, instance)?;
+    serve(&ports, instance, &config, learner, actors, &ckpt)
+}
 
+/// How one gathering of a round ended.
+enum Gathered {
+    Round(Vec<ReceivedChunk>),
+    /// The orchestrator says the run is stopping.
+    Stop,
+    /// SIGINT/SIGTERM.
+    Terminate,
+}
+
+/// The learner's loop over any transport.
+fn serve(
+    link: &impl LearnerLink,
+    instance: u64,
+    config: &PpoConfig,
+    mut learner: Learner,
+    actors: u32,
+    ckpt: &Path,
+) -> anyhow::Result<()> {
+    let lease = Duration::from_secs_f64(config.lease_s);
+    let iterations = config.iterations();
+    let mut gather = Gather::new(config, instance, &learner, actors as usize);
+    link.publish_weights(&learner.snapshot(), gather.round, gather.share)?;
     while learner.iteration < iterations {
         let iteration_start = Instant::now();
         // 1. Gather round `round`.
-        let mut last_chunk = Instant::now();
-        let mut last_alive_check = Instant::now();
-        loop {
-            for received in ports.receive_chunks(&layout)? {
-                match received {
-                    Err(why) => {
-                        invalid += 1;
-                        tracing::warn!("chunk refused: {why:?}");
-                    }
-                    Ok(c) => {
-                        last_chunk = Instant::now();
-                        let h = &c.header;
-                        if !seqs.accept(h.actor_instance, h.seq) {
-                            invalid += 1;
-                            tracing::warn!(
-                                actor = h.actor,
-                                seq = h.seq,
-                                "duplicate chunk (seq not after the last); dropped"
-                            );
-                            continue;
-                        }
-                        if h.learner_instance != instance
-                            || h.policy_version + lag < learner.iteration
-                            || h.round < round
-                        {
-                            stale += 1;
-                        } else {
-                            pending.entry(h.round).or_default().push(c);
-                        }
-                    }
-                }
+        let chunks = match gather.round(link, &learner) {
+            Ok(Gathered::Round(chunks)) => chunks,
+            Ok(Gathered::Stop) => return finish(link, instance, &learner, ckpt),
+            Ok(Gathered::Terminate) => return shutdown(&learner, ckpt),
+            Err(e) if e.downcast_ref::<Evicted>().is_some() => return Err(e),
+            Err(e) => {
+                shutdown(&learner, ckpt)?;
+                return Err(e);
             }
-            let have: usize = pending
-                .get(&round)
-                .map_or(0, |cs| cs.iter().map(|c| c.rollout.len()).sum());
-            if have >= config.rollout_len {
-                break;
-            }
-            // Chunks wake us; the timeout only paces connection refreshes for joining actors, so
-            // it grows while nothing arrives (idle: < 1% of a core).
-            let idle = last_chunk.elapsed();
-            let timeout = if idle > Duration::from_secs(1) {
-                250
-            } else {
-                20
-            };
-            if ports.wait(Duration::from_millis(timeout))? == Wake::Terminate
-                || ports.termination_requested()
-            {
-                return shutdown(&learner, &ckpt);
-            }
-            ports.refresh()?;
-            if idle > Duration::from_secs(2) && last_alive_check.elapsed() > Duration::from_secs(1)
-            {
-                last_alive_check = Instant::now();
-                if !ports.orchestrator_alive() {
-                    bail!(
-                        "the run's orchestrator is gone; the last checkpoint is in {}",
-                        run_dir.display()
-                    );
-                }
-            }
-            if last_chunk.elapsed() > Duration::from_secs(5) {
-                // An actor died or gave up mid-round: ask the others for the rest.
-                let contributors = pending.get(&round).map_or(0, |cs| {
-                    cs.iter()
-                        .map(|c| c.header.actor)
-                        .collect::<std::collections::BTreeSet<_>>()
-                        .len()
-                });
-                share += quota(config.rollout_len - have, contributors.max(1) as u32);
-                tracing::warn!(
-                    round,
-                    have,
-                    share,
-                    "round stalled for 5 s; raising each actor's share"
-                );
-                ports.publish_weights(&learner.snapshot(), round, share)?;
-                last_chunk = Instant::now();
-            }
+        };
+        if config.max_policy_lag > 0 {
+            link.publish_weights(&learner.snapshot(), gather.round + 1, gather.share)?;
         }
-        if lag > 0 {
-            ports.publish_weights(&learner.snapshot(), round + 1, share)?;
-        }
-        let chunks = pending.remove(&round).unwrap_or_default();
         let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
         let mut policy_lag = 0;
         for c in &chunks {
@@ -218,7 +217,8 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
             policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
         }
         let chunks_received = chunks.len() as u64;
-        let streams = assemble(chunks);
+        let steps_collected: usize = chunks.iter().map(|c| c.rollout.len()).sum();
+        let streams = trim(assemble(chunks), config.rollout_len);
         // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
         let returns: Vec<f64> = streams
             .iter()
@@ -228,25 +228,35 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
             .iter()
             .flat_map(|s| s.episode_lengths.iter().copied())
             .collect();
-        let steps_collected: usize = streams.iter().map(Rollout::len).sum();
 
-        // 2. Update; the orchestrator decides after each epoch.
+        // 2. Update; the orchestrator decides after each epoch. A signal mid-update discards it:
+        // the checkpoint is of the last completed iteration.
         let update_start = Instant::now();
+        let before = learner.clone();
         let mut gate = RemoteGate {
-            ports: &ports,
+            link,
+            instance,
+            timeout: lease,
             failure: None,
         };
         let stats = learner.update(&streams, &mut gate);
-        if let Some(e) = gate.failure {
-            return Err(e).context("asking the orchestrator after an epoch");
+        match gate.failure {
+            None => {}
+            Some(GateFailure::Terminated) => return shutdown(&before, ckpt),
+            Some(GateFailure::Evicted(reason)) => bail!(Evicted(reason)),
+            Some(GateFailure::Transport(e)) => {
+                shutdown(&before, ckpt)?;
+                return Err(e).context("asking the orchestrator after an epoch");
+            }
         }
         let update_s = update_start.elapsed().as_secs_f64();
 
         // 3. Checkpoint, report, next weights.
         let done = learner.iteration >= iterations;
-        if done || learner.iteration % config.checkpoint_every == 0 {
-            checkpoint::save(&learner, &ckpt)?;
+        if done || learner.iteration.is_multiple_of(config.checkpoint_every) {
+            checkpoint::save(&learner, ckpt)?;
         }
+        let (chunks_stale, chunks_invalid) = gather.take_counts();
         let report = IterationReport {
             iteration: learner.iteration,
             global_step: learner.global_step,
@@ -254,28 +264,276 @@ pub fn run(run: &str, resume: bool) -> anyhow::Result<()> {
             episode_lengths: lengths,
             update: stats,
             chunks_received,
-            chunks_stale: std::mem::take(&mut stale) + std::mem::take(&mut invalid),
+            chunks_stale,
+            chunks_invalid,
             chunks_per_actor: per_actor.into_iter().collect(),
             policy_lag,
             steps_collected: steps_collected as u64,
             update_s,
             iteration_s: iteration_start.elapsed().as_secs_f64(),
         };
-        let stop = match ports.request(&Request::Iteration(report))? {
-            Response::Ack { actors: n, stop } => {
-                actors = n;
+        let req = Request::Iteration { instance, report };
+        let stop = match link.request(&req, lease) {
+            Ok(Response::Ack { actors: n, stop }) => {
+                gather.next_round(n as usize);
                 stop
             }
-            other => bail!("unexpected answer to an iteration report: {other:?}"),
+            Ok(Response::Evicted { reason }) => bail!(Evicted(reason)),
+            Ok(other) => bail!("unexpected answer to an iteration report: {other:?}"),
+            Err(e) => {
+                shutdown(&learner, ckpt)?;
+                return Err(e).context("reporting an iteration");
+            }
         };
         if done || stop {
-            return finish(&ports, &learner, &ckpt);
+            return finish(link, instance, &learner, ckpt);
         }
-        round += 1;
-        share = quota(config.rollout_len, actors);
-        ports.publish_weights(&learner.snapshot(), round, share)?;
+        link.publish_weights(&learner.snapshot(), gather.round, gather.share)?;
     }
-    finish(&ports, &learner, &ckpt)
+    finish(link, instance, &learner, ckpt)
+}
+
+/// This learner is no longer the run's: it stops without writing anything.
+#[derive(Debug, thiserror::Error)]
+#[error("this learner was evicted from the run ({0}); it wrote nothing")]
+struct Evicted(String);
+
+/// One round's gathering: what is pending, who may send, and each actor's share.
+struct Gather {
+    rules: ChunkRules,
+    rollout_len: usize,
+    lag: u64,
+    instance: u64,
+    lease: Duration,
+    beat_every: Duration,
+    /// The round being gathered, and the steps each actor collects for it.
+    round: u64,
+    share: u64,
+    pending: BTreeMap<u64, Vec<ReceivedChunk>>,
+    seqs: ChunkSeqs,
+    /// Live actors by instance, as of the last heartbeat.
+    members: HashMap<u64, u32>,
+    /// A member left since the shares were last balanced.
+    members_changed: bool,
+    last_beat: Instant,
+    stale: u64,
+    invalid: u64,
+}
+
+impl Gather {
+    fn new(config: &PpoConfig, instance: u64, learner: &Learner, actors: usize) -> Gather {
+        Gather {
+            rules: ChunkRules {
+                layout: learner.layout,
+                max_steps: config.chunk_len,
+            },
+            rollout_len: config.rollout_len,
+            lag: config.max_policy_lag,
+            instance,
+            lease: Duration::from_secs_f64(config.lease_s),
+            beat_every: config.heartbeat_every(),
+            round: learner.iteration,
+            share: quota(config.rollout_len, actors),
+            pending: BTreeMap::new(),
+            seqs: ChunkSeqs::default(),
+            members: HashMap::new(),
+            members_changed: false,
+            last_beat: Instant::now(),
+            stale: 0,
+            invalid: 0,
+        }
+    }
+
+    fn next_round(&mut self, actors: usize) {
+        self.round += 1;
+        self.share = quota(self.rollout_len, actors);
+        let round = self.round;
+        // Rounds before this one can never be used.
+        self.pending.retain(|&r, chunks| {
+            if r < round {
+                self.stale += chunks.len() as u64;
+            }
+            r >= round
+        });
+    }
+
+    /// (stale, invalid) since the last call.
+    fn take_counts(&mut self) -> (u64, u64) {
+        (
+            std::mem::take(&mut self.stale),
+            std::mem::take(&mut self.invalid),
+        )
+    }
+
+    fn have(&self) -> usize {
+        self.pending
+            .get(&self.round)
+            .map_or(0, |cs| cs.iter().map(|c| c.rollout.len()).sum())
+    }
+
+    /// Gathers until round `round` holds rollout_len steps.
+    fn round(&mut self, link: &impl LearnerLink, learner: &Learner) -> anyhow::Result<Gathered> {
+        let mut last_chunk = Instant::now();
+        loop {
+            let received = link.receive_chunks(&self.rules)?;
+            if !received.is_empty() {
+                last_chunk = Instant::now();
+            }
+            let mut refreshed = false;
+            for chunk in received {
+                match chunk {
+                    Err(why) => {
+                        self.invalid += 1;
+                        tracing::warn!("chunk refused: {why}");
+                    }
+                    Ok(c) => {
+                        if !self.members.contains_key(&c.header.actor_instance) && !refreshed {
+                            // A newcomer: the orchestrator welcomed it before it got weights.
+                            refreshed = true;
+                            if let Some(g) = self.beat(link)? {
+                                return Ok(g);
+                            }
+                        }
+                        self.admit(c, learner);
+                    }
+                }
+            }
+            if self.have() >= self.rollout_len {
+                return Ok(Gathered::Round(
+                    self.pending.remove(&self.round).unwrap_or_default(),
+                ));
+            }
+            // Chunks wake us; the timeout only paces heartbeats and connection refreshes for
+            // joining actors, so it grows while nothing arrives (idle: < 1% of a core).
+            let idle = last_chunk.elapsed();
+            let timeout = if idle > Duration::from_secs(1) {
+                Duration::from_millis(250)
+            } else {
+                Duration::from_millis(20)
+            };
+            if link.wait(timeout)? == Wake::Terminate || link.termination_requested() {
+                return Ok(Gathered::Terminate);
+            }
+            link.refresh()?;
+            if self.last_beat.elapsed() >= self.beat_every
+                && let Some(g) = self.beat(link)?
+            {
+                return Ok(g);
+            }
+            if last_chunk.elapsed() > Duration::from_secs(5) {
+                // No chunk for 5 s though every member is live: ask them all for the rest.
+                let have = self.have();
+                self.share += quota(self.rollout_len - have, self.members.len());
+                tracing::warn!(
+                    round = self.round,
+                    have,
+                    share = self.share,
+                    "round stalled for 5 s; raising each actor's share"
+                );
+                link.publish_weights(&learner.snapshot(), self.round, self.share)?;
+                last_chunk = Instant::now();
+            }
+            if self.members_changed {
+                self.members_changed = false;
+                self.rebalance(link, learner)?;
+            }
+        }
+    }
+
+    /// A heartbeat: renews this learner's lease and refreshes the live members.
+    fn beat(&mut self, link: &impl LearnerLink) -> anyhow::Result<Option<Gathered>> {
+        self.last_beat = Instant::now();
+        match link.heartbeat(self.instance, self.lease) {
+            Ok(Beat::Lease { members, stop }) => {
+                let live: HashMap<u64, u32> = members
+                    .iter()
+                    .map(|&Member { index, instance }| (instance, index))
+                    .collect();
+                if self.members.keys().any(|k| !live.contains_key(k)) {
+                    self.members_changed = true;
+                }
+                self.members = live;
+                Ok(stop.then_some(Gathered::Stop))
+            }
+            Ok(Beat::Evicted(reason)) => Err(Evicted(reason).into()),
+            Err(e) => Err(anyhow::Error::new(e).context("the orchestrator is unreachable")),
+        }
+    }
+
+    /// Takes a chunk that passed the codec's checks into its round, or counts it: invalid when
+    /// it repeats an earlier one, comes from no live member or is for a round not yet released;
+    /// stale when it is for another learner or an older round or policy.
+    fn admit(&mut self, c: ReceivedChunk, learner: &Learner) {
+        let h = c.header;
+        if !self.seqs.accept(h.actor_instance, h.seq) {
+            self.invalid += 1;
+            tracing::warn!(
+                actor = h.actor,
+                seq = h.seq,
+                "duplicate chunk (seq not after the last); refused"
+            );
+            return;
+        }
+        if self.members.get(&h.actor_instance) != Some(&h.actor) {
+            self.invalid += 1;
+            tracing::warn!(
+                "a chunk from actor {} instance {:016x}, which is no live member; refused",
+                h.actor,
+                h.actor_instance
+            );
+            return;
+        }
+        if h.learner_instance != self.instance
+            || h.policy_version + self.lag < learner.iteration
+            || h.round < self.round
+        {
+            self.stale += 1;
+            return;
+        }
+        let newest = self.round + u64::from(self.lag > 0);
+        if h.round > newest {
+            self.invalid += 1;
+            tracing::warn!(
+                "a chunk for round {} while gathering round {}; refused",
+                h.round,
+                self.round
+            );
+            return;
+        }
+        self.pending.entry(h.round).or_default().push(c);
+    }
+
+    /// A member left mid-round: raise every live actor's share so that, with what is pending,
+    /// the round fills.
+    fn rebalance(&mut self, link: &impl LearnerLink, learner: &Learner) -> anyhow::Result<()> {
+        let mut contributed: HashMap<u64, u64> = HashMap::new();
+        for c in self.pending.get(&self.round).into_iter().flatten() {
+            *contributed.entry(c.header.actor_instance).or_default() += c.rollout.len() as u64;
+        }
+        let have = self.have();
+        let coming: u64 = self
+            .members
+            .keys()
+            .map(|i| {
+                self.share
+                    .saturating_sub(contributed.get(i).copied().unwrap_or(0))
+            })
+            .sum();
+        let expected = have + coming as usize;
+        if expected >= self.rollout_len || self.members.is_empty() {
+            return Ok(());
+        }
+        self.share += quota(self.rollout_len - expected, self.members.len());
+        tracing::warn!(
+            round = self.round,
+            have,
+            share = self.share,
+            "an actor left mid-round; its share goes to the {} live ones",
+            self.members.len()
+        );
+        link.publish_weights(&learner.snapshot(), self.round, self.share)?;
+        Ok(())
+    }
 }
 
 /// The last chunk seq of each actor process: a chunk is used at most once, even if a transport
@@ -303,30 +561,42 @@ fn save_model(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The run ended: final checkpoint and model, then tell the orchestrator.
-fn finish(ports: &LearnerPorts, learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
+/// The run ended (or was told to stop): final checkpoint and model, then tell the orchestrator.
+fn finish(
+    link: &impl LearnerLink,
+    instance: u64,
+    learner: &Learner,
+    ckpt: &Path,
+) -> anyhow::Result<()> {
     checkpoint::save(learner, ckpt)?;
     save_model(learner, ckpt)?;
-    ports.request(&Request::Finished {
+    let req = Request::Finished {
+        instance,
         global_step: learner.global_step,
-    })?;
+    };
+    let timeout = Duration::from_secs_f64(learner.config.lease_s);
+    if let Err(e) = link.request(&req, timeout) {
+        tracing::warn!("could not tell the orchestrator the run is finished: {e}");
+    }
     Ok(())
 }
 
-/// SIGINT/SIGTERM: write a final checkpoint so the run can be resumed.
+/// SIGINT/SIGTERM or a lost orchestrator: write `learner` (the last completed iteration) so the
+/// run can be resumed.
 fn shutdown(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
     checkpoint::save(learner, ckpt)?;
     save_model(learner, ckpt)?;
     tracing::info!(
         iteration = learner.iteration,
-        "terminated; checkpoint written"
+        "stopped; checkpoint and model written"
     );
     Ok(())
 }
 
 #[cfg(test)]
 mod tests {
-    use super::ChunkSeqs;
+    use super::{ChunkSeqs, trim};
+    use policy::rollout::Rollout;
 
     #[test]
     fn a_chunk_seq_is_accepted_once_per_actor_process() {
@@ -340,5 +610,33 @@ mod tests {
             "another actor process (a restart) starts over"
         );
         assert!(seqs.accept(7, 5), "gaps are fine: chunks of other rounds");
+    }
+
+    fn stream(actor: u32, len: usize) -> Rollout {
+        let mut r = Rollout::new(actor, 0, 1, 1);
+        for t in 0..len {
+            r.obs.push(t as f32);
+            r.actions.push(0.0);
+            r.log_probs.push(0.0);
+            r.rewards.push(1.0);
+            r.terminated.push(false);
+            r.truncated.push(false);
+        }
+        r.next_obs = vec![len as f32];
+        r
+    }
+
+    #[test]
+    fn three_actors_shares_are_cut_to_exactly_rollout_len() {
+        // rollout_len 1024 over 3 actors: shares of 342 make 1026 steps.
+        let streams = trim(vec![stream(0, 342), stream(1, 342), stream(2, 342)], 1024);
+        let lens: Vec<usize> = streams.iter().map(Rollout::len).collect();
+        assert_eq!(lens, vec![342, 342, 340]);
+        assert_eq!(streams[2].next_obs, vec![340.0]);
+        let streams = trim(vec![stream(0, 600), stream(1, 600), stream(2, 10)], 1024);
+        let lens: Vec<usize> = streams.iter().map(Rollout::len).collect();
+        assert_eq!(lens, vec![600, 424], "a stream past the cut is dropped");
+        let exact = trim(vec![stream(0, 512), stream(1, 512)], 1024);
+        assert_eq!(exact, vec![stream(0, 512), stream(1, 512)]);
     }
 }

@@ -13,7 +13,10 @@ use policy::rollout::Rollout;
 use protocol::config::PpoConfig;
 use protocol::wire::ChunkHeader;
 use serde_json::json;
-use transport::{ActorPorts, LearnerPorts, Limits, OrchestratorPorts};
+use transport::{
+    ActorLink, ActorPorts, ClientPorts, Control, LearnerLink, LearnerPorts, Limits,
+    OrchestratorPorts, Side,
+};
 
 /// Arguments of `orchestrator bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -78,19 +81,23 @@ pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
         activation: policy::Activation::Tanh,
     };
     let limits = Limits::of(&config, &layout);
+    let rules = transport::ChunkRules {
+        layout,
+        max_steps: steps,
+    };
     let _owner = OrchestratorPorts::create(&run, &limits)?;
     let (ready_tx, ready_rx) = mpsc::channel::<()>();
     let (got_tx, got_rx) = mpsc::channel::<Instant>();
     let run_l = run.clone();
     let learner = std::thread::spawn(move || -> anyhow::Result<()> {
-        let ports = LearnerPorts::open(&run_l, 1)?;
+        let ports = LearnerPorts::join(ClientPorts::open(&run_l, Side::Learner)?, 1)?;
         ready_rx.recv().context("actor thread")?; // the actor's publisher exists
         ports.refresh()?;
         got_tx.send(Instant::now()).ok();
         let mut received = 0;
         while received < 2 * chunks {
             ports.wait(Duration::from_millis(100))?;
-            for c in ports.receive_chunks(&layout)? {
+            for c in ports.receive_chunks(&rules)? {
                 c.map_err(|e| anyhow::anyhow!("{e:?}"))?;
                 received += 1;
                 got_tx.send(Instant::now()).ok();
@@ -98,7 +105,7 @@ pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
         }
         Ok(())
     });
-    let ports = ActorPorts::open(&run)?;
+    let ports = ActorPorts::join(ClientPorts::open(&run, Side::Actor)?)?;
     ready_tx.send(()).ok();
     got_rx
         .recv_timeout(Duration::from_secs(10))

@@ -45,6 +45,10 @@ pub struct AttachArgs {
     /// How many actors to add.
     #[arg(long, value_name = "K", default_value_t = 1)]
     pub actors: u32,
+    /// The run token [default: $PPO_RUN_TOKEN, else runs/<ID>/token]; `up` writes it into the
+    /// run dir (owner-only) and prints where.
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -261,33 +265,26 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
     )
     .map_err(usage)?;
     if !resume {
-        prepare_run_dir(&run_dir).map_err(usage)?;
-        std::fs::write(run_dir.join("config.toml"), config.to_toml()).map_err(|e| {
-            usage(anyhow::anyhow!(
-                "writing {}/config.toml: {e}",
-                run_dir.display()
-            ))
-        })?;
-        let info = RunInfo {
-            run: run.clone(),
-            actors,
-            assets: assets.clone(),
-        };
-        crate::metrics::write_json_atomic(&run_dir.join("run.json"), &info).map_err(usage)?;
+        check_run_dir_free(&run_dir).map_err(usage)?;
     }
-    let run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
-    println!("run: {run}\nrun dir: {}", run_dir.display());
-    let plan = crate::runtime::RunPlan {
-        run,
-        run_dir,
+    let token = match std::fs::read_to_string(run_dir.join(protocol::token::TOKEN_FILE)) {
+        Ok(text) if resume && protocol::token::valid(text.trim()) => text.trim().to_string(),
+        _ => protocol::token::generate()
+            .map_err(|e| usage(anyhow::anyhow!("cannot make a run token: {e}")))?,
+    };
+    let mut plan = crate::runtime::RunPlan {
+        run: run.clone(),
+        run_dir: run_dir.clone(),
         config,
         actors,
         assets,
         obs_dim: probe.obs_dim(),
         act_dim: probe.act_dim(),
         resume,
+        token,
     };
-    let runtime = crate::runtime::Runtime::new(plan).map_err(|e| {
+    // Claim the run's name before writing anything: a refused `up` leaves no file behind.
+    let ports = crate::runtime::claim(&plan).map_err(|e| {
         let code = if e
             .downcast_ref::<transport::TransportError>()
             .is_some_and(|t| matches!(t, transport::TransportError::RunExists { .. }))
@@ -298,9 +295,19 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
         };
         Failure { code, error: e }
     })?;
+    write_run_dir(&plan).map_err(usage)?;
+    plan.run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
+    println!(
+        "run: {run}\nrun dir: {}\nrun token: {}/{} (owner-only; `actor --run {run} --token-file …` joins by hand)",
+        plan.run_dir.display(),
+        plan.run_dir.display(),
+        protocol::token::TOKEN_FILE
+    );
+    let runtime =
+        crate::runtime::Runtime::new(plan, ports).map_err(|error| Failure { code: 1, error })?;
     let s = runtime.run().map_err(|error| Failure { code: 1, error })?;
     println!(
-        "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts{}",
+        "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts, {} evictions{}",
         s.base.task,
         s.base.total_steps,
         s.base.wall_s,
@@ -308,38 +315,91 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
         s.base.kl_early_stops,
         s.actor_restarts,
         s.learner_restarts,
+        s.evictions,
         if s.completed {
             ""
         } else {
             " (stopped early; continue with --resume)"
         }
     );
-    if s.completed {
-        Ok(())
-    } else {
-        Err(Failure {
+    match (&s.stopped, s.completed) {
+        (_, true) => Ok(()),
+        (Some(crate::runtime::StopReason::Failed(why)), _) => Err(Failure {
+            code: 3,
+            error: anyhow::anyhow!("the run failed: {why}; the checkpoint and model are kept"),
+        }),
+        _ => Err(Failure {
             code: 1,
             error: anyhow::anyhow!("the run did not complete"),
-        })
+        }),
     }
+}
+
+/// Writes config.toml, run.json and the run token (a resumed run: config.toml again, with its
+/// new total_timesteps). A new run dir that cannot be written is removed again.
+fn write_run_dir(plan: &crate::runtime::RunPlan) -> anyhow::Result<()> {
+    let dir = &plan.run_dir;
+    let existed = dir.exists();
+    let write = || -> anyhow::Result<()> {
+        if !plan.resume {
+            prepare_run_dir(dir)?;
+        }
+        std::fs::write(dir.join("config.toml"), plan.config.to_toml())
+            .map_err(|e| anyhow::anyhow!("writing {}/config.toml: {e}", dir.display()))?;
+        if plan.resume {
+            if !dir.join(protocol::token::TOKEN_FILE).exists() {
+                protocol::token::write(dir, &plan.token)?;
+            }
+            return Ok(());
+        }
+        let info = RunInfo {
+            run: plan.run.clone(),
+            actors: plan.actors,
+            assets: plan.assets.clone(),
+        };
+        crate::metrics::write_json_atomic(&dir.join("run.json"), &info)?;
+        protocol::token::write(dir, &plan.token)
+            .map_err(|e| anyhow::anyhow!("writing the run token into {}: {e}", dir.display()))?;
+        Ok(())
+    };
+    let result = write();
+    if result.is_err() && !plan.resume {
+        if existed {
+            for f in ["config.toml", "run.json", protocol::token::TOKEN_FILE] {
+                let _ = std::fs::remove_file(dir.join(f));
+            }
+        } else {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+    result
 }
 
 fn attach(args: &AttachArgs) -> Result<(), Failure> {
     use protocol::wire::{Request, Response, Role, build_id};
+    use transport::Control;
     if args.actors == 0 {
         return Err(usage(anyhow::anyhow!("--actors must be ≥ 1")));
     }
-    let ports = transport::ClientPorts::open(&args.run).map_err(usage)?;
+    let ports = transport::ClientPorts::open(&args.run, transport::Side::Client).map_err(usage)?;
+    let token = protocol::token::find(args.token_file.as_deref(), &args.run)
+        .map_err(|e| usage(anyhow::anyhow!(e)))?;
+    let failure = |e: transport::TransportError| Failure {
+        code: 1,
+        error: e.into(),
+    };
     let hello = Request::Hello {
         protocol_version: protocol::PROTOCOL_VERSION,
         build_id: build_id(),
+        token: token.clone(),
         role: Role::Attacher,
+        instance: protocol::wire::instance_id("attach"),
         pid: std::process::id(),
     };
-    match ports.request(&hello).map_err(|e| Failure {
-        code: 1,
-        error: e.into(),
-    })? {
+    match ports
+        .request(&hello, transport::CONTROL_TIMEOUT)
+        .map_err(failure)?
+    {
         Response::Welcome { .. } => {}
         Response::Refused { reason } => {
             return Err(usage(anyhow::anyhow!("the run refused: {reason}")));
@@ -351,14 +411,14 @@ fn attach(args: &AttachArgs) -> Result<(), Failure> {
             });
         }
     }
+    let req = Request::Attach {
+        token,
+        actors: args.actors,
+    };
     match ports
-        .request(&Request::Attach {
-            actors: args.actors,
-        })
-        .map_err(|e| Failure {
-            code: 1,
-            error: e.into(),
-        })? {
+        .request(&req, transport::CONTROL_TIMEOUT)
+        .map_err(failure)?
+    {
         Response::Attached { indices } => {
             println!("attached actors {indices:?} to run {}", args.run);
             Ok(())
@@ -380,8 +440,8 @@ fn clean() -> Result<(), Failure> {
     Ok(())
 }
 
-/// Creates the run directory; one that already holds files is refused so no run is overwritten.
-fn prepare_run_dir(dir: &Path) -> anyhow::Result<()> {
+/// A run dir must be new or empty, so no run is overwritten; nothing is created here.
+fn check_run_dir_free(dir: &Path) -> anyhow::Result<()> {
     if dir.exists() {
         let mut entries = std::fs::read_dir(dir)
             .map_err(|e| anyhow::anyhow!("run dir {} cannot be read: {e}", dir.display()))?;
@@ -392,6 +452,12 @@ fn prepare_run_dir(dir: &Path) -> anyhow::Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// Creates the run directory (checked free first) and checks that it is writable.
+fn prepare_run_dir(dir: &Path) -> anyhow::Result<()> {
+    check_run_dir_free(dir)?;
     std::fs::create_dir_all(dir)
         .map_err(|e| anyhow::anyhow!("cannot create run dir {}: {e}", dir.display()))?;
     let probe = dir.join(".write-test");

@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod cli;
 pub mod eval;
+pub mod membership;
 pub mod metrics;
 pub mod plot;
 pub mod runtime;

@@ -80,6 +80,9 @@ pub struct RuntimeColumns {
     pub actors_alive: u32,
     pub chunks_received: u64,
     pub chunks_stale: u64,
+    /// Chunks refused as invalid: a codec check failed, a duplicate, a round outside the window,
+    /// or a sender that is not a live member.
+    pub chunks_invalid: u64,
     /// Largest (learner version − chunk version) among the chunks used.
     pub policy_lag: u64,
     /// Seconds of the iteration the learner spent in the update (the rest: gathering chunks).
@@ -91,14 +94,19 @@ impl MetricsRow {
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
         entropy,lr,std,steps_per_s";
     pub const RUNTIME_HEADER: &'static str =
-        ",actors_alive,chunks_received,chunks_stale,policy_lag,update_s";
+        ",actors_alive,chunks_received,chunks_stale,chunks_invalid,policy_lag,update_s";
 
     fn csv(&self) -> String {
         let (r, u) = (self, &self.update);
         let runtime = match &r.runtime {
             Some(c) => format!(
-                ",{},{},{},{},{:.4}",
-                c.actors_alive, c.chunks_received, c.chunks_stale, c.policy_lag, c.update_s
+                ",{},{},{},{},{},{:.4}",
+                c.actors_alive,
+                c.chunks_received,
+                c.chunks_stale,
+                c.chunks_invalid,
+                c.policy_lag,
+                c.update_s
             ),
             None => String::new(),
         };
@@ -186,8 +194,8 @@ fn tensorboard_tag(column: &str) -> String {
         "approx_kl" | "epochs_run" | "clip_frac" | "policy_loss" | "value_loss" | "entropy" => {
             "losses"
         }
-        "actors_alive" | "chunks_received" | "chunks_stale" | "policy_lag" | "update_s"
-        | "steps_per_s" | "wall_s" | "iteration" => "runtime",
+        "actors_alive" | "chunks_received" | "chunks_stale" | "chunks_invalid" | "policy_lag"
+        | "update_s" | "steps_per_s" | "wall_s" | "iteration" => "runtime",
         _ => "charts",
     };
     format!("{group}/{column}")

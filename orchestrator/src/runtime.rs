@@ -1,14 +1,18 @@
 //! The distributed runtime's orchestrator: creates the run's services, spawns the learner and
-//! the actors (the real binaries), answers their requests — including the KL early-stop decision
-//! after every epoch — writes metrics.csv and summary.json, restarts what dies, and shuts the run
-//! down in order.
+//! the actors (the real binaries), owns the run's membership (Hellos with the run token, one
+//! learner, one live actor per index, leases), answers requests — including the KL early-stop
+//! decision after every epoch — writes metrics.csv and summary.json, evicts and restarts what
+//! stops showing signs of life or dies, and shuts the run down in order.
 //!
 //! One thread, one loop: it sleeps in an iceoryx2 WaitSet until a request arrives or 100 ms pass,
-//! then answers requests, reaps and restarts children, and every second removes what dead
-//! iceoryx2 nodes left behind.
+//! then answers requests, expires leases, reaps and restarts children, and every second removes
+//! what dead iceoryx2 nodes left behind. Nothing a peer, a user or the filesystem does ends the
+//! loop: such errors are logged, counted (`errors` in summary.json) and answered to whoever
+//! caused them.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::fs::OpenOptions;
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -16,8 +20,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use protocol::config::PpoConfig;
 use protocol::wire::{IterationReport, Request, Response, Role, RunSpec};
-use transport::{OrchestratorPorts, Wake, check_hello};
+use transport::{OrchestratorPorts, Wake, check_peer};
 
+use crate::membership::{Membership, Seat};
 use crate::metrics::{
     EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, Summary, write_json_atomic,
 };
@@ -25,6 +30,9 @@ use crate::metrics::{
 /// A restart loop gives up after this many restarts within [`CRASH_WINDOW`].
 pub const MAX_RESTARTS: usize = 5;
 pub const CRASH_WINDOW: Duration = Duration::from_secs(60);
+/// After a stop begins, children get this long before SIGTERM (when told over the control line)
+/// and again before SIGKILL.
+const STOP_GRACE: Duration = Duration::from_secs(15);
 
 /// What `up` starts with.
 #[derive(Debug, Clone)]
@@ -38,6 +46,18 @@ pub struct RunPlan {
     pub act_dim: usize,
     /// Continue from the run dir's checkpoint.
     pub resume: bool,
+    /// The run token every peer presents.
+    pub token: String,
+}
+
+/// Why a run stopped before completing.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// SIGINT/SIGTERM: resumable, exit 1.
+    Signal,
+    /// The run cannot go on (the learner crash-looped, every actor was given up): exit 3.
+    Failed(String),
 }
 
 /// summary.json of a distributed run.
@@ -49,18 +69,32 @@ pub struct RuntimeSummary {
     pub base: Summary,
     pub chunks_per_actor: BTreeMap<u32, u64>,
     pub chunks_stale: u64,
+    pub chunks_invalid: u64,
     pub actor_restarts: u64,
     pub learner_restarts: u64,
     pub actors_given_up: Vec<u32>,
+    /// Members whose lease ran out (they were then killed and restarted if spawned here).
+    pub evictions: u64,
+    /// Hellos refused: wrong token or build, or a role someone live holds.
+    pub hellos_refused: u64,
+    /// Errors the loop survived (a log file or child that could not be made, a metrics row that
+    /// could not be written, an undecodable request), each logged.
+    pub errors: u64,
     /// Iterations whose report arrived twice (redone after a learner restart) and were skipped.
     pub iterations_redone: u64,
     pub completed: bool,
+    pub stopped: Option<StopReason>,
 }
 
 /// One supervised child process.
 struct Slot {
     child: Option<Child>,
-    restarts: VecDeque<Instant>,
+    pid: u32,
+    spawned_at: Instant,
+    /// It said hello since it was spawned.
+    joined: bool,
+    evicted: bool,
+    restarts: Vec<Instant>,
     restart_at: Option<Instant>,
     given_up: bool,
 }
@@ -69,7 +103,11 @@ impl Slot {
     fn new() -> Slot {
         Slot {
             child: None,
-            restarts: VecDeque::new(),
+            pid: 0,
+            spawned_at: Instant::now(),
+            joined: false,
+            evicted: false,
+            restarts: Vec::new(),
             restart_at: None,
             given_up: false,
         }
@@ -77,6 +115,14 @@ impl Slot {
 
     fn alive(&self) -> bool {
         self.child.is_some()
+    }
+
+    fn set(&mut self, child: Child) {
+        self.pid = child.id();
+        self.child = Some(child);
+        self.spawned_at = Instant::now();
+        self.joined = false;
+        self.evicted = false;
     }
 
     /// Reaps an exited child; returns its exit status text.
@@ -94,41 +140,31 @@ impl Slot {
     /// Schedules a restart with backoff; false when it restarted too often (crash loop).
     fn schedule_restart(&mut self) -> bool {
         let now = Instant::now();
-        while self
-            .restarts
-            .front()
-            .is_some_and(|t| now.duration_since(*t) > CRASH_WINDOW)
-        {
-            self.restarts.pop_front();
-        }
+        self.restarts
+            .retain(|t| now.duration_since(*t) <= CRASH_WINDOW);
         if self.restarts.len() >= MAX_RESTARTS {
             self.given_up = true;
+            self.restart_at = None;
             return false;
         }
         let backoff = Duration::from_millis(250 << self.restarts.len().min(4));
-        self.restarts.push_back(now);
+        self.restarts.push(now);
         self.restart_at = Some(now + backoff);
         true
     }
 
-    fn stop(&mut self, signal: i32) {
-        if let Some(child) = &self.child {
-            // SAFETY: kill(2) on our own child's pid; no memory is involved.
-            unsafe { libc_kill(child.id() as i32, signal) };
+    fn signal(&self, signal: i32) {
+        if self.child.is_some() {
+            // SAFETY: kill(2) on our own child's pid (not yet reaped, so not reused).
+            unsafe { libc::kill(self.pid as i32, signal) };
         }
     }
-}
 
-unsafe extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
-}
-const SIGTERM: i32 = 15;
-const SIGKILL: i32 = 9;
-
-/// Whether process `pid` exists (an actor started by hand).
-fn pid_alive(pid: u32) -> bool {
-    Path::new(&format!("/proc/{pid}")).exists()
+    /// Kills a child that shows no sign of life; the reap then restarts it.
+    fn evict(&mut self) {
+        self.evicted = true;
+        self.signal(libc::SIGKILL);
+    }
 }
 
 pub struct Runtime {
@@ -137,44 +173,70 @@ pub struct Runtime {
     spec: RunSpec,
     bins: PathBuf,
     learner: Slot,
-    learner_said_hello: bool,
     actors: BTreeMap<u32, Slot>,
-    hand_actors: BTreeMap<u32, u32>,
+    members: Membership,
+    learner_welcomed: bool,
     next_index: u32,
     metrics: MetricsWriter,
     episodes: EpisodeWindow,
     last_iteration: u64,
-    last_global_step: u64,
     started: Instant,
     wall_offset: f64,
     finished: bool,
-    stopping: bool,
+    stop: Option<StopReason>,
+    stop_deadline: Option<Instant>,
+    term_sent: bool,
     summary: RuntimeSummary,
     epoch_stop_iterations: std::collections::BTreeSet<u64>,
 }
 
-impl Runtime {
-    /// Creates the run's services (the run must not be live) and its metrics file.
-    pub fn new(plan: RunPlan) -> anyhow::Result<Runtime> {
-        let removed = transport::cleanup_stale().unwrap_or(0);
-        if removed > 0 {
-            tracing::info!("removed stale resources of {removed} dead iceoryx2 node(s)");
+/// Claims run `plan.run` on this machine: its services, created by this orchestrator. Refused
+/// (`RunExists`) when a live run has the name. Nothing is written to the run dir here.
+pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
+    let removed = transport::cleanup_stale().unwrap_or(0);
+    if removed > 0 {
+        tracing::info!("removed stale resources of {removed} dead iceoryx2 node(s)");
+    }
+    bins()?;
+    let layout = policy::layout::PolicyLayout {
+        obs_dim: plan.obs_dim,
+        act_dim: plan.act_dim,
+        activation: if plan.config.tanh_acts {
+            policy::Activation::Tanh
+        } else {
+            policy::Activation::Relu
+        },
+    };
+    let limits = transport::Limits::of(&plan.config, &layout);
+    let ports = OrchestratorPorts::create(&plan.run, &limits)?;
+    tracing::info!(
+        "shared memory per actor: {:.2} MB of chunk samples",
+        limits.chunk_bytes_per_actor() as f64 / 1e6
+    );
+    Ok(ports)
+}
+
+/// The folder with the learner and actor binaries (this executable's).
+fn bins() -> anyhow::Result<PathBuf> {
+    let bins = std::env::current_exe()
+        .context("locating this executable")?
+        .parent()
+        .context("executable directory")?
+        .to_path_buf();
+    for bin in ["learner", "actor"] {
+        if !bins.join(bin).is_file() {
+            bail!(
+                "{} is missing next to the orchestrator; build all binaries (make build)",
+                bins.join(bin).display()
+            );
         }
-        let layout = policy::layout::PolicyLayout {
-            obs_dim: plan.obs_dim,
-            act_dim: plan.act_dim,
-            activation: if plan.config.tanh_acts {
-                policy::Activation::Tanh
-            } else {
-                policy::Activation::Relu
-            },
-        };
-        let limits = transport::Limits::of(&plan.config, &layout);
-        let ports = std::rc::Rc::new(OrchestratorPorts::create(&plan.run, &limits)?);
-        tracing::info!(
-            "shared memory per actor: {:.2} MB of chunk samples",
-            limits.chunk_bytes_per_actor() as f64 / 1e6
-        );
+    }
+    Ok(bins)
+}
+
+impl Runtime {
+    /// Takes the claimed services and opens the run's metrics file.
+    pub fn new(plan: RunPlan, ports: OrchestratorPorts) -> anyhow::Result<Runtime> {
         let spec = RunSpec {
             run: plan.run.clone(),
             run_dir: plan.run_dir.display().to_string(),
@@ -183,19 +245,6 @@ impl Runtime {
             act_dim: plan.act_dim as u32,
             assets: plan.assets.as_ref().map(|p| p.display().to_string()),
         };
-        let bins = std::env::current_exe()
-            .context("locating this executable")?
-            .parent()
-            .context("executable directory")?
-            .to_path_buf();
-        for bin in ["learner", "actor"] {
-            if !bins.join(bin).is_file() {
-                bail!(
-                    "{} is missing next to the orchestrator; build all binaries (make build)",
-                    bins.join(bin).display()
-                );
-            }
-        }
         let metrics_path = plan.run_dir.join("metrics.csv");
         let (metrics, last_iteration, last_global_step, wall_offset) =
             if plan.resume && metrics_path.exists() {
@@ -221,138 +270,144 @@ impl Runtime {
             },
             chunks_per_actor: BTreeMap::new(),
             chunks_stale: 0,
+            chunks_invalid: 0,
             actor_restarts: 0,
             learner_restarts: 0,
             actors_given_up: Vec::new(),
+            evictions: 0,
+            hellos_refused: 0,
+            errors: 0,
             iterations_redone: 0,
             completed: false,
+            stopped: None,
         };
         Ok(Runtime {
             next_index: plan.actors,
+            members: Membership::new(Duration::from_secs_f64(plan.config.lease_s)),
             plan,
-            ports,
+            ports: std::rc::Rc::new(ports),
             spec,
-            bins,
+            bins: bins()?,
             learner: Slot::new(),
-            learner_said_hello: false,
             actors: BTreeMap::new(),
-            hand_actors: BTreeMap::new(),
+            learner_welcomed: false,
             metrics,
             episodes: EpisodeWindow::default(),
             last_iteration,
-            last_global_step,
             started: Instant::now(),
             wall_offset,
             finished: false,
-            stopping: false,
+            stop: None,
+            stop_deadline: None,
+            term_sent: false,
             summary,
             epoch_stop_iterations: Default::default(),
         })
     }
 
-    fn log_file(&self, name: &str) -> anyhow::Result<std::fs::File> {
-        let path = self.plan.run_dir.join("logs").join(format!("{name}.log"));
-        OpenOptions::new()
+    /// A survived error: logged and counted.
+    fn error(&mut self, what: impl std::fmt::Display) {
+        self.summary.errors += 1;
+        tracing::error!("{what}");
+    }
+
+    /// The real binary `bin` with `args`, its output in logs/`log`.log, the run token in its
+    /// environment (not on its command line), and SIGTERM when this orchestrator dies.
+    fn spawn(&self, bin: &str, args: &[&str], log: &str) -> anyhow::Result<Child> {
+        let path = self.plan.run_dir.join("logs").join(format!("{log}.log"));
+        let log = OpenOptions::new()
             .create(true)
             .append(true)
             .open(&path)
-            .with_context(|| format!("opening {}", path.display()))
+            .with_context(|| format!("opening {}", path.display()))?;
+        let parent = std::process::id();
+        let mut cmd = Command::new(self.bins.join(bin));
+        cmd.args(["--run", &self.plan.run])
+            .args(args)
+            .env(protocol::token::TOKEN_ENV, &self.plan.token)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log);
+        // SAFETY: prctl, getppid and raise are async-signal-safe system calls; nothing is
+        // allocated between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                // The orchestrator died before prctl: nobody would signal us.
+                if libc::getppid() as u32 != parent {
+                    libc::raise(libc::SIGTERM);
+                }
+                Ok(())
+            });
+        }
+        cmd.spawn()
+            .with_context(|| format!("spawning {}", self.bins.join(bin).display()))
     }
 
     fn spawn_learner(&mut self, resume: bool) -> anyhow::Result<()> {
-        let log = self.log_file("learner")?;
-        let mut cmd = Command::new(self.bins.join("learner"));
-        cmd.args(["--run", &self.plan.run]);
-        if resume {
-            cmd.arg("--resume");
-        }
-        let child = cmd
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log)
-            .spawn()
-            .context("spawning the learner")?;
-        self.learner.child = Some(child);
-        self.learner_said_hello = false;
+        let child = self.spawn(
+            "learner",
+            if resume { &["--resume"] } else { &[] },
+            "learner",
+        )?;
+        self.learner.set(child);
         Ok(())
     }
 
     fn spawn_actor(&mut self, index: u32) -> anyhow::Result<()> {
-        let log = self.log_file(&format!("actor-{index}"))?;
-        let child = Command::new(self.bins.join("actor"))
-            .args(["--run", &self.plan.run, "--index", &index.to_string()])
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("spawning actor {index}"))?;
-        self.actors.entry(index).or_insert_with(Slot::new).child = Some(child);
+        let child = self.spawn(
+            "actor",
+            &["--index", &index.to_string()],
+            &format!("actor-{index}"),
+        )?;
+        self.actors
+            .entry(index)
+            .or_insert_with(Slot::new)
+            .set(child);
         Ok(())
     }
 
     fn actors_alive(&self) -> u32 {
-        let supervised = self.actors.values().filter(|s| s.alive()).count();
-        let by_hand = self
-            .hand_actors
-            .values()
-            .filter(|&&pid| pid_alive(pid))
-            .count();
-        (supervised + by_hand) as u32
+        self.members.actor_count()
     }
 
     /// Runs the whole run; returns the summary (also written to summary.json).
     pub fn run(mut self) -> anyhow::Result<RuntimeSummary> {
-        self.spawn_learner(self.plan.resume)?;
+        if let Err(e) = self.spawn_learner(self.plan.resume) {
+            self.error(format!("{e:#}"));
+            self.begin_stop(StopReason::Failed(format!(
+                "cannot start the learner: {e:#}"
+            )));
+        }
         let ports = self.ports.clone();
         let mut last_cleanup = Instant::now();
-        let mut stop_deadline: Option<Instant> = None;
         loop {
             let wake = ports.wait(Duration::from_millis(100))?;
-            if wake == Wake::Terminate && !self.stopping {
+            if wake == Wake::Terminate && self.stop.is_none() {
                 tracing::warn!("termination requested: stopping the run in order");
-                self.stopping = true;
-                self.learner.stop(SIGTERM);
-                for slot in self.actors.values_mut() {
-                    slot.stop(SIGTERM);
-                }
-                stop_deadline = Some(Instant::now() + Duration::from_secs(15));
+                self.begin_stop(StopReason::Signal);
             }
-            while let Some(incoming) = ports.next_request()? {
-                let (response, to_learner) = match incoming.request() {
-                    Some(req) => self.answer(req)?,
-                    None => (
-                        Response::Refused {
-                            reason: "undecodable request (another build?)".into(),
-                        },
-                        false,
-                    ),
-                };
-                incoming.respond(&response, to_learner)?;
-            }
-            self.supervise()?;
+            self.answer_requests(&ports);
+            self.expire_leases();
+            self.supervise();
+            self.check_actors_left();
             if last_cleanup.elapsed() > Duration::from_secs(1) {
                 self.ports.cleanup_dead_nodes();
                 last_cleanup = Instant::now();
             }
             let learner_gone = !self.learner.alive() && self.learner.restart_at.is_none();
-            if (self.finished || self.stopping) && learner_gone {
+            if (self.finished || self.stop.is_some()) && learner_gone {
                 break;
             }
-            if let Some(deadline) = stop_deadline
-                && Instant::now() > deadline
-            {
-                tracing::warn!("children did not stop within 15 s; killing them");
-                self.learner.stop(SIGKILL);
-                for slot in self.actors.values_mut() {
-                    slot.stop(SIGKILL);
-                }
-                stop_deadline = Some(Instant::now() + Duration::from_secs(5));
-            }
+            self.enforce_stop_deadline();
         }
         self.stop_actors();
+        self.write_model_if_missing();
         // Finished also follows a stop request mid-run; only the last iteration completes a run.
-        self.summary.completed =
-            self.finished && self.last_iteration >= self.plan.config.iterations();
+        self.summary.completed = self.finished
+            && self.stop.is_none()
+            && self.last_iteration >= self.plan.config.iterations();
+        self.summary.stopped = self.stop.clone();
         self.summary.base.wall_s = self.wall_offset + self.started.elapsed().as_secs_f64();
         let (ret, len) = self.episodes.means();
         self.summary.base.final_episode_return_mean = ret;
@@ -363,10 +418,81 @@ impl Runtime {
         Ok(self.summary)
     }
 
+    fn answer_requests(&mut self, ports: &OrchestratorPorts) {
+        loop {
+            let incoming = match ports.next_request() {
+                Ok(Some(incoming)) => incoming,
+                Ok(None) => return,
+                Err(e) => {
+                    self.error(format!("receiving a request: {e}"));
+                    return;
+                }
+            };
+            let (response, to_learner) = match incoming.request() {
+                Some(req) => self.answer(req),
+                None => {
+                    self.error("an undecodable request (a peer of another build?)");
+                    (
+                        Response::Refused {
+                            reason: "undecodable request (another build?)".into(),
+                        },
+                        None,
+                    )
+                }
+            };
+            if let Err(e) = incoming.respond(&response, to_learner) {
+                self.error(format!("answering a request: {e}"));
+            }
+        }
+    }
+
+    /// Begins stopping: on a signal the children get SIGTERM now; otherwise the learner is told
+    /// over the control line (its next heartbeat or report) and signalled only after
+    /// [`STOP_GRACE`].
+    fn begin_stop(&mut self, reason: StopReason) {
+        if self.stop.is_some() {
+            return;
+        }
+        if reason == StopReason::Signal {
+            self.learner.signal(libc::SIGTERM);
+            for slot in self.actors.values() {
+                slot.signal(libc::SIGTERM);
+            }
+            self.term_sent = true;
+        }
+        if let StopReason::Failed(why) = &reason {
+            tracing::error!("stopping the run: {why}");
+        }
+        self.stop = Some(reason);
+        self.stop_deadline = Some(Instant::now() + STOP_GRACE);
+    }
+
+    fn enforce_stop_deadline(&mut self) {
+        let Some(deadline) = self.stop_deadline else {
+            return;
+        };
+        if Instant::now() < deadline {
+            return;
+        }
+        let signal = if self.term_sent {
+            tracing::warn!("children did not stop in time; killing them");
+            libc::SIGKILL
+        } else {
+            tracing::warn!("the learner did not stop within {STOP_GRACE:?}; signalling it");
+            libc::SIGTERM
+        };
+        self.learner.signal(signal);
+        for slot in self.actors.values() {
+            slot.signal(signal);
+        }
+        self.term_sent = true;
+        self.stop_deadline = Some(Instant::now() + Duration::from_secs(5));
+    }
+
     fn stop_actors(&mut self) {
         for slot in self.actors.values_mut() {
             slot.restart_at = None;
-            slot.stop(SIGTERM);
+            slot.signal(libc::SIGTERM);
         }
         let deadline = Instant::now() + Duration::from_secs(10);
         while self.actors.values().any(Slot::alive) && Instant::now() < deadline {
@@ -377,7 +503,7 @@ impl Runtime {
         }
         for slot in self.actors.values_mut() {
             if slot.alive() {
-                slot.stop(SIGKILL);
+                slot.signal(libc::SIGKILL);
                 if let Some(mut c) = slot.child.take() {
                     let _ = c.wait();
                 }
@@ -385,139 +511,234 @@ impl Runtime {
         }
     }
 
+    /// The learner writes model.safetensors whenever it stops in order; when it could not (it
+    /// was killed, or crash-looped), the model comes from the last checkpoint.
+    fn write_model_if_missing(&mut self) {
+        let dir = &self.plan.run_dir;
+        let (ckpt, model) = (
+            learner::checkpoint::path_in(dir),
+            learner::checkpoint::model_path_in(dir),
+        );
+        let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        let Some(ckpt_time) = modified(&ckpt) else {
+            return;
+        };
+        if modified(&model).is_some_and(|m| m >= ckpt_time) {
+            return;
+        }
+        let written = learner::checkpoint::load(&ckpt)
+            .map_err(anyhow::Error::from)
+            .and_then(|l| Ok(learner::checkpoint::save_model(&l, &model)?));
+        match written {
+            Ok(()) => tracing::info!("wrote {} from the last checkpoint", model.display()),
+            Err(e) => self.error(format!(
+                "writing {} from the checkpoint: {e:#}",
+                model.display()
+            )),
+        }
+    }
+
+    /// Evicts every member whose lease ran out, and every spawned child that never said hello
+    /// within a lease: spawned ones are killed (the reap restarts them).
+    fn expire_leases(&mut self) {
+        let now = Instant::now();
+        let lease = self.members.lease();
+        for h in self.members.expire(now) {
+            self.summary.evictions += 1;
+            tracing::warn!(
+                "{} (instance {:016x}, pid {}) showed no sign of life for {:.1} s; evicting it",
+                h.seat,
+                h.instance,
+                h.pid,
+                lease.as_secs_f64()
+            );
+            let slot = match h.seat {
+                Seat::Learner => Some(&mut self.learner),
+                Seat::Actor(i) => self.actors.get_mut(&i),
+            };
+            if let Some(slot) = slot.filter(|s| s.alive() && s.pid == h.pid) {
+                slot.evict();
+            }
+        }
+        let mut silent = Vec::new();
+        let slots = std::iter::once((Seat::Learner, &mut self.learner))
+            .chain(self.actors.iter_mut().map(|(&i, s)| (Seat::Actor(i), s)));
+        for (seat, slot) in slots {
+            if slot.alive() && !slot.joined && !slot.evicted && now - slot.spawned_at > lease {
+                slot.evict();
+                silent.push(seat);
+            }
+        }
+        for seat in silent {
+            self.summary.evictions += 1;
+            tracing::warn!("{seat} did not say hello within the lease; killing it");
+        }
+    }
+
     /// Reaps exited children and restarts them after their backoff.
-    fn supervise(&mut self) -> anyhow::Result<()> {
+    fn supervise(&mut self) {
+        let ending = self.finished || self.stop.is_some();
         if let Some(status) = self.learner.reap() {
-            if self.finished || self.stopping {
+            self.members.leave(Seat::Learner, self.learner.pid);
+            let why = if self.learner.evicted {
+                "was evicted".to_string()
+            } else {
+                format!("exited ({status})")
+            };
+            if ending {
                 tracing::info!("learner exited ({status})");
             } else if self.learner.schedule_restart() {
                 self.summary.learner_restarts += 1;
-                tracing::warn!("learner exited ({status}); restarting from the last checkpoint");
+                tracing::warn!("learner {why}; restarting from the last checkpoint");
                 self.ports.cleanup_dead_nodes();
             } else {
-                self.stopping = true;
-                tracing::error!(
-                    "learner crashed {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {}/logs/learner.log)",
+                self.begin_stop(StopReason::Failed(format!(
+                    "the learner restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {}/logs/learner.log)",
                     self.plan.run_dir.display()
-                );
+                )));
             }
         }
         if self.learner.restart_at.is_some_and(|t| Instant::now() >= t) {
             self.learner.restart_at = None;
-            if !self.stopping {
-                self.spawn_learner(true)?;
+            if self.stop.is_none()
+                && let Err(e) = self.spawn_learner(true)
+            {
+                self.error(format!("restarting the learner: {e:#}"));
+                if !self.learner.schedule_restart() {
+                    self.begin_stop(StopReason::Failed(format!(
+                        "cannot restart the learner: {e:#}"
+                    )));
+                }
             }
         }
         let indices: Vec<u32> = self.actors.keys().copied().collect();
         for index in indices {
-            let slot = self.actors.get_mut(&index).expect("known actor");
-            if let Some(status) = slot.reap() {
-                if self.finished || self.stopping {
-                    continue;
-                }
-                self.ports.cleanup_dead_nodes();
-                if slot.schedule_restart() {
-                    self.summary.actor_restarts += 1;
-                    tracing::warn!("actor {index} exited ({status}); restarting it");
-                } else {
-                    self.summary.actors_given_up.push(index);
-                    tracing::error!(
-                        "actor {index} crashed {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {}/logs/actor-{index}.log)",
-                        self.plan.run_dir.display()
-                    );
-                }
+            self.supervise_actor(index);
+        }
+    }
+
+    fn supervise_actor(&mut self, index: u32) {
+        let ending = self.finished || self.stop.is_some();
+        let slot = self.actors.get_mut(&index).expect("known actor");
+        if let Some(status) = slot.reap() {
+            self.members.leave(Seat::Actor(index), slot.pid);
+            if ending {
+                return;
             }
+            self.ports.cleanup_dead_nodes();
             let slot = self.actors.get_mut(&index).expect("known actor");
-            if slot.restart_at.is_some_and(|t| Instant::now() >= t) {
-                slot.restart_at = None;
-                if !self.stopping && !self.finished {
-                    self.spawn_actor(index)?;
+            let why = if slot.evicted {
+                "was evicted".to_string()
+            } else {
+                format!("exited ({status})")
+            };
+            if slot.schedule_restart() {
+                self.summary.actor_restarts += 1;
+                tracing::warn!("actor {index} {why}; restarting it");
+            } else {
+                self.summary.actors_given_up.push(index);
+                tracing::error!(
+                    "actor {index} restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {}/logs/actor-{index}.log)",
+                    self.plan.run_dir.display()
+                );
+            }
+        }
+        let slot = self.actors.get_mut(&index).expect("known actor");
+        if slot.restart_at.is_some_and(|t| Instant::now() >= t) {
+            slot.restart_at = None;
+            if !ending && let Err(e) = self.spawn_actor(index) {
+                self.error(format!("restarting actor {index}: {e:#}"));
+                let slot = self.actors.get_mut(&index).expect("known actor");
+                if !slot.schedule_restart() {
+                    self.summary.actors_given_up.push(index);
                 }
             }
         }
-        Ok(())
     }
 
-    /// The answer to one request, and whether it goes to the learner.
-    fn answer(&mut self, req: Request) -> anyhow::Result<(Response, bool)> {
-        Ok(match req {
+    /// A run whose every actor was given up and that has no other actor cannot progress: it stops
+    /// (checkpoint and model written) instead of waiting forever.
+    fn check_actors_left(&mut self) {
+        if self.stop.is_some() || self.finished || self.actors.is_empty() {
+            return;
+        }
+        if self.actors.values().all(|s| s.given_up) && self.members.actor_count() == 0 {
+            self.begin_stop(StopReason::Failed(format!(
+                "every actor was given up (actors {:?}); see {}/logs",
+                self.summary.actors_given_up,
+                self.plan.run_dir.display()
+            )));
+        }
+    }
+
+    fn refuse(&mut self, reason: String) -> Response {
+        self.summary.hellos_refused += 1;
+        tracing::warn!("refused: {reason}");
+        Response::Refused { reason }
+    }
+
+    /// The answer to one request, and whom to wake for it (the learner, the actors, or both
+    /// when the asker is unknown).
+    fn answer(&mut self, req: Request) -> (Response, Option<bool>) {
+        let now = Instant::now();
+        match req {
             Request::Hello {
                 protocol_version,
                 build_id,
+                token,
                 role,
+                instance,
                 pid,
             } => {
-                if let Err(why) = check_hello(protocol_version, build_id) {
-                    tracing::warn!("refused a {role:?} (pid {pid}): {why}");
-                    let to_learner = role == Role::Learner;
-                    return Ok((
-                        Response::Refused {
-                            reason: format!("mismatched build: {why}"),
-                        },
+                let to_learner = Some(role == Role::Learner);
+                if let Err(why) = check_peer(protocol_version, build_id) {
+                    return (
+                        self.refuse(format!(
+                            "a {role:?} (pid {pid}) of a mismatched build: {why}"
+                        )),
                         to_learner,
-                    ));
+                    );
                 }
-                match role {
-                    Role::Learner => {
-                        let first = !self.learner_said_hello && self.actors.is_empty();
-                        self.learner_said_hello = true;
-                        let actors = if first {
-                            self.plan.actors
-                        } else {
-                            self.actors_alive().max(1)
-                        };
-                        if first {
-                            for index in 0..self.plan.actors {
-                                self.spawn_actor(index)?;
-                            }
-                        }
-                        (
-                            Response::Welcome {
-                                spec: self.spec.clone(),
-                                actor_index: None,
-                                actors,
-                            },
-                            true,
-                        )
-                    }
-                    Role::Actor { index: Some(i) } => (
-                        Response::Welcome {
-                            spec: self.spec.clone(),
-                            actor_index: Some(i),
-                            actors: 0,
-                        },
-                        false,
-                    ),
-                    Role::Actor { index: None } => {
-                        let i = self.next_index;
-                        self.next_index += 1;
-                        self.hand_actors.insert(i, pid);
-                        tracing::info!("actor {i} (pid {pid}, started by hand) joined");
-                        (
-                            Response::Welcome {
-                                spec: self.spec.clone(),
-                                actor_index: Some(i),
-                                actors: 0,
-                            },
-                            false,
-                        )
-                    }
-                    Role::Attacher => (
-                        Response::Welcome {
-                            spec: self.spec.clone(),
-                            actor_index: None,
-                            actors: 0,
-                        },
-                        false,
-                    ),
+                if !protocol::token::matches(&token, &self.plan.token) {
+                    return (
+                        self.refuse(format!(
+                            "a {role:?} (pid {pid}) with a wrong run token (is it for another run?)"
+                        )),
+                        to_learner,
+                    );
                 }
+                self.members.expire(now);
+                let response = match role {
+                    Role::Learner => self.welcome_learner(instance, pid, now),
+                    Role::Actor { index } => self.welcome_actor(index, instance, pid, now),
+                    Role::Attacher => Response::Welcome {
+                        spec: self.spec.clone(),
+                        actor_index: None,
+                        actors: 0,
+                    },
+                };
+                (response, to_learner)
             }
+            Request::Heartbeat { instance } => match self.members.touch(instance, now) {
+                Some(h) => (
+                    Response::Lease {
+                        members: self.members.actors(),
+                        stop: self.stop.is_some() || self.finished,
+                    },
+                    Some(h.seat == Seat::Learner),
+                ),
+                None => (self.not_a_member(instance), None),
+            },
             Request::Epoch {
+                instance,
                 iteration,
                 epoch,
                 approx_kl,
                 ..
             } => {
+                if !self.is_learner(instance, now) {
+                    return (self.not_a_member(instance), None);
+                }
                 let go = approx_kl <= self.plan.config.max_kl_divergence;
                 if !go && self.epoch_stop_iterations.insert(iteration) {
                     self.summary.base.kl_early_stops += 1;
@@ -529,19 +750,28 @@ impl Runtime {
                         "KL early stop"
                     );
                 }
-                (Response::Continue(go), true)
+                (Response::Continue(go), Some(true))
             }
-            Request::Iteration(report) => {
-                self.record(&report)?;
+            Request::Iteration { instance, report } => {
+                if !self.is_learner(instance, now) {
+                    return (self.not_a_member(instance), None);
+                }
+                self.record(&report);
                 (
                     Response::Ack {
                         actors: self.actors_alive().max(1),
-                        stop: self.stopping,
+                        stop: self.stop.is_some(),
                     },
-                    true,
+                    Some(true),
                 )
             }
-            Request::Finished { global_step } => {
+            Request::Finished {
+                instance,
+                global_step,
+            } => {
+                if !self.is_learner(instance, now) {
+                    return (self.not_a_member(instance), None);
+                }
                 tracing::info!(global_step, "learner finished: final checkpoint written");
                 self.finished = true;
                 (
@@ -549,66 +779,181 @@ impl Runtime {
                         actors: self.actors_alive(),
                         stop: true,
                     },
-                    true,
+                    Some(true),
                 )
             }
-            Request::Attach { actors } => {
-                let mut indices = Vec::new();
-                if self.stopping || self.finished {
-                    return Ok((
-                        Response::Refused {
-                            reason: "the run is stopping".into(),
-                        },
-                        false,
-                    ));
+            Request::Attach { token, actors } => {
+                if !protocol::token::matches(&token, &self.plan.token) {
+                    return (
+                        self.refuse("an attach with a wrong run token".into()),
+                        Some(false),
+                    );
                 }
-                let room = self
-                    .plan
-                    .config
-                    .max_actors
-                    .saturating_sub(self.actors_alive() as usize);
-                if actors as usize > room {
-                    return Ok((
-                        Response::Refused {
-                            reason: format!(
-                                "the run holds at most {} actors (max_actors); {room} more fit",
-                                self.plan.config.max_actors
-                            ),
-                        },
-                        false,
-                    ));
-                }
-                for _ in 0..actors {
-                    let i = self.next_index;
-                    self.next_index += 1;
-                    self.spawn_actor(i)?;
-                    indices.push(i);
-                }
-                tracing::info!("attached actors {indices:?}");
-                (Response::Attached { indices }, false)
+                (self.attach(actors), Some(false))
             }
-        })
+        }
+    }
+
+    fn is_learner(&mut self, instance: u64, now: Instant) -> bool {
+        self.members
+            .touch(instance, now)
+            .is_some_and(|h| h.seat == Seat::Learner)
+    }
+
+    fn not_a_member(&mut self, instance: u64) -> Response {
+        tracing::warn!("a request from instance {instance:016x}, which is no member; evicted");
+        Response::Evicted {
+            reason: "this process is not a member of the run (its lease ran out, or another                      holds its role)"
+                .into(),
+        }
+    }
+
+    fn welcome_learner(&mut self, instance: u64, pid: u32, now: Instant) -> Response {
+        if !self.learner.alive() || self.learner.pid != pid {
+            return self.refuse(format!(
+                "a learner (pid {pid}) started by hand: the run's learner is the orchestrator's                  own (pid {}); it restarts it itself",
+                self.learner.pid
+            ));
+        }
+        if let Err(why) = self.members.join(Seat::Learner, instance, pid, now) {
+            return self.refuse(why);
+        }
+        self.learner.joined = true;
+        let first = !self.learner_welcomed;
+        self.learner_welcomed = true;
+        let actors = if first {
+            for index in 0..self.plan.actors {
+                if let Err(e) = self.spawn_actor(index) {
+                    self.error(format!("starting actor {index}: {e:#}"));
+                    let slot = self.actors.entry(index).or_insert_with(Slot::new);
+                    slot.schedule_restart();
+                }
+            }
+            self.plan.actors
+        } else {
+            self.actors_alive().max(1)
+        };
+        Response::Welcome {
+            spec: self.spec.clone(),
+            actor_index: None,
+            actors,
+        }
+    }
+
+    fn welcome_actor(
+        &mut self,
+        index: Option<u32>,
+        instance: u64,
+        pid: u32,
+        now: Instant,
+    ) -> Response {
+        let index = match index {
+            Some(i) => {
+                if let Some(slot) = self.actors.get(&i)
+                    && !slot.given_up
+                    && !(slot.alive() && slot.pid == pid)
+                {
+                    return self.refuse(format!(
+                        "actor {i} (pid {pid}): index {i} is supervised by the orchestrator                          (pid {}); start actors by hand without --index, or use `attach`",
+                        slot.pid
+                    ));
+                }
+                i
+            }
+            None => {
+                while self.actors.contains_key(&self.next_index)
+                    || self.members.holder(Seat::Actor(self.next_index)).is_some()
+                {
+                    self.next_index += 1;
+                }
+                self.next_index
+            }
+        };
+        if self.actors_alive() as usize >= self.plan.config.max_actors {
+            return self.refuse(format!(
+                "the run holds at most {} actors (max_actors)",
+                self.plan.config.max_actors
+            ));
+        }
+        if let Err(why) = self.members.join(Seat::Actor(index), instance, pid, now) {
+            return self.refuse(why);
+        }
+        match self.actors.get_mut(&index) {
+            Some(slot) => slot.joined = true,
+            None => tracing::info!("actor {index} (pid {pid}, started by hand) joined"),
+        }
+        Response::Welcome {
+            spec: self.spec.clone(),
+            actor_index: Some(index),
+            actors: 0,
+        }
+    }
+
+    fn attach(&mut self, actors: u32) -> Response {
+        if self.stop.is_some() || self.finished {
+            return Response::Refused {
+                reason: "the run is stopping".into(),
+            };
+        }
+        let room = self
+            .plan
+            .config
+            .max_actors
+            .saturating_sub(self.actors_alive() as usize);
+        if actors as usize > room {
+            return Response::Refused {
+                reason: format!(
+                    "the run holds at most {} actors (max_actors); {room} more fit",
+                    self.plan.config.max_actors
+                ),
+            };
+        }
+        let mut indices = Vec::new();
+        for _ in 0..actors {
+            while self.actors.contains_key(&self.next_index)
+                || self.members.holder(Seat::Actor(self.next_index)).is_some()
+            {
+                self.next_index += 1;
+            }
+            let i = self.next_index;
+            if let Err(e) = self.spawn_actor(i) {
+                self.error(format!("attaching actor {i}: {e:#}"));
+                return Response::Refused {
+                    reason: format!(
+                        "cannot start actor {i}: {e:#}{}",
+                        if indices.is_empty() {
+                            String::new()
+                        } else {
+                            format!(" (actors {indices:?} were attached)")
+                        }
+                    ),
+                };
+            }
+            indices.push(i);
+        }
+        tracing::info!("attached actors {indices:?}");
+        Response::Attached { indices }
     }
 
     /// One metrics row per iteration; an iteration reported again (redone after a learner
     /// restart) is skipped so global_step rises monotonically.
-    fn record(&mut self, r: &IterationReport) -> anyhow::Result<()> {
+    fn record(&mut self, r: &IterationReport) {
         for (&ret, &len) in r.episode_returns.iter().zip(&r.episode_lengths) {
             self.episodes.push(ret, len);
         }
         if r.iteration <= self.last_iteration && self.last_iteration > 0 {
             self.summary.iterations_redone += 1;
-            return Ok(());
+            return;
         }
         for &(actor, n) in &r.chunks_per_actor {
             *self.summary.chunks_per_actor.entry(actor).or_default() += n;
         }
         self.summary.chunks_stale += r.chunks_stale;
+        self.summary.chunks_invalid += r.chunks_invalid;
         self.summary.base.skipped_updates += r.update.skipped_steps as u64;
         self.summary.base.total_steps = r.global_step;
         self.summary.base.iterations = r.iteration;
         self.last_iteration = r.iteration;
-        self.last_global_step = r.global_step;
         let (ret, len) = self.episodes.means();
         let row = MetricsRow {
             iteration: r.iteration,
@@ -624,11 +969,14 @@ impl Runtime {
                 actors_alive: self.actors_alive(),
                 chunks_received: r.chunks_received,
                 chunks_stale: r.chunks_stale,
+                chunks_invalid: r.chunks_invalid,
                 policy_lag: r.policy_lag,
                 update_s: r.update_s,
             }),
         };
-        self.metrics.write(&row)?;
+        if let Err(e) = self.metrics.write(&row) {
+            self.error(format!("iteration {}: {e:#}", r.iteration));
+        }
         tracing::info!(
             "iteration {}/{} step {} return {:.1} kl {:.4} {:.0} steps/s actors {}",
             r.iteration,
@@ -639,7 +987,6 @@ impl Runtime {
             row.steps_per_s,
             self.actors_alive()
         );
-        Ok(())
     }
 }
 

@@ -64,4 +64,75 @@ impl Rollout {
             .extend_from_slice(&next.episode_lengths);
         self.policy_version = self.policy_version.min(next.policy_version);
     }
+
+    /// Keeps the first `len` steps (no-op when it has no more): the bootstrap of the new cut is
+    /// the observation before step `len`, and only the final observations and episodes of the
+    /// kept steps stay.
+    pub fn truncate(&mut self, len: usize) {
+        if len >= self.len() {
+            return;
+        }
+        let (o, a) = (self.obs_dim, self.act_dim);
+        self.next_obs = self.obs[len * o..(len + 1) * o].to_vec();
+        self.obs.truncate(len * o);
+        self.actions.truncate(len * a);
+        self.log_probs.truncate(len);
+        self.rewards.truncate(len);
+        self.terminated.truncate(len);
+        self.truncated.truncate(len);
+        let truncations = self.truncated.iter().filter(|&&t| t).count();
+        self.final_obs.truncate(truncations * o);
+        let ends = (0..len)
+            .filter(|&t| self.terminated[t] || self.truncated[t])
+            .count();
+        self.episode_returns.truncate(ends);
+        self.episode_lengths.truncate(ends);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Rollout;
+
+    /// Steps 0..6 of one environment, obs = [t], with a truncation at 1 and a termination at 3.
+    fn six_steps() -> Rollout {
+        let mut r = Rollout::new(0, 1, 1, 1);
+        for t in 0..6 {
+            r.obs.push(t as f32);
+            r.actions.push(-(t as f32));
+            r.log_probs.push(0.5);
+            r.rewards.push(1.0);
+            r.terminated.push(t == 3);
+            r.truncated.push(t == 1);
+        }
+        r.final_obs = vec![10.0];
+        r.next_obs = vec![6.0];
+        r.episode_returns = vec![2.0, 2.0];
+        r.episode_lengths = vec![2, 2];
+        r
+    }
+
+    #[test]
+    fn truncating_keeps_what_belongs_to_the_kept_steps() {
+        let mut r = six_steps();
+        r.truncate(3);
+        assert_eq!(r.obs, vec![0.0, 1.0, 2.0]);
+        assert_eq!(
+            r.next_obs,
+            vec![3.0],
+            "the cut bootstraps from the next step's obs"
+        );
+        assert_eq!(r.final_obs, vec![10.0], "the truncation at step 1 is kept");
+        assert_eq!(r.episode_returns.len(), 1);
+        let mut r = six_steps();
+        r.truncate(1);
+        assert!(r.final_obs.is_empty() && r.episode_returns.is_empty());
+        let mut r = six_steps();
+        r.truncate(4);
+        assert_eq!((r.episode_returns.len(), r.episode_lengths.len()), (2, 2));
+        let whole = six_steps();
+        let mut r = whole.clone();
+        r.truncate(6);
+        assert_eq!(r, whole);
+    }
 }

@@ -112,6 +112,9 @@ pub struct PpoConfig {
     pub checkpoint_every: u64,
     /// Most actors a run can hold at once (sizes the shared-memory services).
     pub max_actors: usize,
+    /// Seconds a peer (actor or learner) may show no sign of life (heartbeat, epoch or iteration
+    /// report) before the orchestrator evicts it; spawned ones are then killed and restarted.
+    pub lease_s: f64,
     /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight.
     pub task_params: TaskParams,
 }
@@ -147,6 +150,7 @@ impl Default for PpoConfig {
             max_policy_lag: 0,
             checkpoint_every: 1,
             max_actors: 64,
+            lease_s: 5.0,
             task_params: TaskParams::default(),
         }
     }
@@ -347,7 +351,15 @@ impl PpoConfig {
         if !(1..=1024).contains(&c.max_actors) {
             return Err(bad("max_actors", c.max_actors, "must be in [1, 1024]"));
         }
+        if !(0.5..=3600.0).contains(&c.lease_s) {
+            return Err(bad("lease_s", c.lease_s, "must be in [0.5, 3600] seconds"));
+        }
         Ok(())
+    }
+
+    /// How often a peer shows a sign of life: four times per lease, at least once a second.
+    pub fn heartbeat_every(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64((self.lease_s / 4.0).min(1.0))
     }
 
     /// Number of iterations (updates) of the run.

@@ -3,8 +3,9 @@
 //! messages of the topics between them ([`wire`]).
 
 pub mod config;
+pub mod token;
 pub mod wire;
 
 /// Bumped on any change to a wire type or service name; processes of different versions refuse
 /// to talk.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;

@@ -4,6 +4,7 @@
 //! Float payloads are `[f32]` slices in shared memory whose layout the header fully determines
 //! ([`ChunkLayout`], [`WeightsLayout`]); they are never serialized.
 
+#[cfg(feature = "iceoryx2")]
 use iceoryx2::prelude::ZeroCopySend;
 use serde::{Deserialize, Serialize};
 
@@ -80,8 +81,12 @@ pub fn valid_run_id(run: &str) -> bool {
 }
 
 /// Header of one trajectory chunk. The payload is laid out as [`ChunkLayout`] says.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("ppo::ChunkHeader")]
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "iceoryx2",
+    derive(ZeroCopySend),
+    type_name("ppo::ChunkHeader")
+)]
 #[repr(C)]
 pub struct ChunkHeader {
     pub protocol_version: u32,
@@ -157,8 +162,12 @@ impl ChunkLayout {
 
 /// Header of a policy snapshot. Payload: params (param_count), obs mean (obs_dim), obs 1/std
 /// (obs_dim).
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("ppo::WeightsHeader")]
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "iceoryx2",
+    derive(ZeroCopySend),
+    type_name("ppo::WeightsHeader")
+)]
 #[repr(C)]
 pub struct WeightsHeader {
     pub protocol_version: u32,
@@ -234,9 +243,11 @@ pub struct IterationReport {
     pub episode_returns: Vec<f64>,
     pub episode_lengths: Vec<u32>,
     pub update: UpdateStats,
-    /// Chunks used, chunks dropped as too old, and per actor index the chunks used.
+    /// Chunks used, chunks dropped as too old, chunks refused as invalid, and per actor index the
+    /// chunks used.
     pub chunks_received: u64,
     pub chunks_stale: u64,
+    pub chunks_invalid: u64,
     pub chunks_per_actor: Vec<(u32, u64)>,
     /// Largest (learner version − chunk version) among the chunks used.
     pub policy_lag: u64,
@@ -246,28 +257,48 @@ pub struct IterationReport {
     pub iteration_s: f64,
 }
 
-/// Requests to the orchestrator's control service.
+/// Requests to the orchestrator's control service. Every request but Hello and Attach names the
+/// member instance it comes from; the orchestrator answers one that is not a member with
+/// [`Response::Evicted`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Request {
+    /// Joining the run: the run token (from the run dir, never on a command line), the role and
+    /// this process start's instance id.
     Hello {
         protocol_version: u32,
         build_id: u64,
+        token: String,
         role: Role,
+        instance: u64,
         pid: u32,
     },
+    /// A sign of life; the answer renews the lease.
+    Heartbeat { instance: u64 },
     /// After each epoch: may the learner run another?
     Epoch {
+        instance: u64,
         iteration: u64,
         epoch: u32,
         approx_kl: f64,
         clip_frac: f64,
     },
     /// After each iteration (and its checkpoint, when due).
-    Iteration(IterationReport),
-    /// The learner reached total_timesteps and wrote the final model and checkpoint.
-    Finished { global_step: u64 },
+    Iteration {
+        instance: u64,
+        report: IterationReport,
+    },
+    /// The learner reached total_timesteps, or was told to stop, and wrote its final model and
+    /// checkpoint.
+    Finished { instance: u64, global_step: u64 },
     /// Add actors to the run, supervised by the running orchestrator.
-    Attach { actors: u32 },
+    Attach { token: String, actors: u32 },
+}
+
+/// A live actor as the orchestrator's membership has it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Member {
+    pub index: u32,
+    pub instance: u64,
 }
 
 /// The run as every process needs it.
@@ -305,6 +336,17 @@ pub enum Response {
     },
     Attached {
         indices: Vec<u32>,
+    },
+    /// Answer to Heartbeat: the lease is renewed; the live actors (in index order) and whether
+    /// the run is stopping.
+    Lease {
+        members: Vec<Member>,
+        stop: bool,
+    },
+    /// The instance is not (or no longer) a member: its lease ran out, or another holds its role.
+    /// It must stop without writing anything the run owns.
+    Evicted {
+        reason: String,
     },
 }
 

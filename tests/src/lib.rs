@@ -212,6 +212,16 @@ impl Drop for Guarded {
     }
 }
 
+/// Whether a process whose command line contains `pattern` runs (pgrep -f).
+pub fn pgrep(pattern: &str) -> bool {
+    std::process::Command::new("pgrep")
+        .args(["-f", "--", pattern])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
+}
+
 /// Kills every process whose command line contains `pattern` (pkill -f), with `signal`.
 pub fn pkill(signal: &str, pattern: &str) -> bool {
     std::process::Command::new("pkill")

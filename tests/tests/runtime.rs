@@ -6,7 +6,9 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Guarded, TempDir, bin, field, iceoryx_files, pkill, read_metrics, run_id};
+use integration_tests::{
+    Guarded, TempDir, bin, field, iceoryx_files, pgrep, pkill, read_metrics, run_id,
+};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 const WATCHDOG: Duration = Duration::from_secs(120);
@@ -62,6 +64,14 @@ impl Run {
     fn summary(&self) -> serde_json::Value {
         let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
         serde_json::from_str(&text).expect("summary json")
+    }
+
+    fn token_file(&self) -> std::path::PathBuf {
+        self.dir.join("token")
+    }
+
+    fn token(&self) -> String {
+        std::fs::read_to_string(self.token_file()).expect("the run token")
     }
 
     fn log(&self) -> String {
@@ -192,6 +202,7 @@ fn an_actor_attached_mid_run_contributes() {
     run.wait_rows(2);
     let out = Command::new(bin("orchestrator"))
         .args(["attach", "--run", &run.id, "--actors", "1"])
+        .args(["--token-file", run.token_file().to_str().expect("utf8")])
         .output()
         .expect("attach");
     assert!(
@@ -204,6 +215,7 @@ fn an_actor_attached_mid_run_contributes() {
     let mut by_hand = Guarded(
         Command::new(bin("actor"))
             .args(["--run", &run.id])
+            .args(["--token-file", run.token_file().to_str().expect("utf8")])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -434,14 +446,21 @@ fn a_peer_of_another_protocol_version_is_refused_and_the_run_goes_on() {
     let run = Run::new("old-peer");
     let mut child = run.start(1, 12 * 1024, &[]);
     run.wait_rows(1);
-    let ports = transport::ClientPorts::open(&run.id).expect("open the run");
+    use transport::Control;
+    let ports =
+        transport::ClientPorts::open(&run.id, transport::Side::Client).expect("open the run");
     let hello = Request::Hello {
         protocol_version: protocol::PROTOCOL_VERSION + 1,
         build_id: build_id(),
+        token: run.token(),
         role: Role::Actor { index: None },
+        instance: 42,
         pid: std::process::id(),
     };
-    match ports.request(&hello).expect("an answer") {
+    match ports
+        .request(&hello, Duration::from_secs(20))
+        .expect("an answer")
+    {
         Response::Refused { reason } => assert!(reason.contains("protocol version"), "{reason}"),
         other => panic!("a peer of another protocol version was let in: {other:?}"),
     }
@@ -490,26 +509,32 @@ fn a_damaged_checkpoint_is_refused_on_resume_and_kept() {
 }
 
 #[test]
-fn clean_removes_what_a_sigkilled_run_left_behind() {
+fn children_die_with_a_sigkilled_orchestrator_and_clean_removes_what_is_left() {
     let _one = lock();
     let before = iceoryx_files();
     let run = Run::new("sigkill-all");
     let mut child = run.start(2, 200 * 1024, &[]);
     run.wait_rows(1);
-    // Everything of the run at once, as a crash or the OOM killer would.
+    // The orchestrator dies at once, as a crash or the OOM killer would do it.
     let _ = child.0.kill();
     let _ = child.0.wait();
+    let killed = Instant::now();
+    let pattern = format!("--run {}", run.id);
+    while pgrep(&pattern) {
+        assert!(
+            killed.elapsed() < Duration::from_secs(2),
+            "children still alive 2 s after their orchestrator died"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The learner stopped in order: a checkpoint and the model to resume or use.
+    let learner_log = std::fs::read_to_string(run.dir.join("logs/learner.log")).unwrap_or_default();
+    assert!(run.dir.join("checkpoint.bin").is_file(), "{learner_log}");
     assert!(
-        pkill("-KILL", &format!("run {}", run.id)),
-        "the learner and actors were running"
-    );
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(
-        !iceoryx_files()
-            .difference(&before)
-            .collect::<Vec<_>>()
-            .is_empty(),
-        "the run left files behind"
+        run.dir.join("model.safetensors").is_file(),
+        "{learner_log}\n{}\n{:?}",
+        run.log(),
+        std::fs::read_dir(&run.dir).map(|d| d.flatten().map(|e| e.file_name()).collect::<Vec<_>>())
     );
     let out = Command::new(bin("orchestrator"))
         .arg("clean")

@@ -1,0 +1,615 @@
+//! The iceoryx2 backend: every process of a run on one machine, over shared memory.
+//!
+//! Ownership: the orchestrator creates every service of a run with the run's limits
+//! ([`OrchestratorPorts::create`]); the learner and actors only open them, and open their data
+//! ports only once the orchestrator has welcomed them ([`ActorPorts::join`],
+//! [`LearnerPorts::join`]), so a refused peer never touches a topic. Settings that make the
+//! chunk topic lossless: no safe overflow, `RetryUntilDelivered`, a subscriber buffer that holds
+//! every chunk an actor can have in flight, and a handshake — an actor creates its chunk publisher
+//! before its weights subscriber, and the learner refreshes its chunk subscriber's connections
+//! before every weights delivery, so an actor that holds weights is known to the learner's
+//! subscriber before it sends its first chunk.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+use policy::rollout::Rollout;
+use policy::snapshot::PolicySnapshot;
+use protocol::wire::{
+    ChunkHeader, ChunkLayout, Request, Response, WeightsHeader, decode, encode, services,
+};
+
+use crate::codec::{self, ChunkRejection, ChunkRules, ReceivedChunk, ReceivedWeights};
+use crate::{ActorLink, Control, LearnerLink, Limits, TransportError, Wake};
+
+type Svc = ipc::Service;
+
+fn iox(e: impl std::fmt::Debug) -> TransportError {
+    TransportError::Iceoryx(format!("{e:?}"))
+}
+
+/// A listener in a WaitSet: the one way any process here waits.
+struct Waiter {
+    listener: iceoryx2::port::listener::Listener<Svc>,
+    waitset: WaitSet<Svc>,
+}
+
+impl Waiter {
+    fn new(listener: iceoryx2::port::listener::Listener<Svc>) -> Result<Waiter, TransportError> {
+        let waitset = WaitSetBuilder::new().create::<Svc>().map_err(iox)?;
+        Ok(Waiter { listener, waitset })
+    }
+
+    /// Sleeps until a notification or `timeout`, then drains the listener.
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        let guard = self
+            .waitset
+            .attach_notification(&self.listener)
+            .map_err(iox)?;
+        let mut woke = false;
+        let result = self
+            .waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&guard) {
+                        woke = true;
+                    }
+                    CallbackProgression::Stop
+                },
+                timeout,
+            )
+            .map_err(iox)?;
+        drop(guard);
+        let _ = self.listener.try_wait(|_| {});
+        Ok(match result {
+            iceoryx2::waitset::WaitSetRunResult::TerminationRequest
+            | iceoryx2::waitset::WaitSetRunResult::Interrupt => Wake::Terminate,
+            _ if woke => Wake::Event,
+            _ => Wake::Timeout,
+        })
+    }
+}
+
+/// iceoryx2 warns on every start that it runs with its default config; IOX2_LOG_LEVEL=Info
+/// brings its messages back.
+fn quiet() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+fn node(role: &str) -> Result<Node<Svc>, TransportError> {
+    quiet();
+    let name = NodeName::new(role).map_err(iox)?;
+    NodeBuilder::new().name(&name).create::<Svc>().map_err(iox)
+}
+
+fn name(s: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(s).map_err(iox)
+}
+
+type ChunkService = publish_subscribe::PortFactory<Svc, [f32], ChunkHeader>;
+type WeightsService = publish_subscribe::PortFactory<Svc, [f32], WeightsHeader>;
+type ControlService = request_response::PortFactory<Svc, [u8], (), [u8], ()>;
+type EventService = event::PortFactory<Svc>;
+
+/// The run's services, opened (learner, actors) or created (orchestrator).
+struct Services {
+    chunks: ChunkService,
+    weights: WeightsService,
+    control: ControlService,
+    learner_wake: EventService,
+    actor_wake: EventService,
+    orchestrator_wake: EventService,
+}
+
+impl Services {
+    /// Whether the run's orchestrator is still there (after clearing dead nodes' registrations).
+    fn orchestrator_alive(&self, node: &Node<Svc>) -> bool {
+        let _ = node.try_cleanup_dead_nodes();
+        self.control.dynamic_config().number_of_servers() > 0
+    }
+
+    fn create(node: &Node<Svc>, run: &str, limits: &Limits) -> Result<Services, TransportError> {
+        let n = limits.max_actors;
+        let nodes = n + 8;
+        let exists = |e: &dyn std::fmt::Debug| {
+            if format!("{e:?}").contains("AlreadyExists") {
+                TransportError::RunExists {
+                    run: run.to_string(),
+                }
+            } else {
+                TransportError::Iceoryx(format!("{e:?}"))
+            }
+        };
+        let event = |s: String, notifiers: usize, listeners: usize| {
+            node.service_builder(&name(&s)?)
+                .event()
+                .max_notifiers(notifiers)
+                .max_listeners(listeners)
+                .max_nodes(nodes)
+                .create()
+                .map_err(|e| exists(&e))
+        };
+        // The control service first: it claims the run's name, so a second `up` with a live
+        // run's name fails here before creating anything.
+        let control = node
+            .service_builder(&name(&services::control(run))?)
+            .request_response::<[u8], [u8]>()
+            .max_clients(n + 8)
+            .max_servers(1)
+            .max_nodes(nodes)
+            .max_active_requests_per_client(2)
+            .max_response_buffer_size(2)
+            .enable_safe_overflow_for_requests(false)
+            .enable_safe_overflow_for_responses(false)
+            .create()
+            .map_err(|e| exists(&e))?;
+        Ok(Services {
+            chunks: node
+                .service_builder(&name(&services::chunks(run))?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<ChunkHeader>()
+                .max_publishers(n)
+                .max_subscribers(2)
+                .max_nodes(nodes)
+                .subscriber_max_buffer_size(limits.chunk_buffer)
+                .subscriber_max_borrowed_samples(2)
+                .history_size(0)
+                .enable_safe_overflow(false)
+                .create()
+                .map_err(|e| exists(&e))?,
+            weights: node
+                .service_builder(&name(&services::weights(run))?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<WeightsHeader>()
+                .max_publishers(2)
+                .max_subscribers(n + 4)
+                .max_nodes(nodes)
+                .subscriber_max_buffer_size(2)
+                .subscriber_max_borrowed_samples(1)
+                .history_size(1)
+                // Only the newest snapshot matters: a slow actor must never block the learner.
+                .enable_safe_overflow(true)
+                .create()
+                .map_err(|e| exists(&e))?,
+            control,
+            learner_wake: event(services::learner_wake(run), n + 8, 4)?,
+            actor_wake: event(services::actor_wake(run), 8, n + 8)?,
+            orchestrator_wake: event(services::orchestrator_wake(run), n + 8, 2)?,
+        })
+    }
+
+    fn open(node: &Node<Svc>, run: &str) -> Result<Services, TransportError> {
+        let missing = |e: &dyn std::fmt::Debug| {
+            if format!("{e:?}").contains("DoesNotExist") {
+                TransportError::NoSuchRun {
+                    run: run.to_string(),
+                }
+            } else {
+                TransportError::Iceoryx(format!("{e:?}"))
+            }
+        };
+        let event = |s: String| {
+            node.service_builder(&name(&s)?)
+                .event()
+                .open()
+                .map_err(|e| missing(&e))
+        };
+        Ok(Services {
+            chunks: node
+                .service_builder(&name(&services::chunks(run))?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<ChunkHeader>()
+                .enable_safe_overflow(false)
+                .open()
+                .map_err(|e| missing(&e))?,
+            weights: node
+                .service_builder(&name(&services::weights(run))?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<WeightsHeader>()
+                .enable_safe_overflow(true)
+                .open()
+                .map_err(|e| missing(&e))?,
+            control: node
+                .service_builder(&name(&services::control(run))?)
+                .request_response::<[u8], [u8]>()
+                .enable_safe_overflow_for_requests(false)
+                .enable_safe_overflow_for_responses(false)
+                .open()
+                .map_err(|e| missing(&e))?,
+            learner_wake: event(services::learner_wake(run))?,
+            actor_wake: event(services::actor_wake(run))?,
+            orchestrator_wake: event(services::orchestrator_wake(run))?,
+        })
+    }
+}
+
+/// Which process a [`ClientPorts`] belongs to: whose wake-up events it listens to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    Learner,
+    Actor,
+    /// `orchestrator attach` and other one-shot clients (they share the actors' wake-ups).
+    Client,
+}
+
+/// A peer's control line: requests to the orchestrator and a waiter for its answers. Every
+/// process but the orchestrator starts with one; actors and the learner then join the data
+/// topics on top of it.
+pub struct ClientPorts {
+    node: Node<Svc>,
+    services: Services,
+    client: iceoryx2::port::client::Client<Svc, [u8], (), [u8], ()>,
+    notify_orchestrator: iceoryx2::port::notifier::Notifier<Svc>,
+    waiter: Waiter,
+}
+
+impl ClientPorts {
+    pub fn open(run: &str, side: Side) -> Result<ClientPorts, TransportError> {
+        let node = node(match side {
+            Side::Learner => "learner",
+            Side::Actor => "actor",
+            Side::Client => "client",
+        })?;
+        let services = Services::open(&node, run)?;
+        let client = services
+            .control
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox)?;
+        let notify_orchestrator = services
+            .orchestrator_wake
+            .notifier_builder()
+            .create()
+            .map_err(iox)?;
+        let wake = match side {
+            Side::Learner => &services.learner_wake,
+            Side::Actor | Side::Client => &services.actor_wake,
+        };
+        let waiter = Waiter::new(wake.listener_builder().create().map_err(iox)?)?;
+        Ok(ClientPorts {
+            node,
+            services,
+            client,
+            notify_orchestrator,
+            waiter,
+        })
+    }
+}
+
+impl Control for ClientPorts {
+    fn request(&self, req: &Request, timeout: Duration) -> Result<Response, TransportError> {
+        let bytes = encode(req);
+        let sample = self.client.loan_slice_uninit(bytes.len()).map_err(iox)?;
+        let pending = sample.write_from_slice(&bytes).send().map_err(iox)?;
+        self.notify_orchestrator.notify().map_err(iox)?;
+        let start = Instant::now();
+        let mut last_alive_check = Instant::now();
+        loop {
+            if let Some(response) = pending.receive().map_err(iox)? {
+                return decode(response.payload()).ok_or(TransportError::Undecodable);
+            }
+            let left = timeout.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Err(TransportError::Timeout(timeout));
+            }
+            if last_alive_check.elapsed() > Duration::from_secs(1) {
+                last_alive_check = Instant::now();
+                if !self.services.orchestrator_alive(&self.node) {
+                    return Err(TransportError::OrchestratorGone);
+                }
+            }
+            // Re-notify now and then: a notification sent before the server attached is lost.
+            // After SIGINT/SIGTERM the WaitSet returns at once, so poll: the exchange still
+            // completes (the orchestrator answers while it stops), and callers that want to
+            // stop check `termination_requested`.
+            if self.waiter.wait(left.min(Duration::from_millis(200)))? == Wake::Terminate {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            self.notify_orchestrator.notify().map_err(iox)?;
+        }
+    }
+
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        self.waiter.wait(timeout)
+    }
+
+    fn termination_requested(&self) -> bool {
+        self.node.wait(Duration::ZERO).is_err()
+    }
+}
+
+/// The learner's ports: a control line, the chunk subscriber and the weights publisher.
+pub struct LearnerPorts {
+    control: ClientPorts,
+    chunks: iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>,
+    weights: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
+    notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
+    /// This learner process; every snapshot it sends carries it.
+    pub instance: u64,
+}
+
+impl LearnerPorts {
+    /// Joins the data topics once welcomed. `instance` identifies this learner process.
+    pub fn join(control: ClientPorts, instance: u64) -> Result<LearnerPorts, TransportError> {
+        let s = &control.services;
+        // The buffer defaults to the service's: every chunk an actor may have in flight.
+        let chunks = s.chunks.subscriber_builder().create().map_err(iox)?;
+        let weights = s
+            .weights
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox)?;
+        let notify_actors = s.actor_wake.notifier_builder().create().map_err(iox)?;
+        Ok(LearnerPorts {
+            control,
+            chunks,
+            weights,
+            notify_actors,
+            instance,
+        })
+    }
+}
+
+impl Control for LearnerPorts {
+    fn request(&self, req: &Request, timeout: Duration) -> Result<Response, TransportError> {
+        self.control.request(req, timeout)
+    }
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        self.control.wait(timeout)
+    }
+    fn termination_requested(&self) -> bool {
+        self.control.termination_requested()
+    }
+}
+
+impl LearnerLink for LearnerPorts {
+    fn publish_weights(
+        &self,
+        snapshot: &PolicySnapshot,
+        round: u64,
+        steps_per_actor: u64,
+    ) -> Result<(), TransportError> {
+        // The handshake: actors holding these weights are known to the chunk subscriber.
+        self.chunks.update_connections().map_err(iox)?;
+        let header = codec::weights_header(snapshot, self.instance, round, steps_per_actor);
+        let mut sample = self
+            .weights
+            .loan_slice_uninit(header.payload_len())
+            .map_err(iox)?;
+        *sample.user_header_mut() = header;
+        codec::write_weights(snapshot, sample.payload_mut());
+        // SAFETY: write_weights wrote every element of the loaned slice (it checks the length).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(iox)?;
+        self.notify_actors.notify().map_err(iox)?;
+        Ok(())
+    }
+
+    fn receive_chunks(
+        &self,
+        rules: &ChunkRules,
+    ) -> Result<Vec<Result<ReceivedChunk, ChunkRejection>>, TransportError> {
+        let mut out = Vec::new();
+        while let Some(sample) = self.chunks.receive().map_err(iox)? {
+            out.push(codec::decode_chunk(
+                sample.user_header(),
+                sample.payload(),
+                rules,
+            ));
+        }
+        Ok(out)
+    }
+
+    fn refresh(&self) -> Result<(), TransportError> {
+        // New actors' chunk publishers first, then history for new weights subscribers.
+        self.chunks.update_connections().map_err(iox)?;
+        self.weights.update_connections().map_err(iox)?;
+        Ok(())
+    }
+}
+
+/// An actor's ports: a control line, the chunk publisher and the weights subscriber.
+pub struct ActorPorts {
+    control: ClientPorts,
+    chunks: iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>,
+    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
+    notify_learner: iceoryx2::port::notifier::Notifier<Svc>,
+}
+
+impl ActorPorts {
+    /// Joins the data topics once welcomed: the chunk publisher before the weights subscriber
+    /// (the handshake).
+    pub fn join(control: ClientPorts) -> Result<ActorPorts, TransportError> {
+        let s = &control.services;
+        let chunks = s
+            .chunks
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(iox)?;
+        let weights = s
+            .weights
+            .subscriber_builder()
+            .buffer_size(2)
+            .history_request(1)
+            .create()
+            .map_err(iox)?;
+        let notify_learner = s.learner_wake.notifier_builder().create().map_err(iox)?;
+        Ok(ActorPorts {
+            control,
+            chunks,
+            weights,
+            notify_learner,
+        })
+    }
+}
+
+impl Control for ActorPorts {
+    fn request(&self, req: &Request, timeout: Duration) -> Result<Response, TransportError> {
+        self.control.request(req, timeout)
+    }
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        self.control.wait(timeout)
+    }
+    fn termination_requested(&self) -> bool {
+        self.control.termination_requested()
+    }
+}
+
+impl ActorLink for ActorPorts {
+    fn publish_chunk(&self, r: &Rollout, header: ChunkHeader) -> Result<(), TransportError> {
+        let header = codec::chunk_header(r, header);
+        let l = ChunkLayout::of(&header);
+        let mut sample = self.chunks.loan_slice_uninit(l.len).map_err(iox)?;
+        *sample.user_header_mut() = header;
+        codec::write_chunk(r, &l, sample.payload_mut());
+        // SAFETY: write_chunk wrote every element of the loaned slice (it checks each segment).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(iox)?;
+        self.notify_learner.notify().map_err(iox)?;
+        Ok(())
+    }
+
+    fn latest_weights(&self) -> Result<Option<ReceivedWeights>, String> {
+        let mut newest = None;
+        while let Some(sample) = self.weights.receive().map_err(|e| format!("{e:?}"))? {
+            newest = Some(codec::decode_weights(
+                sample.user_header(),
+                sample.payload(),
+            )?);
+        }
+        Ok(newest)
+    }
+}
+
+/// A request as the orchestrator sees it, with the means to answer.
+pub struct IncomingRequest<'a> {
+    active: iceoryx2::active_request::ActiveRequest<Svc, [u8], (), [u8], ()>,
+    ports: &'a OrchestratorPorts,
+}
+
+impl IncomingRequest<'_> {
+    /// The request, or `None` when it does not decode (a peer of another build).
+    pub fn request(&self) -> Option<Request> {
+        decode(self.active.payload())
+    }
+
+    /// Answers, then wakes the learner (`Some(true)`), the actors and clients (`Some(false)`),
+    /// or both (`None`: the asker is unknown).
+    pub fn respond(
+        self,
+        response: &Response,
+        to_learner: Option<bool>,
+    ) -> Result<(), TransportError> {
+        let bytes = encode(response);
+        let sample = self.active.loan_slice_uninit(bytes.len()).map_err(iox)?;
+        sample.write_from_slice(&bytes).send().map_err(iox)?;
+        if to_learner != Some(false) {
+            self.ports.notify_learner.notify().map_err(iox)?;
+        }
+        if to_learner != Some(true) {
+            self.ports.notify_actors.notify().map_err(iox)?;
+        }
+        Ok(())
+    }
+}
+
+/// The orchestrator's side: it creates (and so owns) every service of the run.
+pub struct OrchestratorPorts {
+    node: Node<Svc>,
+    _services: Services,
+    server: iceoryx2::port::server::Server<Svc, [u8], (), [u8], ()>,
+    notify_learner: iceoryx2::port::notifier::Notifier<Svc>,
+    notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
+    waiter: Waiter,
+}
+
+impl OrchestratorPorts {
+    /// Creates run `run`'s services; [`TransportError::RunExists`] when a live run has the name.
+    pub fn create(run: &str, limits: &Limits) -> Result<OrchestratorPorts, TransportError> {
+        let node = node("orchestrator")?;
+        let services = Services::create(&node, run, limits)?;
+        let server = services
+            .control
+            .server_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox)?;
+        let notify_learner = services
+            .learner_wake
+            .notifier_builder()
+            .create()
+            .map_err(iox)?;
+        let notify_actors = services
+            .actor_wake
+            .notifier_builder()
+            .create()
+            .map_err(iox)?;
+        let waiter = Waiter::new(
+            services
+                .orchestrator_wake
+                .listener_builder()
+                .create()
+                .map_err(iox)?,
+        )?;
+        Ok(OrchestratorPorts {
+            node,
+            _services: services,
+            server,
+            notify_learner,
+            notify_actors,
+            waiter,
+        })
+    }
+
+    /// The next request waiting, if any.
+    pub fn next_request(&self) -> Result<Option<IncomingRequest<'_>>, TransportError> {
+        Ok(self
+            .server
+            .receive()
+            .map_err(iox)?
+            .map(|active| IncomingRequest {
+                active,
+                ports: self,
+            }))
+    }
+
+    pub fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        self.waiter.wait(timeout)
+    }
+
+    /// Removes what dead processes left behind, so survivors never block on them.
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        let state = self.node.try_cleanup_dead_nodes();
+        state.cleanups as usize
+    }
+}
+
+/// Removes stale resources of dead nodes on this machine (any run); returns how many nodes.
+pub fn cleanup_stale() -> Result<usize, TransportError> {
+    quiet();
+    let mut removed = 0;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(iox)?;
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
