@@ -409,3 +409,102 @@ pub fn assert_events_match_metrics(run_dir: &Path) {
         }
     }
 }
+
+/// How long any one test process may run before its watchdog kills it.
+pub const WATCHDOG: std::time::Duration = std::time::Duration::from_secs(120);
+
+/// One `orchestrator up` of a test: its run id, run dir and a log of the orchestrator's stderr.
+pub struct Run {
+    pub id: String,
+    pub dir: std::path::PathBuf,
+    _tmp: TempDir,
+}
+
+impl Run {
+    pub fn new(name: &str) -> Run {
+        let tmp = TempDir::new(name);
+        let dir = tmp.path().join("run");
+        Run {
+            id: run_id(name),
+            dir,
+            _tmp: tmp,
+        }
+    }
+
+    pub fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
+        let mut cmd = std::process::Command::new(bin("orchestrator"));
+        cmd.args([
+            "up",
+            "--task",
+            "Hopper",
+            "--actors",
+            &actors.to_string(),
+            "--total-steps",
+            &total.to_string(),
+        ])
+        .args([
+            "--name",
+            &self.id,
+            "--run-dir",
+            self.dir.to_str().expect("utf8"),
+        ])
+        .args([
+            "--set",
+            "rollout_len=1024",
+            "--set",
+            "chunk_len=256",
+            "--set",
+            "batch_size=256",
+        ])
+        .args(extra)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(self.dir.with_extension("log")).expect("log file"));
+        Guarded(cmd.spawn().expect("spawn orchestrator"))
+    }
+
+    pub fn summary(&self) -> serde_json::Value {
+        let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
+        serde_json::from_str(&text).expect("summary json")
+    }
+
+    pub fn token_file(&self) -> std::path::PathBuf {
+        self.dir.join("token")
+    }
+
+    pub fn token(&self) -> String {
+        std::fs::read_to_string(self.token_file()).expect("the run token")
+    }
+
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.with_extension("log")).unwrap_or_default()
+    }
+
+    /// metrics.csv's global_step rises strictly, row by row (across restarts and resumes), and
+    /// ends at `total`.
+    pub fn assert_steps_rise_to(&self, total: u64) {
+        let (header, rows) = read_metrics(&self.dir.join("metrics.csv"));
+        let steps: Vec<f64> = rows
+            .iter()
+            .map(|r| field(&header, r, "global_step"))
+            .collect();
+        assert!(
+            steps.windows(2).all(|w| w[1] > w[0]),
+            "global_step must rise strictly: {steps:?}"
+        );
+        assert_eq!(*steps.last().expect("rows"), total as f64);
+    }
+
+    /// Waits until metrics.csv has at least `rows` rows.
+    pub fn wait_rows(&self, rows: usize) {
+        let start = std::time::Instant::now();
+        while start.elapsed() < WATCHDOG {
+            if let Ok(text) = std::fs::read_to_string(self.dir.join("metrics.csv"))
+                && text.lines().count() > rows
+            {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        panic!("metrics.csv never reached {rows} rows:\n{}", self.log());
+    }
+}

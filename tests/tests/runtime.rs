@@ -7,106 +7,10 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, TempDir, bin, field, iceoryx_files, pgrep, pkill, read_metrics, run_id,
+    Guarded, Run, TempDir, WATCHDOG, bin, field, iceoryx_files, pgrep, pkill, read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-const WATCHDOG: Duration = Duration::from_secs(120);
-
-struct Run {
-    id: String,
-    dir: std::path::PathBuf,
-    _tmp: TempDir,
-}
-
-impl Run {
-    fn new(name: &str) -> Run {
-        let tmp = TempDir::new(name);
-        let dir = tmp.path().join("run");
-        Run {
-            id: run_id(name),
-            dir,
-            _tmp: tmp,
-        }
-    }
-
-    fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
-        let mut cmd = Command::new(bin("orchestrator"));
-        cmd.args([
-            "up",
-            "--task",
-            "Hopper",
-            "--actors",
-            &actors.to_string(),
-            "--total-steps",
-            &total.to_string(),
-        ])
-        .args([
-            "--name",
-            &self.id,
-            "--run-dir",
-            self.dir.to_str().expect("utf8"),
-        ])
-        .args([
-            "--set",
-            "rollout_len=1024",
-            "--set",
-            "chunk_len=256",
-            "--set",
-            "batch_size=256",
-        ])
-        .args(extra)
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(self.dir.with_extension("log")).expect("log file"));
-        Guarded(cmd.spawn().expect("spawn orchestrator"))
-    }
-
-    fn summary(&self) -> serde_json::Value {
-        let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
-        serde_json::from_str(&text).expect("summary json")
-    }
-
-    fn token_file(&self) -> std::path::PathBuf {
-        self.dir.join("token")
-    }
-
-    fn token(&self) -> String {
-        std::fs::read_to_string(self.token_file()).expect("the run token")
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.with_extension("log")).unwrap_or_default()
-    }
-
-    /// metrics.csv's global_step rises strictly, row by row (across restarts and resumes), and
-    /// ends at `total`.
-    fn assert_steps_rise_to(&self, total: u64) {
-        let (header, rows) = read_metrics(&self.dir.join("metrics.csv"));
-        let steps: Vec<f64> = rows
-            .iter()
-            .map(|r| field(&header, r, "global_step"))
-            .collect();
-        assert!(
-            steps.windows(2).all(|w| w[1] > w[0]),
-            "global_step must rise strictly: {steps:?}"
-        );
-        assert_eq!(*steps.last().expect("rows"), total as f64);
-    }
-
-    /// Waits until metrics.csv has at least `rows` rows.
-    fn wait_rows(&self, rows: usize) {
-        let start = Instant::now();
-        while start.elapsed() < WATCHDOG {
-            if let Ok(text) = std::fs::read_to_string(self.dir.join("metrics.csv"))
-                && text.lines().count() > rows
-            {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        panic!("metrics.csv never reached {rows} rows:\n{}", self.log());
-    }
-}
 
 fn lock() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
@@ -394,6 +298,10 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("already live"));
+    assert!(
+        !other.path().join("r").exists(),
+        "a refused up leaves no file behind"
+    );
     pkill(
         "-TERM",
         &format!(

@@ -1,0 +1,311 @@
+//! What a peer, a user or the filesystem can do to a live run, each on the real binaries: the run
+//! goes on, or stops with a checkpoint, the model, a one-line reason and a documented exit code.
+//! One test at a time (a run is what 2 cores hold).
+
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use integration_tests::{Guarded, Run, TempDir, WATCHDOG, bin, field, pkill, read_metrics};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn lock() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn rows(run: &Run) -> usize {
+    read_metrics(&run.dir.join("metrics.csv")).1.len()
+}
+
+fn signal(sig: &str, pid: u32) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "kill {sig} {pid}");
+}
+
+/// A peer started by hand in another shell, with the run's token.
+fn by_hand(run: &Run, bin_name: &str, args: &[&str]) -> std::process::Output {
+    Command::new(bin(bin_name))
+        .args(["--run", &run.id, "--token-file"])
+        .arg(run.dir.join("token"))
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .expect("spawn")
+}
+
+#[test]
+fn a_frozen_actor_is_evicted_and_the_others_carry_the_run() {
+    let _one = lock();
+    let run = Run::new("sigstop-actor");
+    let mut child = run.start(2, 80 * 1024, &["--set", "lease_s=1"]);
+    run.wait_rows(2);
+    assert!(
+        pkill("-STOP", &format!("actor --run {} --index 1", run.id)),
+        "actor 1 not found"
+    );
+    // After one lease (1 s) actor 1 is evicted; from then on the run must move without it.
+    std::thread::sleep(Duration::from_millis(2000));
+    let (a, t) = (rows(&run), Instant::now());
+    std::thread::sleep(Duration::from_millis(2500));
+    let b = rows(&run);
+    pkill("-CONT", &format!("actor --run {} --index 1", run.id));
+    assert!(
+        b > a,
+        "no iteration in {:?} while actor 1 was stopped ({a} rows)",
+        t.elapsed()
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["evictions"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert!(s["actor_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert_eq!(s["completed"], true);
+    assert!(
+        run.log().contains("showed no sign of life"),
+        "{}",
+        run.log()
+    );
+    run.assert_steps_rise_to(80 * 1024);
+}
+
+#[test]
+fn a_second_actor_for_a_held_index_and_a_wrong_token_are_refused() {
+    let _one = lock();
+    let run = Run::new("dup-actor");
+    let mut child = run.start(2, 40 * 1024, &[]);
+    run.wait_rows(1);
+    // Index 0 is the orchestrator's own actor.
+    let out = by_hand(&run, "actor", &["--index", "0"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a second actor 0 was let in");
+    assert!(
+        err.contains("index 0 is supervised by the orchestrator"),
+        "{err}"
+    );
+    // A hand-started actor holds index 7; a second one for it is refused, naming the holder.
+    let mut first = Guarded(
+        Command::new(bin("actor"))
+            .args(["--run", &run.id, "--index", "7", "--token-file"])
+            .arg(run.dir.join("token"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("actor 7"),
+    );
+    let start = Instant::now();
+    let second = loop {
+        std::thread::sleep(Duration::from_millis(300));
+        let out = by_hand(&run, "actor", &["--index", "7"]);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        if err.contains("actor 7 is held by instance") || start.elapsed() > Duration::from_secs(20)
+        {
+            break (out.status, err);
+        }
+    };
+    assert!(
+        !second.0.success() && second.1.contains("pid"),
+        "{}",
+        second.1
+    );
+    // Another run's token.
+    let other = TempDir::new("dup-actor-token");
+    std::fs::write(
+        other.path().join("token"),
+        "0123456789abcdef0123456789abcdef",
+    )
+    .expect("token");
+    let out = Command::new(bin("actor"))
+        .args(["--run", &run.id, "--token-file"])
+        .arg(other.path().join("token"))
+        .output()
+        .expect("actor");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("wrong run token"),
+        "{err}"
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    first.wait_for(Duration::from_secs(20));
+    let s = run.summary();
+    assert!(s["hellos_refused"].as_u64().unwrap_or(0) >= 3, "{s}");
+    let chunks = |i: &str| s["chunks_per_actor"][i].as_u64().unwrap_or(0);
+    assert!(
+        chunks("0").abs_diff(chunks("1")) <= 4,
+        "actor 0 and 1 contributed alike: {s}"
+    );
+    assert_eq!(s["completed"], true);
+}
+
+#[test]
+fn a_learner_started_by_hand_is_refused_and_the_run_is_undisturbed() {
+    let _one = lock();
+    let run = Run::new("dup-learner");
+    let mut child = run.start(1, 20 * 1024, &[]);
+    run.wait_rows(1);
+    let out = by_hand(&run, "learner", &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a second learner was let in");
+    assert!(err.contains("started by hand"), "{err}");
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert_eq!(s["iterations_redone"], 0, "{s}");
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    assert!(s["hellos_refused"].as_u64().unwrap_or(0) >= 1, "{s}");
+    run.assert_steps_rise_to(20 * 1024);
+}
+
+#[test]
+fn a_run_whose_every_actor_is_given_up_stops_with_exit_3_and_keeps_checkpoint_and_model() {
+    let _one = lock();
+    let run = Run::new("give-up");
+    let mut child = run.start(1, 400 * 1024, &[]);
+    run.wait_rows(1);
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = child.0.try_wait().expect("try_wait") {
+            break status;
+        }
+        assert!(
+            start.elapsed() < WATCHDOG,
+            "the run never stopped:\n{}",
+            run.log()
+        );
+        pkill("-KILL", &format!("actor --run {} --index 0", run.id));
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(status.code(), Some(3), "{}", run.log());
+    assert!(
+        run.log().contains("every actor was given up"),
+        "{}",
+        run.log()
+    );
+    assert!(run.dir.join("checkpoint.bin").is_file());
+    assert!(run.dir.join("model.safetensors").is_file());
+    let s = run.summary();
+    assert_eq!(s["actors_given_up"], serde_json::json!([0]));
+    assert_eq!(s["completed"], false);
+    assert!(s["stopped"]["failed"].is_string(), "{s}");
+}
+
+#[test]
+fn sigterm_inside_a_long_update_leaves_checkpoint_and_model_and_resume_completes() {
+    let _one = lock();
+    let run = Run::new("term-update");
+    let slow = [
+        "--set",
+        "n_updates_per_iteration=100",
+        "--set",
+        "checkpoint_every=1000",
+    ];
+    let mut child = run.start(2, 100 * 1024, &slow);
+    run.wait_rows(1);
+    // Iterations are mostly update now; no checkpoint exists before the stop writes one.
+    std::thread::sleep(Duration::from_millis(150));
+    assert!(!run.dir.join("checkpoint.bin").exists());
+    let t = Instant::now();
+    signal("-TERM", child.0.id());
+    let status = child.wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(1), "{}", run.log());
+    assert!(
+        t.elapsed() < Duration::from_secs(10),
+        "stopping took {:?}",
+        t.elapsed()
+    );
+    assert!(run.dir.join("checkpoint.bin").is_file(), "{}", run.log());
+    assert!(run.dir.join("model.safetensors").is_file(), "{}", run.log());
+    assert_eq!(run.summary()["stopped"], "signal");
+    let done = rows(&run) as u64;
+    let total = (done + 2) * 1024;
+    let mut resumed = Guarded(
+        Command::new(bin("orchestrator"))
+            .args(["up", "--resume"])
+            .arg(&run.dir)
+            .args(["--total-steps", &total.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("resume"),
+    );
+    assert!(resumed.wait_for(WATCHDOG).success(), "resume failed");
+    run.assert_steps_rise_to(total);
+}
+
+#[test]
+fn resuming_a_finished_run_with_more_steps_replans_the_lr_schedule() {
+    let _one = lock();
+    let run = Run::new("extend");
+    assert!(
+        run.start(1, 2 * 1024, &[]).wait_for(WATCHDOG).success(),
+        "{}",
+        run.log()
+    );
+    let out = Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(&run.dir)
+        .args(["--total-steps", "4096"])
+        .output()
+        .expect("resume");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    assert_eq!(rows.len(), 4);
+    // Iteration i of N = 4 anneals lr 3e-4 → 0 as 3e-4 · (1 − i/4): iterations 2 and 3 train.
+    for (row, want) in rows[2..].iter().zip([1.5e-4, 0.75e-4]) {
+        let lr = field(&header, row, "lr");
+        assert!((lr - want).abs() < 1e-12, "lr {lr}, want {want}");
+    }
+    assert!(run.dir.join("config.toml").is_file());
+    let config = std::fs::read_to_string(run.dir.join("config.toml")).expect("config");
+    assert!(config.contains("total_timesteps = 4096"), "{config}");
+}
+
+#[test]
+fn an_attach_the_orchestrator_cannot_serve_is_refused_and_the_run_goes_on() {
+    let _one = lock();
+    let run = Run::new("attach-nolog");
+    let mut child = run.start(1, 40 * 1024, &[]);
+    run.wait_rows(1);
+    // A directory where actor 1's log file belongs: it cannot be opened.
+    std::fs::create_dir_all(run.dir.join("logs/actor-1.log")).expect("plant");
+    let t = Instant::now();
+    let out = Command::new(bin("orchestrator"))
+        .args(["attach", "--run", &run.id, "--actors", "1", "--token-file"])
+        .arg(run.dir.join("token"))
+        .output()
+        .expect("attach");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("cannot start actor 1"), "{err}");
+    assert!(
+        t.elapsed() < Duration::from_secs(10),
+        "attach took {:?}",
+        t.elapsed()
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["errors"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert_eq!(s["completed"], true);
+}
+
+#[test]
+fn three_actors_train_on_exactly_rollout_len_samples_per_iteration() {
+    let _one = lock();
+    let run = Run::new("three-actors");
+    // 1024 over 3 actors: shares of 342 make 1026 steps, cut to 1024.
+    assert!(
+        run.start(3, 6 * 1024, &[]).wait_for(WATCHDOG).success(),
+        "{}",
+        run.log()
+    );
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(field(&header, row, "global_step") as usize, (i + 1) * 1024);
+        assert_eq!(field(&header, row, "chunks_invalid"), 0.0);
+    }
+}
