@@ -595,8 +595,75 @@ fn shutdown(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{ChunkSeqs, trim};
+    use super::{ChunkSeqs, Gather, trim};
+    use crate::ppo::Learner;
     use policy::rollout::Rollout;
+    use protocol::config::PpoConfig;
+    use protocol::wire::ChunkHeader;
+    use transport::ReceivedChunk;
+
+    fn chunk(actor: u32, instance: u64, seq: u64, round: u64) -> ReceivedChunk {
+        ReceivedChunk {
+            header: ChunkHeader {
+                actor,
+                actor_instance: instance,
+                learner_instance: 99,
+                policy_version: round,
+                seq,
+                round,
+                ..ChunkHeader::default()
+            },
+            rollout: stream(actor, 8),
+        }
+    }
+
+    #[test]
+    fn chunks_are_admitted_only_from_live_members_and_for_a_usable_round() {
+        for lag in [0, 1] {
+            let config = PpoConfig {
+                max_policy_lag: lag,
+                ..PpoConfig::default()
+            };
+            let mut learner = Learner::new(&config, 1, 1);
+            learner.iteration = 3;
+            let mut g = Gather::new(&config, 99, &learner, 2);
+            g.members.insert(10, 0);
+            g.members.insert(11, 1);
+            g.admit(chunk(0, 10, 0, 3), &learner);
+            assert_eq!(g.have(), 8, "a member's chunk of this round");
+            g.admit(chunk(0, 10, 0, 3), &learner);
+            assert_eq!((g.have(), g.invalid), (8, 1), "the same seq twice");
+            g.admit(chunk(2, 12, 0, 3), &learner);
+            g.admit(chunk(0, 11, 1, 3), &learner);
+            assert_eq!(
+                g.invalid, 3,
+                "no member, and a member's instance under another index"
+            );
+            g.admit(chunk(1, 11, 2, 2), &learner);
+            assert_eq!(g.stale, 1, "an older round");
+            let mut other = chunk(1, 11, 3, 3);
+            other.header.learner_instance = 98;
+            g.admit(other, &learner);
+            assert_eq!(g.stale, 2, "another learner's weights");
+            g.admit(chunk(1, 11, 4, 4), &learner);
+            g.admit(chunk(1, 11, 5, 5), &learner);
+            let next = g.pending.get(&4).map_or(0, Vec::len);
+            if lag == 0 {
+                assert_eq!((g.invalid, next), (5, 0), "no round after this one is out");
+            } else {
+                assert_eq!(
+                    (g.invalid, next),
+                    (4, 1),
+                    "the next round is out; the one after not"
+                );
+            }
+            g.next_round(2);
+            assert!(
+                g.pending.keys().all(|&r| r >= 4),
+                "older rounds are dropped"
+            );
+        }
+    }
 
     #[test]
     fn a_chunk_seq_is_accepted_once_per_actor_process() {

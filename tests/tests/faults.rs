@@ -309,3 +309,24 @@ fn three_actors_train_on_exactly_rollout_len_samples_per_iteration() {
         assert_eq!(field(&header, row, "chunks_invalid"), 0.0);
     }
 }
+
+#[test]
+fn a_frozen_learner_is_evicted_and_restarted_from_its_checkpoint() {
+    let _one = lock();
+    let run = Run::new("sigstop-learner");
+    let mut child = run.start(2, 40 * 1024, &["--set", "lease_s=1"]);
+    run.wait_rows(2);
+    assert!(
+        pkill("-STOP", &format!("learner --run {}", run.id)),
+        "learner not found"
+    );
+    std::thread::sleep(Duration::from_millis(3000));
+    // Killed by the orchestrator by now; if not, the run would stay frozen.
+    pkill("-CONT", &format!("learner --run {}", run.id));
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["evictions"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert!(s["learner_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert!(run.log().contains("the learner (instance"), "{}", run.log());
+    run.assert_steps_rise_to(40 * 1024);
+}
