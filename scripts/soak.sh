@@ -6,12 +6,16 @@
 #                                                #   without faults on seeds 1-3 (the faulted run
 #                                                #   must be within 2 std of them). Default 4M steps
 #                                                #   (~3.5 min per run, ~13 min in all).
+#   scripts/soak.sh hang   [OUT] [TOTAL_STEPS]   # 4 actors, lease_s = 3; SIGSTOPs a random actor
+#                                                #   every 6-10 s for 1-6 s (shorter and longer
+#                                                #   than the lease) and the learner once for 6 s;
+#                                                #   then the chaos soak's checks. Default 2M steps.
 #   scripts/soak.sh memory [OUT] [TOTAL_STEPS]   # 2 actors, 10M steps; RSS of every process
 #                                                #   sampled every 10 s, start vs end.
 #
 # Each prints its figures and ends with PASS or FAIL (exit 1). Build first: make build.
 set -euo pipefail
-mode=${1:?usage: soak.sh chaos|memory [OUT] [TOTAL_STEPS]}
+mode=${1:?usage: soak.sh chaos|hang|memory [OUT] [TOTAL_STEPS]}
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 bin="$root/target/release/orchestrator"
 [ -x "$bin" ] || { echo "soak: build first (make build)" >&2; exit 1; }
@@ -39,21 +43,69 @@ if not s["completed"]: bad.append("not completed")
 if s["iterations"] != total // rollout: bad.append(f"{s['iterations']} iterations, want {total // rollout}")
 if any(b <= a for a, b in zip(steps, steps[1:])): bad.append("global_step not strictly rising")
 if any(b <= a for a, b in zip(its, its[1:])): bad.append("an iteration has two rows")
-# A row after a gap covers the missing iterations too; otherwise each iteration is one rollout
-# (a round that stalled on a dead actor may be topped up to at most actors x chunk_len more).
+# A row after a gap covers the missing iterations too; each iteration trains on exactly one
+# rollout, whatever the faults.
 per = [n / (b - a) for n, a, b in zip(sizes, [0] + its, its)]
-if any(p < rollout or p > rollout + actors * chunk for p in per):
-    bad.append(f"iteration sizes outside [{rollout}, {rollout + actors * chunk}]: {sorted(set(per))}")
+if any(p != rollout for p in per):
+    bad.append(f"iteration sizes other than {rollout}: {sorted(set(per))}")
 if "duplicate chunk" in logs: bad.append("the learner saw a duplicate chunk")
 print(json.dumps({"dir": d, "final_return": round(s["final_episode_return_mean"], 1),
                   "wall_s": round(s["wall_s"], 1), "iterations": s["iterations"],
                   "global_step": steps[-1], "steps_beyond_rollouts": steps[-1] - rollout * its[-1],
                   "rows_missing": gaps, "actor_restarts": s["actor_restarts"],
                   "learner_restarts": s["learner_restarts"], "iterations_redone": s["iterations_redone"],
-                  "chunks_stale": s["chunks_stale"], "actors_given_up": s["actors_given_up"]}))
+                  "chunks_stale": s["chunks_stale"], "chunks_invalid": s["chunks_invalid"],
+                  "evictions": s["evictions"], "actors_given_up": s["actors_given_up"]}))
 if bad:
     print("FAIL: " + "; ".join(bad)); sys.exit(1)
 PY
+}
+
+# faulted_done PID OUT START BEFORE WHAT: waits for the faulted run, then checks its exit status,
+# that it left no iceoryx2 file (against the list BEFORE it started) and its metrics.
+faulted_done() {
+  local run=$1 out=$2 start=$3 before=$4 what=$5 status=0 fail=0 after leftover
+  wait "$run" || status=$?
+  sleep 2
+  after=$(iox_files)
+  leftover=$(comm -13 <(echo "$before") <(echo "$after") | grep -c . || true)
+  echo "soak: faulted run exited $status after $(( $(date +%s) - start ))s: $what; $leftover new iceoryx2 files left"
+  [ "$status" -eq 0 ] || fail=1
+  [ "$leftover" -eq 0 ] || { echo "FAIL: iceoryx2 files left behind:"; comm -13 <(echo "$before") <(echo "$after"); fail=1; }
+  check_run "$out/faults" || fail=1
+  return "$fail"
+}
+
+# against_clean OUT TOTAL: the faulted run OUT/faults against the same run without faults on
+# seeds 1-3: faults make a run another sample of the same training (as another seed is), and
+# Hopper's final return varies a lot from seed to seed.
+against_clean() {
+  local out=$1 total=$2 fail=0
+  for seed in 1 2 3; do
+    "$bin" up --actors 4 --task Hopper --seed "$seed" --total-steps "$total" \
+      --name "clean-$stamp-s$seed" --run-dir "$out/clean-s$seed" >"$out/clean-s$seed.out" 2>&1 || fail=1
+    check_run "$out/clean-s$seed" || fail=1
+  done
+  python3 - "$out" <<'PY' || fail=1
+import json, statistics, sys
+out = sys.argv[1]
+f = json.load(open(f"{out}/faults/summary.json"))
+clean = [json.load(open(f"{out}/clean-s{s}/summary.json")) for s in (1, 2, 3)]
+rf = f["final_episode_return_mean"]
+rc = [c["final_episode_return_mean"] for c in clean]
+mean, std = statistics.mean(rc), statistics.stdev(rc)
+# Within noise: at most two standard deviations of the clean seeds from their mean (the std
+# floored at 10% of the mean, so three close seeds don't make the band vanish).
+band = 2 * max(std, 0.1 * abs(mean))
+ok = abs(rf - mean) <= band
+print(f"soak: final return with faults {rf:.1f} (seed 1); without faults, seeds 1-3: "
+    f"{', '.join(f'{r:.1f}' for r in rc)} (mean {mean:.1f}, sample std {std:.1f}); "
+    f"{(rf - mean) / max(std, 1e-9):+.2f} std from their mean; "
+    f"wall {f['wall_s']:.0f}s against {clean[0]['wall_s']:.0f}s for seed 1 without faults: "
+    f"{'within noise' if ok else 'OUTSIDE NOISE'} (|faulted - mean| <= {band:.0f})")
+sys.exit(0 if ok else 1)
+PY
+  return "$fail"
 }
 
 case "$mode" in
@@ -90,16 +142,8 @@ chaos)
     fi
     recent[$k]="${keep[*]}"
   done
-  status=0; wait "$run" || status=$?
-  fault_s=$(( $(date +%s) - start ))
-  sleep 2
-  after=$(iox_files)
-  leftover=$(comm -13 <(echo "$before") <(echo "$after") | grep -c . || true)
-  echo "soak: faulted run exited $status after ${fault_s}s: $actor_kills actor kills, $learner_kills learner kills; $leftover new iceoryx2 files left"
   fail=0
-  [ "$status" -eq 0 ] || fail=1
-  [ "$leftover" -eq 0 ] || { echo "FAIL: iceoryx2 files left behind:"; comm -13 <(echo "$before") <(echo "$after"); fail=1; }
-  check_run "$out/faults" || fail=1
+  faulted_done "$run" "$out" "$start" "$before" "$actor_kills actor kills, $learner_kills learner kills" || fail=1
   python3 - "$out/faults/summary.json" "$actor_kills" "$learner_kills" <<'PY' || fail=1
 import json, sys
 s = json.load(open(sys.argv[1])); a, l = int(sys.argv[2]), int(sys.argv[3])
@@ -110,32 +154,57 @@ PY
   logged=$(grep -c "exited (signal: 9" "$out/faults.out" || true)
   echo "soak: kills logged by the orchestrator: $logged"
   [ "$logged" -eq $((actor_kills + learner_kills)) ] || { echo "FAIL: $logged kills logged, $((actor_kills + learner_kills)) made"; fail=1; }
-  # The same run without faults, on seeds 1-3: faults make a run another sample of the same
-  # training (as another seed is), and Hopper's final return varies a lot from seed to seed.
-  for seed in 1 2 3; do
-    "$bin" up --actors 4 --task Hopper --seed "$seed" --total-steps "$total" \
-      --name "clean-$stamp-s$seed" --run-dir "$out/clean-s$seed" >"$out/clean-s$seed.out" 2>&1 || fail=1
-    check_run "$out/clean-s$seed" || fail=1
+  against_clean "$out" "$total" || fail=1
+  [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
+  ;;
+hang)
+  out=${2:-"$root/runs/soak/hang-$stamp"}
+  total=${3:-2000000}
+  lease=3
+  mkdir -p "$out"
+  before=$(iox_files)
+  name="hang-$stamp"
+  "$bin" up --actors 4 --task Hopper --seed 1 --total-steps "$total" --name "$name" \
+    --set lease_s=$lease --run-dir "$out/faults" >"$out/faults.out" 2>&1 &
+  run=$!
+  stops=0; short=0; long=0; stopped_s=0; learner_stops=0
+  start=$(date +%s)
+  while kill -0 "$run" 2>/dev/null; do
+    sleep $((6 + RANDOM % 5))
+    step=$(tail -n 1 "$out/faults/metrics.csv" 2>/dev/null | cut -d, -f2)
+    [[ "$step" =~ ^[0-9]+$ ]] || step=0
+    if [ "$learner_stops" -eq 0 ] && [ "$step" -gt $((total / 2)) ]; then
+      # The learner, once, for twice the lease: it must be evicted and restarted.
+      if pkill -STOP -f "learner --run $name"; then
+        learner_stops=1; echo "soak: t=$(( $(date +%s) - start ))s SIGSTOP learner for $((2 * lease)) s"
+        sleep $((2 * lease)); pkill -CONT -f "learner --run $name" || true
+      fi
+      continue
+    fi
+    # A random actor, for 1-6 s: up to 2 s the lease holds (no eviction), from 4 s it cannot.
+    k=$((RANDOM % 4)); d=$((1 + RANDOM % 6))
+    if pkill -STOP -f "actor --run $name --index $k\$"; then
+      stops=$((stops + 1)); stopped_s=$((stopped_s + d))
+      [ "$d" -le $((lease - 1)) ] && short=$((short + 1))
+      [ "$d" -ge $((lease + 1)) ] && long=$((long + 1))
+      echo "soak: t=$(( $(date +%s) - start ))s SIGSTOP actor $k for ${d} s"
+      sleep "$d"; pkill -CONT -f "actor --run $name --index $k\$" || true
+    fi
   done
-  python3 - "$out" <<'PY' || fail=1
-import json, statistics, sys
-out = sys.argv[1]
-f = json.load(open(f"{out}/faults/summary.json"))
-clean = [json.load(open(f"{out}/clean-s{s}/summary.json")) for s in (1, 2, 3)]
-rf = f["final_episode_return_mean"]
-rc = [c["final_episode_return_mean"] for c in clean]
-mean, std = statistics.mean(rc), statistics.stdev(rc)
-# Within noise: at most two standard deviations of the clean seeds from their mean (the std
-# floored at 10% of the mean, so three close seeds don't make the band vanish).
-band = 2 * max(std, 0.1 * abs(mean))
-ok = abs(rf - mean) <= band
-print(f"soak: final return with faults {rf:.1f} (seed 1); without faults, seeds 1-3: "
-      f"{', '.join(f'{r:.1f}' for r in rc)} (mean {mean:.1f}, sample std {std:.1f}); "
-      f"{(rf - mean) / max(std, 1e-9):+.2f} std from their mean; "
-      f"wall {f['wall_s']:.0f}s against {clean[0]['wall_s']:.0f}s for seed 1 without faults: "
-      f"{'within noise' if ok else 'OUTSIDE NOISE'} (|faulted - mean| <= {band:.0f})")
+  fail=0
+  faulted_done "$run" "$out" "$start" "$before" "$stops actor stops ($short within the lease, $long past it, ${stopped_s} s stopped in all), $learner_stops learner stop" || fail=1
+  python3 - "$out/faults/summary.json" "$stops" "$long" "$learner_stops" <<'PY' || fail=1
+import json, sys
+s = json.load(open(sys.argv[1])); stops, long, learner = map(int, sys.argv[2:])
+# Every stop past the lease is evicted, none within it, and only evictions restart anything
+# (a stop and SIGCONT within the lease leave the process as it was).
+ev, lr = s["evictions"], s["learner_restarts"]
+ok = long + learner <= ev <= stops + learner and lr == learner and s["actor_restarts"] == ev - learner
+print(f"soak: evictions {ev} for {long} actor stops past the lease (of {stops}) and {learner} learner stop; "
+      f"learner restarts {lr}, actor restarts {s['actor_restarts']}: {'ok' if ok else 'MISMATCH'}")
 sys.exit(0 if ok else 1)
 PY
+  against_clean "$out" "$total" || fail=1
   [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
   ;;
 memory)
@@ -172,5 +241,5 @@ sys.exit(0 if ok else 1)
 PY
   [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
   ;;
-*) echo "usage: soak.sh chaos|memory [OUT] [TOTAL_STEPS]" >&2; exit 2 ;;
+*) echo "usage: soak.sh chaos|hang|memory [OUT] [TOTAL_STEPS]" >&2; exit 2 ;;
 esac

@@ -62,7 +62,8 @@ pub struct UpArgs {
     /// Run id: names the run's shared-memory services [default: <task>-s<seed>-<unix time>].
     #[arg(long, value_name = "ID")]
     pub name: Option<String>,
-    /// Continue the stopped run in this run dir (its config.toml, run.json and checkpoint).
+    /// Continue the stopped run in this run dir (its config.toml, run.json and checkpoint). With
+    /// a larger --total-steps the lr and std schedules are re-planned over the new total.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "task", "seed", "run_dir", "name"])]
     pub resume: Option<PathBuf>,
     /// Task (Hopper, HalfCheetah, Walker2d, Swimmer, Reacher, InvertedPendulum,

@@ -107,6 +107,14 @@ impl Membership {
         Some(*h)
     }
 
+    /// Renews every lease: the silence was the orchestrator's own (it was stopped or starved),
+    /// not the members'.
+    pub fn renew_all(&mut self, now: Instant) {
+        for h in self.learner.iter_mut().chain(self.actors.values_mut()) {
+            h.last_seen = now;
+        }
+    }
+
     /// Removes and returns every member whose lease ran out.
     pub fn expire(&mut self, now: Instant) -> Vec<Holder> {
         let lease = self.lease;
@@ -232,6 +240,18 @@ mod tests {
         let gone: Vec<Seat> = m.expire(t3).iter().map(|h| h.seat).collect();
         assert_eq!(gone, vec![Seat::Learner, Seat::Actor(0)]);
         assert_eq!(m.actor_count(), 1);
+    }
+
+    #[test]
+    fn renewing_every_lease_forgives_the_orchestrators_own_silence() {
+        let t0 = Instant::now();
+        let mut m = Membership::new(LEASE);
+        m.join(Seat::Learner, 10, 100, t0).expect("learner");
+        m.join(Seat::Actor(0), 20, 200, t0).expect("actor 0");
+        let t1 = t0 + Duration::from_secs(10);
+        m.renew_all(t1);
+        assert!(m.expire(t1 + Duration::from_millis(1999)).is_empty());
+        assert_eq!(m.expire(t1 + Duration::from_millis(2001)).len(), 2);
     }
 
     #[test]

@@ -186,6 +186,8 @@ pub struct Runtime {
     stop: Option<StopReason>,
     stop_deadline: Option<Instant>,
     term_sent: bool,
+    /// When the loop last looked at the leases.
+    last_tick: Instant,
     summary: RuntimeSummary,
     epoch_stop_iterations: std::collections::BTreeSet<u64>,
 }
@@ -300,6 +302,7 @@ impl Runtime {
             stop: None,
             stop_deadline: None,
             term_sent: false,
+            last_tick: Instant::now(),
             summary,
             epoch_stop_iterations: Default::default(),
         })
@@ -543,6 +546,18 @@ impl Runtime {
     fn expire_leases(&mut self) {
         let now = Instant::now();
         let lease = self.members.lease();
+        let gap = now.saturating_duration_since(self.last_tick);
+        self.last_tick = now;
+        if gap > lease / 2 {
+            // This loop itself stood still (SIGSTOP, a starved machine): nobody's lease can be
+            // judged on that silence.
+            tracing::warn!(
+                "the orchestrator's loop stood still for {:.1} s; renewing every lease",
+                gap.as_secs_f64()
+            );
+            self.members.renew_all(now);
+            return;
+        }
         for h in self.members.expire(now) {
             self.summary.evictions += 1;
             tracing::warn!(

@@ -330,3 +330,27 @@ fn a_frozen_learner_is_evicted_and_restarted_from_its_checkpoint() {
     assert!(run.log().contains("the learner (instance"), "{}", run.log());
     run.assert_steps_rise_to(40 * 1024);
 }
+
+#[test]
+fn a_stop_shorter_than_the_lease_changes_nothing() {
+    let _one = lock();
+    let run = Run::new("short-stop");
+    let mut child = run.start(2, 30 * 1024, &["--set", "lease_s=3"]);
+    run.wait_rows(2);
+    for who in [
+        format!("actor --run {} --index 0", run.id),
+        format!("learner --run {}", run.id),
+    ] {
+        assert!(pkill("-STOP", &who), "{who} not found");
+        std::thread::sleep(Duration::from_millis(1000));
+        // SIGCONT interrupts whatever the process was waiting in: that is no request to stop.
+        assert!(pkill("-CONT", &who), "{who} not found");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    for key in ["evictions", "actor_restarts", "learner_restarts"] {
+        assert_eq!(s[key], 0, "{key}: {s}");
+    }
+    run.assert_steps_rise_to(30 * 1024);
+}

@@ -64,8 +64,12 @@ impl Waiter {
         drop(guard);
         let _ = self.listener.try_wait(|_| {});
         Ok(match result {
-            iceoryx2::waitset::WaitSetRunResult::TerminationRequest
-            | iceoryx2::waitset::WaitSetRunResult::Interrupt => Wake::Terminate,
+            // SIGINT and SIGTERM: iceoryx2 checks its termination flag before it waits.
+            iceoryx2::waitset::WaitSetRunResult::TerminationRequest => Wake::Terminate,
+            // Any other signal cut the wait short (EINTR: SIGCONT after a SIGSTOP, SIGCHLD…):
+            // a spurious wake-up, not a request to stop. A SIGINT that interrupts lands here too,
+            // and the next wait reports it.
+            iceoryx2::waitset::WaitSetRunResult::Interrupt => Wake::Event,
             _ if woke => Wake::Event,
             _ => Wake::Timeout,
         })
@@ -356,17 +360,29 @@ impl LearnerPorts {
     }
 }
 
-impl Control for LearnerPorts {
-    fn request(&self, req: &Request, timeout: Duration) -> Result<Response, TransportError> {
-        self.control.request(req, timeout)
-    }
-    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
-        self.control.wait(timeout)
-    }
-    fn termination_requested(&self) -> bool {
-        self.control.termination_requested()
-    }
+/// Ports built on a [`ClientPorts`] talk to the orchestrator through it.
+macro_rules! control_through_client {
+    ($ports:ty) => {
+        impl Control for $ports {
+            fn request(
+                &self,
+                req: &Request,
+                timeout: Duration,
+            ) -> Result<Response, TransportError> {
+                self.control.request(req, timeout)
+            }
+            fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+                self.control.wait(timeout)
+            }
+            fn termination_requested(&self) -> bool {
+                self.control.termination_requested()
+            }
+        }
+    };
 }
+
+control_through_client!(LearnerPorts);
+control_through_client!(ActorPorts);
 
 impl LearnerLink for LearnerPorts {
     fn publish_weights(
@@ -449,18 +465,6 @@ impl ActorPorts {
             weights,
             notify_learner,
         })
-    }
-}
-
-impl Control for ActorPorts {
-    fn request(&self, req: &Request, timeout: Duration) -> Result<Response, TransportError> {
-        self.control.request(req, timeout)
-    }
-    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
-        self.control.wait(timeout)
-    }
-    fn termination_requested(&self) -> bool {
-        self.control.termination_requested()
     }
 }
 
