@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use protocol::config::PpoConfig;
 use protocol::wire::{IterationReport, Request, Response, Role, RunSpec};
-use transport::{OrchestratorPorts, Wake, check_peer};
+use transport::{ControlServer, Incoming, OrchestratorPorts, Wake, check_peer};
 
 use crate::membership::{Membership, Seat};
 use crate::metrics::{
@@ -167,9 +167,10 @@ impl Slot {
     }
 }
 
-pub struct Runtime {
+/// The orchestrator's loop over any control transport `P`.
+pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     plan: RunPlan,
-    ports: std::rc::Rc<OrchestratorPorts>,
+    ports: std::rc::Rc<P>,
     spec: RunSpec,
     bins: PathBuf,
     learner: Slot,
@@ -236,9 +237,9 @@ fn bins() -> anyhow::Result<PathBuf> {
     Ok(bins)
 }
 
-impl Runtime {
+impl<P: ControlServer> Runtime<P> {
     /// Takes the claimed services and opens the run's metrics file.
-    pub fn new(plan: RunPlan, ports: OrchestratorPorts) -> anyhow::Result<Runtime> {
+    pub fn new(plan: RunPlan, ports: P) -> anyhow::Result<Runtime<P>> {
         let spec = RunSpec {
             run: plan.run.clone(),
             run_dir: plan.run_dir.display().to_string(),
@@ -395,7 +396,7 @@ impl Runtime {
             self.supervise();
             self.check_actors_left();
             if last_cleanup.elapsed() > Duration::from_secs(1) {
-                self.ports.cleanup_dead_nodes();
+                self.ports.cleanup_dead_peers();
                 last_cleanup = Instant::now();
             }
             let learner_gone = !self.learner.alive() && self.learner.restart_at.is_none();
@@ -417,11 +418,11 @@ impl Runtime {
         self.summary.base.final_episode_length_mean = len;
         self.summary.base.episodes = self.episodes.total;
         write_json_atomic(&self.plan.run_dir.join("summary.json"), &self.summary)?;
-        self.ports.cleanup_dead_nodes();
+        self.ports.cleanup_dead_peers();
         Ok(self.summary)
     }
 
-    fn answer_requests(&mut self, ports: &OrchestratorPorts) {
+    fn answer_requests(&mut self, ports: &P) {
         loop {
             let incoming = match ports.next_request() {
                 Ok(Some(incoming)) => incoming,
@@ -605,7 +606,7 @@ impl Runtime {
             } else if self.learner.schedule_restart() {
                 self.summary.learner_restarts += 1;
                 tracing::warn!("learner {why}; restarting from the last checkpoint");
-                self.ports.cleanup_dead_nodes();
+                self.ports.cleanup_dead_peers();
             } else {
                 self.begin_stop(StopReason::Failed(format!(
                     "the learner restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {}/logs/learner.log)",
@@ -640,7 +641,7 @@ impl Runtime {
             if ending {
                 return;
             }
-            self.ports.cleanup_dead_nodes();
+            self.ports.cleanup_dead_peers();
             let slot = self.actors.get_mut(&index).expect("known actor");
             let why = if slot.evicted {
                 "was evicted".to_string()

@@ -500,19 +500,12 @@ pub struct IncomingRequest<'a> {
     ports: &'a OrchestratorPorts,
 }
 
-impl IncomingRequest<'_> {
-    /// The request, or `None` when it does not decode (a peer of another build).
-    pub fn request(&self) -> Option<Request> {
+impl crate::Incoming for IncomingRequest<'_> {
+    fn request(&self) -> Option<Request> {
         decode(self.active.payload())
     }
 
-    /// Answers, then wakes the learner (`Some(true)`), the actors and clients (`Some(false)`),
-    /// or both (`None`: the asker is unknown).
-    pub fn respond(
-        self,
-        response: &Response,
-        to_learner: Option<bool>,
-    ) -> Result<(), TransportError> {
+    fn respond(self, response: &Response, to_learner: Option<bool>) -> Result<(), TransportError> {
         let bytes = encode(response);
         let sample = self.active.loan_slice_uninit(bytes.len()).map_err(iox)?;
         sample.write_from_slice(&bytes).send().map_err(iox)?;
@@ -574,9 +567,12 @@ impl OrchestratorPorts {
             waiter,
         })
     }
+}
 
-    /// The next request waiting, if any.
-    pub fn next_request(&self) -> Result<Option<IncomingRequest<'_>>, TransportError> {
+impl crate::ControlServer for OrchestratorPorts {
+    type Incoming<'a> = IncomingRequest<'a>;
+
+    fn next_request(&self) -> Result<Option<IncomingRequest<'_>>, TransportError> {
         Ok(self
             .server
             .receive()
@@ -587,14 +583,12 @@ impl OrchestratorPorts {
             }))
     }
 
-    pub fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
         self.waiter.wait(timeout)
     }
 
-    /// Removes what dead processes left behind, so survivors never block on them.
-    pub fn cleanup_dead_nodes(&self) -> usize {
-        let state = self.node.try_cleanup_dead_nodes();
-        state.cleanups as usize
+    fn cleanup_dead_peers(&self) -> usize {
+        self.node.try_cleanup_dead_nodes().cleanups as usize
     }
 }
 

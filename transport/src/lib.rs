@@ -142,6 +142,28 @@ pub trait LearnerLink: Control {
     fn refresh(&self) -> Result<(), TransportError>;
 }
 
+/// The orchestrator's side of the control line.
+pub trait ControlServer {
+    type Incoming<'a>: Incoming
+    where
+        Self: 'a;
+    /// The next request waiting, if any.
+    fn next_request(&self) -> Result<Option<Self::Incoming<'_>>, TransportError>;
+    /// Sleeps until a request arrives or `timeout` passes.
+    fn wait(&self, timeout: Duration) -> Result<Wake, TransportError>;
+    /// Removes what dead peers left behind, so survivors never block on them; how many.
+    fn cleanup_dead_peers(&self) -> usize;
+}
+
+/// One request as the orchestrator received it, with the means to answer it.
+pub trait Incoming {
+    /// The request, or `None` when it does not decode (a peer of another build).
+    fn request(&self) -> Option<Request>;
+    /// Answers, then wakes the learner (`Some(true)`), the actors and clients (`Some(false)`),
+    /// or both (`None`: the asker is unknown).
+    fn respond(self, response: &Response, to_learner: Option<bool>) -> Result<(), TransportError>;
+}
+
 /// Every process of a run logs to stderr the same way; RUST_LOG filters (default info).
 pub fn init_logging() {
     tracing_subscriber::fmt()
