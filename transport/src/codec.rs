@@ -66,6 +66,20 @@ pub fn check_peer(protocol_version: u32, peer_build: u64) -> Result<(), String> 
     Ok(())
 }
 
+/// Where the first NaN or infinity is. The common case (none) is one branch-free pass over the
+/// exponent bits, which vectorizes; only a bad payload is searched element by element.
+fn first_non_finite(values: &[f32]) -> Option<usize> {
+    const EXPONENT: u32 = 0x7f80_0000;
+    let any = values
+        .iter()
+        .fold(false, |bad, x| bad | (x.to_bits() & EXPONENT == EXPONENT));
+    if any {
+        values.iter().position(|x| !x.is_finite())
+    } else {
+        None
+    }
+}
+
 /// `header` with the fields that describe `r` filled in (version, build, dims, counts).
 pub fn chunk_header(r: &Rollout, mut header: ChunkHeader) -> ChunkHeader {
     header.protocol_version = PROTOCOL_VERSION;
@@ -189,7 +203,7 @@ pub fn decode_chunk(
             l.len
         )));
     }
-    if let Some(i) = payload.iter().position(|x| !x.is_finite()) {
+    if let Some(i) = first_non_finite(payload) {
         return Err(NonFinite(format!("payload[{i}] = {}", payload[i])));
     }
     let flags = |at: usize| -> Result<Vec<bool>, ChunkRejection> {
@@ -327,7 +341,7 @@ pub fn decode_weights(h: &WeightsHeader, payload: &[f32]) -> Result<ReceivedWeig
             h.payload_len()
         ));
     }
-    if let Some(i) = payload.iter().position(|x| !x.is_finite()) {
+    if let Some(i) = first_non_finite(payload) {
         return Err(format!("weights[{i}] = {} is not finite", payload[i]));
     }
     let (o, p) = (layout.obs_dim, layout.param_count());
