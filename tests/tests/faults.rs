@@ -354,3 +354,110 @@ fn a_stop_shorter_than_the_lease_changes_nothing() {
     }
     run.assert_steps_rise_to(30 * 1024);
 }
+
+#[test]
+fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
+    use policy::rollout::Rollout;
+    use protocol::wire::{ChunkHeader, Request, Response, Role, build_id};
+    use transport::{ActorLink, ActorPorts, ClientPorts, Control, Side};
+    let _one = lock();
+    let run = Run::new("buggy-peer");
+    // A short lease: the fake member stops heartbeating and is evicted, so the run goes on.
+    let mut child = run.start(1, 20 * 1024, &["--set", "lease_s=1"]);
+    run.wait_rows(1);
+    let control = ClientPorts::open(&run.id, Side::Actor).expect("open the run");
+    let instance = 0x0bad_c0de;
+    let hello = Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        build_id: build_id(),
+        token: std::fs::read_to_string(run.dir.join("token")).expect("token"),
+        role: Role::Actor { index: None },
+        instance,
+        pid: std::process::id(),
+    };
+    let index = match control
+        .request(&hello, Duration::from_secs(20))
+        .expect("hello")
+    {
+        Response::Welcome {
+            actor_index: Some(i),
+            ..
+        } => i,
+        other => panic!("not welcomed: {other:?}"),
+    };
+    let ports = ActorPorts::join(control).expect("join");
+    // Weights published after this peer joined: the learner's subscriber is connected to it.
+    let start = Instant::now();
+    let mut first_round = None;
+    let weights = loop {
+        if let Some(w) = ports.latest_weights().expect("weights") {
+            match first_round {
+                None => first_round = Some(w.header.round),
+                Some(r) if w.header.round > r => break w,
+                Some(_) => {}
+            }
+        }
+        assert!(start.elapsed() < WATCHDOG, "no new weights");
+        ports.wait(Duration::from_millis(20)).expect("wait");
+    };
+    let chunk = |steps: usize| {
+        let mut r = Rollout::new(index, weights.header.policy_version, 11, 3);
+        r.obs = vec![0.1; steps * 11];
+        r.actions = vec![0.0; steps * 3];
+        r.log_probs = vec![-1.0; steps];
+        r.rewards = vec![1.0; steps];
+        r.terminated = vec![false; steps];
+        r.truncated = vec![false; steps];
+        r.next_obs = vec![0.1; 11];
+        r
+    };
+    let header = |seq: u64, round: u64| ChunkHeader {
+        actor: index,
+        layout_hash: weights.snapshot.layout.layout_hash(),
+        actor_instance: instance,
+        learner_instance: weights.header.learner_instance,
+        policy_version: weights.header.policy_version,
+        seq,
+        round,
+        ..ChunkHeader::default()
+    };
+    let round = weights.header.round;
+    let mut nan = chunk(8);
+    nan.obs[5] = f32::NAN;
+    let mut inf = chunk(8);
+    inf.rewards[2] = f32::INFINITY;
+    for (seq, (r, round)) in [
+        (nan, round),
+        (inf, round),
+        (chunk(300), round),   // more steps than chunk_len = 256
+        (chunk(8), round + 5), // a round not yet released
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        ports
+            .publish_chunk(&r, header(seq as u64, round))
+            .expect("publish");
+    }
+    // Samples of a dropped publisher are lost: stay until the learner has read them.
+    std::thread::sleep(Duration::from_millis(1500));
+    drop(ports);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert!(s["chunks_invalid"].as_u64().unwrap_or(0) >= 4, "{s}");
+    assert_eq!(s["completed"], true);
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let last = rows.last().expect("rows");
+    for column in [
+        "episode_return_mean",
+        "value_loss",
+        "policy_loss",
+        "approx_kl",
+    ] {
+        assert!(
+            field(&header, last, column).is_finite(),
+            "{column} is not finite"
+        );
+    }
+    run.assert_steps_rise_to(20 * 1024);
+}
