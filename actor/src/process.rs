@@ -31,26 +31,33 @@ pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::
         instance,
         pid: std::process::id(),
     };
-    let (spec, index) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
+    let (spec, index, start) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {
             spec,
             actor_index: Some(i),
+            generation,
+            iteration,
             ..
-        } => (spec, i),
+        } => (spec, i, (generation, iteration)),
         Response::Refused { reason } => bail!("the orchestrator refused this actor: {reason}"),
         other => bail!("unexpected answer to hello: {other:?}"),
     };
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
-    let collector = collector(&config, &spec, index)?;
+    let collector = collector(&config, &spec, index, start)?;
     // Data ports only once welcomed: a refused actor never touches a topic.
     let ports = ActorPorts::join(control)?;
     tracing::info!(index, run, "actor joined");
     collect(&ports, &config, &spec, index, instance, collector)
 }
 
-fn collector(config: &PpoConfig, spec: &RunSpec, index: u32) -> anyhow::Result<Collector> {
+fn collector(
+    config: &PpoConfig,
+    spec: &RunSpec,
+    index: u32,
+    start: (u32, u64),
+) -> anyhow::Result<Collector> {
     let task = find_task(&config.task)?;
-    let (env_seed, sampling_seed) = actor_seeds(config.seed, index);
+    let (env_seed, sampling_seed) = actor_seeds(config.seed, index, start);
     let options = EnvOptions {
         assets: spec.assets.as_ref().map(PathBuf::from),
         seed: env_seed,

@@ -8,15 +8,22 @@ use rand_pcg::Pcg64;
 use crate::task::{Env, EnvError};
 
 /// Seeds of actor `index` of a run seeded `run_seed`: (environment reset noise, action sampling).
-/// SplitMix64 over distinct streams, so no two actors or RNGs share a sequence.
-pub fn actor_seeds(run_seed: u64, index: u32) -> (u64, u64) {
+/// SplitMix64 over distinct streams, so no two actors or RNGs share a sequence. `start` is the
+/// (generation, iteration) the orchestrator welcomed this process with: (0, 0) for the actors a
+/// run starts with; a restarted or resumed actor gets seeds of its own instead of replaying the
+/// start's episodes.
+pub fn actor_seeds(run_seed: u64, index: u32, start: (u32, u64)) -> (u64, u64) {
     let mix = |mut z: u64| {
         z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         z ^ (z >> 31)
     };
-    let base = mix(run_seed ^ mix(index as u64 + 1));
+    let mut base = mix(run_seed ^ mix(index as u64 + 1));
+    let (generation, iteration) = start;
+    if start != (0, 0) {
+        base = mix(base ^ mix(iteration ^ mix(generation as u64 + 1)));
+    }
     (mix(base ^ 1), mix(base ^ 2))
 }
 
@@ -100,5 +107,35 @@ impl Collector {
         }
         r.next_obs.extend(self.obs.iter().map(|&o| o as f32));
         Ok(r)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::actor_seeds;
+
+    #[test]
+    fn a_fresh_start_keeps_its_seeds_and_restarts_and_resumes_get_their_own() {
+        // A fresh start keeps the seeds runs had before restarts got their own (seed 1, index 0,
+        // computed apart in Python from the SplitMix64 formula).
+        assert_eq!(
+            actor_seeds(1, 0, (0, 0)),
+            (0x7095beebd76575e4, 0x449356e76b1ec655)
+        );
+        let fresh = [actor_seeds(1, 0, (0, 0)), actor_seeds(1, 1, (0, 0))];
+        let later = [
+            actor_seeds(1, 0, (1, 0)),
+            actor_seeds(1, 0, (0, 7)),
+            actor_seeds(1, 0, (1, 7)),
+            actor_seeds(1, 0, (2, 7)),
+        ];
+        let mut all: Vec<u64> = fresh
+            .iter()
+            .chain(&later)
+            .flat_map(|&(a, b)| [a, b])
+            .collect();
+        all.sort();
+        all.dedup();
+        assert_eq!(all.len(), 12, "every start draws its own two streams");
     }
 }

@@ -12,8 +12,9 @@
 //!   separate optimizers would;
 //! - approximate KL and clip fraction are measured over the whole rollout after each epoch with
 //!   the (r − 1) − ln r estimator;
-//! - observation statistics are updated with the rollout's raw observations after the update, so a
-//!   rollout is always normalized with the statistics its actor used.
+//! - a rollout is normalized with the statistics its actor used ([`Learner::update_with`] takes
+//!   them per rollout; the distributed learner keeps those of each version it published), and the
+//!   statistics are updated with the raw observations after the update.
 
 use nalgebra::DMatrix;
 use policy::layout::PolicyLayout;
@@ -22,7 +23,7 @@ use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
 use policy::{Activation, gaussian};
-use protocol::config::{AdvantageCalc, PpoConfig};
+use protocol::config::{AdvantageCalc, PpoConfig, RewardNormReset};
 /// One update's figures; a wire type, as the learner process reports it.
 pub use protocol::wire::UpdateStats;
 use rand::{RngExt, SeedableRng};
@@ -334,10 +335,27 @@ impl Learner {
     /// One PPO update from rollouts collected with the current snapshot (one per environment
     /// stream, in a fixed order), then the statistics update; returns the update's figures.
     pub fn update(&mut self, rollouts: &[Rollout], gate: &mut dyn EpochGate) -> UpdateStats {
+        let current = vec![self.obs_stats(); rollouts.len()];
+        self.update_with(rollouts, &current, gate)
+    }
+
+    /// [`Learner::update`] of rollouts each collected with its own snapshot's observation
+    /// statistics (`obs_stats[i]` for `rollouts[i]`): with max_policy_lag > 0 a stale rollout is
+    /// normalized as its actor normalized it.
+    pub fn update_with(
+        &mut self,
+        rollouts: &[Rollout],
+        obs_stats: &[ObsStats],
+        gate: &mut dyn EpochGate,
+    ) -> UpdateStats {
+        assert_eq!(
+            rollouts.len(),
+            obs_stats.len(),
+            "one set of statistics per rollout"
+        );
         let cfg = self.config.clone();
         let layout = self.layout;
         let (obs_dim, act_dim) = (layout.obs_dim, layout.act_dim);
-        let obs_stats = self.obs_stats();
         let total: usize = rollouts.iter().map(Rollout::len).sum();
         let std = self.params[layout.log_std_range()]
             .iter()
@@ -349,31 +367,37 @@ impl Learner {
         let mut obs = DMatrix::<f32>::zeros(obs_dim, total);
         let mut actions = DMatrix::<f32>::zeros(act_dim, total);
         let mut old_log_probs = Vec::with_capacity(total);
-        let mut boot_raw: Vec<f32> = Vec::new();
-        let mut offset = 0;
-        for r in rollouts {
+        let n_boot: usize = rollouts
+            .iter()
+            .map(|r| (r.final_obs.len() + r.next_obs.len()) / obs_dim)
+            .sum();
+        let mut boot = DMatrix::<f32>::zeros(obs_dim, n_boot);
+        let (mut offset, mut boot_offset) = (0, 0);
+        for (r, stats) in rollouts.iter().zip(obs_stats) {
             let cols = offset * obs_dim..(offset + r.len()) * obs_dim;
             for (out, raw) in obs.as_mut_slice()[cols]
                 .chunks_exact_mut(obs_dim)
                 .zip(r.obs.chunks_exact(obs_dim))
             {
-                obs_stats.normalize(raw, out);
+                stats.normalize(raw, out);
             }
             actions.as_mut_slice()[offset * act_dim..(offset + r.len()) * act_dim]
                 .copy_from_slice(&r.actions);
             old_log_probs.extend_from_slice(&r.log_probs);
-            boot_raw.extend_from_slice(&r.final_obs);
-            boot_raw.extend_from_slice(&r.next_obs);
+            let bootstraps = r
+                .final_obs
+                .chunks_exact(obs_dim)
+                .chain(r.next_obs.chunks_exact(obs_dim));
+            let n = (r.final_obs.len() + r.next_obs.len()) / obs_dim;
+            let cols = boot_offset * obs_dim..(boot_offset + n) * obs_dim;
+            for (out, raw) in boot.as_mut_slice()[cols]
+                .chunks_exact_mut(obs_dim)
+                .zip(bootstraps)
+            {
+                stats.normalize(raw, out);
+            }
             offset += r.len();
-        }
-        let n_boot = boot_raw.len() / obs_dim;
-        let mut boot = DMatrix::<f32>::zeros(obs_dim, n_boot);
-        for (out, raw) in boot
-            .as_mut_slice()
-            .chunks_exact_mut(obs_dim)
-            .zip(boot_raw.chunks_exact(obs_dim))
-        {
-            obs_stats.normalize(raw, out);
+            boot_offset += n;
         }
 
         // 2. Values of all states in two batched passes.
@@ -387,9 +411,12 @@ impl Learner {
             let n = r.len();
             let rewards: Vec<f32> = (0..n)
                 .map(|t| {
-                    let done = r.terminated[t] || r.truncated[t];
+                    let reset = match cfg.reward_norm_reset {
+                        RewardNormReset::Episode => r.terminated[t] || r.truncated[t],
+                        RewardNormReset::Termination => r.terminated[t],
+                    };
                     if cfg.normalize_reward {
-                        self.reward_scaler.scale(r.actor, r.rewards[t], done)
+                        self.reward_scaler.scale(r.actor, r.rewards[t], reset)
                     } else {
                         r.rewards[t]
                     }

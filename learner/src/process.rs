@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use policy::normalizer::ObsStats;
 use policy::rollout::Rollout;
 use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
@@ -94,8 +95,13 @@ pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
     for c in chunks {
         let h = c.header;
         match (&mut streams.last_mut(), last) {
+            // One stream is one policy version (with max_policy_lag > 0 an actor may switch
+            // versions mid-round), so each is normalized with its own snapshot's statistics.
             (Some(stream), Some((a, inst, seq)))
-                if a == h.actor && inst == h.actor_instance && seq + 1 == h.seq =>
+                if a == h.actor
+                    && inst == h.actor_instance
+                    && seq + 1 == h.seq
+                    && stream.policy_version == h.policy_version =>
             {
                 stream.append(&c.rollout)
             }
@@ -138,8 +144,13 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
         instance,
         pid: std::process::id(),
     };
-    let (spec, actors) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
-        Response::Welcome { spec, actors, .. } => (spec, actors),
+    let (spec, actors, generation) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
+        Response::Welcome {
+            spec,
+            actors,
+            generation,
+            ..
+        } => (spec, actors, generation),
         Response::Refused { reason } => bail!("the orchestrator refused this learner: {reason}"),
         other => bail!("unexpected answer to hello: {other:?}"),
     };
@@ -162,6 +173,10 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
                 config.iterations()
             );
             l.replan(config.total_timesteps);
+        }
+        if generation == 0 {
+            // `up --resume`: every actor is a new process, its episodes new ones.
+            l.reward_scaler.reset_streams();
         }
         l
     } else {
@@ -193,7 +208,9 @@ fn serve(
     let lease = Duration::from_secs_f64(config.lease_s);
     let iterations = config.iterations();
     let mut gather = Gather::new(config, instance, &learner, actors as usize);
-    link.publish_weights(&learner.snapshot(), gather.round, gather.share)?;
+    let mut published = Published::default();
+    published.publish(link, &learner, gather.round, gather.share)?;
+    let mut keys = StreamKeys::default();
     while learner.iteration < iterations {
         let iteration_start = Instant::now();
         // 1. Gather round `round`.
@@ -208,7 +225,7 @@ fn serve(
             }
         };
         if config.max_policy_lag > 0 {
-            link.publish_weights(&learner.snapshot(), gather.round + 1, gather.share)?;
+            published.publish(link, &learner, gather.round + 1, gather.share)?;
         }
         let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
         let mut policy_lag = 0;
@@ -218,7 +235,13 @@ fn serve(
         }
         let chunks_received = chunks.len() as u64;
         let steps_collected: usize = chunks.iter().map(|c| c.rollout.len()).sum();
+        let mut chunks = chunks;
+        let replaced = keys.assign(&mut chunks);
         let streams = trim(assemble(chunks), config.rollout_len);
+        let stats: Vec<ObsStats> = streams
+            .iter()
+            .map(|s| published.stats(s.policy_version, &learner))
+            .collect();
         // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
         let returns: Vec<f64> = streams
             .iter()
@@ -239,7 +262,7 @@ fn serve(
             timeout: lease,
             failure: None,
         };
-        let stats = learner.update(&streams, &mut gate);
+        let stats = learner.update_with(&streams, &stats, &mut gate);
         match gate.failure {
             None => {}
             Some(GateFailure::Terminated) => return shutdown(&before, ckpt),
@@ -250,6 +273,9 @@ fn serve(
             }
         }
         let update_s = update_start.elapsed().as_secs_f64();
+        for key in replaced {
+            learner.reward_scaler.reset_stream(key);
+        }
 
         // 3. Checkpoint, report, next weights.
         let done = learner.iteration >= iterations;
@@ -288,9 +314,79 @@ fn serve(
         if done || stop {
             return finish(link, instance, &learner, ckpt);
         }
-        link.publish_weights(&learner.snapshot(), gather.round, gather.share)?;
+        published.publish(link, &learner, gather.round, gather.share)?;
     }
     finish(link, instance, &learner, ckpt)
+}
+
+/// The observation statistics of the snapshots this learner published, by policy version: a
+/// stale rollout (max_policy_lag > 0) is normalized with the statistics it was collected with.
+#[derive(Default)]
+struct Published(BTreeMap<u64, ObsStats>);
+
+impl Published {
+    fn publish(
+        &mut self,
+        link: &impl LearnerLink,
+        learner: &Learner,
+        round: u64,
+        share: u64,
+    ) -> anyhow::Result<()> {
+        let snapshot = learner.snapshot();
+        self.0.insert(snapshot.version, snapshot.obs.clone());
+        // Versions older than the lag allows are never used again.
+        let oldest = snapshot
+            .version
+            .saturating_sub(learner.config.max_policy_lag + 1);
+        self.0.retain(|&v, _| v >= oldest);
+        link.publish_weights(&snapshot, round, share)?;
+        Ok(())
+    }
+
+    fn stats(&self, version: u64, learner: &Learner) -> ObsStats {
+        self.0.get(&version).cloned().unwrap_or_else(|| {
+            tracing::warn!("no statistics of policy version {version}; using the current ones");
+            learner.snapshot().obs
+        })
+    }
+}
+
+/// Reward scaling's stream of each actor process. The first process of an index keeps the index
+/// as its stream (so a fault-free run is what it always was); one that takes an index over
+/// (a restart) gets a stream of its own, and its predecessor's accumulator is dropped after the
+/// update that last used it (its chunks after eviction are refused, so it never comes back).
+#[derive(Default)]
+struct StreamKeys {
+    by_instance: HashMap<u64, u32>,
+    holder: HashMap<u32, u64>,
+    next: u32,
+}
+
+impl StreamKeys {
+    /// Sets each chunk's stream; returns the streams replaced, to be forgotten after the update.
+    fn assign(&mut self, chunks: &mut [ReceivedChunk]) -> Vec<u32> {
+        let mut replaced = Vec::new();
+        for c in chunks.iter_mut() {
+            let (index, instance) = (c.header.actor, c.header.actor_instance);
+            let key = match self.by_instance.get(&instance) {
+                Some(&key) => key,
+                None => {
+                    let key = match self.holder.insert(index, instance) {
+                        None => index,
+                        Some(old) => {
+                            replaced.extend(self.by_instance.get(&old).copied());
+                            self.next += 1;
+                            (1 << 31) + self.next
+                        }
+                    };
+                    self.by_instance.insert(instance, key);
+                    key
+                }
+            };
+            c.rollout.actor = key;
+        }
+        replaced
+    }
 }
 
 /// This learner is no longer the run's: it stops without writing anything.
@@ -691,6 +787,28 @@ mod tests {
         }
         r.next_obs = vec![len as f32];
         r
+    }
+
+    #[test]
+    fn a_process_that_takes_an_index_over_gets_a_reward_stream_of_its_own() {
+        let mut keys = super::StreamKeys::default();
+        let mut round = vec![chunk(0, 10, 0, 0), chunk(1, 11, 0, 0), chunk(0, 10, 1, 0)];
+        assert!(keys.assign(&mut round).is_empty());
+        let streams: Vec<u32> = round.iter().map(|c| c.rollout.actor).collect();
+        assert_eq!(streams, vec![0, 1, 0], "first processes keep their index");
+        // Actor 0 was restarted: its old instance's last chunk, then the new one's.
+        let mut round = vec![chunk(0, 10, 2, 1), chunk(0, 12, 0, 1), chunk(1, 11, 1, 1)];
+        assert_eq!(
+            keys.assign(&mut round),
+            vec![0],
+            "the old stream is forgotten after"
+        );
+        let new_key = round[1].rollout.actor;
+        assert!(new_key != 0 && new_key != 1);
+        assert_eq!((round[0].rollout.actor, round[2].rollout.actor), (0, 1));
+        let mut again = vec![chunk(0, 12, 1, 2)];
+        assert!(keys.assign(&mut again).is_empty());
+        assert_eq!(again[0].rollout.actor, new_key);
     }
 
     #[test]

@@ -306,3 +306,80 @@ fn a_non_finite_loss_skips_the_step_and_keeps_the_weights() {
     );
     assert_ne!(l.params, before, "finite minibatches still step");
 }
+
+/// 40 steps of one stream (obs 3, act 2) with a termination and a truncation.
+fn stream() -> policy::rollout::Rollout {
+    let mut rng = Pcg64::seed_from_u64(11);
+    let mut r = policy::rollout::Rollout::new(0, 0, 3, 2);
+    for t in 0..40 {
+        r.obs
+            .extend((0..3).map(|k| 2.0 + k as f32 + rng.sample::<f32, _>(StandardNormal)));
+        r.actions
+            .extend((0..2).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        r.log_probs
+            .push(-2.0 + 0.1 * rng.sample::<f32, _>(StandardNormal));
+        r.rewards
+            .push(1.0 + 0.5 * rng.sample::<f32, _>(StandardNormal));
+        r.terminated.push(t == 13);
+        r.truncated.push(t == 29);
+    }
+    r.final_obs = vec![3.0, 4.0, 5.0];
+    r.next_obs = vec![2.5, 3.5, 4.5];
+    r.episode_returns = vec![14.0, 16.0];
+    r.episode_lengths = vec![14, 16];
+    r
+}
+
+#[test]
+fn a_rollout_is_normalized_with_the_statistics_it_was_collected_with() {
+    use learner::ppo::{KlLimit, Learner};
+    let config = protocol::config::PpoConfig {
+        rollout_len: 40,
+        batch_size: 20,
+        ..Default::default()
+    };
+    let learner = Learner::new(&config, 3, 2);
+    let r = stream();
+    let current = learner.snapshot().obs;
+    assert!(current.inv_std.iter().all(|&s| s == 1.0) && current.mean.iter().all(|&m| m == 0.0));
+    let mut a = learner.clone();
+    a.update(std::slice::from_ref(&r), &mut KlLimit(f64::INFINITY));
+    let mut b = learner.clone();
+    b.update_with(
+        std::slice::from_ref(&r),
+        std::slice::from_ref(&current),
+        &mut KlLimit(f64::INFINITY),
+    );
+    assert_eq!(
+        a.params, b.params,
+        "the current statistics: the same update"
+    );
+    // Statistics of an older snapshot: the update must see (x − mean) · inv_std, which with the
+    // identity statistics of a fresh learner is what a pre-normalized rollout gives.
+    let old = policy::normalizer::ObsStats {
+        enabled: true,
+        mean: vec![2.0, 3.0, 4.0],
+        inv_std: vec![0.5, 1.0, 2.0],
+    };
+    let mut c = learner.clone();
+    c.update_with(
+        std::slice::from_ref(&r),
+        std::slice::from_ref(&old),
+        &mut KlLimit(f64::INFINITY),
+    );
+    let pre = |v: &[f32]| {
+        let mut out = vec![0.0; v.len()];
+        for (o, x) in out.chunks_exact_mut(3).zip(v.chunks_exact(3)) {
+            old.normalize(x, o);
+        }
+        out
+    };
+    let mut normalized = r.clone();
+    normalized.obs = pre(&r.obs);
+    normalized.final_obs = pre(&r.final_obs);
+    normalized.next_obs = pre(&r.next_obs);
+    let mut d = learner.clone();
+    d.update(&[normalized], &mut KlLimit(f64::INFINITY));
+    assert_ne!(c.params, a.params);
+    assert_eq!(c.params, d.params, "normalized with the given statistics");
+}

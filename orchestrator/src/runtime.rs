@@ -177,6 +177,8 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     actors: BTreeMap<u32, Slot>,
     members: Membership,
     learner_welcomed: bool,
+    /// Welcomes per seat (None: the learner), for the generation a restarted process seeds with.
+    generations: BTreeMap<Option<u32>, u32>,
     next_index: u32,
     metrics: MetricsWriter,
     episodes: EpisodeWindow,
@@ -294,6 +296,7 @@ impl<P: ControlServer> Runtime<P> {
             learner: Slot::new(),
             actors: BTreeMap::new(),
             learner_welcomed: false,
+            generations: BTreeMap::new(),
             metrics,
             episodes: EpisodeWindow::default(),
             last_iteration,
@@ -731,6 +734,8 @@ impl<P: ControlServer> Runtime<P> {
                         spec: self.spec.clone(),
                         actor_index: None,
                         actors: 0,
+                        generation: 0,
+                        iteration: self.last_iteration,
                     },
                 };
                 (response, to_learner)
@@ -853,6 +858,8 @@ impl<P: ControlServer> Runtime<P> {
             spec: self.spec.clone(),
             actor_index: None,
             actors,
+            generation: self.next_generation(None),
+            iteration: self.last_iteration,
         }
     }
 
@@ -902,7 +909,16 @@ impl<P: ControlServer> Runtime<P> {
             spec: self.spec.clone(),
             actor_index: Some(index),
             actors: 0,
+            generation: self.next_generation(Some(index)),
+            iteration: self.last_iteration,
         }
+    }
+
+    /// How often the seat (None: the learner) was welcomed before; counts this welcome.
+    fn next_generation(&mut self, seat: Option<u32>) -> u32 {
+        let n = self.generations.entry(seat).or_default();
+        *n += 1;
+        *n - 1
     }
 
     fn attach(&mut self, actors: u32) -> Response {

@@ -30,7 +30,7 @@ pub fn run(
     assets: Option<&Path>,
 ) -> anyhow::Result<SerialOutcome> {
     let spec = find_task(&config.task)?;
-    let (env_seed, sampling_seed) = actor_seeds(config.seed, 0);
+    let (env_seed, sampling_seed) = actor_seeds(config.seed, 0, (0, 0));
     let options = EnvOptions {
         assets: assets.map(Path::to_path_buf),
         seed: env_seed,

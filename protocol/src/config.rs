@@ -17,6 +17,16 @@ pub enum AdvantageCalc {
     Gae,
 }
 
+/// When the discounted-return accumulator of reward scaling starts over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardNormReset {
+    /// At every episode end, termination or truncation (SB3's VecNormalize).
+    Episode,
+    /// At terminations only (Gymnasium's NormalizeReward wrapper, which CleanRL uses).
+    Termination,
+}
+
 /// Parameters a task exposes, under Gymnasium's keyword names. In a task's defaults `None`
 /// means "this task has no such parameter"; in overrides `None` means "keep the default".
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -102,6 +112,9 @@ pub struct PpoConfig {
     pub normalize_obs: bool,
     /// Divide rewards by the running std of the discounted return (clipped to ±10).
     pub normalize_reward: bool,
+    /// When reward scaling's return accumulator starts over: "episode" (termination or
+    /// truncation, SB3) or "termination" (Gymnasium's NormalizeReward, CleanRL).
+    pub reward_norm_reset: RewardNormReset,
     /// Steps per trajectory chunk an actor publishes (distributed runtime).
     pub chunk_len: usize,
     /// Chunks collected with a policy older than this many versions are dropped (0: only the
@@ -146,6 +159,7 @@ impl Default for PpoConfig {
             tanh_acts: true,
             normalize_obs: true,
             normalize_reward: true,
+            reward_norm_reset: RewardNormReset::Episode,
             chunk_len: 512,
             max_policy_lag: 0,
             checkpoint_every: 1,

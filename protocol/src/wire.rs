@@ -317,11 +317,16 @@ pub struct RunSpec {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Response {
-    /// Hello accepted; for an actor, its index; the actors the run has now.
+    /// Hello accepted; for an actor, its index; the actors the run has now. `generation`: how
+    /// often this orchestrator welcomed the seat before (restarts); `iteration`: the iterations
+    /// the run had recorded then. Both 0 for the actors and learner a fresh run starts with; a
+    /// restarted or resumed process folds them into its seeds.
     Welcome {
         spec: RunSpec,
         actor_index: Option<u32>,
         actors: u32,
+        generation: u32,
+        iteration: u64,
     },
     Refused {
         reason: String,

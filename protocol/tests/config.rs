@@ -70,6 +70,18 @@ fn unknown_keys_wrong_types_and_unknown_advantage_calc_are_rejected() {
         msg.contains("td") && msg.contains("classic") && msg.contains("gae"),
         "{msg}"
     );
+    let msg = invalid(&["reward_norm_reset=\"truncation\""]);
+    assert!(
+        msg.contains("truncation") && msg.contains("episode") && msg.contains("termination"),
+        "{msg}"
+    );
+    let msg = invalid(&["lease_s=0.1"]);
+    assert!(msg.contains("lease_s"), "{msg}");
+    let ok = PpoConfig::load(None, &["reward_norm_reset=\"termination\"".into()]).expect("valid");
+    assert_eq!(
+        ok.reward_norm_reset,
+        protocol::config::RewardNormReset::Termination
+    );
     let msg = invalid(&["task_params.healthy_z_rnge=[0.1, 0.2]"]);
     assert!(msg.contains("healthy_z_rnge"), "{msg}");
     assert!(matches!(

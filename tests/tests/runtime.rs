@@ -457,3 +457,31 @@ fn children_die_with_a_sigkilled_orchestrator_and_clean_removes_what_is_left() {
     let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "left after clean: {left:?}");
 }
+
+#[test]
+fn an_overlapped_run_trains_on_stale_chunks_with_the_statistics_they_were_collected_with() {
+    let _one = lock();
+    let run = Run::new("lag-1");
+    let mut child = run.start(2, 20 * 1024, &["--set", "max_policy_lag=1"]);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let lagged = rows
+        .iter()
+        .filter(|r| field(&header, r, "policy_lag") == 1.0)
+        .count();
+    assert!(
+        lagged > 0,
+        "no iteration trained on chunks of the previous policy"
+    );
+    for r in &rows {
+        assert!(field(&header, r, "policy_lag") <= 1.0);
+        assert!(field(&header, r, "value_loss").is_finite());
+    }
+    let learner_log =
+        std::fs::read_to_string(run.dir.join("logs/learner.log")).expect("learner.log");
+    assert!(
+        !learner_log.contains("no statistics of policy version"),
+        "a stale chunk was normalized with other statistics: {learner_log}"
+    );
+    run.assert_steps_rise_to(20 * 1024);
+}
