@@ -135,6 +135,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         rng: s.rng,
         iteration: s.iteration,
         global_step: s.global_step,
+        threads: 2,
     })
 }
 

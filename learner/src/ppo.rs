@@ -23,7 +23,7 @@ use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
 use policy::{Activation, gaussian};
-use protocol::config::{AdvantageCalc, PpoConfig, RewardNormReset};
+use protocol::config::{AdvantageCalc, GradClip, PpoConfig, RewardNormReset};
 /// One update's figures; a wire type, as the learner process reports it.
 pub use protocol::wire::UpdateStats;
 use rand::{RngExt, SeedableRng};
@@ -69,6 +69,8 @@ pub struct Minibatch {
     pub old_log_probs: Vec<f32>,
     pub advantages: Vec<f32>,
     pub returns: Vec<f32>,
+    /// V of each sample when the rollout was valued (for value clipping).
+    pub old_values: Vec<f32>,
 }
 
 /// The parts of the PPO loss of one minibatch.
@@ -88,6 +90,11 @@ pub struct LossSettings {
     pub ent_coeff: f64,
     /// Whether log_std gets a gradient.
     pub learn_std: bool,
+    /// Weight of the value loss.
+    pub vf_coef: f64,
+    /// Value clipping (CleanRL's clip_vloss): V may move at most this far from the value it had
+    /// when the rollout was valued; `None`: no clipping.
+    pub vf_clip: Option<f64>,
 }
 
 /// Scratch space of the forward passes, kept between minibatches.
@@ -137,8 +144,12 @@ pub fn loss_and_grad(
     let value = value_loss_and_grad(
         layout,
         value_params,
-        &mb.obs,
-        &mb.returns,
+        &ValueBatch {
+            obs: &mb.obs,
+            returns: &mb.returns,
+            old_values: &mb.old_values,
+        },
+        settings,
         &mut scratch.value,
         value_grad,
     );
@@ -146,7 +157,7 @@ pub fn loss_and_grad(
         policy,
         value,
         entropy,
-        total: policy + value - settings.ent_coeff * entropy,
+        total: policy + settings.vf_coef * value - settings.ent_coeff * entropy,
     }
 }
 
@@ -166,6 +177,7 @@ fn policy_loss_and_grad(
         clip,
         ent_coeff,
         learn_std,
+        ..
     } = settings;
     let (act_dim, clip) = (layout.act_dim, clip as f32);
     let log_std = &params[layout.log_std_range()];
@@ -215,45 +227,63 @@ fn policy_loss_and_grad(
     (loss, entropy)
 }
 
-/// ½ · mean squared error of V(obs) to `returns`. `params` and `grad` are the value MLP's part of
-/// the flat vector.
+/// What the value loss of a minibatch needs.
+struct ValueBatch<'a> {
+    obs: &'a DMatrix<f32>,
+    returns: &'a [f32],
+    old_values: &'a [f32],
+}
+
+/// ½ · mean squared error of V(obs) to the returns, or with value clipping ½ · mean of the larger
+/// of the unclipped and the clipped error (CleanRL); its gradient is scaled by vf_coef. `params`
+/// and `grad` are the value MLP's part of the flat vector.
 fn value_loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],
-    obs: &DMatrix<f32>,
-    returns: &[f32],
+    mb: &ValueBatch,
+    settings: LossSettings,
     cache: &mut ForwardCache,
     grad: Option<&mut [f32]>,
 ) -> f64 {
-    let batch = obs.ncols();
-    cache.input_mut(batch).copy_from(obs);
+    let batch = mb.obs.ncols();
+    cache.input_mut(batch).copy_from(mb.obs);
     let shape = layout.value_shape();
     shape.forward(params, cache);
     let values = cache.output();
     let mut d_value = DMatrix::<f32>::zeros(1, batch);
     let mut loss = 0.0f64;
+    let scale = settings.vf_coef as f32 / batch as f32;
     for i in 0..batch {
-        let err = values[(0, i)] - returns[i];
-        loss += 0.5 * (err * err) as f64;
-        d_value[(0, i)] = err / batch as f32;
+        let v = values[(0, i)];
+        let err = v - mb.returns[i];
+        let Some(c) = settings.vf_clip else {
+            loss += 0.5 * (err * err) as f64;
+            d_value[(0, i)] = if settings.vf_coef == 1.0 {
+                err / batch as f32
+            } else {
+                err * scale
+            };
+            continue;
+        };
+        let old = mb.old_values[i];
+        let clipped_v = old + (v - old).clamp(-c as f32, c as f32);
+        let err_clipped = clipped_v - mb.returns[i];
+        let (sq, sq_clipped) = (err * err, err_clipped * err_clipped);
+        loss += 0.5 * sq.max(sq_clipped) as f64;
+        // The clipped branch moves with V only inside the clip range.
+        let inside = (v - old).abs() < c as f32;
+        d_value[(0, i)] = if sq >= sq_clipped {
+            err * scale
+        } else if inside {
+            err_clipped * scale
+        } else {
+            0.0
+        };
     }
     if let Some(grad) = grad {
         backward(&shape, params, cache, d_value, grad);
     }
     loss / batch as f64
-}
-
-/// Scales `grad[range]` down to an L2 norm of at most `max_norm` (PyTorch's clip_grad_norm_).
-fn clip_norm(grad: &mut [f32], max_norm: f64) {
-    let norm = grad
-        .iter()
-        .map(|&g| (g as f64) * (g as f64))
-        .sum::<f64>()
-        .sqrt();
-    let coef = max_norm / (norm + 1e-6);
-    if coef < 1.0 {
-        grad.iter_mut().for_each(|g| *g *= coef as f32);
-    }
 }
 
 /// The learner's whole state: parameters, optimizer, statistics and RNG. Checkpoints hold all of it.
@@ -270,6 +300,9 @@ pub struct Learner {
     pub iteration: u64,
     /// Environment steps learned from.
     pub global_step: u64,
+    /// Threads of the epochs with per-network clipping: 2 trains the value network on a second
+    /// thread; 1 computes the same in one (tests compare them). Not part of the state.
+    pub threads: usize,
 }
 
 impl Learner {
@@ -297,6 +330,7 @@ impl Learner {
             rng,
             iteration: 0,
             global_step: 0,
+            threads: 2,
         };
         learner.set_scheduled_std();
         learner
@@ -353,15 +387,19 @@ impl Learner {
             obs_stats.len(),
             "one set of statistics per rollout"
         );
+        let batch = self.prepare(rollouts, obs_stats);
+        let stats = self.run_epochs(&batch, gate);
+        self.finish(rollouts);
+        stats
+    }
+
+    /// Steps 1–3: the rollouts as one batch of normalized observations, actions, behaviour
+    /// log-probs, advantages, returns and the values they were estimated with.
+    fn prepare(&mut self, rollouts: &[Rollout], obs_stats: &[ObsStats]) -> Batch {
         let cfg = self.config.clone();
         let layout = self.layout;
         let (obs_dim, act_dim) = (layout.obs_dim, layout.act_dim);
         let total: usize = rollouts.iter().map(Rollout::len).sum();
-        let std = self.params[layout.log_std_range()]
-            .iter()
-            .map(|ls| ls.exp() as f64)
-            .sum::<f64>()
-            / act_dim as f64;
 
         // 1. Normalized observations of every step, and of every bootstrap state.
         let mut obs = DMatrix::<f32>::zeros(obs_dim, total);
@@ -449,158 +487,84 @@ impl Learner {
             boot_offset += n_trunc + 1;
         }
         let returns: Vec<f32> = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
+        Batch {
+            obs,
+            actions,
+            old_log_probs,
+            advantages,
+            returns,
+            values,
+        }
+    }
 
-        // 4. Epochs of minibatch steps, the gate asked after each. The networks share no
-        // parameters and their gradients are clipped apart, so the value network trains on a
-        // second thread over the same minibatches, one epoch at a time behind the gate: the
-        // result is what one thread would compute, in about half the time on two cores.
+    /// Step 4: epochs of minibatch steps, the gate asked after each.
+    fn run_epochs(&mut self, batch: &Batch, gate: &mut dyn EpochGate) -> UpdateStats {
+        let cfg = &self.config;
+        let layout = self.layout;
+        let total = batch.returns.len();
         let lr = cfg.lr_at(self.iteration);
+        let std = self.params[layout.log_std_range()]
+            .iter()
+            .map(|ls| ls.exp() as f64)
+            .sum::<f64>()
+            / layout.act_dim as f64;
         let batch_size = if cfg.batchify { cfg.batch_size } else { total };
-        let epochs = cfg.n_updates_per_iteration;
         let mut order: Vec<usize> = (0..total).collect();
-        let orders: Vec<Vec<usize>> = (0..epochs)
+        let orders: Vec<Vec<usize>> = (0..cfg.n_updates_per_iteration)
             .map(|_| {
                 shuffle(&mut order, &mut self.rng);
                 order.clone()
             })
             .collect();
-        let settings = LossSettings {
-            clip: cfg.clip,
-            ent_coeff: cfg.ent_coeff,
-            learn_std: cfg.learn_std,
+        let plan = EpochPlan {
+            layout,
+            batch,
+            orders: &orders,
+            batch_size,
+            settings: LossSettings {
+                clip: cfg.clip,
+                ent_coeff: cfg.ent_coeff,
+                learn_std: cfg.learn_std,
+                vf_coef: cfg.vf_coef,
+                vf_clip: cfg.clip_vloss.then_some(cfg.vf_clip),
+            },
+            adam: AdamSettings {
+                beta1: self.adam.beta1,
+                beta2: self.adam.beta2,
+                eps: self.adam.eps,
+                t0: self.adam.t,
+                lr,
+            },
+            max_grad: cfg.clip_grad.then_some(cfg.max_grad),
+            iteration: self.iteration,
         };
+        let joint = cfg.grad_clip == GradClip::Joint;
         let split = layout.value_range().start;
-        let adam = AdamSettings {
-            beta1: self.adam.beta1,
-            beta2: self.adam.beta2,
-            eps: self.adam.eps,
-            t0: self.adam.t,
-            lr,
-        };
         let (policy_params, value_params) = self.params.split_at_mut(split);
         let (policy_m, value_m) = self.adam.m.split_at_mut(split);
         let (policy_v, value_v) = self.adam.v.split_at_mut(split);
-        let gate_state = (
-            std::sync::Mutex::new(EpochPermit {
-                allowed: 1,
-                stopped: false,
-            }),
-            std::sync::Condvar::new(),
-        );
-        let mut stats = UpdateStats::default();
+        let policy = Net::new(policy_params, policy_m, policy_v);
+        let value = Net::new(value_params, value_m, value_v);
+        let (mut stats, steps) = if joint || self.threads == 1 {
+            plan.one_thread(policy, value, joint, gate)
+        } else {
+            plan.two_threads(policy, value, gate)
+        };
         (stats.figures.lr, stats.figures.std) = (lr, std);
-        let clip_grad = cfg.clip_grad.then_some(cfg.max_grad);
-        let (steps, value_stats) = std::thread::scope(|s| {
-            let (orders, obs, returns, gate_state) = (&orders, &obs, &returns, &gate_state);
-            let value = s.spawn(move || {
-                let mut cache = ForwardCache::new(obs_dim, 0);
-                let mut grad = vec![0.0f32; value_params.len()];
-                let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0usize);
-                for (e, ord) in orders.iter().enumerate() {
-                    if !EpochPermit::wait(gate_state, e + 1) {
-                        break;
-                    }
-                    let (mut sum, mut n) = (0.0, 0usize);
-                    for idx in ord.chunks(batch_size) {
-                        k += 1;
-                        let (mb_obs, mb_returns) = gather_value(idx, obs, returns);
-                        let loss = value_loss_and_grad(
-                            &layout,
-                            value_params,
-                            &mb_obs,
-                            &mb_returns,
-                            &mut cache,
-                            Some(&mut grad),
-                        );
-                        if !loss.is_finite() || !grad.iter().all(|g| g.is_finite()) {
-                            skipped += 1;
-                            continue;
-                        }
-                        if let Some(max) = clip_grad {
-                            clip_norm(&mut grad, max);
-                        }
-                        adam.step(k, value_params, &grad, value_m, value_v);
-                        sum += loss;
-                        n += 1;
-                    }
-                    last_loss = sum / n.max(1) as f64;
-                }
-                (last_loss, skipped)
-            });
-            let mut cache = ForwardCache::new(obs_dim, 0);
-            let mut grad = vec![0.0f32; policy_params.len()];
-            let mut k = 0u64;
-            for (e, ord) in orders.iter().enumerate() {
-                let epoch = e + 1;
-                let (mut sum_policy, mut sum_entropy, mut n) = (0.0, 0.0, 0usize);
-                for idx in ord.chunks(batch_size) {
-                    k += 1;
-                    let mb = gather(idx, obs, &actions, &old_log_probs, &advantages);
-                    let (loss, entropy) = policy_loss_and_grad(
-                        &layout,
-                        policy_params,
-                        &mb,
-                        settings,
-                        &mut cache,
-                        Some(&mut grad),
-                    );
-                    if !loss.is_finite() || !grad.iter().all(|g| g.is_finite()) {
-                        stats.skipped_steps += 1;
-                        continue;
-                    }
-                    if let Some(max) = clip_grad {
-                        clip_norm(&mut grad, max);
-                    }
-                    adam.step(k, policy_params, &grad, policy_m, policy_v);
-                    sum_policy += loss;
-                    sum_entropy += entropy;
-                    n += 1;
-                }
-                stats.figures.policy_loss = sum_policy / n.max(1) as f64;
-                stats.figures.entropy = sum_entropy / n.max(1) as f64;
-                stats.figures.epochs_run = epoch as u32;
-                let (approx_kl, clip_frac) = kl_and_clip_frac(
-                    &layout,
-                    policy_params,
-                    obs,
-                    &actions,
-                    &old_log_probs,
-                    cfg.clip,
-                    &mut cache,
-                );
-                stats.figures.approx_kl = approx_kl;
-                stats.figures.clip_frac = clip_frac;
-                let report = EpochReport {
-                    iteration: self.iteration,
-                    epoch,
-                    approx_kl,
-                    clip_frac,
-                };
-                let go = epoch < epochs && gate.keep_going(&report);
-                if epoch < epochs && !go {
-                    stats.kl_early_stop = true;
-                }
-                EpochPermit::decide(gate_state, go.then_some(epoch + 1));
-                if !go {
-                    break;
-                }
-            }
-            (k, value.join().expect("the value network's thread"))
-        });
         self.adam.t += steps;
-        stats.figures.value_loss = value_stats.0;
-        stats.skipped_steps += value_stats.1 as u32;
+        stats
+    }
 
-        // 5. Statistics for the next policy, and the next iteration's schedule.
-        if cfg.normalize_obs {
+    /// Step 5: statistics for the next policy, and the next iteration's schedule.
+    fn finish(&mut self, rollouts: &[Rollout]) {
+        if self.config.normalize_obs {
             for r in rollouts {
                 self.obs_rms.update(&r.obs);
             }
         }
-        self.global_step += total as u64;
+        self.global_step += rollouts.iter().map(Rollout::len).sum::<usize>() as u64;
         self.iteration += 1;
         self.set_scheduled_std();
-        stats
     }
 
     /// V(s) of every column of `obs`.
@@ -718,7 +682,8 @@ fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
     }
 }
 
-/// The policy's minibatch of columns `idx`, advantages normalized within it (no returns).
+/// The policy's minibatch of columns `idx`, advantages normalized within it (no returns or
+/// values: the value network's half gathers those).
 fn gather(
     idx: &[usize],
     obs: &DMatrix<f32>,
@@ -747,14 +712,304 @@ fn gather(
             .map(|&a| ((a as f64 - mean) / (std + 1e-8)) as f32)
             .collect(),
         returns: Vec::new(),
+        old_values: Vec::new(),
     }
 }
 
-/// The value network's minibatch: observations and returns of columns `idx`.
-fn gather_value(idx: &[usize], obs: &DMatrix<f32>, returns: &[f32]) -> (DMatrix<f32>, Vec<f32>) {
-    let mut mb_obs = DMatrix::zeros(obs.nrows(), idx.len());
+/// The value network's minibatch: observations, returns and old values of columns `idx`.
+fn gather_value(idx: &[usize], batch: &Batch) -> (DMatrix<f32>, Vec<f32>, Vec<f32>) {
+    let mut mb_obs = DMatrix::zeros(batch.obs.nrows(), idx.len());
     for (k, &i) in idx.iter().enumerate() {
-        mb_obs.column_mut(k).copy_from(&obs.column(i));
+        mb_obs.column_mut(k).copy_from(&batch.obs.column(i));
     }
-    (mb_obs, idx.iter().map(|&i| returns[i]).collect())
+    (
+        mb_obs,
+        idx.iter().map(|&i| batch.returns[i]).collect(),
+        idx.iter().map(|&i| batch.values[i]).collect(),
+    )
+}
+
+/// One update's batch (steps 1–3), every sample a column or an entry.
+struct Batch {
+    obs: DMatrix<f32>,
+    actions: DMatrix<f32>,
+    old_log_probs: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    /// V of each sample before the epochs.
+    values: Vec<f32>,
+}
+
+/// One network's parameters, Adam moments and gradient in an update.
+struct Net<'a> {
+    params: &'a mut [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+    grad: Vec<f32>,
+}
+
+impl<'a> Net<'a> {
+    fn new(params: &'a mut [f32], m: &'a mut [f32], v: &'a mut [f32]) -> Net<'a> {
+        let grad = vec![0.0; params.len()];
+        Net { params, m, v, grad }
+    }
+
+    /// The squared L2 norm of the gradient just computed (0 unless `norm`), or `None` when the
+    /// loss or the gradient is not finite: that minibatch step is skipped.
+    fn checked(&self, loss: f64, norm: bool) -> Option<f64> {
+        if !loss.is_finite() || !self.grad.iter().all(|g| g.is_finite()) {
+            return None;
+        }
+        Some(if norm {
+            self.grad.iter().map(|&g| (g as f64) * (g as f64)).sum()
+        } else {
+            0.0
+        })
+    }
+
+    /// Scales the gradient to an L2 norm of at most `max` given its squared norm (PyTorch's
+    /// clip_grad_norm_), then takes Adam's step k.
+    fn apply(&mut self, adam: &AdamSettings, k: u64, max: Option<f64>, sq_norm: f64) {
+        if let Some(max) = max {
+            let coef = max / (sq_norm.sqrt() + 1e-6);
+            if coef < 1.0 {
+                self.grad.iter_mut().for_each(|g| *g *= coef as f32);
+            }
+        }
+        adam.step(k, self.params, &self.grad, self.m, self.v);
+    }
+}
+
+/// What every epoch of one update shares.
+struct EpochPlan<'a> {
+    layout: PolicyLayout,
+    batch: &'a Batch,
+    orders: &'a [Vec<usize>],
+    batch_size: usize,
+    settings: LossSettings,
+    adam: AdamSettings,
+    max_grad: Option<f64>,
+    iteration: u64,
+}
+
+/// Sums over one epoch's minibatch steps.
+#[derive(Default)]
+struct EpochSums {
+    policy: f64,
+    entropy: f64,
+    value: f64,
+    policy_steps: usize,
+    value_steps: usize,
+}
+
+impl EpochPlan<'_> {
+    /// The policy's loss and gradient (into `net.grad`) on minibatch `idx`: (loss, entropy).
+    fn policy_step(&self, net: &mut Net, idx: &[usize], cache: &mut ForwardCache) -> (f64, f64) {
+        let b = self.batch;
+        let mb = gather(idx, &b.obs, &b.actions, &b.old_log_probs, &b.advantages);
+        policy_loss_and_grad(
+            &self.layout,
+            net.params,
+            &mb,
+            self.settings,
+            cache,
+            Some(&mut net.grad),
+        )
+    }
+
+    /// The value network's loss and gradient (into `net.grad`) on minibatch `idx`.
+    fn value_step(&self, net: &mut Net, idx: &[usize], cache: &mut ForwardCache) -> f64 {
+        let (obs, returns, old_values) = gather_value(idx, self.batch);
+        let mb = ValueBatch {
+            obs: &obs,
+            returns: &returns,
+            old_values: &old_values,
+        };
+        value_loss_and_grad(
+            &self.layout,
+            net.params,
+            &mb,
+            self.settings,
+            cache,
+            Some(&mut net.grad),
+        )
+    }
+
+    /// After epoch `epoch`: its figures, the KL and clip fraction over the whole batch, and the
+    /// gate's answer (false also after the last epoch).
+    fn end_epoch(
+        &self,
+        epoch: usize,
+        sums: &EpochSums,
+        policy_params: &[f32],
+        cache: &mut ForwardCache,
+        stats: &mut UpdateStats,
+        gate: &mut dyn EpochGate,
+    ) -> bool {
+        let n = sums.policy_steps.max(1) as f64;
+        stats.figures.policy_loss = sums.policy / n;
+        stats.figures.entropy = sums.entropy / n;
+        stats.figures.epochs_run = epoch as u32;
+        let b = self.batch;
+        let (approx_kl, clip_frac) = kl_and_clip_frac(
+            &self.layout,
+            policy_params,
+            &b.obs,
+            &b.actions,
+            &b.old_log_probs,
+            self.settings.clip,
+            cache,
+        );
+        stats.figures.approx_kl = approx_kl;
+        stats.figures.clip_frac = clip_frac;
+        let report = EpochReport {
+            iteration: self.iteration,
+            epoch,
+            approx_kl,
+            clip_frac,
+        };
+        let epochs = self.orders.len();
+        let go = epoch < epochs && gate.keep_going(&report);
+        if epoch < epochs && !go {
+            stats.kl_early_stop = true;
+        }
+        go
+    }
+
+    /// Both networks in one thread, minibatch by minibatch; with `joint` their gradients are
+    /// clipped by one norm over both (CleanRL), else each by its own. Returns the figures and the
+    /// minibatch steps taken.
+    fn one_thread(
+        &self,
+        mut policy: Net,
+        mut value: Net,
+        joint: bool,
+        gate: &mut dyn EpochGate,
+    ) -> (UpdateStats, u64) {
+        let obs_dim = self.layout.obs_dim;
+        let (mut policy_cache, mut value_cache) =
+            (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
+        let mut stats = UpdateStats::default();
+        let norm = self.max_grad.is_some();
+        let mut k = 0u64;
+        for (e, ord) in self.orders.iter().enumerate() {
+            let mut sums = EpochSums::default();
+            for idx in ord.chunks(self.batch_size) {
+                k += 1;
+                let (loss, entropy) = self.policy_step(&mut policy, idx, &mut policy_cache);
+                let value_loss = self.value_step(&mut value, idx, &mut value_cache);
+                let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
+                let (p, v) = match (joint, p, v) {
+                    // One norm over both: a step of either needs both finite.
+                    (true, Some(p), Some(v)) => (Some(p + v), Some(p + v)),
+                    (true, _, _) => (None, None),
+                    (false, p, v) => (p, v),
+                };
+                match p {
+                    Some(sq) => {
+                        policy.apply(&self.adam, k, self.max_grad, sq);
+                        sums.policy += loss;
+                        sums.entropy += entropy;
+                        sums.policy_steps += 1;
+                    }
+                    None => stats.skipped_steps += 1,
+                }
+                match v {
+                    Some(sq) => {
+                        value.apply(&self.adam, k, self.max_grad, sq);
+                        sums.value += value_loss;
+                        sums.value_steps += 1;
+                    }
+                    None => stats.skipped_steps += 1,
+                }
+            }
+            stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
+            let go = self.end_epoch(
+                e + 1,
+                &sums,
+                policy.params,
+                &mut policy_cache,
+                &mut stats,
+                gate,
+            );
+            if !go {
+                break;
+            }
+        }
+        (stats, k)
+    }
+
+    /// Per-network clipping on two cores: the networks share no parameters and are clipped
+    /// apart, so the value network trains on a second thread over the same minibatches, one
+    /// epoch at a time behind the gate. The result is what [`EpochPlan::one_thread`] computes,
+    /// in about 60% of the time.
+    fn two_threads(
+        &self,
+        mut policy: Net,
+        mut value: Net,
+        gate: &mut dyn EpochGate,
+    ) -> (UpdateStats, u64) {
+        let obs_dim = self.layout.obs_dim;
+        let norm = self.max_grad.is_some();
+        let permit = (
+            std::sync::Mutex::new(EpochPermit {
+                allowed: 1,
+                stopped: false,
+            }),
+            std::sync::Condvar::new(),
+        );
+        std::thread::scope(|s| {
+            let permit = &permit;
+            let value_thread = s.spawn(move || {
+                let mut cache = ForwardCache::new(obs_dim, 0);
+                let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
+                for (e, ord) in self.orders.iter().enumerate() {
+                    if !EpochPermit::wait(permit, e + 1) {
+                        break;
+                    }
+                    let mut sums = EpochSums::default();
+                    for idx in ord.chunks(self.batch_size) {
+                        k += 1;
+                        let loss = self.value_step(&mut value, idx, &mut cache);
+                        let Some(sq) = value.checked(loss, norm) else {
+                            skipped += 1;
+                            continue;
+                        };
+                        value.apply(&self.adam, k, self.max_grad, sq);
+                        sums.value += loss;
+                        sums.value_steps += 1;
+                    }
+                    last_loss = sums.value / sums.value_steps.max(1) as f64;
+                }
+                (last_loss, skipped)
+            });
+            let mut cache = ForwardCache::new(obs_dim, 0);
+            let mut stats = UpdateStats::default();
+            let mut k = 0u64;
+            for (e, ord) in self.orders.iter().enumerate() {
+                let mut sums = EpochSums::default();
+                for idx in ord.chunks(self.batch_size) {
+                    k += 1;
+                    let (loss, entropy) = self.policy_step(&mut policy, idx, &mut cache);
+                    let Some(sq) = policy.checked(loss, norm) else {
+                        stats.skipped_steps += 1;
+                        continue;
+                    };
+                    policy.apply(&self.adam, k, self.max_grad, sq);
+                    sums.policy += loss;
+                    sums.entropy += entropy;
+                    sums.policy_steps += 1;
+                }
+                let go = self.end_epoch(e + 1, &sums, policy.params, &mut cache, &mut stats, gate);
+                EpochPermit::decide(permit, go.then_some(e + 2));
+                if !go {
+                    break;
+                }
+            }
+            let (value_loss, skipped) = value_thread.join().expect("the value network's thread");
+            stats.figures.value_loss = value_loss;
+            stats.skipped_steps += skipped;
+            (stats, k)
+        })
+    }
 }

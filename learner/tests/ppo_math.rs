@@ -49,12 +49,21 @@ fn minibatch(
         old_log_probs,
         advantages: normal(batch, 2.0),
         returns: normal(batch, 3.0),
+        // Around V's outputs at these parameters (small): some samples inside the value clip
+        // range, some outside.
+        old_values: normal(batch, 0.4),
     }
 }
 
 /// Central differences of the total loss against the analytic gradient, on parameters drawn
 /// from every group (policy hidden and head layers, log_std, value hidden and head layers).
-fn check_gradient(activation: Activation, ratio_shift: f32, ent_coeff: f64) {
+fn check_gradient(
+    activation: Activation,
+    ratio_shift: f32,
+    ent_coeff: f64,
+    vf_coef: f64,
+    vf_clip: Option<f64>,
+) {
     let layout = PolicyLayout {
         obs_dim: 6,
         act_dim: 2,
@@ -76,6 +85,8 @@ fn check_gradient(activation: Activation, ratio_shift: f32, ent_coeff: f64) {
             clip: 0.2,
             ent_coeff,
             learn_std: true,
+            vf_coef,
+            vf_clip,
         },
         &mut scratch,
         Some(&mut grad),
@@ -102,20 +113,39 @@ fn check_gradient(activation: Activation, ratio_shift: f32, ent_coeff: f64) {
         clip: 0.2,
         ent_coeff,
         learn_std: true,
+        vf_coef,
+        vf_clip,
     };
     let mut loss_with = |i: usize, delta: f32| {
         let mut p = params.clone();
         p[i] += delta;
         loss_and_grad(&layout, &p, &mb, settings, &mut scratch, None).total
     };
+    // Relative, with a floor at the f32 rounding noise of a central difference of this loss (a
+    // few ulps of the loss over 2h), far below the gradients checked: a zero or wrong gradient
+    // does not pass.
+    let loss0 = loss_with(0, 0.0).abs().max(1.0);
+    let noise = 8.0 * f32::EPSILON as f64 * loss0 / h as f64;
+    let mut measured = 0;
     for &i in &picks {
         let (lp, lm) = (loss_with(i, h), loss_with(i, -h));
         let fd = (lp - lm) / (2.0 * h as f64);
         let an = grad[i] as f64;
-        if (fd - an).abs() > 2e-3 + 3e-2 * an.abs().max(fd.abs()) {
+        if (fd - an).abs() > noise + 3e-2 * an.abs().max(fd.abs()) {
             bad.push((i, an, fd));
         }
+        if fd.abs() > 10.0 * noise {
+            measured += 1;
+        }
     }
+    // The check means something only where the gradient stands well above the noise floor: in
+    // the smooth case (h = 1e-2) three in four picks must (the kinked cases need a small h, so
+    // their floor is higher).
+    assert!(
+        !smooth || measured * 4 >= picks.len() * 3,
+        "{activation:?}: only {measured} of {} picks have a gradient above 10x the noise {noise:e}",
+        picks.len()
+    );
     // ReLU kinks and the clip's corners may sit inside ±h for an odd parameter; nothing more.
     let allowed = if smooth { 0 } else { picks.len() / 20 };
     assert!(
@@ -129,17 +159,23 @@ fn check_gradient(activation: Activation, ratio_shift: f32, ent_coeff: f64) {
 
 #[test]
 fn gradient_of_the_whole_loss_matches_finite_differences_tanh() {
-    check_gradient(Activation::Tanh, 0.0, 0.0);
+    check_gradient(Activation::Tanh, 0.0, 0.0, 1.0, None);
 }
 
 #[test]
 fn gradient_with_clipped_ratios_and_entropy_matches_finite_differences() {
-    check_gradient(Activation::Tanh, 0.5, 0.01);
+    check_gradient(Activation::Tanh, 0.5, 0.01, 1.0, None);
 }
 
 #[test]
 fn gradient_of_the_whole_loss_matches_finite_differences_relu() {
-    check_gradient(Activation::Relu, 0.0, 0.0);
+    check_gradient(Activation::Relu, 0.0, 0.0, 1.0, None);
+}
+
+#[test]
+fn gradient_with_value_clipping_and_a_value_coefficient_matches_finite_differences() {
+    check_gradient(Activation::Tanh, 0.0, 0.0, 0.5, Some(0.2));
+    check_gradient(Activation::Tanh, 0.5, 0.01, 2.0, Some(0.05));
 }
 
 #[test]
@@ -164,6 +200,8 @@ fn clipped_ratios_carry_no_policy_gradient() {
             clip: 0.2,
             ent_coeff: 0.0,
             learn_std: true,
+            vf_coef: 1.0,
+            vf_clip: None,
         },
         &mut Scratch::new(&layout),
         Some(&mut grad),
@@ -382,4 +420,71 @@ fn a_rollout_is_normalized_with_the_statistics_it_was_collected_with() {
     d.update(&[normalized], &mut KlLimit(f64::INFINITY));
     assert_ne!(c.params, a.params);
     assert_eq!(c.params, d.params, "normalized with the given statistics");
+}
+
+/// Two streams, as two actors would send them.
+fn two_streams() -> Vec<policy::rollout::Rollout> {
+    let mut b = stream();
+    b.actor = 1;
+    b.rewards.iter_mut().for_each(|r| *r = -*r);
+    b.obs.reverse();
+    vec![stream(), b]
+}
+
+fn update_of(
+    config: &protocol::config::PpoConfig,
+    threads: usize,
+    gate: f64,
+) -> (learner::Learner, learner::UpdateStats) {
+    let mut l = learner::Learner::new(config, 3, 2);
+    l.threads = threads;
+    let mut stats = Default::default();
+    for _ in 0..3 {
+        stats = l.update(&two_streams(), &mut learner::KlLimit(gate));
+    }
+    (l, stats)
+}
+
+#[test]
+fn the_two_thread_update_equals_the_one_thread_update_bit_for_bit() {
+    let config = protocol::config::PpoConfig {
+        rollout_len: 80,
+        batch_size: 16,
+        ..Default::default()
+    };
+    for gate in [f64::INFINITY, 1e-4] {
+        let (a, sa) = update_of(&config, 2, gate);
+        let (b, sb) = update_of(&config, 1, gate);
+        assert_eq!(a.params, b.params, "gate {gate}");
+        assert_eq!(a.adam, b.adam);
+        assert_eq!(sa, sb);
+        if gate < 1.0 {
+            assert!(sa.kl_early_stop, "the gate stopped the epochs early");
+        }
+    }
+}
+
+#[test]
+fn joint_clipping_is_per_network_clipping_when_no_norm_reaches_the_limit_and_differs_below() {
+    use protocol::config::{GradClip, PpoConfig};
+    let base = PpoConfig {
+        rollout_len: 80,
+        batch_size: 16,
+        ..Default::default()
+    };
+    let with = |grad_clip, max_grad| PpoConfig {
+        grad_clip,
+        max_grad,
+        ..base.clone()
+    };
+    let (a, _) = update_of(&with(GradClip::Joint, 1e9), 2, f64::INFINITY);
+    let (b, _) = update_of(&with(GradClip::PerNetwork, 1e9), 1, f64::INFINITY);
+    assert_eq!(
+        a.params, b.params,
+        "no clipping takes place: the same steps"
+    );
+    let (c, _) = update_of(&with(GradClip::Joint, 0.05), 2, f64::INFINITY);
+    let (d, _) = update_of(&with(GradClip::PerNetwork, 0.05), 2, f64::INFINITY);
+    assert_ne!(c.params, d.params, "one norm over both clips otherwise");
+    assert!(c.params.iter().all(|p| p.is_finite()));
 }

@@ -17,6 +17,17 @@ pub enum AdvantageCalc {
     Gae,
 }
 
+/// How gradients are clipped to `max_grad`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GradClip {
+    /// Each network's gradient to its own norm, as two optimizers would (ours; the report's
+    /// separate actor and critic).
+    PerNetwork,
+    /// One norm over both networks' gradients (CleanRL, SB3).
+    Joint,
+}
+
 /// When the discounted-return accumulator of reward scaling starts over.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -88,15 +99,27 @@ pub struct PpoConfig {
     pub batchify: bool,
     /// Minibatch size when batchify, in [1, rollout_len].
     pub batch_size: usize,
-    /// Clip each network's gradient to a global L2 norm of max_grad.
+    /// Clip gradients to a global L2 norm of max_grad (each network's, or both together: see
+    /// grad_clip).
     pub clip_grad: bool,
     /// Gradient norm limit when clip_grad, > 0.
     pub max_grad: f64,
+    /// "per_network" (each network's gradient clipped apart, as two optimizers would) or "joint"
+    /// (one norm over both, CleanRL's clip_grad_norm_ of the whole model).
+    pub grad_clip: GradClip,
     /// Stop an iteration's epochs once the approximate KL after an epoch exceeds this (> 0; inf =
     /// never).
     pub max_kl_divergence: f64,
     /// Entropy bonus coefficient in the policy loss, ≥ 0.
     pub ent_coeff: f64,
+    /// Weight of the value loss (½·MSE) in the total loss, > 0. 1 keeps ours: the networks share
+    /// nothing and are clipped apart, so it only matters with grad_clip = "joint" (CleanRL: 0.5).
+    pub vf_coef: f64,
+    /// Clip the value loss as CleanRL's clip_vloss does: V may move at most vf_clip from the value
+    /// the rollout was valued with.
+    pub clip_vloss: bool,
+    /// The value clip range when clip_vloss, > 0 (CleanRL uses the surrogate's clip, 0.2).
+    pub vf_clip: f64,
     /// "gae" or "classic".
     pub advantage_calc: AdvantageCalc,
     /// true: state-independent log-std is learned (initialized to ln std_start); false: fixed std
@@ -150,8 +173,12 @@ impl Default for PpoConfig {
             batch_size: 64,
             clip_grad: true,
             max_grad: 0.5,
+            grad_clip: GradClip::PerNetwork,
             max_kl_divergence: f64::INFINITY,
             ent_coeff: 0.0,
+            vf_coef: 1.0,
+            clip_vloss: false,
+            vf_clip: 0.2,
             advantage_calc: AdvantageCalc::Gae,
             learn_std: true,
             std_start: 1.0,
@@ -339,6 +366,12 @@ impl PpoConfig {
         }
         if !(c.max_grad > 0.0 && c.max_grad.is_finite()) {
             return Err(bad("max_grad", c.max_grad, "must be a finite number > 0"));
+        }
+        if !(c.vf_coef > 0.0 && c.vf_coef.is_finite()) {
+            return Err(bad("vf_coef", c.vf_coef, "must be a finite number > 0"));
+        }
+        if !(c.vf_clip > 0.0 && c.vf_clip.is_finite()) {
+            return Err(bad("vf_clip", c.vf_clip, "must be a finite number > 0"));
         }
         if c.max_kl_divergence.is_nan() || c.max_kl_divergence <= 0.0 {
             return Err(bad(

@@ -485,3 +485,49 @@ fn an_overlapped_run_trains_on_stale_chunks_with_the_statistics_they_were_collec
     );
     run.assert_steps_rise_to(20 * 1024);
 }
+
+#[test]
+fn the_serial_runner_equals_a_one_actor_distributed_run() {
+    let _one = lock();
+    let run = Run::new("serial-vs-one");
+    assert!(
+        run.start(1, 6 * 1024, &["--seed", "5"])
+            .wait_for(WATCHDOG)
+            .success(),
+        "{}",
+        run.log()
+    );
+    let serial_dir = run.dir.with_extension("serial");
+    let out = Command::new(bin("orchestrator"))
+        .args(["up", "--serial", "--task", "Hopper", "--seed", "5"])
+        .args(["--total-steps", "6144", "--run-dir"])
+        .arg(&serial_dir)
+        .args(["--set", "rollout_len=1024", "--set", "chunk_len=256"])
+        .args(["--set", "batch_size=256"])
+        .output()
+        .expect("serial");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (sh, srows) = read_metrics(&serial_dir.join("metrics.csv"));
+    let (dh, drows) = read_metrics(&run.dir.join("metrics.csv"));
+    assert_eq!(srows.len(), drows.len());
+    for (s, d) in srows.iter().zip(&drows) {
+        for column in sh
+            .iter()
+            .filter(|c| !["wall_s", "steps_per_s"].contains(&c.as_str()))
+        {
+            let (a, b) = (field(&sh, s, column), field(&dh, d, column));
+            if column.contains("return") {
+                // Episode returns cross processes as f32 in the chunk payload.
+                let close = (a - b).abs() <= 1e-6 * a.abs().max(1.0);
+                assert!(close || (a.is_nan() && b.is_nan()), "{column}: {a} vs {b}");
+            } else {
+                assert_eq!(a.to_bits(), b.to_bits(), "{column}: {a} vs {b}");
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&serial_dir);
+}
