@@ -37,12 +37,18 @@ enum GateFailure {
     Transport(TransportError),
 }
 
-/// Asks the orchestrator after each epoch; a termination signal or an unreachable orchestrator
-/// stops the epochs.
+/// Asks the orchestrator after each epoch whether to go on, when the run has a KL limit (the
+/// decision is the orchestrator's); without one (max_kl_divergence = inf) there is nothing to
+/// decide, and the epochs only keep the lease with a heartbeat now and then. A termination
+/// signal or an unreachable orchestrator stops the epochs.
 struct RemoteGate<'a, L: LearnerLink> {
     link: &'a L,
     instance: u64,
     timeout: Duration,
+    /// Whether the run has a KL limit.
+    ask: bool,
+    beat_every: Duration,
+    last_sign: Instant,
     failure: Option<GateFailure>,
 }
 
@@ -51,6 +57,24 @@ impl<L: LearnerLink> EpochGate for RemoteGate<'_, L> {
         if self.link.termination_requested() {
             self.failure = Some(GateFailure::Terminated);
             return false;
+        }
+        // A NaN KL is the orchestrator's to judge even without a limit (it stops the epochs).
+        if !self.ask && !r.approx_kl.is_nan() {
+            if self.last_sign.elapsed() < self.beat_every {
+                return true;
+            }
+            self.last_sign = Instant::now();
+            return match self.link.heartbeat(self.instance, self.timeout) {
+                Ok(Beat::Lease { .. }) => true,
+                Ok(Beat::Evicted(reason)) => {
+                    self.failure = Some(GateFailure::Evicted(reason));
+                    false
+                }
+                Err(e) => {
+                    self.failure = Some(GateFailure::Transport(e));
+                    false
+                }
+            };
         }
         let req = Request::Epoch {
             instance: self.instance,
@@ -260,6 +284,9 @@ fn serve(
             link,
             instance,
             timeout: lease,
+            ask: config.max_kl_divergence.is_finite(),
+            beat_every: config.heartbeat_every(),
+            last_sign: Instant::now(),
             failure: None,
         };
         let stats = learner.update_with(&streams, &stats, &mut gate);
