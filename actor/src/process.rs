@@ -90,6 +90,8 @@ fn collect(
 ) -> anyhow::Result<()> {
     let lease = Duration::from_secs_f64(config.lease_s);
     let beat_every = config.heartbeat_every();
+    let layout = transport::run_layout(config, spec.obs_dim as usize, spec.act_dim as usize)
+        .map_err(anyhow::Error::msg)?;
     let mut last_beat = Instant::now();
     let mut current: Option<ReceivedWeights> = None;
     let (mut round_steps, mut seq) = (0u64, 0u64);
@@ -109,17 +111,9 @@ fn collect(
                 }
             }
         }
-        match link.latest_weights() {
+        match link.latest_weights(&layout) {
             Err(why) => bail!("refusing the run's weights: {why}"),
             Ok(Some(w)) => {
-                let (o, a) = (w.snapshot.layout.obs_dim, w.snapshot.layout.act_dim);
-                if (o, a) != (spec.obs_dim as usize, spec.act_dim as usize) {
-                    bail!(
-                        "weights for obs/act dims {o}×{a}, the run's are {}×{}",
-                        spec.obs_dim,
-                        spec.act_dim
-                    );
-                }
                 let new_round = current.as_ref().is_none_or(|c| {
                     c.header.learner_instance != w.header.learner_instance
                         || c.header.round != w.header.round

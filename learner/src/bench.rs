@@ -145,6 +145,11 @@ pub fn run(reps: usize) {
         batch_size: 64,
         ..base.clone()
     };
+    let wide = PpoConfig {
+        policy_hidden: vec![256, 256],
+        value_hidden: vec![256, 256],
+        ..batch64.clone()
+    };
     let full = PpoConfig {
         batchify: false,
         ..base
@@ -153,11 +158,13 @@ pub fn run(reps: usize) {
     let peak = peak_gflops(512, 5, 2);
     let mb = time_update(&batch64, &rollout, reps);
     let fb = time_update(&full, &rollout, reps);
+    let wb = time_update(&wide, &rollout, reps);
     let fraction = mb.gflops / peak;
     println!(
         "PPO update, Hopper shape (obs {obs_dim}, act {act_dim}), rollout {rollout_len}, 10 epochs:\n  \
          batch 64:   {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
          full batch: {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
+         2×256, batch 64: {:.1} ms/update, {:.2} GFLOP/s ({:.0}% of peak)\n  \
          peak: the same f32 gemm on 512³, two threads {:.2} GFLOP/s (one thread {:.2})",
         mb.update_ms,
         mb.samples_epochs_per_s,
@@ -167,6 +174,9 @@ pub fn run(reps: usize) {
         fb.samples_epochs_per_s,
         fb.gflops,
         100.0 * fb.gflops / peak,
+        wb.update_ms,
+        wb.gflops,
+        100.0 * wb.gflops / peak,
         peak,
         peak_one
     );
@@ -182,6 +192,8 @@ pub fn run(reps: usize) {
             "full_batch_gflops": fb.gflops,
             "full_batch_fraction_of_peak": fb.gflops / peak,
             "full_batch_update_ms": fb.update_ms,
+            "wide_2x256_update_ms": wb.update_ms,
+            "wide_2x256_fraction_of_peak": wb.gflops / peak,
         })
     );
 }

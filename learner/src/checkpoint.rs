@@ -5,7 +5,6 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use policy::layout::PolicyLayout;
 use policy::normalizer::RunningMeanStd;
 use protocol::config::PpoConfig;
 use rand_pcg::Pcg64;
@@ -20,7 +19,9 @@ const MAGIC: &[u8; 8] = b"PPOCKPT1";
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Stored {
     config_toml: String,
-    layout: PolicyLayout,
+    /// The dimensions; the widths come from the configuration (so checkpoints of runs from
+    /// before widths could be chosen still load, as 64 → 64).
+    layout: StoredLayout,
     params: Vec<f32>,
     adam: Adam,
     obs_rms: RunningMeanStd,
@@ -28,6 +29,13 @@ struct Stored {
     rng: Pcg64,
     iteration: u64,
     global_step: u64,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct StoredLayout {
+    obs_dim: usize,
+    act_dim: usize,
+    activation: policy::Activation,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -60,7 +68,11 @@ pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
     let l = learner.clone();
     let stored = Stored {
         config_toml: l.config.to_toml(),
-        layout: l.layout,
+        layout: StoredLayout {
+            obs_dim: l.layout.obs_dim,
+            act_dim: l.layout.act_dim,
+            activation: l.layout.activation,
+        },
         params: l.params,
         adam: l.adam,
         obs_rms: l.obs_rms,
@@ -119,15 +131,18 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
             .map_err(|e| corrupt(&e.to_string()))?;
     let config = PpoConfig::from_toml(&s.config_toml)
         .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
-    if s.params.len() != s.layout.param_count()
+    let layout = transport::run_layout(&config, s.layout.obs_dim, s.layout.act_dim)
+        .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
+    if layout.activation != s.layout.activation
+        || s.params.len() != layout.param_count()
         || s.adam.m.len() != s.params.len()
-        || s.obs_rms.dim() != s.layout.obs_dim
+        || s.obs_rms.dim() != layout.obs_dim
     {
         return Err(corrupt("sizes do not match its layout"));
     }
     Ok(Learner {
         config,
-        layout: s.layout,
+        layout,
         params: s.params,
         adam: s.adam,
         obs_rms: s.obs_rms,

@@ -17,12 +17,12 @@
 //!   statistics are updated with the raw observations after the update.
 
 use nalgebra::DMatrix;
+use policy::gaussian;
 use policy::layout::PolicyLayout;
 use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
-use policy::{Activation, gaussian};
 use protocol::config::{AdvantageCalc, GradClip, PpoConfig, RewardNormReset};
 /// One update's figures; a wire type, as the learner process reports it.
 pub use protocol::wire::UpdateStats;
@@ -307,16 +307,9 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(config: &PpoConfig, obs_dim: usize, act_dim: usize) -> Learner {
-        let activation = if config.tanh_acts {
-            Activation::Tanh
-        } else {
-            Activation::Relu
-        };
-        let layout = PolicyLayout {
-            obs_dim,
-            act_dim,
-            activation,
-        };
+        // The widths were checked when the configuration was loaded.
+        let layout = transport::run_layout(config, obs_dim, act_dim)
+            .unwrap_or_else(|e| panic!("an unchecked configuration: {e}"));
         // A stream of its own, apart from the environments' and actors' seeds.
         let mut rng = Pcg64::seed_from_u64(config.seed ^ 0x006c_6561_726e_6572);
         let params = layout.init(config.std_start, &mut rng);

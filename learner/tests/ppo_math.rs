@@ -64,11 +64,7 @@ fn check_gradient(
     vf_coef: f64,
     vf_clip: Option<f64>,
 ) {
-    let layout = PolicyLayout {
-        obs_dim: 6,
-        act_dim: 2,
-        activation,
-    };
+    let layout = PolicyLayout::new(6, 2, activation);
     let mut rng = Pcg64::seed_from_u64(42);
     let mut params = layout.init(0.7, &mut rng);
     for p in params.iter_mut() {
@@ -181,11 +177,7 @@ fn gradient_with_value_clipping_and_a_value_coefficient_matches_finite_differenc
 #[test]
 fn clipped_ratios_carry_no_policy_gradient() {
     // All ratios far above 1 + clip with positive advantages: the surrogate is flat.
-    let layout = PolicyLayout {
-        obs_dim: 4,
-        act_dim: 1,
-        activation: Activation::Tanh,
-    };
+    let layout = PolicyLayout::new(4, 1, Activation::Tanh);
     let mut rng = Pcg64::seed_from_u64(5);
     let params = layout.init(1.0, &mut rng);
     let mut mb = minibatch(&layout, &params, 16, 0.0, &mut rng);

@@ -75,11 +75,7 @@ pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
         chunk_len: steps,
         ..PpoConfig::default()
     };
-    let layout = PolicyLayout {
-        obs_dim,
-        act_dim,
-        activation: policy::Activation::Tanh,
-    };
+    let layout = PolicyLayout::new(obs_dim, act_dim, policy::Activation::Tanh);
     let limits = Limits::of(&config, &layout);
     let rules = transport::ChunkRules {
         layout,

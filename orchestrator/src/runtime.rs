@@ -203,15 +203,8 @@ pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
         tracing::info!("removed stale resources of {removed} dead iceoryx2 node(s)");
     }
     bins()?;
-    let layout = policy::layout::PolicyLayout {
-        obs_dim: plan.obs_dim,
-        act_dim: plan.act_dim,
-        activation: if plan.config.tanh_acts {
-            policy::Activation::Tanh
-        } else {
-            policy::Activation::Relu
-        },
-    };
+    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
+        .map_err(anyhow::Error::msg)?;
     let limits = transport::Limits::of(&plan.config, &layout);
     let ports = OrchestratorPorts::create(&plan.run, &limits)?;
     tracing::info!(

@@ -2,23 +2,25 @@
 //! PyTorch user loads it with the `safetensors` package alone.
 //!
 //! Tensors (f32 unless noted):
-//! - `policy.{0,2,4}.weight` `[out, in]` and `policy.{0,2,4}.bias` `[out]`: the policy MLP, as an
-//!   `nn.Sequential(Linear, Tanh|ReLU, Linear, Tanh|ReLU, Linear)` whose output is the action mean;
+//! - `policy.{0,2,…,2L}.weight` `[out, in]` and `.bias` `[out]`: the policy MLP with L hidden
+//!   layers (metadata `policy_hidden`, "64,64" by default), as an
+//!   `nn.Sequential(Linear, Tanh|ReLU, …, Linear)` whose output is the action mean;
 //! - `log_std` `[act_dim]`: the state-independent log standard deviation;
-//! - `value.{0,2,4}.weight` / `.bias`: the value MLP, same shape with one output;
+//! - `value.{0,2,…}.weight` / `.bias`: the value MLP (metadata `value_hidden`), one output;
 //! - `obs_norm.mean`, `obs_norm.var` `[obs_dim]` and `obs_norm.count` `[1]` (f64): observations are
 //!   fed as `clip((obs − mean) / sqrt(var + 1e-8), −10, 10)` when metadata `normalize_obs` is
 //!   "true".
 //!
 //! Metadata (strings): `format` ("ppo-iox/1"), `task`, `obs_dim`, `act_dim`, `activation`
-//! ("tanh" | "relu"), `normalize_obs`, `policy_version`, `global_step`, `config_hash`.
+//! ("tanh" | "relu"), `policy_hidden`, `value_hidden` (widths, comma-separated), `normalize_obs`,
+//! `policy_version`, `global_step`, `config_hash`. A file without the widths is 64,64 (older runs).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::layout::PolicyLayout;
+use crate::layout::{PolicyLayout, Widths};
 use crate::mlp::{Activation, MlpShape};
 use crate::normalizer::RunningMeanStd;
 use crate::snapshot::PolicySnapshot;
@@ -152,6 +154,8 @@ pub fn save_model(
         ("obs_dim", layout.obs_dim.to_string()),
         ("act_dim", layout.act_dim.to_string()),
         ("activation", activation.to_string()),
+        ("policy_hidden", layout.policy_hidden.to_string()),
+        ("value_hidden", layout.value_hidden.to_string()),
         ("normalize_obs", snapshot.obs.enabled.to_string()),
         ("policy_version", info.policy_version.to_string()),
         ("global_step", info.global_step.to_string()),
@@ -207,10 +211,20 @@ pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelI
         "relu" => Activation::Relu,
         other => return Err(invalid(format!("unknown activation {other}"))),
     };
+    let widths = |k: &str| -> Result<Widths, ModelError> {
+        let Some(text) = meta.get(k) else {
+            return Ok(Widths::DEFAULT);
+        };
+        let list: Result<Vec<usize>, _> = text.split(',').map(|w| w.trim().parse()).collect();
+        list.map_err(|_| invalid(format!("metadata {k} = {text:?} is not a list of widths")))
+            .and_then(|l| Widths::new(&l).map_err(|e| invalid(format!("metadata {k}: {e}"))))
+    };
     let layout = PolicyLayout {
         obs_dim: num("obs_dim")? as usize,
         act_dim: num("act_dim")? as usize,
         activation,
+        policy_hidden: widths("policy_hidden")?,
+        value_hidden: widths("value_hidden")?,
     };
     let tensors = SafeTensors::deserialize(&bytes).map_err(|e| invalid(e.to_string()))?;
     let read = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, ModelError> {

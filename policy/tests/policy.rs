@@ -21,11 +21,7 @@ fn fast_tanh_is_within_a_few_ulp_of_tanh() {
 
 #[test]
 fn layout_is_policy_then_log_std_then_value() {
-    let layout = PolicyLayout {
-        obs_dim: 11,
-        act_dim: 3,
-        activation: Activation::Tanh,
-    };
+    let layout = PolicyLayout::new(11, 3, Activation::Tanh);
     let policy = 11 * HIDDEN + HIDDEN + HIDDEN * HIDDEN + HIDDEN + HIDDEN * 3 + 3;
     let value = 11 * HIDDEN + HIDDEN + HIDDEN * HIDDEN + HIDDEN + HIDDEN + 1;
     assert_eq!(layout.policy_range(), 0..policy);
@@ -40,11 +36,7 @@ fn layout_is_policy_then_log_std_then_value() {
 
 #[test]
 fn initialization_is_orthogonal_with_the_documented_gains() {
-    let layout = PolicyLayout {
-        obs_dim: 11,
-        act_dim: 3,
-        activation: Activation::Tanh,
-    };
+    let layout = PolicyLayout::new(11, 3, Activation::Tanh);
     let params = layout.init(0.5, &mut Pcg64::seed_from_u64(3));
     assert!(
         params[layout.log_std_range()]
@@ -83,11 +75,7 @@ fn initialization_is_orthogonal_with_the_documented_gains() {
 #[test]
 fn batched_forward_equals_a_per_sample_reference() {
     for activation in [Activation::Tanh, Activation::Relu] {
-        let layout = PolicyLayout {
-            obs_dim: 5,
-            act_dim: 2,
-            activation,
-        };
+        let layout = PolicyLayout::new(5, 2, activation);
         let mut params = layout.init(1.0, &mut Pcg64::seed_from_u64(1));
         // Non-zero biases, so their broadcast is checked too.
         for (i, p) in params.iter_mut().enumerate() {
@@ -214,15 +202,20 @@ fn running_mean_std_merges_batches_like_one_pass() {
 
 #[test]
 fn model_file_round_trips_and_reads_as_pytorch_linear_layers() {
+    use policy::layout::Widths;
+    model_round_trip(PolicyLayout::new(5, 2, Activation::Tanh));
+    model_round_trip(PolicyLayout {
+        policy_hidden: Widths::new(&[32, 16, 8]).expect("widths"),
+        value_hidden: Widths::new(&[24]).expect("widths"),
+        ..PolicyLayout::new(5, 2, Activation::Tanh)
+    });
+}
+
+fn model_round_trip(layout: PolicyLayout) {
     use policy::export::{ModelInfo, load_model, save_model};
     use policy::snapshot::{PolicySnapshot, Sampler};
     use safetensors::SafeTensors;
 
-    let layout = PolicyLayout {
-        obs_dim: 5,
-        act_dim: 2,
-        activation: Activation::Tanh,
-    };
     let mut params = layout.init(0.3, &mut Pcg64::seed_from_u64(4));
     for (i, p) in params.iter_mut().enumerate() {
         *p += ((i % 5) as f32 - 2.0) * 0.02;
@@ -252,6 +245,11 @@ fn model_file_round_trips_and_reads_as_pytorch_linear_layers() {
     // [out, in] row-major, tanh between layers, obs normalized by mean/var.
     let bytes = std::fs::read(&path).expect("read");
     let st = SafeTensors::deserialize(&bytes).expect("safetensors");
+    // The depth as a PyTorch user finds it: the metadata's widths.
+    let (_, header) = SafeTensors::read_metadata(&bytes).expect("header");
+    let meta = header.metadata().clone().expect("metadata");
+    let depth = |key: &str| meta[key].split(',').count();
+    let (policy_depth, value_depth) = (depth("policy_hidden"), depth("value_hidden"));
     let f32s = |name: &str| -> Vec<f32> {
         st.tensor(name)
             .expect(name)
@@ -273,7 +271,8 @@ fn model_file_round_trips_and_reads_as_pytorch_linear_layers() {
     let mut h: Vec<f64> = (0..5)
         .map(|i| ((obs[i] - mean[i]) / (var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0))
         .collect();
-    for (k, last) in [(0, false), (2, false), (4, true)] {
+    for layer in 0..=policy_depth {
+        let (k, last) = (2 * layer, layer == policy_depth);
         let w = f32s(&format!("policy.{k}.weight"));
         let b = f32s(&format!("policy.{k}.bias"));
         let shape = st
@@ -297,9 +296,16 @@ fn model_file_round_trips_and_reads_as_pytorch_linear_layers() {
         );
     }
     assert_eq!(f32s("log_std"), snapshot.log_std());
+    let last_width = meta["value_hidden"]
+        .rsplit(',')
+        .next()
+        .and_then(|w| w.parse::<usize>().ok())
+        .expect("a width");
     assert_eq!(
-        st.tensor("value.4.weight").expect("value head").shape(),
-        &[1, 64]
+        st.tensor(&format!("value.{}.weight", 2 * value_depth))
+            .expect("value head")
+            .shape(),
+        &[1, last_width]
     );
     std::fs::write(&path, b"not a model").expect("write");
     assert!(load_model(&path).is_err(), "a damaged file is refused");

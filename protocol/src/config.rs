@@ -110,6 +110,11 @@ pub struct PpoConfig {
     /// Stop an iteration's epochs once the approximate KL after an epoch exceeds this (> 0; inf =
     /// never).
     pub max_kl_divergence: f64,
+    /// Hidden-layer widths of the policy network, 1 to 8 layers (the report's [64, 64]; rl-zoo
+    /// uses [256, 256] on some tasks).
+    pub policy_hidden: Vec<usize>,
+    /// Hidden-layer widths of the value network.
+    pub value_hidden: Vec<usize>,
     /// Entropy bonus coefficient in the policy loss, ≥ 0.
     pub ent_coeff: f64,
     /// Weight of the value loss (½·MSE) in the total loss, > 0. 1 keeps ours: the networks share
@@ -175,6 +180,8 @@ impl Default for PpoConfig {
             max_grad: 0.5,
             grad_clip: GradClip::PerNetwork,
             max_kl_divergence: f64::INFINITY,
+            policy_hidden: vec![64, 64],
+            value_hidden: vec![64, 64],
             ent_coeff: 0.0,
             vf_coef: 1.0,
             clip_vloss: false,
@@ -366,6 +373,19 @@ impl PpoConfig {
         }
         if !(c.max_grad > 0.0 && c.max_grad.is_finite()) {
             return Err(bad("max_grad", c.max_grad, "must be a finite number > 0"));
+        }
+        for (key, widths) in [
+            ("policy_hidden", &c.policy_hidden),
+            ("value_hidden", &c.value_hidden),
+        ] {
+            if widths.is_empty() || widths.len() > 8 || widths.iter().any(|&w| w == 0 || w > 4096) {
+                return Err(bad(
+                    key,
+                    format!("{widths:?}"),
+                    // policy::layout's MAX_DEPTH and MAX_WIDTH.
+                    "must be 1 to 8 widths of 1 to 4096 units, e.g. [64, 64]",
+                ));
+            }
         }
         if !(c.vf_coef > 0.0 && c.vf_coef.is_finite()) {
             return Err(bad("vf_coef", c.vf_coef, "must be a finite number > 0"));

@@ -16,6 +16,13 @@ fn invalid(sets: &[&str]) -> String {
 fn each_out_of_range_value_is_rejected_naming_its_key() {
     let cases: &[(&[&str], &str)] = &[
         (&["batch_size=0"], "batch_size"),
+        (&["policy_hidden=[]"], "policy_hidden"),
+        (&["policy_hidden=[64, 0]"], "policy_hidden"),
+        (
+            &["value_hidden=[1, 1, 1, 1, 1, 1, 1, 1, 1]"],
+            "value_hidden",
+        ),
+        (&["value_hidden=[5000]"], "value_hidden"),
         (&["batch_size=4096", "rollout_len=2048"], "batch_size"),
         (&["gamma=0"], "gamma"),
         (&["gamma=1.01"], "gamma"),

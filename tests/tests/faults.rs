@@ -390,7 +390,8 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
     let start = Instant::now();
     let mut first_round = None;
     let weights = loop {
-        if let Some(w) = ports.latest_weights().expect("weights") {
+        let layout = policy::layout::PolicyLayout::new(11, 3, policy::Activation::Tanh);
+        if let Some(w) = ports.latest_weights(&layout).expect("weights") {
             match first_round {
                 None => first_round = Some(w.header.round),
                 Some(r) if w.header.round > r => break w,

@@ -531,3 +531,50 @@ fn the_serial_runner_equals_a_one_actor_distributed_run() {
     }
     let _ = std::fs::remove_dir_all(&serial_dir);
 }
+
+#[test]
+fn networks_of_any_shape_train_export_evaluate_and_resume() {
+    let _one = lock();
+    let run = Run::new("shapes");
+    let shape = [
+        "--set",
+        "policy_hidden=[32, 32, 32]",
+        "--set",
+        "value_hidden=[16]",
+    ];
+    assert!(
+        run.start(2, 3 * 1024, &shape).wait_for(WATCHDOG).success(),
+        "{}",
+        run.log()
+    );
+    let model = std::fs::read(run.dir.join("model.safetensors")).expect("model");
+    let text = String::from_utf8_lossy(&model);
+    assert!(
+        text.contains("\"policy_hidden\":\"32,32,32\"") && text.contains("\"value_hidden\":\"16\""),
+        "the model file carries the shapes"
+    );
+    let out = Command::new(bin("orchestrator"))
+        .args(["eval", "--run"])
+        .arg(&run.dir)
+        .args(["--episodes", "2"])
+        .output()
+        .expect("eval");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("return_mean"));
+    let out = Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(&run.dir)
+        .args(["--total-steps", "5120"])
+        .output()
+        .expect("resume");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    run.assert_steps_rise_to(5 * 1024);
+}

@@ -6,13 +6,34 @@
 
 use std::mem::MaybeUninit;
 
-use policy::layout::PolicyLayout;
+use policy::layout::{PolicyLayout, Widths};
 use policy::mlp::Activation;
 use policy::normalizer::ObsStats;
 use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
 use protocol::PROTOCOL_VERSION;
 use protocol::wire::{ChunkHeader, ChunkLayout, WeightsHeader, build_id};
+
+/// The policy layout every process of a run derives from its configuration and the task's
+/// dimensions.
+pub fn run_layout(
+    config: &protocol::config::PpoConfig,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<PolicyLayout, String> {
+    let activation = if config.tanh_acts {
+        Activation::Tanh
+    } else {
+        Activation::Relu
+    };
+    Ok(PolicyLayout {
+        policy_hidden: Widths::new(&config.policy_hidden)
+            .map_err(|e| format!("policy_hidden: {e}"))?,
+        value_hidden: Widths::new(&config.value_hidden)
+            .map_err(|e| format!("value_hidden: {e}"))?,
+        ..PolicyLayout::new(obs_dim, act_dim, activation)
+    })
+}
 
 /// What a received chunk must agree with: the run's policy layout and chunk length.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -312,24 +333,32 @@ pub fn write_weights(snapshot: &PolicySnapshot, payload: &mut [MaybeUninit<f32>]
     }
 }
 
-/// Checks received weights completely, then unpacks them.
-pub fn decode_weights(h: &WeightsHeader, payload: &[f32]) -> Result<ReceivedWeights, String> {
+/// Checks received weights completely against the run's `layout`, then unpacks them.
+pub fn decode_weights(
+    h: &WeightsHeader,
+    payload: &[f32],
+    layout: &PolicyLayout,
+) -> Result<ReceivedWeights, String> {
     check_peer(h.protocol_version, h.build_id)?;
     let activation = match h.activation {
         1 => Activation::Tanh,
         2 => Activation::Relu,
         other => return Err(format!("activation code {other}, not 1 (tanh) or 2 (ReLU)")),
     };
-    let layout = PolicyLayout {
-        obs_dim: h.obs_dim as usize,
-        act_dim: h.act_dim as usize,
-        activation,
-    };
-    if layout.layout_hash() != h.layout_hash || layout.param_count() != h.param_count as usize {
+    let layout = *layout;
+    if activation != layout.activation
+        || (h.obs_dim as usize, h.act_dim as usize) != (layout.obs_dim, layout.act_dim)
+        || layout.layout_hash() != h.layout_hash
+        || layout.param_count() != h.param_count as usize
+    {
         return Err(format!(
-            "a layout of {} params / {:016x}, its dims make {} / {:016x}",
+            "weights of dims {}×{} with {} params / layout {:016x}, the run's are {}×{} with {} / {:016x}",
+            h.obs_dim,
+            h.act_dim,
             h.param_count,
             h.layout_hash,
+            layout.obs_dim,
+            layout.act_dim,
             layout.param_count(),
             layout.layout_hash()
         ));
@@ -368,6 +397,8 @@ mod tests {
         obs_dim: 3,
         act_dim: 2,
         activation: Activation::Tanh,
+        policy_hidden: Widths::DEFAULT,
+        value_hidden: Widths::DEFAULT,
     };
     const RULES: ChunkRules = ChunkRules {
         layout: LAYOUT,
@@ -535,19 +566,23 @@ mod tests {
     fn weights_round_trip_and_bad_ones_are_refused() {
         let s = snapshot();
         let (h, payload) = encode_weights(&s);
-        let got = decode_weights(&h, &payload).expect("valid");
+        let got = decode_weights(&h, &payload, &LAYOUT).expect("valid");
         assert_eq!(got.snapshot, s);
         assert_eq!((got.header.learner_instance, got.header.round), (77, 6));
         let mut p = payload.clone();
         p[3] = f32::NAN;
-        assert!(decode_weights(&h, &p).unwrap_err().contains("not finite"));
-        assert!(decode_weights(&h, &payload[1..]).is_err());
+        assert!(
+            decode_weights(&h, &p, &LAYOUT)
+                .unwrap_err()
+                .contains("not finite")
+        );
+        assert!(decode_weights(&h, &payload[1..], &LAYOUT).is_err());
         let wrong = WeightsHeader {
             param_count: h.param_count - 1,
             ..h
         };
-        assert!(decode_weights(&wrong, &payload[1..]).is_err());
+        assert!(decode_weights(&wrong, &payload[1..], &LAYOUT).is_err());
         let relu = WeightsHeader { activation: 3, ..h };
-        assert!(decode_weights(&relu, &payload).is_err());
+        assert!(decode_weights(&relu, &payload, &LAYOUT).is_err());
     }
 }

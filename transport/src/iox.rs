@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+use policy::layout::PolicyLayout;
 use policy::rollout::Rollout;
 use policy::snapshot::PolicySnapshot;
 use protocol::wire::{
@@ -482,12 +483,13 @@ impl ActorLink for ActorPorts {
         Ok(())
     }
 
-    fn latest_weights(&self) -> Result<Option<ReceivedWeights>, String> {
+    fn latest_weights(&self, layout: &PolicyLayout) -> Result<Option<ReceivedWeights>, String> {
         let mut newest = None;
         while let Some(sample) = self.weights.receive().map_err(|e| format!("{e:?}"))? {
             newest = Some(codec::decode_weights(
                 sample.user_header(),
                 sample.payload(),
+                layout,
             )?);
         }
         Ok(newest)

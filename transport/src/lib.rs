@@ -18,7 +18,9 @@ use policy::snapshot::PolicySnapshot;
 use protocol::config::PpoConfig;
 use protocol::wire::{ChunkHeader, Member, Request, Response};
 
-pub use codec::{ChunkRejection, ChunkRules, ReceivedChunk, ReceivedWeights, check_peer};
+pub use codec::{
+    ChunkRejection, ChunkRules, ReceivedChunk, ReceivedWeights, check_peer, run_layout,
+};
 pub use iox::{
     ActorPorts, ClientPorts, IncomingRequest, LearnerPorts, OrchestratorPorts, Side, cleanup_stale,
 };
@@ -120,7 +122,7 @@ pub trait ActorLink: Control {
     fn publish_chunk(&self, r: &Rollout, header: ChunkHeader) -> Result<(), TransportError>;
     /// The newest weights waiting, if any (older ones are dropped unread). Weights that fail the
     /// codec's checks are an error naming the problem.
-    fn latest_weights(&self) -> Result<Option<ReceivedWeights>, String>;
+    fn latest_weights(&self, layout: &PolicyLayout) -> Result<Option<ReceivedWeights>, String>;
 }
 
 /// What the learner's loop needs besides [`Control`].
