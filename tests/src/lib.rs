@@ -462,6 +462,22 @@ impl Run {
         Guarded(cmd.spawn().expect("spawn orchestrator"))
     }
 
+    /// `orchestrator up --resume D --total-steps total` to its end; panics with its stderr when
+    /// it fails.
+    pub fn resume_to(&self, total: u64) {
+        let out = std::process::Command::new(bin("orchestrator"))
+            .args(["up", "--resume"])
+            .arg(&self.dir)
+            .args(["--total-steps", &total.to_string()])
+            .output()
+            .expect("resume");
+        assert!(
+            out.status.success(),
+            "resume failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+
     pub fn summary(&self) -> serde_json::Value {
         let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
         serde_json::from_str(&text).expect("summary json")

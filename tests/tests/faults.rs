@@ -242,17 +242,7 @@ fn resuming_a_finished_run_with_more_steps_replans_the_lr_schedule() {
         "{}",
         run.log()
     );
-    let out = Command::new(bin("orchestrator"))
-        .args(["up", "--resume"])
-        .arg(&run.dir)
-        .args(["--total-steps", "4096"])
-        .output()
-        .expect("resume");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run.resume_to(4096);
     let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
     assert_eq!(rows.len(), 4);
     // Iteration i of N = 4 anneals lr 3e-4 → 0 as 3e-4 · (1 − i/4): iterations 2 and 3 train.

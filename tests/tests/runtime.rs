@@ -565,16 +565,6 @@ fn networks_of_any_shape_train_export_evaluate_and_resume() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("return_mean"));
-    let out = Command::new(bin("orchestrator"))
-        .args(["up", "--resume"])
-        .arg(&run.dir)
-        .args(["--total-steps", "5120"])
-        .output()
-        .expect("resume");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run.resume_to(5 * 1024);
     run.assert_steps_rise_to(5 * 1024);
 }
