@@ -158,8 +158,23 @@ impl MetricsWriter {
     }
 
     /// Continues the metrics.csv of a resumed run (and starts a new event file beside the old).
-    pub fn append(run_dir: &Path) -> anyhow::Result<MetricsWriter> {
+    /// A file an older build wrote with other columns is first rewritten under this build's.
+    pub fn append(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
         let path = run_dir.join("metrics.csv");
+        let header = format!(
+            "{}{}",
+            MetricsRow::HEADER,
+            if runtime {
+                MetricsRow::RUNTIME_HEADER
+            } else {
+                ""
+            }
+        );
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        if text.lines().next().is_some_and(|h| h != header) {
+            migrate(&path, &text, &header)?;
+        }
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)
@@ -186,6 +201,45 @@ impl MetricsWriter {
             .collect();
         self.events.scalars(row.global_step, &scalars)
     }
+}
+
+/// Rewrites `text`, a metrics.csv of an older build, under `header`: every column by name, the
+/// ones it lacks as `nan` (no figure), atomically. A column this build no longer writes is an
+/// error: nothing is dropped.
+fn migrate(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
+    let mut lines = text.lines();
+    let old: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let new: Vec<&str> = header.split(',').collect();
+    if let Some(gone) = old.iter().find(|c| !new.contains(c)) {
+        anyhow::bail!(
+            "{} has a column {gone} this build does not write; resume the run with the build that              started it",
+            path.display()
+        );
+    }
+    let mut out = format!("{header}\n");
+    for line in lines.filter(|l| !l.trim().is_empty()) {
+        let fields: Vec<&str> = line.split(',').collect();
+        let row: Vec<&str> = new
+            .iter()
+            .map(|c| {
+                old.iter()
+                    .position(|o| o == c)
+                    .and_then(|i| fields.get(i).copied())
+                    .unwrap_or("nan")
+            })
+            .collect();
+        out.push_str(&row.join(","));
+        out.push('\n');
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, out).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    let added: Vec<&&str> = new.iter().filter(|c| !old.contains(c)).collect();
+    tracing::info!(
+        "{} was written by an older build: its rows now have this build's columns ({added:?} as nan)",
+        path.display()
+    );
+    Ok(())
 }
 
 /// TensorBoard groups charts by the tag's prefix (as CleanRL's charts/ and losses/).
@@ -222,4 +276,45 @@ pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> anyhow::
     let text = serde_json::to_string_pretty(value).context("serializing JSON")?;
     std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{MetricsRow, MetricsWriter};
+
+    #[test]
+    fn an_older_builds_metrics_csv_is_rewritten_under_todays_columns_losing_nothing() {
+        let dir = std::env::temp_dir().join(format!("ppo-metrics-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("metrics.csv");
+        // Today's columns less chunks_invalid, one row.
+        let header = format!("{}{}", MetricsRow::HEADER, MetricsRow::RUNTIME_HEADER);
+        let old: Vec<&str> = header
+            .split(',')
+            .filter(|c| *c != "chunks_invalid")
+            .collect();
+        let row: Vec<String> = (0..old.len()).map(|i| i.to_string()).collect();
+        std::fs::write(&path, format!("{}\n{}\n", old.join(","), row.join(","))).expect("write");
+        drop(MetricsWriter::append(&dir, true).expect("append"));
+        let text = std::fs::read_to_string(&path).expect("read");
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(header.as_str()));
+        let fields: Vec<&str> = lines.next().expect("the row").split(',').collect();
+        let at = |c: &str| header.split(',').position(|h| h == c).expect("column");
+        assert_eq!(fields[at("chunks_invalid")], "nan");
+        assert_eq!(
+            fields[at("chunks_stale")],
+            row[old.iter().position(|c| *c == "chunks_stale").expect("old")]
+        );
+        assert_eq!(fields[at("iteration")], "0");
+        // A column this build does not write is refused, and the file kept.
+        std::fs::write(&path, "iteration,mystery\n1,2\n").expect("write");
+        assert!(MetricsWriter::append(&dir, true).is_err());
+        assert_eq!(
+            std::fs::read_to_string(&path).expect("kept"),
+            "iteration,mystery\n1,2\n"
+        );
+        std::fs::remove_dir_all(&dir).expect("clean");
+    }
 }

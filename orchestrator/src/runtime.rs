@@ -247,7 +247,7 @@ impl<P: ControlServer> Runtime<P> {
         let (metrics, last_iteration, last_global_step, wall_offset) =
             if plan.resume && metrics_path.exists() {
                 let (it, step, wall) = last_row(&metrics_path)?;
-                (MetricsWriter::append(&plan.run_dir)?, it, step, wall)
+                (MetricsWriter::append(&plan.run_dir, true)?, it, step, wall)
             } else {
                 (MetricsWriter::create(&plan.run_dir, true)?, 0, 0, 0.0)
             };
