@@ -252,17 +252,14 @@ fn value_loss_and_grad(
     let values = cache.output();
     let mut d_value = DMatrix::<f32>::zeros(1, batch);
     let mut loss = 0.0f64;
-    let scale = settings.vf_coef as f32 / batch as f32;
+    // d loss / dV of a squared error e: vf_coef · e / batch (with vf_coef = 1 exactly e / batch).
+    let (coef, n) = (settings.vf_coef as f32, batch as f32);
     for i in 0..batch {
         let v = values[(0, i)];
         let err = v - mb.returns[i];
         let Some(c) = settings.vf_clip else {
             loss += 0.5 * (err * err) as f64;
-            d_value[(0, i)] = if settings.vf_coef == 1.0 {
-                err / batch as f32
-            } else {
-                err * scale
-            };
+            d_value[(0, i)] = err * coef / n;
             continue;
         };
         let old = mb.old_values[i];
@@ -273,9 +270,9 @@ fn value_loss_and_grad(
         // The clipped branch moves with V only inside the clip range.
         let inside = (v - old).abs() < c as f32;
         d_value[(0, i)] = if sq >= sq_clipped {
-            err * scale
+            err * coef / n
         } else if inside {
-            err_clipped * scale
+            err_clipped * coef / n
         } else {
             0.0
         };

@@ -876,14 +876,7 @@ impl<P: ControlServer> Runtime<P> {
                 }
                 i
             }
-            None => {
-                while self.actors.contains_key(&self.next_index)
-                    || self.members.holder(Seat::Actor(self.next_index)).is_some()
-                {
-                    self.next_index += 1;
-                }
-                self.next_index
-            }
+            None => self.free_index(),
         };
         if self.actors_alive() as usize >= self.plan.config.max_actors {
             return self.refuse(format!(
@@ -905,6 +898,16 @@ impl<P: ControlServer> Runtime<P> {
             generation: self.next_generation(Some(index)),
             iteration: self.last_iteration,
         }
+    }
+
+    /// The lowest index from `next_index` on that no supervised slot and no member holds.
+    fn free_index(&mut self) -> u32 {
+        while self.actors.contains_key(&self.next_index)
+            || self.members.holder(Seat::Actor(self.next_index)).is_some()
+        {
+            self.next_index += 1;
+        }
+        self.next_index
     }
 
     /// How often the seat (None: the learner) was welcomed before; counts this welcome.
@@ -935,12 +938,7 @@ impl<P: ControlServer> Runtime<P> {
         }
         let mut indices = Vec::new();
         for _ in 0..actors {
-            while self.actors.contains_key(&self.next_index)
-                || self.members.holder(Seat::Actor(self.next_index)).is_some()
-            {
-                self.next_index += 1;
-            }
-            let i = self.next_index;
+            let i = self.free_index();
             if let Err(e) = self.spawn_actor(i) {
                 self.error(format!("attaching actor {i}: {e:#}"));
                 return Response::Refused {

@@ -166,18 +166,23 @@ pub fn write_chunk(r: &Rollout, l: &ChunkLayout, payload: &mut [MaybeUninit<f32>
     );
 }
 
+/// An owned payload of `len` floats filled by `write`, one of this module's writers, which
+/// write every element (they check the lengths).
+fn owned(len: usize, write: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut payload = vec![MaybeUninit::<f32>::uninit(); len];
+    write(&mut payload);
+    // SAFETY: the writers of this module write every element of the slice they are given.
+    payload
+        .into_iter()
+        .map(|x| unsafe { x.assume_init() })
+        .collect()
+}
+
 /// `r` as a header and an owned payload (tests; backends that send a buffer).
 pub fn encode_chunk(r: &Rollout, header: ChunkHeader) -> (ChunkHeader, Vec<f32>) {
     let h = chunk_header(r, header);
     let l = ChunkLayout::of(&h);
-    let mut payload = vec![MaybeUninit::<f32>::uninit(); l.len];
-    write_chunk(r, &l, &mut payload);
-    // SAFETY: write_chunk wrote every element (it checks each segment's length).
-    let payload = payload
-        .into_iter()
-        .map(|x| unsafe { x.assume_init() })
-        .collect();
-    (h, payload)
+    (h, owned(l.len, |p| write_chunk(r, &l, p)))
 }
 
 /// Checks a received chunk completely, then unpacks it.
@@ -552,14 +557,7 @@ mod tests {
 
     fn encode_weights(s: &PolicySnapshot) -> (WeightsHeader, Vec<f32>) {
         let h = weights_header(s, 77, 6, 1024);
-        let mut payload = vec![MaybeUninit::<f32>::uninit(); h.payload_len()];
-        write_weights(s, &mut payload);
-        // SAFETY: write_weights wrote every element (it checks the length).
-        let payload = payload
-            .into_iter()
-            .map(|x| unsafe { x.assume_init() })
-            .collect();
-        (h, payload)
+        (h, owned(h.payload_len(), |p| write_weights(s, p)))
     }
 
     #[test]
