@@ -29,9 +29,11 @@ bench: build
 	for t in Hopper Walker2d HalfCheetah Swimmer Reacher InvertedPendulum InvertedDoublePendulum; do \
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 
-# Re-records tests/fixtures/gymnasium/ with the real Gymnasium in a throwaway venv.
+# Re-records tests/fixtures/gymnasium/ with the real Gymnasium, and tests/fixtures/ppo/ with the
+# numpy reference of one PPO update, each in a throwaway venv.
 fixtures:
 	tests/gymnasium/make_fixtures.sh
+	tests/reference/make_fixture.sh
 
 clean:
 	$(CARGO) clean

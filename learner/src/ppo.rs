@@ -6,10 +6,10 @@
 //! Choices where implementations differ (all documented in README):
 //! - advantages are normalized per minibatch (mean 0, population std 1; with batchify = false the
 //!   minibatch is the whole rollout);
-//! - value loss is ½·mean((V − return)²), no value clipping; the two networks share no parameters,
-//!   so it only moves the value network;
+//! - value loss is ½·mean((V − return)²) weighted by vf_coef, clipped as CleanRL's when
+//!   clip_vloss; the two networks share no parameters, so it only moves the value network;
 //! - gradients are clipped by global L2 norm per network (policy incl. log_std, and value), as two
-//!   separate optimizers would;
+//!   separate optimizers would, or by one norm over both (grad_clip = "joint");
 //! - approximate KL and clip fraction are measured over the whole rollout after each epoch with
 //!   the (r − 1) − ln r estimator;
 //! - a rollout is normalized with the statistics its actor used ([`Learner::update_with`] takes
@@ -372,15 +372,47 @@ impl Learner {
         obs_stats: &[ObsStats],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
+        let total = rollouts.iter().map(Rollout::len).sum();
+        let orders = self.minibatch_orders(total);
+        self.update_in_order(rollouts, obs_stats, &orders, gate)
+    }
+
+    /// [`Learner::update_with`] with the minibatch order of each epoch given (a permutation of
+    /// the batch's samples per epoch) instead of drawn from the learner's RNG: the reference test
+    /// replays an independent implementation's orders.
+    pub fn update_in_order(
+        &mut self,
+        rollouts: &[Rollout],
+        obs_stats: &[ObsStats],
+        orders: &[Vec<usize>],
+        gate: &mut dyn EpochGate,
+    ) -> UpdateStats {
         assert_eq!(
             rollouts.len(),
             obs_stats.len(),
             "one set of statistics per rollout"
         );
         let batch = self.prepare(rollouts, obs_stats);
-        let stats = self.run_epochs(&batch, gate);
+        let total = batch.returns.len();
+        assert!(
+            orders.len() == self.config.n_updates_per_iteration
+                && orders.iter().all(|o| is_permutation(o, total)),
+            "one permutation of the {total} samples per epoch"
+        );
+        let stats = self.run_epochs(&batch, orders, gate);
         self.finish(rollouts);
         stats
+    }
+
+    /// Each epoch's minibatch order: the samples shuffled anew, from the learner's RNG.
+    fn minibatch_orders(&mut self, total: usize) -> Vec<Vec<usize>> {
+        let mut order: Vec<usize> = (0..total).collect();
+        (0..self.config.n_updates_per_iteration)
+            .map(|_| {
+                shuffle(&mut order, &mut self.rng);
+                order.clone()
+            })
+            .collect()
     }
 
     /// Steps 1–3: the rollouts as one batch of normalized observations, actions, behaviour
@@ -488,7 +520,12 @@ impl Learner {
     }
 
     /// Step 4: epochs of minibatch steps, the gate asked after each.
-    fn run_epochs(&mut self, batch: &Batch, gate: &mut dyn EpochGate) -> UpdateStats {
+    fn run_epochs(
+        &mut self,
+        batch: &Batch,
+        orders: &[Vec<usize>],
+        gate: &mut dyn EpochGate,
+    ) -> UpdateStats {
         let cfg = &self.config;
         let layout = self.layout;
         let total = batch.returns.len();
@@ -499,17 +536,10 @@ impl Learner {
             .sum::<f64>()
             / layout.act_dim as f64;
         let batch_size = if cfg.batchify { cfg.batch_size } else { total };
-        let mut order: Vec<usize> = (0..total).collect();
-        let orders: Vec<Vec<usize>> = (0..cfg.n_updates_per_iteration)
-            .map(|_| {
-                shuffle(&mut order, &mut self.rng);
-                order.clone()
-            })
-            .collect();
         let plan = EpochPlan {
             layout,
             batch,
-            orders: &orders,
+            orders,
             batch_size,
             settings: LossSettings {
                 clip: cfg.clip,
@@ -663,6 +693,14 @@ pub fn approx_kl(old_log_probs: &[f32], new_log_probs: &[f32], clip: f64) -> (f6
     }
     let n = old_log_probs.len().max(1) as f64;
     (kl / n, clipped as f64 / n)
+}
+
+fn is_permutation(order: &[usize], n: usize) -> bool {
+    let mut seen = vec![false; n];
+    order.len() == n
+        && order
+            .iter()
+            .all(|&i| i < n && !std::mem::replace(&mut seen[i], true))
 }
 
 fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
