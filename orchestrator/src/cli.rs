@@ -28,8 +28,12 @@ pub enum Command {
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::eval::EvalArgs),
-    /// Draw learning curves of runs (one panel per task, mean ± std over seeds per config) to PNG.
+    /// Draw learning curves of runs (one panel per task, the mean over seeds per config with a 95%
+    /// bootstrap CI or ± std band) to PNG.
     Plot(crate::plot::PlotArgs),
+    /// Tabulate a suite directory (scripts/suite.sh): per-seed CSV, and per task the mean,
+    /// median, IQM and 95% bootstrap CIs over seeds, with every seed that did not complete named.
+    Results(crate::results::ResultsArgs),
     /// Remove shared-memory resources that dead processes left behind (any run).
     Clean,
     /// Distributed vs serial env-steps/s on one config, 1M-step wall time, and the chunk
@@ -117,6 +121,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
             .map(|r| crate::eval::print(&r))
             .map_err(usage),
         Command::Plot(args) => crate::plot::run(&args).map_err(usage),
+        Command::Results(args) => crate::results::run(&args).map_err(usage),
         Command::Clean => clean(),
         Command::Bench(args) => {
             crate::bench::run(&args).map_err(|error| Failure { code: 1, error })

@@ -8,6 +8,8 @@ pub mod eval;
 pub mod membership;
 pub mod metrics;
 pub mod plot;
+pub mod results;
 pub mod runtime;
 pub mod serial;
+pub mod stats;
 pub mod tensorboard;

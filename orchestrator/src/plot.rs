@@ -1,5 +1,6 @@
 //! `orchestrator plot`: learning curves as the report draws them — one panel per task,
-//! episode_return_mean against global_step, the mean over seeds with a ± std band per config.
+//! episode_return_mean against global_step, the mean over seeds with a band per config: the 95%
+//! bootstrap confidence interval of the mean (default) or ± one standard deviation.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -7,6 +8,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, anyhow, bail};
 use plotters::prelude::*;
 use protocol::config::PpoConfig;
+
+use crate::stats;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlotArgs {
@@ -24,6 +27,16 @@ pub struct PlotArgs {
     /// A TrueType font for the labels [default: $PPO_FONT, else DejaVu Sans from the system].
     #[arg(long, value_name = "FILE")]
     pub font: Option<PathBuf>,
+    /// The band around each mean curve: `ci` = 95% bootstrap confidence interval of the mean over
+    /// seeds, `std` = ± one sample standard deviation.
+    #[arg(long, value_enum, default_value_t = Band::Ci)]
+    pub band: Band,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Band {
+    Ci,
+    Std,
 }
 
 /// One run's curve: (global_step, value) with NaN rows (before the first episode) left out.
@@ -34,9 +47,9 @@ pub struct Curve {
     pub points: Vec<(f64, f64)>,
 }
 
-/// Mean and population std over curves at `n` evenly spaced steps up to the shortest run's end,
-/// each curve linearly interpolated (and held flat before its first point).
-pub fn mean_std(curves: &[&Curve], n: usize) -> Vec<(f64, f64, f64)> {
+/// (step, mean, band low, band high) over curves at `n` evenly spaced steps up to the shortest
+/// run's end, each curve linearly interpolated (and held flat before its first point).
+pub fn mean_band(curves: &[&Curve], n: usize, band: Band) -> Vec<(f64, f64, f64, f64)> {
     let end = curves
         .iter()
         .filter_map(|c| c.points.last().map(|p| p.0))
@@ -48,9 +61,16 @@ pub fn mean_std(curves: &[&Curve], n: usize) -> Vec<(f64, f64, f64)> {
         .map(|i| {
             let x = end * i as f64 / (n - 1) as f64;
             let ys: Vec<f64> = curves.iter().map(|c| interpolate(&c.points, x)).collect();
-            let mean = ys.iter().sum::<f64>() / ys.len() as f64;
-            let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / ys.len() as f64;
-            (x, mean, var.sqrt())
+            let m = stats::mean(&ys);
+            let (lo, hi) = match band {
+                Band::Ci => stats::bootstrap_ci(&ys, stats::mean),
+                // One seed has no spread: its band is the line.
+                Band::Std => {
+                    let s = if ys.len() > 1 { stats::std(&ys) } else { 0.0 };
+                    (m - s, m + s)
+                }
+            };
+            (x, m, lo, hi)
         })
         .collect()
 }
@@ -170,7 +190,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         curves.push(read_curve(&dir, label, &args.metric)?);
     }
     load_font(args.font.as_deref())?;
-    draw(&curves, &args.metric, &args.out)?;
+    draw(&curves, &args.metric, args.band, &args.out)?;
     println!(
         "wrote {} ({} runs, {} tasks)",
         args.out.display(),
@@ -184,7 +204,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn draw(curves: &[Curve], metric: &str, out: &Path) -> anyhow::Result<()> {
+fn draw(curves: &[Curve], metric: &str, band: Band, out: &Path) -> anyhow::Result<()> {
     let mut labels: Vec<&str> = Vec::new();
     for c in curves {
         if !labels.contains(&c.label.as_str()) {
@@ -211,14 +231,14 @@ fn draw(curves: &[Curve], metric: &str, out: &Path) -> anyhow::Result<()> {
         for (i, label) in labels.iter().enumerate() {
             let group: Vec<&Curve> = runs.iter().copied().filter(|c| c.label == *label).collect();
             if !group.is_empty() {
-                series.push((i, *label, group.len(), mean_std(&group, 200)));
+                series.push((i, *label, group.len(), mean_band(&group, 200, band)));
             }
         }
         let points = series.iter().flat_map(|s| s.3.iter());
         let (mut lo, mut hi, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY, 0f64);
-        for &(x, m, s) in points {
-            lo = lo.min(m - s);
-            hi = hi.max(m + s);
+        for &(x, _, low, high) in points {
+            lo = lo.min(low);
+            hi = hi.max(high);
             xmax = xmax.max(x);
         }
         let pad = ((hi - lo) * 0.05).max(1e-3);
@@ -250,8 +270,8 @@ fn draw(curves: &[Curve], metric: &str, out: &Path) -> anyhow::Result<()> {
             let color = COLORS[i % COLORS.len()];
             let band: Vec<(f64, f64)> = stats
                 .iter()
-                .map(|p| (p.0, p.1 + p.2))
-                .chain(stats.iter().rev().map(|p| (p.0, p.1 - p.2)))
+                .map(|p| (p.0, p.3))
+                .chain(stats.iter().rev().map(|p| (p.0, p.2)))
                 .collect();
             chart
                 .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
@@ -293,14 +313,24 @@ mod tests {
     }
 
     #[test]
-    fn mean_and_std_interpolate_each_seed_onto_one_grid() {
+    fn the_bands_interpolate_each_seed_onto_one_grid() {
         let a = curve(&[(0.0, 0.0), (10.0, 10.0)]);
         let b = curve(&[(5.0, 30.0), (20.0, 30.0)]);
-        let stats = mean_std(&[&a, &b], 3);
-        // The grid ends at the shorter run (10); b is flat at 30.
+        let stats = mean_band(&[&a, &b], 3, Band::Std);
+        // The grid ends at the shorter run (10); b is flat at 30. Sample std of two values
+        // d apart: d / √2.
         assert_eq!(stats.len(), 3);
-        assert_eq!(stats[0], (0.0, 15.0, 15.0));
-        assert_eq!(stats[1], (5.0, 17.5, 12.5));
-        assert_eq!(stats[2], (10.0, 20.0, 10.0));
+        let expected = [(0.0, 15.0, 30.0), (5.0, 17.5, 25.0), (10.0, 20.0, 20.0)];
+        for (&(x, m, lo, hi), (ex, em, d)) in stats.iter().zip(expected) {
+            let s = d / 2f64.sqrt();
+            assert_eq!((x, m), (ex, em));
+            assert!((lo - (m - s)).abs() < 1e-9 && (hi - (m + s)).abs() < 1e-9);
+        }
+        // The bootstrap interval of two seeds lies between them.
+        let ci = mean_band(&[&a, &b], 3, Band::Ci);
+        assert!(
+            ci.iter()
+                .all(|&(_, m, lo, hi)| lo >= m - 15.0 && hi <= m + 15.0 && lo < hi)
+        );
     }
 }

@@ -1,0 +1,302 @@
+//! `orchestrator results`: the per-seed values of a suite directory (`scripts/suite.sh` writes
+//! OUT/<task>-s<seed>/ run dirs) as CSV, and a Markdown table per task of mean, median, IQM and
+//! 95% bootstrap confidence intervals ([`crate::stats`]). Every expected seed appears: one that
+//! did not complete or has no run dir is listed as such, never dropped.
+
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+
+use crate::stats::{bootstrap_ci, iqm, mean, median, std};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ResultsArgs {
+    /// The suite directory, holding <task>-s<seed>/ run dirs.
+    #[arg(value_name = "OUT")]
+    pub out: PathBuf,
+    /// Tasks expected, space- or comma-separated [default: those with run dirs in OUT].
+    #[arg(long)]
+    pub tasks: Option<String>,
+    /// Seeds expected, space- or comma-separated [default: those with run dirs in OUT].
+    #[arg(long)]
+    pub seeds: Option<String>,
+    /// Write the per-seed values here as CSV (task,seed,final,eval,wall_s,steps,status).
+    #[arg(long, value_name = "FILE")]
+    pub csv: Option<PathBuf>,
+    /// Write the Markdown table here too (it is always printed).
+    #[arg(long, value_name = "FILE")]
+    pub md: Option<PathBuf>,
+}
+
+/// One expected run: its values, or why it has none.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedResult {
+    pub task: String,
+    pub seed: u64,
+    /// episode_return_mean over the last 100 training episodes.
+    pub final_return: f64,
+    /// Deterministic eval's return_mean (NaN without eval.json).
+    pub eval: f64,
+    pub wall_s: f64,
+    pub steps: u64,
+    /// "completed", "stopped: <reason>", "no summary" or "no run dir".
+    pub status: String,
+}
+
+impl SeedResult {
+    pub fn completed(&self) -> bool {
+        self.status == "completed"
+    }
+}
+
+pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
+    let found = run_dirs(&args.out)?;
+    let tasks = match &args.tasks {
+        Some(t) => words(t),
+        None => found
+            .iter()
+            .map(|(t, _)| t.clone())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect(),
+    };
+    let seeds: Vec<u64> = match &args.seeds {
+        Some(s) => words(s)
+            .iter()
+            .map(|w| {
+                w.parse()
+                    .with_context(|| format!("--seeds: {w:?} is not a seed"))
+            })
+            .collect::<anyhow::Result<_>>()?,
+        None => found
+            .iter()
+            .map(|(_, s)| *s)
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect(),
+    };
+    if tasks.is_empty() || seeds.is_empty() {
+        bail!(
+            "no <task>-s<seed> run dirs in {} and no --tasks/--seeds: nothing to report",
+            args.out.display()
+        );
+    }
+    let mut results = Vec::new();
+    for task in &tasks {
+        for &seed in &seeds {
+            results.push(read_seed(&args.out, task, seed));
+        }
+    }
+    if let Some(path) = &args.csv {
+        write_file(path, &csv(&results))?;
+    }
+    let table = markdown(&tasks, &results);
+    if let Some(path) = &args.md {
+        write_file(path, &table)?;
+    }
+    print!("{table}");
+    Ok(())
+}
+
+fn words(text: &str) -> Vec<String> {
+    text.split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|w| !w.is_empty())
+        .map(str::to_string)
+        .collect()
+}
+
+/// The (task, seed) of every `<task>-s<seed>` directory in `out`.
+fn run_dirs(out: &Path) -> anyhow::Result<Vec<(String, u64)>> {
+    let entries = std::fs::read_dir(out)
+        .with_context(|| format!("reading the suite dir {}", out.display()))?;
+    let mut found = Vec::new();
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if let Some((task, seed)) = name.rsplit_once("-s")
+            && let Ok(seed) = seed.parse()
+            && entry.path().is_dir()
+        {
+            found.push((task.to_string(), seed));
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+fn read_seed(out: &Path, task: &str, seed: u64) -> SeedResult {
+    let dir = out.join(format!("{task}-s{seed}"));
+    let mut r = SeedResult {
+        task: task.to_string(),
+        seed,
+        final_return: f64::NAN,
+        eval: f64::NAN,
+        wall_s: f64::NAN,
+        steps: 0,
+        status: "no run dir".into(),
+    };
+    if !dir.is_dir() {
+        return r;
+    }
+    let json = |file: &str| -> Option<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.join(file)).ok()?;
+        serde_json::from_str(&text).ok()
+    };
+    let Some(summary) = json("summary.json") else {
+        r.status = "no summary".into();
+        return r;
+    };
+    let number = |v: &serde_json::Value, key: &str| v.get(key).and_then(|x| x.as_f64());
+    r.final_return = number(&summary, "final_episode_return_mean").unwrap_or(f64::NAN);
+    r.wall_s = number(&summary, "wall_s").unwrap_or(f64::NAN);
+    r.steps = summary
+        .get("total_steps")
+        .and_then(|x| x.as_u64())
+        .unwrap_or(0);
+    r.status = if summary.get("completed").and_then(|x| x.as_bool()) == Some(true) {
+        "completed".into()
+    } else {
+        let reason = summary
+            .get("stopped")
+            .and_then(|x| x.as_str())
+            .unwrap_or("not completed");
+        format!("stopped: {reason}")
+    };
+    if let Some(eval) = json("eval.json") {
+        r.eval = number(&eval, "return_mean").unwrap_or(f64::NAN);
+    }
+    r
+}
+
+pub fn csv(results: &[SeedResult]) -> String {
+    let mut text = String::from("task,seed,final,eval,wall_s,steps,status\n");
+    for r in results {
+        let status = r.status.replace([',', '\n'], ";");
+        let _ = writeln!(
+            text,
+            "{},{},{:.3},{:.3},{:.1},{},{}",
+            r.task, r.seed, r.final_return, r.eval, r.wall_s, r.steps, status
+        );
+    }
+    text
+}
+
+fn interval((lo, hi): (f64, f64)) -> String {
+    format!("[{lo:.1}, {hi:.1}]")
+}
+
+/// One row per task over its completed seeds; the others are named in the last column.
+pub fn markdown(tasks: &[String], results: &[SeedResult]) -> String {
+    let mut text = String::from(
+        "| task | seeds | final: mean ± std | median | IQM | mean 95% CI | IQM 95% CI \
+         | eval: mean [95% CI] | wall s | not completed |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for task in tasks {
+        let mine: Vec<&SeedResult> = results.iter().filter(|r| &r.task == task).collect();
+        let done: Vec<&SeedResult> = mine.iter().copied().filter(|r| r.completed()).collect();
+        let failed: Vec<String> = mine
+            .iter()
+            .filter(|r| !r.completed())
+            .map(|r| format!("{} ({})", r.seed, r.status))
+            .collect();
+        let failed = if failed.is_empty() {
+            "—".into()
+        } else {
+            failed.join(", ")
+        };
+        if done.is_empty() {
+            let _ = writeln!(
+                text,
+                "| {task} | 0/{} | — | — | — | — | — | — | — | {failed} |",
+                mine.len()
+            );
+            continue;
+        }
+        let finals: Vec<f64> = done.iter().map(|r| r.final_return).collect();
+        let evals: Vec<f64> = done
+            .iter()
+            .map(|r| r.eval)
+            .filter(|e| e.is_finite())
+            .collect();
+        let walls: Vec<f64> = done.iter().map(|r| r.wall_s).collect();
+        let eval = if evals.is_empty() {
+            "—".to_string()
+        } else {
+            format!(
+                "{:.1} {}",
+                mean(&evals),
+                interval(bootstrap_ci(&evals, mean))
+            )
+        };
+        let _ = writeln!(
+            text,
+            "| {task} | {}/{} | {:.1} ± {:.1} | {:.1} | {:.1} | {} | {} | {eval} | {:.0} | {failed} |",
+            done.len(),
+            mine.len(),
+            mean(&finals),
+            std(&finals),
+            median(&finals),
+            iqm(&finals),
+            interval(bootstrap_ci(&finals, mean)),
+            interval(bootstrap_ci(&finals, iqm)),
+            mean(&walls),
+        );
+    }
+    text.push_str(
+        "\n± is the sample standard deviation over seeds (n − 1). CIs: 95% percentile bootstrap \
+         over seeds, 10,000 resamples. IQM: mean of the middle half of the seeds.\n",
+    );
+    text
+}
+
+fn write_file(path: &Path, text: &str) -> anyhow::Result<()> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seed(task: &str, seed: u64, final_return: f64, status: &str) -> SeedResult {
+        SeedResult {
+            task: task.into(),
+            seed,
+            final_return,
+            eval: final_return + 1.0,
+            wall_s: 10.0,
+            steps: 1000,
+            status: status.into(),
+        }
+    }
+
+    #[test]
+    fn a_seed_that_did_not_complete_is_listed_not_averaged() {
+        let results = vec![
+            seed("Hopper", 1, 100.0, "completed"),
+            seed("Hopper", 2, 300.0, "completed"),
+            seed("Hopper", 3, 9999.0, "stopped: every actor was given up"),
+            seed("Hopper", 4, f64::NAN, "no run dir"),
+        ];
+        let table = markdown(&["Hopper".into()], &results);
+        let row = table.lines().nth(2).expect("the task's row");
+        assert!(
+            row.starts_with("| Hopper | 2/4 | 200.0 ± 141.4 | 200.0 |"),
+            "{row}"
+        );
+        assert!(
+            row.contains("3 (stopped: every actor was given up), 4 (no run dir)"),
+            "{row}"
+        );
+        let csv = csv(&results);
+        assert_eq!(csv.lines().count(), 5);
+        assert!(
+            csv.contains("Hopper,4,NaN,NaN,10.0,1000,no run dir"),
+            "{csv}"
+        );
+    }
+}
