@@ -598,62 +598,49 @@ impl Learner {
     }
 }
 
-/// Approximate KL(π_old ‖ π) by the (r − 1) − ln r estimator and the fraction of ratios outside
-/// the clip range, over all samples; `params` is the `[policy MLP | log_std]` prefix.
-fn kl_and_clip_frac(
+/// log π(a|s) under `params` (the `[policy MLP | log_std]` prefix) of the batch's columns
+/// `cols`. Each column's value does not depend on which others share the pass (the gemm sums each
+/// entry over k in one order), so two threads may each take part of the batch.
+fn new_log_probs(
     layout: &PolicyLayout,
     params: &[f32],
-    obs: &DMatrix<f32>,
-    actions: &DMatrix<f32>,
-    old_log_probs: &[f32],
-    clip: f64,
+    batch: &Batch,
+    cols: std::ops::Range<usize>,
     cache: &mut ForwardCache,
-) -> (f64, f64) {
-    let n = obs.ncols();
-    cache.input_mut(n).copy_from(obs);
+) -> Vec<f32> {
+    let n = cols.len();
+    cache
+        .input_mut(n)
+        .copy_from(&batch.obs.columns(cols.start, n));
     layout
         .policy_shape()
         .forward(&params[layout.policy_range()], cache);
     let mean = cache.output();
     let log_std = &params[layout.log_std_range()];
-    let new: Vec<f32> = (0..n)
+    (0..n)
         .map(|i| {
             gaussian::log_prob(
                 mean.column(i).as_slice(),
                 log_std,
-                actions.column(i).as_slice(),
+                batch.actions.column(cols.start + i).as_slice(),
             )
         })
-        .collect();
-    approx_kl(old_log_probs, &new, clip)
+        .collect()
 }
 
-/// Which epochs the value network's thread may run: the policy side grants epoch e + 1 after
-/// the gate passed epoch e.
-struct EpochPermit {
-    allowed: usize,
-    stopped: bool,
+/// Where the policy thread's share of the KL pass ends: about half the batch, at a multiple of
+/// 64 columns so that the gemm tiles the columns as one pass over the whole batch would.
+fn kl_split(total: usize) -> usize {
+    total / 2 / 64 * 64
 }
 
-impl EpochPermit {
-    /// Blocks until `epoch` is allowed (true) or the epochs stopped (false).
-    fn wait(state: &(std::sync::Mutex<EpochPermit>, std::sync::Condvar), epoch: usize) -> bool {
-        let mut p = state.0.lock().unwrap_or_else(|e| e.into_inner());
-        while p.allowed < epoch && !p.stopped {
-            p = state.1.wait(p).unwrap_or_else(|e| e.into_inner());
-        }
-        p.allowed >= epoch
-    }
-
-    /// Grants `next` (or stops, with `None`).
-    fn decide(state: &(std::sync::Mutex<EpochPermit>, std::sync::Condvar), next: Option<usize>) {
-        let mut p = state.0.lock().unwrap_or_else(|e| e.into_inner());
-        match next {
-            Some(e) => p.allowed = e,
-            None => p.stopped = true,
-        }
-        state.1.notify_all();
-    }
+/// What the policy thread tells the value thread after each epoch.
+enum ToValue {
+    /// Compute the new log-probs of the columns from [`kl_split`] on with these policy
+    /// parameters (the KL pass, shared between the threads).
+    KlPass(std::sync::Arc<Vec<f32>>),
+    /// The gate's answer: run the next epoch (true) or stop.
+    Go(bool),
 }
 
 /// Adam's constants for one update; each thread steps its own slices with step k = t0 + k.
@@ -863,14 +850,14 @@ impl EpochPlan<'_> {
         )
     }
 
-    /// After epoch `epoch`: its figures, the KL and clip fraction over the whole batch, and the
-    /// gate's answer (false also after the last epoch).
+    /// After epoch `epoch`: its figures, the KL and clip fraction over the whole batch from the
+    /// policy's `new_log_probs` of every sample, and the gate's answer (false also after the last
+    /// epoch).
     fn end_epoch(
         &self,
         epoch: usize,
         sums: &EpochSums,
-        policy_params: &[f32],
-        cache: &mut ForwardCache,
+        new_log_probs: &[f32],
         stats: &mut UpdateStats,
         gate: &mut dyn EpochGate,
     ) -> bool {
@@ -878,16 +865,8 @@ impl EpochPlan<'_> {
         stats.figures.policy_loss = sums.policy / n;
         stats.figures.entropy = sums.entropy / n;
         stats.figures.epochs_run = epoch as u32;
-        let b = self.batch;
-        let (approx_kl, clip_frac) = kl_and_clip_frac(
-            &self.layout,
-            policy_params,
-            &b.obs,
-            &b.actions,
-            &b.old_log_probs,
-            self.settings.clip,
-            cache,
-        );
+        let (approx_kl, clip_frac) =
+            approx_kl(&self.batch.old_log_probs, new_log_probs, self.settings.clip);
         stats.figures.approx_kl = approx_kl;
         stats.figures.clip_frac = clip_frac;
         let report = EpochReport {
@@ -902,6 +881,16 @@ impl EpochPlan<'_> {
             stats.kl_early_stop = true;
         }
         go
+    }
+
+    /// The policy's log-probs of the batch's columns `cols`.
+    fn log_probs(
+        &self,
+        params: &[f32],
+        cols: std::ops::Range<usize>,
+        cache: &mut ForwardCache,
+    ) -> Vec<f32> {
+        new_log_probs(&self.layout, params, self.batch, cols, cache)
     }
 
     /// Both networks in one thread, minibatch by minibatch; with `joint` their gradients are
@@ -952,14 +941,9 @@ impl EpochPlan<'_> {
                 }
             }
             stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
-            let go = self.end_epoch(
-                e + 1,
-                &sums,
-                policy.params,
-                &mut policy_cache,
-                &mut stats,
-                gate,
-            );
+            let total = self.batch.returns.len();
+            let log_probs = self.log_probs(policy.params, 0..total, &mut policy_cache);
+            let go = self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate);
             if !go {
                 break;
             }
@@ -969,8 +953,9 @@ impl EpochPlan<'_> {
 
     /// Per-network clipping on two cores: the networks share no parameters and are clipped
     /// apart, so the value network trains on a second thread over the same minibatches, one
-    /// epoch at a time behind the gate. The result is what [`EpochPlan::one_thread`] computes,
-    /// in about 60% of the time.
+    /// epoch at a time behind the gate; after each epoch the two threads share the KL pass over
+    /// the batch, which keeps them equally busy. The result is what [`EpochPlan::one_thread`]
+    /// computes, bit for bit.
     fn two_threads(
         &self,
         mut policy: Net,
@@ -979,22 +964,16 @@ impl EpochPlan<'_> {
     ) -> (UpdateStats, u64) {
         let obs_dim = self.layout.obs_dim;
         let norm = self.max_grad.is_some();
-        let permit = (
-            std::sync::Mutex::new(EpochPermit {
-                allowed: 1,
-                stopped: false,
-            }),
-            std::sync::Condvar::new(),
-        );
+        let total = self.batch.returns.len();
+        let split = kl_split(total);
+        let (to_value, value_inbox) = std::sync::mpsc::channel::<ToValue>();
+        let (to_policy, policy_inbox) = std::sync::mpsc::channel::<Vec<f32>>();
         std::thread::scope(|s| {
-            let permit = &permit;
             let value_thread = s.spawn(move || {
-                let mut cache = ForwardCache::new(obs_dim, 0);
+                let (mut cache, mut kl_cache) =
+                    (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
                 let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
-                for (e, ord) in self.orders.iter().enumerate() {
-                    if !EpochPermit::wait(permit, e + 1) {
-                        break;
-                    }
+                for ord in self.orders {
                     let mut sums = EpochSums::default();
                     for idx in ord.chunks(self.batch_size) {
                         k += 1;
@@ -1008,6 +987,15 @@ impl EpochPlan<'_> {
                         sums.value_steps += 1;
                     }
                     last_loss = sums.value / sums.value_steps.max(1) as f64;
+                    // The policy thread's message after the same epoch: our share of the KL pass,
+                    // then whether to go on. A closed channel means it is gone: stop.
+                    let Ok(ToValue::KlPass(params)) = value_inbox.recv() else {
+                        break;
+                    };
+                    let _ = to_policy.send(self.log_probs(&params, split..total, &mut kl_cache));
+                    if !matches!(value_inbox.recv(), Ok(ToValue::Go(true))) {
+                        break;
+                    }
                 }
                 (last_loss, skipped)
             });
@@ -1028,8 +1016,18 @@ impl EpochPlan<'_> {
                     sums.entropy += entropy;
                     sums.policy_steps += 1;
                 }
-                let go = self.end_epoch(e + 1, &sums, policy.params, &mut cache, &mut stats, gate);
-                EpochPermit::decide(permit, go.then_some(e + 2));
+                let shared = std::sync::Arc::new(policy.params.to_vec());
+                let _ = to_value.send(ToValue::KlPass(shared));
+                let mut log_probs = self.log_probs(policy.params, 0..split, &mut cache);
+                match policy_inbox.recv() {
+                    Ok(rest) => log_probs.extend(rest),
+                    // The value thread is gone (its panic surfaces at the join): do its share.
+                    Err(_) => {
+                        log_probs.extend(self.log_probs(policy.params, split..total, &mut cache))
+                    }
+                }
+                let go = self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate);
+                let _ = to_value.send(ToValue::Go(go));
                 if !go {
                     break;
                 }

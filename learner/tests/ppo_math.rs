@@ -457,6 +457,34 @@ fn the_two_thread_update_equals_the_one_thread_update_bit_for_bit() {
 }
 
 #[test]
+fn the_two_thread_update_equals_the_one_thread_update_at_hoppers_size_and_wide() {
+    // Two 1000-step streams: the KL pass splits at column 960, mid-batch, as in a real run.
+    let rollouts: Vec<_> = (0..2)
+        .map(|i| {
+            let mut r = learner::bench::synthetic_rollout(1000, 11, 3, 5 + i);
+            r.actor = i as u32;
+            r
+        })
+        .collect();
+    for hidden in [vec![64, 64], vec![256, 256]] {
+        let config = protocol::config::PpoConfig {
+            rollout_len: 2000,
+            n_updates_per_iteration: 2,
+            policy_hidden: hidden.clone(),
+            value_hidden: hidden,
+            ..Default::default()
+        };
+        let run = |threads| {
+            let mut l = learner::Learner::new(&config, 11, 3);
+            l.threads = threads;
+            let stats = l.update(&rollouts, &mut learner::KlLimit(f64::INFINITY));
+            (l.params, stats)
+        };
+        assert_eq!(run(2), run(1), "{:?}", config.policy_hidden);
+    }
+}
+
+#[test]
 fn joint_clipping_is_per_network_clipping_when_no_norm_reaches_the_limit_and_differs_below() {
     use protocol::config::{GradClip, PpoConfig};
     let base = PpoConfig {
