@@ -6,7 +6,9 @@
 //! `ceil(rollout_len / actors)` steps with the newest weights and waits; the batch is assembled in
 //! actor-index order and cut to exactly rollout_len steps, so runs are deterministic. With
 //! max_policy_lag > 0 the learner releases the next round as soon as a round is complete, so
-//! actors collect while it trains.
+//! actors collect while it trains: with `pipelined` they collect all of it with that version (round
+//! k with version k − 1, deterministic), otherwise they take the newer weights published after the
+//! update mid-round.
 //!
 //! Chunks are admitted only from live members (the orchestrator's membership, refreshed by this
 //! learner's heartbeats) and only for a round the learner can use; everything else is counted as
@@ -341,7 +343,11 @@ fn serve(
         if done || stop {
             return finish(link, instance, &learner, ckpt);
         }
-        published.publish(link, &learner, gather.round, gather.share)?;
+        // Pipelined: the round the actors collect now was released with the version before this
+        // update, and stays so; otherwise the new weights go out (mid-round with a lag > 0).
+        if !config.pipelined {
+            published.publish(link, &learner, gather.round, gather.share)?;
+        }
     }
     finish(link, instance, &learner, ckpt)
 }

@@ -53,14 +53,24 @@ pub fn run(
     let mut gate = KlLimit(config.max_kl_divergence);
     let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
     let start = Instant::now();
+    // The policy that collects the next rollout: the newest, or pipelined the one before it (round
+    // k with version k − 1), as the distributed runtime schedules it.
+    let mut behaviour = learner.snapshot();
     for iteration in 1..=iterations {
         let iteration_start = Instant::now();
-        let snapshot = learner.snapshot();
-        let rollout = collector.collect(&snapshot, config.rollout_len)?;
+        if !config.pipelined {
+            behaviour = learner.snapshot();
+        }
+        let rollout = collector.collect(&behaviour, config.rollout_len)?;
         for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
             episodes.push(ret, len);
         }
-        let stats = learner.update(std::slice::from_ref(&rollout), &mut gate);
+        let collected_with = std::mem::replace(&mut behaviour, learner.snapshot());
+        let stats = learner.update_with(
+            std::slice::from_ref(&rollout),
+            std::slice::from_ref(&collected_with.obs),
+            &mut gate,
+        );
         kl_early_stops += stats.kl_early_stop as u64;
         skipped_updates += stats.skipped_steps as u64;
         if stats.kl_early_stop {

@@ -149,6 +149,11 @@ pub struct PpoConfig {
     /// current policy's; actors then collect a fixed share per iteration and wait, which keeps runs
     /// deterministic; > 0: actors collect continuously, overlapping collection with learning).
     pub max_policy_lag: u64,
+    /// With max_policy_lag = 1: round k is collected with exactly the weights of version k − 1
+    /// while the learner trains on round k − 1, so collection and update overlap and the run
+    /// stays deterministic given seed and actor count. false: with max_policy_lag > 0 actors take
+    /// newer weights mid-round, which depends on timing.
+    pub pipelined: bool,
     /// Write a checkpoint every this many iterations (distributed runtime; the final one always).
     pub checkpoint_every: u64,
     /// Most actors a run can hold at once (sizes the shared-memory services).
@@ -196,6 +201,7 @@ impl Default for PpoConfig {
             reward_norm_reset: RewardNormReset::Episode,
             chunk_len: 512,
             max_policy_lag: 0,
+            pipelined: false,
             checkpoint_every: 1,
             max_actors: 64,
             lease_s: 5.0,
@@ -411,6 +417,13 @@ impl PpoConfig {
         }
         if c.chunk_len < 1 {
             return Err(bad("chunk_len", c.chunk_len, "must be ≥ 1"));
+        }
+        if c.pipelined && c.max_policy_lag != 1 {
+            return Err(bad(
+                "max_policy_lag",
+                c.max_policy_lag,
+                "must be 1 with pipelined = true (chunks are then exactly one version old)",
+            ));
         }
         if c.checkpoint_every < 1 {
             return Err(bad("checkpoint_every", c.checkpoint_every, "must be ≥ 1"));

@@ -229,18 +229,21 @@ fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
     run.assert_steps_rise_to(30 * 1024);
 }
 
+/// A run's metrics.csv rows without the wall-clock columns.
+fn timeless(run: &Run) -> Vec<Vec<String>> {
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !["wall_s", "steps_per_s", "update_s"].contains(&header[i].as_str()))
+        .collect();
+    rows.iter()
+        .map(|r| keep.iter().map(|&i| r[i].clone()).collect::<Vec<_>>())
+        .collect::<Vec<_>>()
+}
+
 #[test]
 fn same_seed_and_actor_count_give_identical_metrics_alone_or_beside_another_run() {
     let _one = lock();
-    let strip = |run: &Run| {
-        let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
-        let keep: Vec<usize> = (0..header.len())
-            .filter(|&i| !["wall_s", "steps_per_s", "update_s"].contains(&header[i].as_str()))
-            .collect();
-        rows.iter()
-            .map(|r| keep.iter().map(|&i| r[i].clone()).collect::<Vec<_>>())
-            .collect::<Vec<_>>()
-    };
+    let strip = timeless;
     let a = Run::new("det-a");
     assert!(
         a.start(2, 6 * 1024, &["--seed", "5"])
@@ -489,11 +492,51 @@ fn an_overlapped_run_trains_on_stale_chunks_with_the_statistics_they_were_collec
 #[test]
 fn the_serial_runner_equals_a_one_actor_distributed_run() {
     let _one = lock();
-    let run = Run::new("serial-vs-one");
+    assert_serial_equals_one_actor("serial-vs-one", &[]);
+}
+
+const PIPELINED: [&str; 4] = ["--set", "max_policy_lag=1", "--set", "pipelined=true"];
+
+#[test]
+fn a_pipelined_run_collects_each_round_one_version_behind_deterministically() {
+    let _one = lock();
+    let runs: Vec<Run> = ["pipe-a", "pipe-b"].iter().map(|n| Run::new(n)).collect();
+    for run in &runs {
+        let mut extra = vec!["--seed", "5"];
+        extra.extend(PIPELINED);
+        assert!(
+            run.start(2, 6 * 1024, &extra).wait_for(WATCHDOG).success(),
+            "{}",
+            run.log()
+        );
+    }
+    assert_eq!(timeless(&runs[0]), timeless(&runs[1]));
+    // Round 0 is collected with version 0 and so is round 1; round k after that with k − 1.
+    let (header, rows) = read_metrics(&runs[0].dir.join("metrics.csv"));
+    let lags: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "policy_lag"))
+        .collect();
+    assert_eq!(lags, [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+    // Not the synchronous run under another name.
+    let sync = Run::new("pipe-sync");
     assert!(
-        run.start(1, 6 * 1024, &["--seed", "5"])
+        sync.start(2, 6 * 1024, &["--seed", "5"])
             .wait_for(WATCHDOG)
-            .success(),
+            .success()
+    );
+    assert_ne!(timeless(&sync)[1..], timeless(&runs[0])[1..]);
+    assert_serial_equals_one_actor("pipe-serial", &PIPELINED);
+}
+
+/// `up --serial` and `up --actors 1` with the same seed and `extra` settings write the same
+/// metrics.csv, bit for bit but for wall-clock columns and returns (f32 in the chunk payload).
+fn assert_serial_equals_one_actor(name: &str, extra: &[&str]) {
+    let run = Run::new(name);
+    let mut args = vec!["--seed", "5"];
+    args.extend(extra);
+    assert!(
+        run.start(1, 6 * 1024, &args).wait_for(WATCHDOG).success(),
         "{}",
         run.log()
     );
@@ -504,6 +547,7 @@ fn the_serial_runner_equals_a_one_actor_distributed_run() {
         .arg(&serial_dir)
         .args(["--set", "rollout_len=1024", "--set", "chunk_len=256"])
         .args(["--set", "batch_size=256"])
+        .args(extra)
         .output()
         .expect("serial");
     assert!(
@@ -525,7 +569,7 @@ fn the_serial_runner_equals_a_one_actor_distributed_run() {
                 let close = (a - b).abs() <= 1e-6 * a.abs().max(1.0);
                 assert!(close || (a.is_nan() && b.is_nan()), "{column}: {a} vs {b}");
             } else {
-                assert_eq!(a.to_bits(), b.to_bits(), "{column}: {a} vs {b}");
+                assert_eq!(a.to_bits(), b.to_bits(), "{name}: {column}: {a} vs {b}");
             }
         }
     }
