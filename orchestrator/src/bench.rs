@@ -218,20 +218,26 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let serial_sps = serial["total_steps"].as_f64().unwrap_or(0.0)
         / serial["wall_s"].as_f64().unwrap_or(f64::NAN);
 
-    // Synchronous (max_policy_lag 0, deterministic), then overlapped (lag 1: actors collect the
-    // next rollout while the learner trains on this one).
+    // Synchronous (max_policy_lag 0, deterministic), overlapped (lag 1: actors collect the next
+    // rollout while the learner trains on this one, taking new weights mid-round), and pipelined
+    // (lag 1, each round wholly with the version before: overlapped and deterministic).
     let mut dist = Vec::new();
-    for lag in [0u64, 1] {
+    for (mode, sets) in [
+        ("sync", vec!["max_policy_lag=0"]),
+        ("overlapped", vec!["max_policy_lag=1"]),
+        ("pipelined", vec!["max_policy_lag=1", "pipelined=true"]),
+    ] {
         let mut a = common(args.steps);
         a.extend([
             "--actors".into(),
             args.actors.to_string(),
             "--name".into(),
-            format!("bench-up-{}-{lag}", std::process::id()),
-            "--set".into(),
-            format!("max_policy_lag={lag}"),
+            format!("bench-up-{}-{mode}", std::process::id()),
         ]);
-        let summary = run_up(&a, &tmp.join(format!("distributed-{lag}")))?;
+        for set in sets {
+            a.extend(["--set".to_string(), set.to_string()]);
+        }
+        let summary = run_up(&a, &tmp.join(format!("distributed-{mode}")))?;
         let wall = summary["wall_s"].as_f64().unwrap_or(f64::NAN);
         let steps = summary["total_steps"].as_f64().unwrap_or(0.0);
         let ret = summary["final_episode_return_mean"]
@@ -245,16 +251,19 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let [
         (sync_sps, sync_steps, sync_wall, sync_ret),
         (lag_sps, lag_steps, lag_wall, lag_ret),
-    ] = [dist[0], dist[1]];
+        (pipe_sps, pipe_steps, pipe_wall, pipe_ret),
+    ] = [dist[0], dist[1], dist[2]];
     println!(
         "{task}, {config}:\n  serial runner:          {serial_sps:.0} env-steps/s ({} steps)\n  \
          distributed, lag 0:     {sync_sps:.0} env-steps/s ({:.2}x), {sync_steps:.0} steps in {sync_wall:.1} s, return {sync_ret:.1}\n  \
          distributed, lag 1:     {lag_sps:.0} env-steps/s ({:.2}x), {lag_steps:.0} steps in {lag_wall:.1} s, return {lag_ret:.1}\n  \
+         distributed, pipelined: {pipe_sps:.0} env-steps/s ({:.2}x), {pipe_steps:.0} steps in {pipe_wall:.1} s, return {pipe_ret:.1}\n  \
          2048-step chunk ({:.0} KB): latency p50 {p50:.0} µs, p99 {p99:.0} µs; \
          throughput {chunks_per_s:.0} chunks/s ({mb_per_s:.0} MB/s)",
         args.serial_steps,
         sync_sps / serial_sps,
         lag_sps / serial_sps,
+        pipe_sps / serial_sps,
         mb_per_s / chunks_per_s * 1e3,
         task = args.task,
     );
@@ -273,6 +282,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "overlapped_speedup": lag_sps / serial_sps,
             "overlapped_wall_s": lag_wall,
             "overlapped_return": lag_ret,
+            "pipelined_steps_per_s": pipe_sps,
+            "pipelined_speedup": pipe_sps / serial_sps,
+            "pipelined_wall_s": pipe_wall,
+            "pipelined_return": pipe_ret,
             "distributed_steps": sync_steps,
             "chunk_latency_p50_us": p50,
             "chunk_latency_p99_us": p99,
