@@ -59,10 +59,14 @@ pub fn step_slices(
     let step = (lr / bias1) as f32;
     let bias2_sqrt = bias2.sqrt() as f32;
     let eps = eps as f32;
-    for i in 0..params.len() {
-        let g = grad[i];
-        m[i] = b1 * m[i] + (1.0 - b1) * g;
-        v[i] = b2 * v[i] + (1.0 - b2) * g * g;
-        params[i] -= step * m[i] / (v[i].sqrt() / bias2_sqrt + eps);
+    assert!(
+        grad.len() == params.len() && m.len() == params.len() && v.len() == params.len(),
+        "Adam: slices of one length"
+    );
+    // Zipped, not indexed: no bounds checks, so the loop vectorizes (the same IEEE operations).
+    for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
+        *m = b1 * *m + (1.0 - b1) * g;
+        *v = b2 * *v + (1.0 - b2) * g * g;
+        *p -= step * *m / (v.sqrt() / bias2_sqrt + eps);
     }
 }

@@ -20,6 +20,7 @@ pub enum Activation {
 }
 
 impl Activation {
+    #[inline(always)]
     pub fn apply(self, x: f32) -> f32 {
         match self {
             Activation::Tanh => fast_tanh(x),
@@ -27,7 +28,37 @@ impl Activation {
         }
     }
 
+    /// [`Activation::apply`] to every element, in a loop per activation (the match resolved
+    /// outside it) so that it vectorizes.
+    pub fn apply_all(self, xs: &mut [f32]) {
+        #[inline(always)]
+        fn each(act: Activation, xs: &mut [f32]) {
+            xs.iter_mut().for_each(|x| *x = act.apply(*x));
+        }
+        match self {
+            Activation::Tanh => each(Activation::Tanh, xs),
+            Activation::Relu => each(Activation::Relu, xs),
+        }
+    }
+
+    /// Multiplies each `d` by [`Activation::derivative_from_output`] at the matching output `y`,
+    /// in a loop per activation so that it vectorizes.
+    pub fn scale_by_derivative(self, d: &mut [f32], y: &[f32]) {
+        #[inline(always)]
+        fn each(act: Activation, d: &mut [f32], y: &[f32]) {
+            d.iter_mut()
+                .zip(y)
+                .for_each(|(d, &y)| *d *= act.derivative_from_output(y));
+        }
+        assert_eq!(d.len(), y.len(), "one output per gradient");
+        match self {
+            Activation::Tanh => each(Activation::Tanh, d, y),
+            Activation::Relu => each(Activation::Relu, d, y),
+        }
+    }
+
     /// The derivative expressed through the activation's output y (tanh: 1 − y², ReLU: y > 0).
+    #[inline(always)]
     pub fn derivative_from_output(self, y: f32) -> f32 {
         match self {
             Activation::Tanh => 1.0 - y * y,
@@ -164,23 +195,26 @@ impl MlpShape {
                 gemm(1.0, w, Operand::of(input), 1.0, out.as_mut_slice());
             }
             if i + 1 < layers.len() {
-                let act = self.activation;
-                out.apply(|x| *x = act.apply(*x));
+                self.activation.apply_all(out.as_mut_slice());
             }
         }
     }
 }
 
 /// Every layer's output of one forward pass: `acts[0]` is the input, `acts[last]` the output.
+/// `deltas[j]` is backpropagation's space for ∂loss/∂acts[j] (hidden layers), kept
+/// here so that repeated passes allocate nothing.
 #[derive(Debug, Clone)]
 pub struct ForwardCache {
     pub acts: Vec<DMatrix<f32>>,
+    pub deltas: Vec<DMatrix<f32>>,
 }
 
 impl ForwardCache {
     pub fn new(inputs: usize, batch: usize) -> ForwardCache {
         ForwardCache {
             acts: vec![DMatrix::zeros(inputs, batch)],
+            deltas: Vec::new(),
         }
     }
 
