@@ -8,6 +8,7 @@ pub mod eval;
 pub mod membership;
 pub mod metrics;
 pub mod plot;
+pub mod progress;
 pub mod results;
 pub mod runtime;
 pub mod serial;

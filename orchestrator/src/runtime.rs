@@ -26,6 +26,7 @@ use crate::membership::{Membership, Seat};
 use crate::metrics::{
     EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, Summary, write_json_atomic,
 };
+use crate::progress::Progress;
 
 /// A restart loop gives up after this many restarts within [`CRASH_WINDOW`].
 pub const MAX_RESTARTS: usize = 5;
@@ -193,6 +194,7 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     last_tick: Instant,
     summary: RuntimeSummary,
     epoch_stop_iterations: std::collections::BTreeSet<u64>,
+    progress: Progress,
 }
 
 /// Claims run `plan.run` on this machine: its services, created by this orchestrator. Refused
@@ -252,6 +254,7 @@ impl<P: ControlServer> Runtime<P> {
                 (MetricsWriter::create(&plan.run_dir, true)?, 0, 0, 0.0)
             };
         std::fs::create_dir_all(plan.run_dir.join("logs")).context("creating the logs dir")?;
+        let progress = Progress::new(plan.config.iterations(), last_iteration);
         let summary = RuntimeSummary {
             run: plan.run.clone(),
             base: Summary {
@@ -293,6 +296,7 @@ impl<P: ControlServer> Runtime<P> {
             metrics,
             episodes: EpisodeWindow::default(),
             last_iteration,
+            progress,
             started: Instant::now(),
             wall_offset,
             finished: false,
@@ -401,6 +405,7 @@ impl<P: ControlServer> Runtime<P> {
             }
             self.enforce_stop_deadline();
         }
+        self.progress.finish();
         self.stop_actors();
         self.write_model_if_missing();
         // Finished also follows a stop request mid-run; only the last iteration completes a run.
@@ -786,6 +791,7 @@ impl<P: ControlServer> Runtime<P> {
                 if !self.is_learner(instance, now) {
                     return (self.not_a_member(instance), None);
                 }
+                self.progress.finish();
                 tracing::info!(global_step, "learner finished: final checkpoint written");
                 self.finished = true;
                 (
@@ -1000,16 +1006,7 @@ impl<P: ControlServer> Runtime<P> {
         if let Err(e) = self.metrics.write(&row) {
             self.error(format!("iteration {}: {e:#}", r.iteration));
         }
-        tracing::info!(
-            "iteration {}/{} step {} return {:.1} kl {:.4} {:.0} steps/s actors {}",
-            r.iteration,
-            self.plan.config.iterations(),
-            r.global_step,
-            ret,
-            r.update.figures.approx_kl,
-            row.steps_per_s,
-            self.actors_alive()
-        );
+        self.progress.update(&row, Some(self.actors_alive()));
     }
 }
 

@@ -2,18 +2,17 @@
 //! distributed runtime uses (the actor's Collector, the learner's Learner). The in-process
 //! baseline every distributed result is compared with.
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use actor::rollout::{Collector, actor_seeds};
 use actor::task::{Env, EnvOptions, find_task};
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 use learner::{KlLimit, Learner};
 use protocol::config::PpoConfig;
 
 use crate::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic};
+use crate::progress::Progress;
 
 /// What a finished serial run reports.
 #[derive(Debug, Clone)]
@@ -48,7 +47,7 @@ pub fn run(
     let mut metrics = MetricsWriter::create(run_dir, false)?;
 
     let iterations = config.iterations();
-    let progress = progress_bar(iterations);
+    let progress = Progress::new(iterations, 0);
     let mut episodes = EpisodeWindow::default();
     let mut gate = KlLimit(config.max_kl_divergence);
     let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
@@ -95,9 +94,9 @@ pub fn run(
             runtime: None,
         };
         metrics.write(&row)?;
-        report_progress(&progress, &row, iterations);
+        progress.update(&row, None);
     }
-    progress.finish_and_clear();
+    progress.finish();
     let (ret, len) = episodes.means();
     let summary = Summary {
         task: spec.gym_id(),
@@ -117,30 +116,4 @@ pub fn run(
         run_dir: run_dir.to_path_buf(),
         summary,
     })
-}
-
-fn progress_bar(iterations: u64) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(iterations);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] it {pos}/{len} {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar
-}
-
-fn report_progress(bar: &ProgressBar, row: &MetricsRow, iterations: u64) {
-    let line = format!(
-        "step {} return {:.1} kl {:.4} {:.0} steps/s",
-        row.global_step, row.episode_return_mean, row.update.approx_kl, row.steps_per_s
-    );
-    if bar.is_hidden() {
-        tracing::info!(iteration = row.iteration, of = iterations, "{line}");
-    } else {
-        bar.set_position(row.iteration);
-        bar.set_message(line);
-    }
 }
