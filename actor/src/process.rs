@@ -95,6 +95,8 @@ fn collect(
     let mut last_beat = Instant::now();
     let mut current: Option<ReceivedWeights> = None;
     let (mut round_steps, mut seq) = (0u64, 0u64);
+    // Time waiting for weights and publishing, since the last chunk (its header reports them).
+    let (mut waited, mut published) = (Duration::ZERO, Duration::ZERO);
     loop {
         if link.termination_requested() {
             return Ok(());
@@ -131,7 +133,10 @@ fn collect(
             .filter(|_| share == 0 || round_steps < share)
         else {
             // No weights yet, or this round's share is done: sleep until new weights.
-            if link.wait(beat_every.min(Duration::from_millis(500)))? == Wake::Terminate {
+            let start = Instant::now();
+            let wake = link.wait(beat_every.min(Duration::from_millis(500)))?;
+            waited += start.elapsed();
+            if wake == Wake::Terminate {
                 return Ok(());
             }
             continue;
@@ -142,7 +147,13 @@ fn collect(
             config.chunk_len as u64
         };
         let rollout = collector.collect(&w.snapshot, n as usize)?;
+        let times = collector.take_times();
+        let nanos = |d: Duration| d.as_nanos().min(u64::MAX as u128) as u64;
         let header = ChunkHeader {
+            physics_ns: nanos(times.physics),
+            inference_ns: nanos(times.inference),
+            publish_ns: nanos(std::mem::take(&mut published)),
+            wait_ns: nanos(std::mem::take(&mut waited)),
             actor: index,
             layout_hash: w.snapshot.layout.layout_hash(),
             actor_instance: instance,
@@ -152,7 +163,9 @@ fn collect(
             round: w.header.round,
             ..ChunkHeader::default()
         };
+        let start = Instant::now();
         link.publish_chunk(&rollout, header)?;
+        published += start.elapsed();
         seq += 1;
         round_steps += n;
     }

@@ -38,6 +38,16 @@ pub struct Collector {
     episode_len: u32,
     action: Vec<f32>,
     clipped: Vec<f64>,
+    /// Time spent in the policy (forward pass and sampling) and in the physics since
+    /// [`Collector::take_times`] was last called.
+    times: CollectTimes,
+}
+
+/// Where a collector's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CollectTimes {
+    pub inference: std::time::Duration,
+    pub physics: std::time::Duration,
 }
 
 impl Collector {
@@ -55,7 +65,13 @@ impl Collector {
             episode_len: 0,
             action: vec![0.0; act_dim],
             clipped: vec![0.0; act_dim],
+            times: CollectTimes::default(),
         }
+    }
+
+    /// The inference and physics time since the last call.
+    pub fn take_times(&mut self) -> CollectTimes {
+        std::mem::take(&mut self.times)
     }
 
     pub fn env(&self) -> &Env {
@@ -80,11 +96,15 @@ impl Collector {
         let (low, high) = (low.to_vec(), high.to_vec());
         for _ in 0..steps {
             r.obs.extend(self.obs.iter().map(|&o| o as f32));
+            let start = std::time::Instant::now();
             let log_prob = sampler.sample(snapshot, &self.obs, &mut self.rng, &mut self.action);
             for k in 0..act_dim {
                 self.clipped[k] = (self.action[k] as f64).clamp(low[k], high[k]);
             }
+            let sampled = std::time::Instant::now();
             let step = self.env.step(&self.clipped)?;
+            self.times.physics += sampled.elapsed();
+            self.times.inference += sampled - start;
             r.actions.extend_from_slice(&self.action);
             r.log_probs.push(log_prob);
             r.rewards.push(step.reward as f32);

@@ -23,7 +23,7 @@ use policy::normalizer::ObsStats;
 use policy::rollout::Rollout;
 use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
-use protocol::wire::{IterationReport, Member, Request, Response, Role, build_id};
+use protocol::wire::{ActorTime, IterationReport, Member, Request, Response, Role, build_id};
 use transport::{
     Beat, ChunkRules, ClientPorts, Control, LearnerLink, LearnerPorts, ReceivedChunk, Side,
     TransportError, Wake,
@@ -255,7 +255,9 @@ fn serve(
         }
         let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
         let mut policy_lag = 0;
+        let mut actor_time = ActorTime::default();
         for c in &chunks {
+            actor_time.add(&c.header);
             *per_actor.entry(c.header.actor).or_default() += 1;
             policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
         }
@@ -326,6 +328,7 @@ fn serve(
             steps_collected: steps_collected as u64,
             update_s,
             iteration_s: iteration_start.elapsed().as_secs_f64(),
+            actor_time,
         };
         let req = Request::Iteration { instance, report };
         let stop = match link.request(&req, lease) {

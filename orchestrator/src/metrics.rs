@@ -87,26 +87,36 @@ pub struct RuntimeColumns {
     pub policy_lag: u64,
     /// Seconds of the iteration the learner spent in the update (the rest: gathering chunks).
     pub update_s: f64,
+    /// Actor seconds behind the iteration's chunks, summed over actors: physics, policy
+    /// (inference and sampling), publishing chunks, waiting for weights.
+    pub actor_physics_s: f64,
+    pub actor_inference_s: f64,
+    pub actor_publish_s: f64,
+    pub actor_wait_s: f64,
 }
 
 impl MetricsRow {
     pub const HEADER: &'static str = "iteration,global_step,wall_s,episode_return_mean,\
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
         entropy,lr,std,steps_per_s";
-    pub const RUNTIME_HEADER: &'static str =
-        ",actors_alive,chunks_received,chunks_stale,chunks_invalid,policy_lag,update_s";
+    pub const RUNTIME_HEADER: &'static str = ",actors_alive,chunks_received,chunks_stale,chunks_invalid,policy_lag,update_s,\
+         actor_physics_s,actor_inference_s,actor_publish_s,actor_wait_s";
 
     fn csv(&self) -> String {
         let (r, u) = (self, &self.update);
         let runtime = match &r.runtime {
             Some(c) => format!(
-                ",{},{},{},{},{},{:.4}",
+                ",{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4}",
                 c.actors_alive,
                 c.chunks_received,
                 c.chunks_stale,
                 c.chunks_invalid,
                 c.policy_lag,
-                c.update_s
+                c.update_s,
+                c.actor_physics_s,
+                c.actor_inference_s,
+                c.actor_publish_s,
+                c.actor_wait_s
             ),
             None => String::new(),
         };
@@ -242,6 +252,18 @@ fn migrate(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The metrics.csv columns that measure wall-clock time, which differ between otherwise identical
+/// runs (the determinism checks leave them out).
+pub const WALL_CLOCK_COLUMNS: &[&str] = &[
+    "wall_s",
+    "steps_per_s",
+    "update_s",
+    "actor_physics_s",
+    "actor_inference_s",
+    "actor_publish_s",
+    "actor_wait_s",
+];
+
 /// TensorBoard groups charts by the tag's prefix (as CleanRL's charts/ and losses/).
 fn tensorboard_tag(column: &str) -> String {
     let group = match column {
@@ -249,7 +271,8 @@ fn tensorboard_tag(column: &str) -> String {
             "losses"
         }
         "actors_alive" | "chunks_received" | "chunks_stale" | "chunks_invalid" | "policy_lag"
-        | "update_s" | "steps_per_s" | "wall_s" | "iteration" => "runtime",
+        | "iteration" => "runtime",
+        c if WALL_CLOCK_COLUMNS.contains(&c) => "runtime",
         _ => "charts",
     };
     format!("{group}/{column}")

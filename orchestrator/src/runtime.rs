@@ -1001,6 +1001,10 @@ impl<P: ControlServer> Runtime<P> {
                 chunks_invalid: r.chunks_invalid,
                 policy_lag: r.policy_lag,
                 update_s: r.update_s,
+                actor_physics_s: r.actor_time.physics_s,
+                actor_inference_s: r.actor_time.inference_s,
+                actor_publish_s: r.actor_time.publish_s,
+                actor_wait_s: r.actor_time.wait_s,
             }),
         };
         if let Err(e) = self.metrics.write(&row) {

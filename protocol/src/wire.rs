@@ -109,6 +109,13 @@ pub struct ChunkHeader {
     pub _reserved: u32,
     /// The collection round (iteration) this chunk belongs to.
     pub round: u64,
+    /// Where the actor's time went since its previous chunk, in nanoseconds: stepping the
+    /// physics, the policy (forward pass and sampling), publishing the previous chunk, and
+    /// waiting for weights. Informational: metrics.csv sums them per iteration.
+    pub physics_ns: u64,
+    pub inference_ns: u64,
+    pub publish_ns: u64,
+    pub wait_ns: u64,
 }
 
 /// Offsets of a chunk's arrays in its `[f32]` payload, in this order: obs (steps × obs_dim),
@@ -255,6 +262,27 @@ pub struct IterationReport {
     /// Seconds the update took and the whole iteration took.
     pub update_s: f64,
     pub iteration_s: f64,
+    /// Actor seconds behind the chunks used, summed over actors (see [`ChunkHeader`]).
+    pub actor_time: ActorTime,
+}
+
+/// Seconds of actor time, by what it was spent on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorTime {
+    pub physics_s: f64,
+    pub inference_s: f64,
+    pub publish_s: f64,
+    pub wait_s: f64,
+}
+
+impl ActorTime {
+    /// Adds one chunk's figures.
+    pub fn add(&mut self, h: &ChunkHeader) {
+        self.physics_s += h.physics_ns as f64 * 1e-9;
+        self.inference_s += h.inference_ns as f64 * 1e-9;
+        self.publish_s += h.publish_ns as f64 * 1e-9;
+        self.wait_s += h.wait_ns as f64 * 1e-9;
+    }
 }
 
 /// Requests to the orchestrator's control service. Every request but Hello and Attach names the

@@ -2,6 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub use orchestrator::metrics::WALL_CLOCK_COLUMNS;
+
 /// Path of a workspace binary (`actor`, `learner`, `orchestrator`) built next to this test.
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
@@ -398,7 +400,7 @@ pub fn assert_events_match_metrics(run_dir: &Path) {
                 got.unwrap_or_else(|| panic!("no scalar for {column} at step {}", event.step));
             // metrics.csv rounds the wall-clock columns; the rest are written in full.
             let tol = match column.as_str() {
-                "wall_s" | "steps_per_s" | "update_s" => 0.051 + 1e-6 * want.abs(),
+                c if WALL_CLOCK_COLUMNS.contains(&c) => 0.051 + 1e-6 * want.abs(),
                 _ => 0.0,
             };
             assert!(

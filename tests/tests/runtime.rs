@@ -7,7 +7,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, Run, TempDir, WATCHDOG, bin, field, iceoryx_files, pgrep, pkill, read_metrics,
+    Guarded, Run, TempDir, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field, iceoryx_files, pgrep, pkill,
+    read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -233,7 +234,7 @@ fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
 fn timeless(run: &Run) -> Vec<Vec<String>> {
     let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
     let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !["wall_s", "steps_per_s", "update_s"].contains(&header[i].as_str()))
+        .filter(|&i| !WALL_CLOCK_COLUMNS.contains(&header[i].as_str()))
         .collect();
     rows.iter()
         .map(|r| keep.iter().map(|&i| r[i].clone()).collect::<Vec<_>>())
@@ -518,6 +519,16 @@ fn a_pipelined_run_collects_each_round_one_version_behind_deterministically() {
         .map(|r| field(&header, r, "policy_lag"))
         .collect();
     assert_eq!(lags, [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+    // Where the actors' time went: physics and policy in every round, never more than two
+    // actors' share of the run's wall time.
+    let sum = |c: &str| rows.iter().map(|r| field(&header, r, c)).sum::<f64>();
+    for r in &rows {
+        assert!(field(&header, r, "actor_physics_s") > 0.0);
+        assert!(field(&header, r, "actor_inference_s") > 0.0);
+    }
+    let wall = field(&header, rows.last().expect("rows"), "wall_s");
+    let busy = sum("actor_physics_s") + sum("actor_inference_s") + sum("actor_publish_s");
+    assert!(busy < 2.0 * wall, "{busy} actor-seconds in {wall} s with 2 actors");
     // Not the synchronous run under another name.
     let sync = Run::new("pipe-sync");
     assert!(
@@ -561,7 +572,7 @@ fn assert_serial_equals_one_actor(name: &str, extra: &[&str]) {
     for (s, d) in srows.iter().zip(&drows) {
         for column in sh
             .iter()
-            .filter(|c| !["wall_s", "steps_per_s"].contains(&c.as_str()))
+            .filter(|c| !WALL_CLOCK_COLUMNS.contains(&c.as_str()))
         {
             let (a, b) = (field(&sh, s, column), field(&dh, d, column));
             if column.contains("return") {

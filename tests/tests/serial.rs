@@ -2,7 +2,7 @@
 
 use std::process::{Command, Output};
 
-use integration_tests::{TempDir, bin, field, read_metrics};
+use integration_tests::{TempDir, WALL_CLOCK_COLUMNS, bin, field, read_metrics};
 
 fn up(args: &[&str]) -> Output {
     Command::new(bin("orchestrator"))
@@ -134,7 +134,7 @@ fn the_same_seed_gives_identical_metrics_apart_from_wall_clock() {
     let (_, b) = small_run(&tmp.path().join("b"), "7");
     let (_, c) = small_run(&tmp.path().join("c"), "8");
     let keep: Vec<usize> = (0..h1.len())
-        .filter(|&i| !["wall_s", "steps_per_s"].contains(&h1[i].as_str()))
+        .filter(|&i| !WALL_CLOCK_COLUMNS.contains(&h1[i].as_str()))
         .collect();
     let strip = |rows: &[Vec<String>]| -> Vec<Vec<String>> {
         rows.iter()
