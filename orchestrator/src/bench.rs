@@ -42,6 +42,26 @@ pub struct BenchArgs {
     /// Only the chunk topic's latency and throughput (no training runs).
     #[arg(long)]
     pub chunks_only: bool,
+    /// How the cost grows instead: short runs (--scaling-steps) of each task, width and actor
+    /// count, synchronous and pipelined, with --config; a table, the floor and where the time
+    /// went.
+    #[arg(long)]
+    pub scaling: bool,
+    /// Tasks of --scaling.
+    #[arg(long, default_value = "Hopper HalfCheetah")]
+    pub scaling_tasks: String,
+    /// Actor counts of --scaling (more than the cores shows oversubscription).
+    #[arg(long, default_value = "1 2 4 8")]
+    pub scaling_actors: String,
+    /// Hidden widths of --scaling (both networks 2 layers of this width).
+    #[arg(long, default_value = "64 256")]
+    pub scaling_widths: String,
+    /// Steps of each --scaling run.
+    #[arg(long, default_value_t = 102_400)]
+    pub scaling_steps: u64,
+    /// With --scaling: also draw env-steps/s against actors to this PNG.
+    #[arg(long, value_name = "FILE")]
+    pub plot: Option<std::path::PathBuf>,
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -167,7 +187,7 @@ pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
 }
 
 /// Runs `orchestrator up` (this executable) to completion; returns summary.json.
-fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
+pub(crate) fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
     let exe = std::env::current_exe().context("this executable")?;
     let status = Command::new(exe)
         .arg("up")
@@ -186,6 +206,17 @@ fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    if args.scaling {
+        let tasks: Vec<String> = crate::scaling::list(&args.scaling_tasks, "--scaling-tasks")?;
+        return crate::scaling::run(&crate::scaling::Scaling {
+            config: &args.config,
+            tasks: &tasks,
+            widths: &crate::scaling::list(&args.scaling_widths, "--scaling-widths")?,
+            actors: &crate::scaling::list(&args.scaling_actors, "--scaling-actors")?,
+            steps: args.scaling_steps,
+            plot: args.plot.as_deref(),
+        });
+    }
     if args.chunks_only {
         let (p50, p99, chunks_per_s, mb_per_s) = chunk_topic(args.chunks)?;
         println!(

@@ -11,6 +11,7 @@ pub mod plot;
 pub mod progress;
 pub mod results;
 pub mod runtime;
+pub mod scaling;
 pub mod serial;
 pub mod stats;
 pub mod tensorboard;

@@ -129,7 +129,7 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
     })
 }
 
-fn load_font(explicit: Option<&Path>) -> anyhow::Result<()> {
+pub(crate) fn load_font(explicit: Option<&Path>) -> anyhow::Result<()> {
     let candidates: Vec<PathBuf> = match explicit {
         Some(p) => vec![p.to_path_buf()],
         None => std::env::var_os("PPO_FONT")
@@ -162,7 +162,7 @@ fn load_font(explicit: Option<&Path>) -> anyhow::Result<()> {
 }
 
 /// Config colours, in the order configs first appear.
-const COLORS: [RGBColor; 6] = [
+pub(crate) const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),

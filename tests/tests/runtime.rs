@@ -528,7 +528,10 @@ fn a_pipelined_run_collects_each_round_one_version_behind_deterministically() {
     }
     let wall = field(&header, rows.last().expect("rows"), "wall_s");
     let busy = sum("actor_physics_s") + sum("actor_inference_s") + sum("actor_publish_s");
-    assert!(busy < 2.0 * wall, "{busy} actor-seconds in {wall} s with 2 actors");
+    assert!(
+        busy < 2.0 * wall,
+        "{busy} actor-seconds in {wall} s with 2 actors"
+    );
     // Not the synchronous run under another name.
     let sync = Run::new("pipe-sync");
     assert!(
