@@ -277,6 +277,10 @@ fn draw(points: &[Point], out: &Path) -> anyhow::Result<()> {
         .configure_mesh()
         .x_desc("actor processes")
         .y_desc("env-steps/s")
+        .x_labels(max_actors as usize)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(RGBColor(242, 242, 242))
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(e)?;
