@@ -330,3 +330,35 @@ pub fn list<T: std::str::FromStr>(text: &str, what: &str) -> anyhow::Result<Vec<
         .map(|w| w.parse().map_err(|_| anyhow!("{what}: {w:?} is not valid")))
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_shares_the_cores_time_and_compares_with_the_floor() {
+        let p = Point {
+            task: "Hopper".into(),
+            hidden: 64,
+            actors: 2,
+            pipelined: false,
+            steps: 1000.0,
+            wall_s: 10.0,
+            update_ms: 25.0,
+            physics_s: 8.0,
+            inference_s: 1.0,
+            publish_s: 1.0,
+            update_core_s: 4.0,
+            floor_s: 5.0,
+        };
+        let table = table(&[p], 2.0);
+        let row = table.lines().nth(2).expect("a row");
+        // 20 core-seconds: 40% physics, 5% policy, 5% publish, 20% update, 30% the rest.
+        assert_eq!(
+            row,
+            "| Hopper | 2×64 | 2 | sync | 100 | 25.0 | 40% | 5% | 5% | 20% | 30% | 5.0 | 10.0 | 2.00 |"
+        );
+        assert_eq!(list::<u32>("1, 2 4", "x").expect("list"), vec![1, 2, 4]);
+        assert!(list::<u32>("1 two", "x").is_err());
+    }
+}
