@@ -25,7 +25,7 @@ lint: setup
 
 bench: build
 	target/release/learner bench
-	target/release/orchestrator bench --config configs/paper.toml
+	target/release/orchestrator bench --config configs/default.toml
 	for t in Hopper Walker2d HalfCheetah Swimmer Reacher InvertedPendulum InvertedDoublePendulum; do \
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 

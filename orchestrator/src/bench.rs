@@ -22,7 +22,7 @@ use transport::{
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
     /// Config of both runs.
-    #[arg(long, default_value = "configs/paper.toml")]
+    #[arg(long, default_value = "configs/default.toml")]
     pub config: std::path::PathBuf,
     /// Task of both runs.
     #[arg(long, default_value = "Hopper")]
