@@ -158,14 +158,23 @@ fn shipped_configs_load_and_say_what_the_report_says() {
     let load = |name: &str| {
         PpoConfig::load(Some(&root.join(name)), &[]).unwrap_or_else(|e| panic!("{name}: {e}"))
     };
-    let default = load("default.toml");
+    // The file's keys are the built-in defaults (seen through a task without a table of its own;
+    // the file's own task, Hopper, has one).
+    let reacher = ["task=Reacher".to_string()];
+    let default = PpoConfig::load(Some(&root.join("default.toml")), &reacher).expect("default");
     assert_eq!(
         default,
-        PpoConfig::default(),
+        PpoConfig {
+            task: "Reacher".into(),
+            ..PpoConfig::default()
+        },
         "configs/default.toml must equal the built-in defaults"
     );
+    let hopper = load("default.toml");
+    assert_eq!((hopper.gamma, hopper.gae_lambda), (0.995, 0.97), "Hopper's table");
     // Its per-task tables are part of the built-in default too.
     for task in [
+        "Hopper",
         "Swimmer",
         "HalfCheetah",
         "InvertedDoublePendulum",
