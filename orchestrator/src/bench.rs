@@ -207,12 +207,12 @@ pub(crate) fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if args.scaling {
-        let tasks: Vec<String> = crate::scaling::list(&args.scaling_tasks, "--scaling-tasks")?;
+        let tasks: Vec<String> = crate::cli::list(&args.scaling_tasks, "--scaling-tasks")?;
         return crate::scaling::run(&crate::scaling::Scaling {
             config: &args.config,
             tasks: &tasks,
-            widths: &crate::scaling::list(&args.scaling_widths, "--scaling-widths")?,
-            actors: &crate::scaling::list(&args.scaling_actors, "--scaling-actors")?,
+            widths: &crate::cli::list(&args.scaling_widths, "--scaling-widths")?,
+            actors: &crate::cli::list(&args.scaling_actors, "--scaling-actors")?,
             steps: args.scaling_steps,
             plot: args.plot.as_deref(),
         });

@@ -51,15 +51,6 @@ impl Progress {
         }
     }
 
-    /// Prints a line above the bar (or logs it when there is no bar).
-    pub fn println(&self, line: &str) {
-        if self.bar.is_hidden() {
-            tracing::info!("{line}");
-        } else {
-            self.bar.println(line);
-        }
-    }
-
     pub fn finish(&self) {
         self.bar.finish_and_clear();
     }

@@ -53,8 +53,8 @@ impl SeedResult {
 
 pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     let found = run_dirs(&args.out)?;
-    let tasks = match &args.tasks {
-        Some(t) => words(t),
+    let tasks: Vec<String> = match &args.tasks {
+        Some(t) => crate::cli::list(t, "--tasks")?,
         None => found
             .iter()
             .map(|(t, _)| t.clone())
@@ -63,13 +63,7 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
             .collect(),
     };
     let seeds: Vec<u64> = match &args.seeds {
-        Some(s) => words(s)
-            .iter()
-            .map(|w| {
-                w.parse()
-                    .with_context(|| format!("--seeds: {w:?} is not a seed"))
-            })
-            .collect::<anyhow::Result<_>>()?,
+        Some(s) => crate::cli::list(s, "--seeds")?,
         None => found
             .iter()
             .map(|(_, s)| *s)
@@ -98,13 +92,6 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     }
     print!("{table}");
     Ok(())
-}
-
-fn words(text: &str) -> Vec<String> {
-    text.split(|c: char| c == ',' || c.is_whitespace())
-        .filter(|w| !w.is_empty())
-        .map(str::to_string)
-        .collect()
 }
 
 /// The (task, seed) of every `<task>-s<seed>` directory in `out`.

@@ -323,14 +323,6 @@ fn draw(points: &[Point], out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Parses "1 2 4 8" or "1,2,4,8".
-pub fn list<T: std::str::FromStr>(text: &str, what: &str) -> anyhow::Result<Vec<T>> {
-    text.split(|c: char| c == ',' || c.is_whitespace())
-        .filter(|w| !w.is_empty())
-        .map(|w| w.parse().map_err(|_| anyhow!("{what}: {w:?} is not valid")))
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -358,7 +350,5 @@ mod tests {
             row,
             "| Hopper | 2×64 | 2 | sync | 100 | 25.0 | 40% | 5% | 5% | 20% | 30% | 5.0 | 10.0 | 2.00 |"
         );
-        assert_eq!(list::<u32>("1, 2 4", "x").expect("list"), vec![1, 2, 4]);
-        assert!(list::<u32>("1 two", "x").is_err());
     }
 }

@@ -52,22 +52,23 @@ pub fn run(
     let mut gate = KlLimit(config.max_kl_divergence);
     let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
     let start = Instant::now();
-    // The policy that collects the next rollout: the newest, or pipelined the one before it (round
-    // k with version k − 1), as the distributed runtime schedules it.
-    let mut behaviour = learner.snapshot();
+    // Each rollout is collected with the newest policy, or pipelined with the one before it (round
+    // k with version k − 1, rounds 0 and 1 with version 0): `next` holds that one.
+    let mut next = learner.snapshot();
     for iteration in 1..=iterations {
         let iteration_start = Instant::now();
-        if !config.pipelined {
-            behaviour = learner.snapshot();
-        }
+        let behaviour = if config.pipelined {
+            std::mem::replace(&mut next, learner.snapshot())
+        } else {
+            learner.snapshot()
+        };
         let rollout = collector.collect(&behaviour, config.rollout_len)?;
         for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
             episodes.push(ret, len);
         }
-        let collected_with = std::mem::replace(&mut behaviour, learner.snapshot());
         let stats = learner.update_with(
             std::slice::from_ref(&rollout),
-            std::slice::from_ref(&collected_with.obs),
+            std::slice::from_ref(&behaviour.obs),
             &mut gate,
         );
         kl_early_stops += stats.kl_early_stop as u64;

@@ -171,7 +171,11 @@ fn shipped_configs_load_and_say_what_the_report_says() {
         "configs/default.toml must equal the built-in defaults"
     );
     let hopper = load("default.toml");
-    assert_eq!((hopper.gamma, hopper.gae_lambda), (0.995, 0.97), "Hopper's table");
+    assert_eq!(
+        (hopper.gamma, hopper.gae_lambda),
+        (0.995, 0.97),
+        "Hopper's table"
+    );
     // Its per-task tables are part of the built-in default too.
     for task in [
         "Hopper",
