@@ -186,6 +186,24 @@ pub fn chunk_topic(chunks: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
     ))
 }
 
+/// A fresh directory for a benchmark's runs, removed when dropped, also when a run fails.
+pub(crate) struct ScratchDir(pub std::path::PathBuf);
+
+impl ScratchDir {
+    pub(crate) fn new(prefix: &str) -> anyhow::Result<ScratchDir> {
+        let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(ScratchDir(dir))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// Runs `orchestrator up` (this executable) to completion; returns summary.json.
 pub(crate) fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> {
     let exe = std::env::current_exe().context("this executable")?;
@@ -228,9 +246,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let tmp = std::env::temp_dir().join(format!("ppo-bench-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
+    let scratch = ScratchDir::new("ppo-bench")?;
+    let tmp = scratch.0.clone();
     let config = args.config.display().to_string();
     let common = |steps: u64| {
         vec![
@@ -277,7 +294,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         dist.push((steps / wall, steps, wall, ret));
     }
     let (p50, p99, chunks_per_s, mb_per_s) = chunk_topic(args.chunks)?;
-    let _ = std::fs::remove_dir_all(&tmp);
+    drop(scratch);
 
     let [
         (sync_sps, sync_steps, sync_wall, sync_ret),

@@ -12,7 +12,7 @@ use anyhow::{Context, anyhow, bail};
 use plotters::prelude::*;
 use serde_json::json;
 
-use crate::bench::run_up;
+use crate::bench::{ScratchDir, run_up};
 
 /// One configuration's figures.
 #[derive(Debug, Clone)]
@@ -108,9 +108,8 @@ pub fn run(s: &Scaling) -> anyhow::Result<()> {
         bail!("--scaling-actors: {a} actors; each run needs at least 1");
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get()) as f64;
-    let tmp = std::env::temp_dir().join(format!("ppo-scaling-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
+    let scratch = ScratchDir::new("ppo-scaling")?;
+    let tmp = scratch.0.clone();
     let mut points = Vec::new();
     for task in s.tasks {
         let bare = bare_steps_per_s(task)?;
@@ -133,7 +132,7 @@ pub fn run(s: &Scaling) -> anyhow::Result<()> {
             }
         }
     }
-    let _ = std::fs::remove_dir_all(&tmp);
+    drop(scratch);
     print!("{}", table(&points, cores));
     if let Some(path) = s.plot {
         draw(&points, path)?;
