@@ -30,6 +30,7 @@ pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::
         role: Role::Actor { index },
         instance,
         pid: std::process::id(),
+        host: None,
     };
     let (spec, index, start) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {

@@ -169,6 +169,7 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
         role: Role::Learner,
         instance,
         pid: std::process::id(),
+        host: None,
     };
     let (spec, actors, generation) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {

@@ -25,6 +25,9 @@ pub enum Command {
     Up(UpArgs),
     /// Add actors to a live run; the run's orchestrator spawns and supervises them.
     Attach(AttachArgs),
+    /// Run K actors on this host for a run whose learner is on another (`up --listen` there):
+    /// supervises them here and bridges them to it over Zenoh. Ctrl-C removes them cleanly.
+    Join(crate::join::JoinArgs),
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::eval::EvalArgs),
@@ -102,6 +105,15 @@ pub struct UpArgs {
     /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
     #[arg(long, value_name = "DIR")]
     pub assets: Option<PathBuf>,
+    /// Take actors from other hosts (`orchestrator join`) on this endpoint: tls/ADDR:PORT (mutual
+    /// TLS with certificates generated for the run) or tcp/ADDR:PORT (trusted networks only).
+    /// Without it nothing listens.
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "serial")]
+    pub listen: Option<String>,
+    /// Wait for K actors from other hosts before starting the learner, so the first round is
+    /// shared among them too (needs --listen; others may join at any time regardless).
+    #[arg(long, value_name = "K", default_value_t = 0, requires = "listen")]
+    pub remote_actors: u32,
 }
 
 /// An error with its exit code: 2 for usage and configuration errors, 1 otherwise.
@@ -125,6 +137,10 @@ pub fn main_with(cli: Cli) -> ExitCode {
         Command::Up(args) if args.serial => up_serial(&args),
         Command::Up(args) => up(&args),
         Command::Attach(args) => attach(&args),
+        Command::Join(args) => crate::join::run(&args).map_err(|e| Failure {
+            code: e.code,
+            error: e.error,
+        }),
         Command::Eval(args) => crate::eval::run(&args)
             .map(|r| crate::eval::print(&r))
             .map_err(usage),
@@ -282,6 +298,12 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
             config.max_actors
         )));
     }
+    let listen = args
+        .listen
+        .as_deref()
+        .map(transport::net::Endpoint::parse)
+        .transpose()
+        .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
     let spec = actor::task::find_task(&config.task).map_err(usage)?;
     let probe = actor::task::Env::new(
         spec,
@@ -310,6 +332,8 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
         act_dim: probe.act_dim(),
         resume,
         token,
+        remote_actors: args.remote_actors,
+        host: crate::remote::hostname(),
     };
     // Claim the run's name before writing anything: a refused `up` leaves no file behind.
     let ports = crate::runtime::claim(&plan).map_err(|e| {
@@ -331,9 +355,17 @@ fn up(args: &UpArgs) -> Result<(), Failure> {
         plan.run_dir.display(),
         protocol::token::TOKEN_FILE
     );
+    let listener = match &listen {
+        Some(endpoint) => Some(
+            crate::remote::listen(&plan.run_dir, &run, &plan.token, endpoint, plan.actors)
+                .map_err(|error| Failure { code: 1, error })?,
+        ),
+        None => None,
+    };
     let runtime =
         crate::runtime::Runtime::new(plan, ports).map_err(|error| Failure { code: 1, error })?;
     let s = runtime.run().map_err(|error| Failure { code: 1, error })?;
+    drop(listener);
     println!(
         "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts, {} evictions{}",
         s.base.task,
@@ -423,6 +455,7 @@ fn attach(args: &AttachArgs) -> Result<(), Failure> {
         role: Role::Attacher,
         instance: protocol::wire::instance_id("attach"),
         pid: std::process::id(),
+        host: None,
     };
     match ports
         .request(&hello, transport::CONTROL_TIMEOUT)

@@ -93,6 +93,8 @@ pub struct RuntimeColumns {
     pub actor_inference_s: f64,
     pub actor_publish_s: f64,
     pub actor_wait_s: f64,
+    /// Live actors per host, `host=count` joined by `;` (the orchestrator's host first).
+    pub actors_per_host: String,
 }
 
 impl MetricsRow {
@@ -100,13 +102,13 @@ impl MetricsRow {
         episode_length_mean,recent_return_mean,episodes,approx_kl,epochs_run,clip_frac,policy_loss,value_loss,\
         entropy,lr,std,steps_per_s";
     pub const RUNTIME_HEADER: &'static str = ",actors_alive,chunks_received,chunks_stale,chunks_invalid,policy_lag,update_s,\
-         actor_physics_s,actor_inference_s,actor_publish_s,actor_wait_s";
+         actor_physics_s,actor_inference_s,actor_publish_s,actor_wait_s,actors_per_host";
 
     fn csv(&self) -> String {
         let (r, u) = (self, &self.update);
         let runtime = match &r.runtime {
             Some(c) => format!(
-                ",{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4}",
+                ",{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
                 c.actors_alive,
                 c.chunks_received,
                 c.chunks_stale,
@@ -116,7 +118,8 @@ impl MetricsRow {
                 c.actor_physics_s,
                 c.actor_inference_s,
                 c.actor_publish_s,
-                c.actor_wait_s
+                c.actor_wait_s,
+                c.actors_per_host
             ),
             None => String::new(),
         };
@@ -263,6 +266,10 @@ pub const WALL_CLOCK_COLUMNS: &[&str] = &[
     "actor_publish_s",
     "actor_wait_s",
 ];
+
+/// The metrics.csv columns that say where the actors ran, which differ between runs that learn
+/// identically on different placements (one host or several); text, not numbers.
+pub const PLACEMENT_COLUMNS: &[&str] = &["actors_per_host"];
 
 /// TensorBoard groups charts by the tag's prefix (as CleanRL's charts/ and losses/).
 fn tensorboard_tag(column: &str) -> String {

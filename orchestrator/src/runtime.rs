@@ -11,10 +11,8 @@
 //! caused them.
 
 use std::collections::BTreeMap;
-use std::fs::OpenOptions;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -27,10 +25,9 @@ use crate::metrics::{
     EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, Summary, write_json_atomic,
 };
 use crate::progress::Progress;
+use crate::supervise::{CRASH_WINDOW, MAX_RESTARTS, Slot};
 
 /// A restart loop gives up after this many restarts within [`CRASH_WINDOW`].
-pub const MAX_RESTARTS: usize = 5;
-pub const CRASH_WINDOW: Duration = Duration::from_secs(60);
 /// After a stop begins, children get this long before SIGTERM (when told over the control line)
 /// and again before SIGKILL.
 const STOP_GRACE: Duration = Duration::from_secs(15);
@@ -49,6 +46,11 @@ pub struct RunPlan {
     pub resume: bool,
     /// The run token every peer presents.
     pub token: String,
+    /// Actors from other hosts (`join`) the run waits for before its learner starts, so the
+    /// first round is split among them too (0: start at once; they may join at any time).
+    pub remote_actors: u32,
+    /// This host's name in `actors_per_host`.
+    pub host: String,
 }
 
 /// Why a run stopped before completing.
@@ -74,6 +76,8 @@ pub struct RuntimeSummary {
     pub actor_restarts: u64,
     pub learner_restarts: u64,
     pub actors_given_up: Vec<u32>,
+    /// Per host, the actor indices that joined from it during the run.
+    pub actors_per_host: BTreeMap<String, std::collections::BTreeSet<u32>>,
     /// Members whose lease ran out (they were then killed and restarted if spawned here).
     pub evictions: u64,
     /// Hellos refused: wrong token or build, or a role someone live holds.
@@ -87,87 +91,6 @@ pub struct RuntimeSummary {
     pub stopped: Option<StopReason>,
 }
 
-/// One supervised child process.
-struct Slot {
-    child: Option<Child>,
-    pid: u32,
-    spawned_at: Instant,
-    /// It said hello since it was spawned.
-    joined: bool,
-    evicted: bool,
-    restarts: Vec<Instant>,
-    restart_at: Option<Instant>,
-    given_up: bool,
-}
-
-impl Slot {
-    fn new() -> Slot {
-        Slot {
-            child: None,
-            pid: 0,
-            spawned_at: Instant::now(),
-            joined: false,
-            evicted: false,
-            restarts: Vec::new(),
-            restart_at: None,
-            given_up: false,
-        }
-    }
-
-    fn alive(&self) -> bool {
-        self.child.is_some()
-    }
-
-    fn set(&mut self, child: Child) {
-        self.pid = child.id();
-        self.child = Some(child);
-        self.spawned_at = Instant::now();
-        self.joined = false;
-        self.evicted = false;
-    }
-
-    /// Reaps an exited child; returns its exit status text.
-    fn reap(&mut self) -> Option<String> {
-        let child = self.child.as_mut()?;
-        match child.try_wait() {
-            Ok(Some(status)) => {
-                self.child = None;
-                Some(status.to_string())
-            }
-            _ => None,
-        }
-    }
-
-    /// Schedules a restart with backoff; false when it restarted too often (crash loop).
-    fn schedule_restart(&mut self) -> bool {
-        let now = Instant::now();
-        self.restarts
-            .retain(|t| now.duration_since(*t) <= CRASH_WINDOW);
-        if self.restarts.len() >= MAX_RESTARTS {
-            self.given_up = true;
-            self.restart_at = None;
-            return false;
-        }
-        let backoff = Duration::from_millis(250 << self.restarts.len().min(4));
-        self.restarts.push(now);
-        self.restart_at = Some(now + backoff);
-        true
-    }
-
-    fn signal(&self, signal: i32) {
-        if self.child.is_some() {
-            // SAFETY: kill(2) on our own child's pid (not yet reaped, so not reused).
-            unsafe { libc::kill(self.pid as i32, signal) };
-        }
-    }
-
-    /// Kills a child that shows no sign of life; the reap then restarts it.
-    fn evict(&mut self) {
-        self.evicted = true;
-        self.signal(libc::SIGKILL);
-    }
-}
-
 /// The orchestrator's loop over any control transport `P`.
 pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     plan: RunPlan,
@@ -178,6 +101,9 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     actors: BTreeMap<u32, Slot>,
     members: Membership,
     learner_welcomed: bool,
+    learner_started: bool,
+    /// The host of each actor seat held from another host.
+    remote_hosts: BTreeMap<u32, String>,
     /// Welcomes per seat (None: the learner), for the generation a restarted process seeds with.
     generations: BTreeMap<Option<u32>, u32>,
     next_index: u32,
@@ -223,7 +149,7 @@ pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
 }
 
 /// The folder with the learner and actor binaries (this executable's).
-fn bins() -> anyhow::Result<PathBuf> {
+pub(crate) fn bins() -> anyhow::Result<PathBuf> {
     let bins = std::env::current_exe()
         .context("locating this executable")?
         .parent()
@@ -286,6 +212,7 @@ impl<P: ControlServer> Runtime<P> {
             actor_restarts: 0,
             learner_restarts: 0,
             actors_given_up: Vec::new(),
+            actors_per_host: BTreeMap::new(),
             evictions: 0,
             hellos_refused: 0,
             errors: 0,
@@ -303,6 +230,8 @@ impl<P: ControlServer> Runtime<P> {
             learner: Slot::new(),
             actors: BTreeMap::new(),
             learner_welcomed: false,
+            learner_started: false,
+            remote_hosts: BTreeMap::new(),
             generations: BTreeMap::new(),
             metrics,
             episodes: EpisodeWindow::default(),
@@ -327,37 +256,16 @@ impl<P: ControlServer> Runtime<P> {
         tracing::error!("{what}");
     }
 
-    /// The real binary `bin` with `args`, its output in logs/`log`.log, the run token in its
-    /// environment (not on its command line), and SIGTERM when this orchestrator dies.
+    /// The real binary `bin` with `args`, its output in logs/`log`.log.
     fn spawn(&self, bin: &str, args: &[&str], log: &str) -> anyhow::Result<Child> {
-        let path = logs_dir(&self.plan.run_dir).join(format!("{log}.log"));
-        let log = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        let parent = std::process::id();
-        let mut cmd = Command::new(self.bins.join(bin));
-        cmd.args(["--run", &self.plan.run])
-            .args(args)
-            .env(protocol::token::TOKEN_ENV, &self.plan.token)
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log);
-        // SAFETY: prctl, getppid and raise are async-signal-safe system calls; nothing is
-        // allocated between fork and exec.
-        unsafe {
-            cmd.pre_exec(move || {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                // The orchestrator died before prctl: nobody would signal us.
-                if libc::getppid() as u32 != parent {
-                    libc::raise(libc::SIGTERM);
-                }
-                Ok(())
-            });
-        }
-        cmd.spawn()
-            .with_context(|| format!("spawning {}", self.bins.join(bin).display()))
+        let log = logs_dir(&self.plan.run_dir).join(format!("{log}.log"));
+        crate::supervise::spawn_child(
+            &self.bins.join(bin),
+            &self.plan.run,
+            args,
+            &self.plan.token,
+            &log,
+        )
     }
 
     fn spawn_learner(&mut self, resume: bool) -> anyhow::Result<()> {
@@ -376,10 +284,7 @@ impl<P: ControlServer> Runtime<P> {
             &["--index", &index.to_string()],
             &format!("actor-{index}"),
         )?;
-        self.actors
-            .entry(index)
-            .or_insert_with(Slot::new)
-            .set(child);
+        self.actors.entry(index).or_default().set(child);
         Ok(())
     }
 
@@ -389,11 +294,11 @@ impl<P: ControlServer> Runtime<P> {
 
     /// Runs the whole run; returns the summary (also written to summary.json).
     pub fn run(mut self) -> anyhow::Result<RuntimeSummary> {
-        if let Err(e) = self.spawn_learner(self.plan.resume) {
-            self.error(format!("{e:#}"));
-            self.begin_stop(StopReason::Failed(format!(
-                "cannot start the learner: {e:#}"
-            )));
+        if self.plan.remote_actors > 0 {
+            tracing::info!(
+                "waiting for {} actor(s) from other hosts (`orchestrator join`) before starting the learner",
+                self.plan.remote_actors
+            );
         }
         let ports = self.ports.clone();
         let mut last_cleanup = Instant::now();
@@ -404,6 +309,7 @@ impl<P: ControlServer> Runtime<P> {
                 self.begin_stop(StopReason::Signal);
             }
             self.answer_requests(&ports);
+            self.start_learner_when_ready();
             self.expire_leases();
             self.supervise();
             self.check_actors_left();
@@ -419,6 +325,7 @@ impl<P: ControlServer> Runtime<P> {
         }
         self.progress.finish();
         self.stop_actors();
+        self.release_remote_members(&ports);
         self.video.finish();
         self.write_model_if_missing();
         // Finished also follows a stop request mid-run; only the last iteration completes a run.
@@ -434,6 +341,23 @@ impl<P: ControlServer> Runtime<P> {
         write_json_atomic(&self.plan.run_dir.join("summary.json"), &self.summary)?;
         self.ports.cleanup_dead_peers();
         Ok(self.summary)
+    }
+
+    /// Starts the learner once the remote actors the run waits for are members.
+    fn start_learner_when_ready(&mut self) {
+        if self.learner_started
+            || self.stop.is_some()
+            || self.members.actor_count() < self.plan.remote_actors
+        {
+            return;
+        }
+        self.learner_started = true;
+        if let Err(e) = self.spawn_learner(self.plan.resume) {
+            self.error(format!("{e:#}"));
+            self.begin_stop(StopReason::Failed(format!(
+                "cannot start the learner: {e:#}"
+            )));
+        }
     }
 
     fn answer_requests(&mut self, ports: &P) {
@@ -526,6 +450,25 @@ impl<P: ControlServer> Runtime<P> {
                     let _ = c.wait();
                 }
             }
+        }
+    }
+
+    /// Actors on other hosts learn that the run ended from their next heartbeat: answer them
+    /// for up to a lease (they leave, or their lease runs out) before the bridge closes.
+    fn release_remote_members(&mut self, ports: &P) {
+        let deadline = Instant::now() + self.members.lease();
+        loop {
+            let remote = self
+                .members
+                .actors()
+                .iter()
+                .any(|m| self.remote_hosts.contains_key(&m.index));
+            if !remote || Instant::now() >= deadline {
+                return;
+            }
+            let _ = ports.wait(Duration::from_millis(50));
+            self.answer_requests(ports);
+            self.members.expire(Instant::now());
         }
     }
 
@@ -719,6 +662,7 @@ impl<P: ControlServer> Runtime<P> {
                 role,
                 instance,
                 pid,
+                host,
             } => {
                 let to_learner = Some(role == Role::Learner);
                 if let Err(why) = check_peer(protocol_version, build_id) {
@@ -740,7 +684,7 @@ impl<P: ControlServer> Runtime<P> {
                 self.members.expire(now);
                 let response = match role {
                     Role::Learner => self.welcome_learner(instance, pid, now),
-                    Role::Actor { index } => self.welcome_actor(index, instance, pid, now),
+                    Role::Actor { index } => self.welcome_actor(index, instance, pid, host, now),
                     Role::Attacher => Response::Welcome {
                         spec: self.spec.clone(),
                         actor_index: None,
@@ -815,6 +759,20 @@ impl<P: ControlServer> Runtime<P> {
                     Some(true),
                 )
             }
+            Request::Leave { instance } => match self.members.touch(instance, now) {
+                Some(h) if h.seat != Seat::Learner => {
+                    self.members.leave(h.seat, h.pid);
+                    tracing::info!("{} (instance {instance:016x}) left the run", h.seat);
+                    (
+                        Response::Ack {
+                            actors: self.actors_alive(),
+                            stop: self.stop.is_some() || self.finished,
+                        },
+                        Some(false),
+                    )
+                }
+                _ => (self.not_a_member(instance), None),
+            },
             Request::Attach { token, actors } => {
                 if !protocol::token::matches(&token, &self.plan.token) {
                     return (
@@ -855,14 +813,16 @@ impl<P: ControlServer> Runtime<P> {
         let first = !self.learner_welcomed;
         self.learner_welcomed = true;
         let actors = if first {
+            // Actors from other hosts the run waited for are members already.
+            let remote = self.members.actor_count();
             for index in 0..self.plan.actors {
                 if let Err(e) = self.spawn_actor(index) {
                     self.error(format!("starting actor {index}: {e:#}"));
-                    let slot = self.actors.entry(index).or_insert_with(Slot::new);
+                    let slot = self.actors.entry(index).or_default();
                     slot.schedule_restart();
                 }
             }
-            self.plan.actors
+            self.plan.actors + remote
         } else {
             self.actors_alive().max(1)
         };
@@ -880,6 +840,7 @@ impl<P: ControlServer> Runtime<P> {
         index: Option<u32>,
         instance: u64,
         pid: u32,
+        host: Option<String>,
         now: Instant,
     ) -> Response {
         let index = match index {
@@ -906,10 +867,21 @@ impl<P: ControlServer> Runtime<P> {
         if let Err(why) = self.members.join(Seat::Actor(index), instance, pid, now) {
             return self.refuse(why);
         }
-        match self.actors.get_mut(&index) {
-            Some(slot) => slot.joined = true,
-            None => tracing::info!("actor {index} (pid {pid}, started by hand) joined"),
+        match (self.actors.get_mut(&index), &host) {
+            (Some(slot), None) => slot.joined = true,
+            (_, Some(h)) => tracing::info!("actor {index} (pid {pid} on {h}) joined"),
+            (None, None) => tracing::info!("actor {index} (pid {pid}, started by hand) joined"),
         }
+        let label = host.clone().unwrap_or_else(|| self.plan.host.clone());
+        self.summary
+            .actors_per_host
+            .entry(label)
+            .or_default()
+            .insert(index);
+        match host {
+            Some(h) => self.remote_hosts.insert(index, h),
+            None => self.remote_hosts.remove(&index),
+        };
         Response::Welcome {
             spec: self.spec.clone(),
             actor_index: Some(index),
@@ -1019,12 +991,29 @@ impl<P: ControlServer> Runtime<P> {
                 actor_inference_s: r.actor_time.inference_s,
                 actor_publish_s: r.actor_time.publish_s,
                 actor_wait_s: r.actor_time.wait_s,
+                actors_per_host: self.actors_per_host(),
             }),
         };
         if let Err(e) = self.metrics.write(&row) {
             self.error(format!("iteration {}: {e:#}", r.iteration));
         }
         self.progress.update(&row, Some(self.actors_alive()));
+    }
+}
+
+impl<P: ControlServer> Runtime<P> {
+    /// Live actors per host, `host=count;…`, this host first.
+    fn actors_per_host(&self) -> String {
+        let mut counts: BTreeMap<&str, u32> = BTreeMap::new();
+        for m in self.members.actors() {
+            let host = self.remote_hosts.get(&m.index).map_or("", String::as_str);
+            *counts.entry(host).or_default() += 1;
+        }
+        let local = counts.remove("").unwrap_or(0);
+        std::iter::once(format!("{}={local}", self.plan.host))
+            .chain(counts.iter().map(|(h, n)| format!("{h}={n}")))
+            .collect::<Vec<_>>()
+            .join(";")
     }
 }
 

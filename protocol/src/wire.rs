@@ -299,6 +299,9 @@ pub enum Request {
         role: Role,
         instance: u64,
         pid: u32,
+        /// The host the process runs on, when it is not the orchestrator's (`orchestrator join`
+        /// fills it in for the actors it bridges).
+        host: Option<String>,
     },
     /// A sign of life; the answer renews the lease.
     Heartbeat { instance: u64 },
@@ -320,6 +323,9 @@ pub enum Request {
     Finished { instance: u64, global_step: u64 },
     /// Add actors to the run, supervised by the running orchestrator.
     Attach { token: String, actors: u32 },
+    /// Member `instance` stopped in order (an actor on another host, whose exit the orchestrator
+    /// cannot see): its seat is free at once instead of at its lease's end.
+    Leave { instance: u64 },
 }
 
 /// A live actor as the orchestrator's membership has it.

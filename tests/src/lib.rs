@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-pub use orchestrator::metrics::WALL_CLOCK_COLUMNS;
+pub use orchestrator::metrics::{PLACEMENT_COLUMNS, WALL_CLOCK_COLUMNS};
 
 /// Path of a workspace binary (`actor`, `learner`, `orchestrator`) built next to this test.
 pub fn bin(name: &str) -> PathBuf {
@@ -396,7 +396,9 @@ pub fn assert_events_match_metrics(run_dir: &Path) {
     assert_eq!(scalar_events.len(), rows.len(), "one event per metrics row");
     for (row, event) in rows.iter().zip(&scalar_events) {
         assert_eq!(event.step as f64, field(&header, row, "global_step"));
-        for column in header.iter().filter(|c| c.as_str() != "global_step") {
+        let numeric =
+            |c: &&String| c.as_str() != "global_step" && !PLACEMENT_COLUMNS.contains(&c.as_str());
+        for column in header.iter().filter(numeric) {
             let want = field(&header, row, column);
             let got = event
                 .scalars

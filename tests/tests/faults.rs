@@ -364,6 +364,7 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
         role: Role::Actor { index: None },
         instance,
         pid: std::process::id(),
+        host: None,
     };
     let index = match control
         .request(&hello, Duration::from_secs(20))

@@ -368,6 +368,7 @@ fn a_peer_of_another_protocol_version_is_refused_and_the_run_goes_on() {
         role: Role::Actor { index: None },
         instance: 42,
         pid: std::process::id(),
+        host: None,
     };
     match ports
         .request(&hello, Duration::from_secs(20))

@@ -613,3 +613,190 @@ pub fn cleanup_stale() -> Result<usize, TransportError> {
     }
     Ok(removed)
 }
+
+/// A node of its own and the run's services, for a bridge thread (ports stay on the thread that
+/// made them).
+fn bridge_services(role: &str, run: &str) -> Result<(Node<Svc>, Services), TransportError> {
+    let node = node(role)?;
+    let services = Services::open(&node, run)?;
+    Ok((node, services))
+}
+
+/// The learner host's bridge into the chunk topic: remote chunks are published as a local actor
+/// publishes its own (lossless, and the learner woken).
+pub struct ChunkSink {
+    _node: Node<Svc>,
+    chunks: iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>,
+    notify_learner: iceoryx2::port::notifier::Notifier<Svc>,
+}
+
+impl ChunkSink {
+    pub fn open(run: &str) -> Result<ChunkSink, TransportError> {
+        let (node, s) = bridge_services("bridge", run)?;
+        let chunks = s
+            .chunks
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(iox)?;
+        let notify_learner = s.learner_wake.notifier_builder().create().map_err(iox)?;
+        Ok(ChunkSink {
+            _node: node,
+            chunks,
+            notify_learner,
+        })
+    }
+
+    /// Copies the frame's payload into a loaned sample (the receiving hop's one copy) and sends it.
+    pub fn publish(
+        &self,
+        frame: &crate::frame::Frame<'_, ChunkHeader>,
+    ) -> Result<(), TransportError> {
+        let mut sample = self.chunks.loan_slice_uninit(frame.len()).map_err(iox)?;
+        *sample.user_header_mut() = frame.header;
+        frame.write_payload(sample.payload_mut());
+        // SAFETY: write_payload wrote every element of the loaned slice (it checks the length).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(iox)?;
+        self.notify_learner.notify().map_err(iox)?;
+        Ok(())
+    }
+}
+
+/// The learner host's view of the weights topic, as an actor has it, for other hosts.
+pub struct WeightsTap {
+    _node: Node<Svc>,
+    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
+    waiter: Waiter,
+}
+
+impl WeightsTap {
+    pub fn open(run: &str) -> Result<WeightsTap, TransportError> {
+        let (node, s) = bridge_services("bridge", run)?;
+        let weights = s
+            .weights
+            .subscriber_builder()
+            .buffer_size(2)
+            .history_request(1)
+            .create()
+            .map_err(iox)?;
+        let waiter = Waiter::new(s.actor_wake.listener_builder().create().map_err(iox)?)?;
+        Ok(WeightsTap {
+            _node: node,
+            weights,
+            waiter,
+        })
+    }
+
+    /// The newest snapshot published since the last call, as a frame; waits at most `timeout`.
+    pub fn newest(&self, timeout: Duration) -> Result<Option<Vec<u8>>, TransportError> {
+        let take = || -> Result<Option<Vec<u8>>, TransportError> {
+            let mut newest = None;
+            while let Some(sample) = self.weights.receive().map_err(iox)? {
+                newest = Some(crate::frame::weights_frame(
+                    sample.user_header(),
+                    sample.payload(),
+                ));
+            }
+            Ok(newest)
+        };
+        if let Some(frame) = take()? {
+            return Ok(Some(frame));
+        }
+        self.waiter.wait(timeout)?;
+        take()
+    }
+}
+
+/// A joining host's bridge: it stands where the learner stands on the learner's host, taking
+/// the local actors' chunks and publishing the weights that arrive from the network.
+pub struct ChunkTap {
+    _node: Node<Svc>,
+    chunks: iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>,
+    weights: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
+    notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
+    waiter: Waiter,
+}
+
+impl ChunkTap {
+    pub fn open(run: &str) -> Result<ChunkTap, TransportError> {
+        let (node, s) = bridge_services("bridge", run)?;
+        let chunks = s.chunks.subscriber_builder().create().map_err(iox)?;
+        let weights = s
+            .weights
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox)?;
+        let notify_actors = s.actor_wake.notifier_builder().create().map_err(iox)?;
+        let waiter = Waiter::new(s.learner_wake.listener_builder().create().map_err(iox)?)?;
+        Ok(ChunkTap {
+            _node: node,
+            chunks,
+            weights,
+            notify_actors,
+            waiter,
+        })
+    }
+
+    /// Hands every waiting chunk to `send` as a frame (the sending hop's one copy).
+    pub fn drain(&self, mut send: impl FnMut(Vec<u8>)) -> Result<(), TransportError> {
+        while let Some(sample) = self.chunks.receive().map_err(iox)? {
+            send(crate::frame::chunk_frame(
+                sample.user_header(),
+                sample.payload(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Publishes weights that arrived from the learner's host, after the handshake (see the
+    /// module's doc).
+    pub fn publish_weights(
+        &self,
+        frame: &crate::frame::Frame<'_, WeightsHeader>,
+    ) -> Result<(), TransportError> {
+        self.chunks.update_connections().map_err(iox)?;
+        self.weights.update_connections().map_err(iox)?;
+        let mut sample = self.weights.loan_slice_uninit(frame.len()).map_err(iox)?;
+        *sample.user_header_mut() = frame.header;
+        frame.write_payload(sample.payload_mut());
+        // SAFETY: write_payload wrote every element of the loaned slice (it checks the length).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(iox)?;
+        self.notify_actors.notify().map_err(iox)?;
+        Ok(())
+    }
+
+    /// Sleeps until a chunk or a wake-up arrives, or `timeout`; refreshes connections.
+    pub fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        let wake = self.waiter.wait(timeout)?;
+        self.chunks.update_connections().map_err(iox)?;
+        self.weights.update_connections().map_err(iox)?;
+        Ok(wake)
+    }
+}
+
+/// Wakes a [`ChunkTap`] from another thread (it listens to the learner's wake-up event).
+pub struct Waker {
+    _node: Node<Svc>,
+    notifier: iceoryx2::port::notifier::Notifier<Svc>,
+}
+
+impl Waker {
+    pub fn open(run: &str) -> Result<Waker, TransportError> {
+        let (node, s) = bridge_services("bridge", run)?;
+        let notifier = s.learner_wake.notifier_builder().create().map_err(iox)?;
+        Ok(Waker {
+            _node: node,
+            notifier,
+        })
+    }
+
+    pub fn wake(&self) -> Result<(), TransportError> {
+        self.notifier.notify().map(|_| ()).map_err(iox)
+    }
+}

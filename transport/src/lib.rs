@@ -5,10 +5,14 @@
 //!
 //! - [`codec`]: chunk and weights payloads ⇄ rollouts and snapshots, with every check a received
 //!   payload must pass (no transport in it);
-//! - [`iox`]: the iceoryx2 backend (shared memory on one machine).
+//! - [`iox`]: the iceoryx2 backend (shared memory on one machine);
+//! - [`frame`]: the little-endian bytes of a chunk or snapshot between hosts;
+//! - [`net`]: the Zenoh bridges that carry a run's traffic between hosts.
 
 pub mod codec;
+pub mod frame;
 pub mod iox;
+pub mod net;
 
 use std::time::Duration;
 
@@ -44,6 +48,13 @@ pub enum TransportError {
     Undecodable,
     #[error("an unexpected answer from the orchestrator: {0}")]
     Unexpected(String),
+    #[error("network: {0}")]
+    Network(String),
+    #[error(
+        "no run '{run}' answers at {endpoint}: check --run and the credentials file (they must \
+         be the run's that `up --listen` printed), and that the run is still going"
+    )]
+    NoRemoteRun { run: String, endpoint: String },
 }
 
 /// The answer to a heartbeat.

@@ -1,0 +1,509 @@
+//! `orchestrator join`: brings K actors on this host into a run whose learner is on another.
+//!
+//! On this host, join stands where the run's orchestrator stands on the learner's host: it
+//! creates the run's iceoryx2 services, spawns and supervises the actors (restarts with backoff,
+//! as there), and bridges them to the learner's host over Zenoh ([`transport::net::Uplink`]):
+//! their chunks out, the newest weights in, and each control request forwarded to the run's
+//! orchestrator, which alone decides membership, leases and the KL stop. Join adds its host's
+//! name to its actors' Hellos. An actor that stops is reported with a Leave, so its seat frees at
+//! once; Ctrl-C stops the actors and leaves. Exit codes: 0 the run ended or join was stopped,
+//! 2 bad arguments or refused (token, run id, TLS), 3 failed (the run stopped answering, every
+//! actor was given up).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use protocol::config::PpoConfig;
+use protocol::wire::{Request, Response, Role, build_id};
+use transport::net::{Credentials, Endpoint, Uplink};
+use transport::{ControlServer, Incoming, OrchestratorPorts, TransportError, Wake};
+
+use crate::supervise::{Slot, spawn_child};
+
+#[derive(Args, Debug)]
+pub struct JoinArgs {
+    /// The learner host's listener, as `up --listen` printed it: tls/HOST:PORT (or tcp/HOST:PORT
+    /// when the run listens on plain TCP).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: String,
+    /// The run's id.
+    #[arg(long, value_name = "ID")]
+    pub run: String,
+    /// A copy of the run dir's remote/credentials.toml (the run token and this side's TLS
+    /// certificate); keep it owner-only.
+    #[arg(long, value_name = "FILE")]
+    pub credentials: PathBuf,
+    /// Actors to run on this host.
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub actors: u32,
+    /// Give the actors indices I, I+1, … (seeds follow indices: with `up --actors N
+    /// --remote-actors K`, `--index-base N` makes the run the same as N+K actors on one host)
+    /// [default: the run assigns free ones].
+    #[arg(long, value_name = "I")]
+    pub index_base: Option<u32>,
+    /// This host's name in the run's metrics [default: the host name].
+    #[arg(long, value_name = "NAME")]
+    pub host: Option<String>,
+    /// Where the actors' logs go [default: $TMPDIR/ppo-join-<run>].
+    #[arg(long, value_name = "DIR")]
+    pub logs: Option<PathBuf>,
+    /// Folder with Gymnasium's model files on this host [default: $PPO_ASSETS_DIR, else the one
+    /// set up at build].
+    #[arg(long, value_name = "DIR")]
+    pub assets: Option<PathBuf>,
+}
+
+/// How join ended, with its exit code.
+pub struct JoinError {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+fn refused(error: impl Into<anyhow::Error>) -> JoinError {
+    JoinError {
+        code: 2,
+        error: error.into(),
+    }
+}
+
+fn failed(error: impl Into<anyhow::Error>) -> JoinError {
+    JoinError {
+        code: 3,
+        error: error.into(),
+    }
+}
+
+/// How long join waits for its actors to stop before killing them.
+const STOP_GRACE: Duration = Duration::from_secs(10);
+
+/// One of this host's actors.
+struct Seat {
+    slot: Slot,
+    index: Option<u32>,
+    /// The instance the run welcomed, while it lives (for its Leave).
+    instance: Option<u64>,
+    /// The run refused its Hello (its index is still held by a predecessor whose lease has not
+    /// run out): restart it later without counting a crash.
+    refused: bool,
+}
+
+pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
+    let endpoint = Endpoint::parse(&args.connect).map_err(|e| refused(anyhow::anyhow!(e)))?;
+    let host = args.host.clone().unwrap_or_else(crate::remote::hostname);
+    if !crate::remote::valid_host(&host) {
+        return Err(refused(anyhow::anyhow!(
+            "--host {host:?}: use 1–64 letters, digits, '.', '-' or '_'"
+        )));
+    }
+    if args.actors == 0 {
+        return Err(refused(anyhow::anyhow!("--actors must be ≥ 1")));
+    }
+    let text = std::fs::read_to_string(&args.credentials).map_err(|e| {
+        refused(anyhow::anyhow!(
+            "cannot read the credentials {}: {e}",
+            args.credentials.display()
+        ))
+    })?;
+    let credentials = Credentials::from_toml(&text)
+        .map_err(|e| refused(anyhow::anyhow!("{}: {e}", args.credentials.display())))?;
+    if credentials.run != args.run {
+        return Err(refused(anyhow::anyhow!(
+            "{} holds the credentials of run '{}', not of --run {}",
+            args.credentials.display(),
+            credentials.run,
+            args.run
+        )));
+    }
+    let uplink = Uplink::connect(&endpoint, &credentials).map_err(refused)?;
+    let spec = hello(&uplink, &credentials, &host)?;
+    let config = PpoConfig::from_toml(&spec.config_toml)
+        .context("the run's configuration")
+        .map_err(failed)?;
+    let layout = transport::run_layout(&config, spec.obs_dim as usize, spec.act_dim as usize)
+        .map_err(|e| failed(anyhow::anyhow!(e)))?;
+    let _ = transport::cleanup_stale();
+    let ports = OrchestratorPorts::create(&args.run, &transport::Limits::of(&config, &layout))
+        .map_err(|e| match e {
+            TransportError::RunExists { .. } => refused(anyhow::anyhow!(
+                "run '{}' is live on this host: join brings actors from other hosts; on the learner's host use `orchestrator attach`",
+                args.run
+            )),
+            e => failed(e),
+        })?;
+    let relay = uplink.relay().map_err(failed)?;
+    let logs = args
+        .logs
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("ppo-join-{}", args.run)));
+    std::fs::create_dir_all(&logs)
+        .with_context(|| format!("creating {}", logs.display()))
+        .map_err(refused)?;
+    println!(
+        "joined run {} at {endpoint} as host {host}: {} actor(s), logs in {}",
+        args.run,
+        args.actors,
+        logs.display()
+    );
+    let mut join = Join {
+        args,
+        uplink,
+        token: credentials.token,
+        host,
+        logs,
+        lease: Duration::from_secs_f64(config.lease_s),
+        bins: crate::runtime::bins().map_err(failed)?,
+        seats: Vec::new(),
+        run_stopping: false,
+        lost: false,
+        stopping: None,
+        unanswered_since: None,
+    };
+    for k in 0..args.actors {
+        let index = args.index_base.map(|b| b + k);
+        let mut seat = Seat {
+            slot: Slot::new(),
+            index,
+            instance: None,
+            refused: false,
+        };
+        if let Err(e) = join.spawn(&mut seat.slot, k, index) {
+            tracing::error!("starting actor {k}: {e:#}");
+            seat.slot.schedule_restart();
+        }
+        join.seats.push(seat);
+    }
+    let outcome = join.serve(&ports);
+    drop(relay);
+    outcome
+}
+
+/// Join's own Hello: checks the token and run, and fetches the run's spec.
+fn hello(
+    uplink: &Uplink,
+    c: &Credentials,
+    host: &str,
+) -> Result<protocol::wire::RunSpec, JoinError> {
+    let hello = Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        build_id: build_id(),
+        token: c.token.clone(),
+        role: Role::Attacher,
+        instance: protocol::wire::instance_id("join"),
+        pid: std::process::id(),
+        host: Some(host.to_string()),
+    };
+    match uplink.request(&hello, Duration::from_secs(20)) {
+        Ok(Response::Welcome { spec, .. }) => Ok(spec),
+        Ok(Response::Refused { reason }) => Err(refused(anyhow::anyhow!(
+            "the run refused this host: {reason}"
+        ))),
+        Ok(other) => Err(failed(anyhow::anyhow!(
+            "unexpected answer to hello: {other:?}"
+        ))),
+        Err(e @ TransportError::NoRemoteRun { .. }) => Err(refused(e)),
+        Err(e) => Err(failed(e)),
+    }
+}
+
+struct Join<'a> {
+    args: &'a JoinArgs,
+    uplink: Uplink,
+    token: String,
+    host: String,
+    logs: PathBuf,
+    lease: Duration,
+    bins: PathBuf,
+    seats: Vec<Seat>,
+    /// The run said it is stopping (a lease or ack with `stop`).
+    run_stopping: bool,
+    /// The run stopped answering.
+    lost: bool,
+    /// Join itself is stopping: since when.
+    stopping: Option<Instant>,
+    /// Since when forwarded requests have gone unanswered (None: the last one was answered).
+    unanswered_since: Option<Instant>,
+}
+
+/// A forwarded request's answer, by request id.
+type Answer = (u64, Result<Response, TransportError>);
+
+impl Join<'_> {
+    fn spawn(&self, slot: &mut Slot, k: u32, index: Option<u32>) -> anyhow::Result<()> {
+        let index_arg = index.map(|i| i.to_string());
+        let args: Vec<&str> = match &index_arg {
+            Some(i) => vec!["--index", i],
+            None => vec![],
+        };
+        let log = self.logs.join(format!("actor-{k}.log"));
+        let child = spawn_child(
+            &self.bins.join("actor"),
+            &self.args.run,
+            &args,
+            &self.token,
+            &log,
+        )?;
+        slot.set(child);
+        Ok(())
+    }
+
+    /// The loop: forward requests, supervise, stop in order.
+    fn serve(&mut self, ports: &OrchestratorPorts) -> Result<(), JoinError> {
+        let (tx, rx) = mpsc::channel::<Answer>();
+        let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
+        let mut next_id = 0u64;
+        loop {
+            let timeout = if pending.is_empty() { 100 } else { 2 };
+            let wake = ports.wait(Duration::from_millis(timeout)).map_err(failed)?;
+            if wake == Wake::Terminate && self.stopping.is_none() {
+                println!("join: stopping this host's actors");
+                self.stop_actors(libc::SIGTERM);
+            }
+            while let Some(incoming) = ports.next_request().map_err(failed)? {
+                let Some(req) = incoming.request() else {
+                    let _ = incoming.respond(
+                        &Response::Refused {
+                            reason: "undecodable request (another build?)".into(),
+                        },
+                        Some(false),
+                    );
+                    continue;
+                };
+                let req = self.outgoing(req);
+                next_id += 1;
+                self.forward(next_id, req.clone(), &tx);
+                pending.insert(next_id, (incoming, req));
+            }
+            while let Ok((id, answer)) = rx.try_recv() {
+                let Some((incoming, req)) = pending.remove(&id) else {
+                    continue;
+                };
+                match answer {
+                    Ok(resp) => {
+                        self.unanswered_since = None;
+                        let resp = self.incoming(&req, resp);
+                        if let Err(e) = incoming.respond(&resp, Some(false)) {
+                            tracing::warn!("answering a local actor: {e}");
+                        }
+                    }
+                    // No answer for the actor: it times out as it would with a silent
+                    // orchestrator, and tries again or exits.
+                    Err(e) => {
+                        self.unanswered_since.get_or_insert_with(Instant::now);
+                        tracing::warn!("a request to the run was not answered: {e}");
+                    }
+                }
+            }
+            self.supervise(&tx);
+            if let Some(outcome) = self.finished() {
+                self.leave_all();
+                return outcome;
+            }
+        }
+    }
+
+    /// A local request on its way out: join's host goes into Hellos.
+    fn outgoing(&self, req: Request) -> Request {
+        match req {
+            Request::Hello {
+                protocol_version,
+                build_id,
+                token,
+                role,
+                instance,
+                pid,
+                ..
+            } => Request::Hello {
+                protocol_version,
+                build_id,
+                token,
+                role,
+                instance,
+                pid,
+                host: Some(self.host.clone()),
+            },
+            other => other,
+        }
+    }
+
+    fn forward(&self, id: u64, req: Request, tx: &mpsc::Sender<Answer>) {
+        let timeout = match req {
+            Request::Heartbeat { .. } => self.lease,
+            _ => transport::CONTROL_TIMEOUT,
+        };
+        let uplink = self.uplink.clone();
+        let tx = tx.clone();
+        std::thread::spawn(move || {
+            let _ = tx.send((id, uplink.request(&req, timeout)));
+        });
+    }
+
+    /// An answer on its way in: note what join needs from it (welcomes, refusals, the run
+    /// stopping) and give the actor this host's model files.
+    fn incoming(&mut self, req: &Request, resp: Response) -> Response {
+        let stop = matches!(
+            resp,
+            Response::Lease { stop: true, .. } | Response::Ack { stop: true, .. }
+        );
+        self.run_stopping |= stop;
+        let Request::Hello {
+            role: Role::Actor { .. },
+            pid,
+            instance,
+            ..
+        } = req
+        else {
+            return resp;
+        };
+        let seat = self
+            .seats
+            .iter_mut()
+            .find(|s| s.slot.alive() && s.slot.pid == *pid);
+        match resp {
+            Response::Welcome {
+                mut spec,
+                actor_index,
+                actors,
+                generation,
+                iteration,
+            } => {
+                if let Some(seat) = seat {
+                    seat.instance = Some(*instance);
+                    seat.slot.joined = true;
+                }
+                spec.assets = self.args.assets.as_ref().map(|p| p.display().to_string());
+                Response::Welcome {
+                    spec,
+                    actor_index,
+                    actors,
+                    generation,
+                    iteration,
+                }
+            }
+            Response::Refused { reason } => {
+                if let Some(seat) = seat {
+                    seat.refused = true;
+                }
+                tracing::warn!("the run refused an actor of this host: {reason}");
+                Response::Refused { reason }
+            }
+            other => other,
+        }
+    }
+
+    /// Reaps exited actors: reports each with a Leave, and restarts it unless join or the run is
+    /// stopping.
+    fn supervise(&mut self, tx: &mpsc::Sender<Answer>) {
+        let ending = self.stopping.is_some() || self.run_stopping;
+        let patience = self.lease / 2;
+        for k in 0..self.seats.len() {
+            let seat = &mut self.seats[k];
+            if let Some(status) = seat.slot.reap() {
+                if let Some(instance) = seat.instance.take() {
+                    // Answered to nobody: the seat frees at once instead of at its lease's end.
+                    self.forward(u64::MAX, Request::Leave { instance }, tx);
+                }
+                let seat = &mut self.seats[k];
+                if ending {
+                    continue;
+                }
+                if std::mem::take(&mut seat.refused) {
+                    seat.slot.restart_at = Some(Instant::now() + patience);
+                    tracing::info!("actor {k}'s seat is still held; trying again in {patience:?}");
+                } else if seat.slot.schedule_restart() {
+                    tracing::warn!("actor {k} exited ({status}); restarting it");
+                } else {
+                    tracing::error!(
+                        "actor {k} restarted {} times within {:?}; giving up on it (see {})",
+                        crate::supervise::MAX_RESTARTS,
+                        crate::supervise::CRASH_WINDOW,
+                        self.logs.join(format!("actor-{k}.log")).display()
+                    );
+                }
+            }
+            let seat = &mut self.seats[k];
+            if seat.slot.restart_at.is_some_and(|t| Instant::now() >= t) {
+                seat.slot.restart_at = None;
+                if ending {
+                    continue;
+                }
+                let index = seat.index;
+                let mut slot = std::mem::take(&mut seat.slot);
+                if let Err(e) = self.spawn(&mut slot, k as u32, index) {
+                    tracing::error!("restarting actor {k}: {e:#}");
+                    slot.schedule_restart();
+                }
+                self.seats[k].slot = slot;
+            }
+        }
+        if let Some(since) = self.stopping
+            && since.elapsed() > STOP_GRACE
+            && self.seats.iter().any(|s| s.slot.alive())
+        {
+            tracing::warn!("actors did not stop within {STOP_GRACE:?}; killing them");
+            for s in &self.seats {
+                s.slot.signal(libc::SIGKILL);
+            }
+        }
+    }
+
+    fn stop_actors(&mut self, signal: i32) {
+        self.stopping = Some(Instant::now());
+        for s in &mut self.seats {
+            s.slot.restart_at = None;
+            s.slot.signal(signal);
+        }
+    }
+
+    /// Join is done when its actors have exited after a stop, the run's end, or giving up; or
+    /// when the run has not answered for three leases while it should have.
+    fn finished(&mut self) -> Option<Result<(), JoinError>> {
+        let alive = self.seats.iter().any(|s| s.slot.alive());
+        let restarting = self.seats.iter().any(|s| s.slot.restart_at.is_some());
+        if alive || restarting {
+            let limit = 3 * self.lease.max(Duration::from_secs(10));
+            if let Some(since) = self.unanswered_since
+                && since.elapsed() > limit
+                && self.stopping.is_none()
+            {
+                tracing::error!(
+                    "the run has not answered for {limit:?}; stopping this host's actors"
+                );
+                self.stop_actors(libc::SIGTERM);
+                self.lost = true;
+            }
+            return None;
+        }
+        Some(if self.lost {
+            Err(failed(anyhow::anyhow!(
+                "the run stopped answering at {}; is it still going?",
+                self.args.connect
+            )))
+        } else if self.stopping.is_some() && !self.run_stopping {
+            println!("join: stopped; this host's actors left the run");
+            Ok(())
+        } else if self.run_stopping {
+            println!("join: the run ended");
+            Ok(())
+        } else {
+            Err(failed(anyhow::anyhow!(
+                "every actor of this host was given up; see {}",
+                self.logs.display()
+            )))
+        })
+    }
+
+    /// Tells the run that actors whose exit it has not heard of are gone.
+    fn leave_all(&mut self) {
+        for s in &mut self.seats {
+            if let Some(instance) = s.instance.take() {
+                let _ = self
+                    .uplink
+                    .request(&Request::Leave { instance }, Duration::from_secs(2));
+            }
+        }
+    }
+}

@@ -1,0 +1,147 @@
+//! A run that takes actors from other hosts: `up --listen ENDPOINT` generates the run's TLS
+//! material and the credentials file a joining host needs into `<run dir>/remote/` (owner-only),
+//! and starts the network bridge ([`transport::net::Listener`]). A resumed run keeps its
+//! credentials, so joined hosts can come back with the file they have.
+
+use std::io::Write;
+use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use transport::net::{Credentials, Endpoint, Listener, Tls};
+
+/// The folder of a run's remote-access files.
+pub fn remote_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("remote")
+}
+
+/// What a joining host needs (copy it there); owner-only.
+pub fn credentials_path(run_dir: &Path) -> PathBuf {
+    remote_dir(run_dir).join("credentials.toml")
+}
+
+/// The listener's own certificate and key; never leaves this host.
+fn listener_path(run_dir: &Path) -> PathBuf {
+    remote_dir(run_dir).join("listener.toml")
+}
+
+/// This host's name as `actors_per_host` shows it: letters, digits, `.`, `-` and `_`.
+pub fn hostname() -> String {
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let name = name.trim();
+    if valid_host(name) {
+        name.to_string()
+    } else {
+        "localhost".to_string()
+    }
+}
+
+/// A host label: 1–64 letters, digits, `.`, `-` or `_` (it goes into metrics.csv).
+pub fn valid_host(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 64
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'))
+}
+
+/// Writes `text` to `path` readable by its owner alone, atomically.
+fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(&tmp)
+        .with_context(|| format!("creating {}", tmp.display()))?;
+    f.write_all(text.as_bytes())
+        .and_then(|_| f.sync_all())
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
+}
+
+/// The run's credentials and the listener's TLS material: the ones in the run dir when they are
+/// this run's (a resumed run), else new ones, written there.
+fn credentials(
+    run_dir: &Path,
+    run: &str,
+    token: &str,
+    tls: bool,
+) -> anyhow::Result<(Credentials, Option<Tls>)> {
+    let dir = remote_dir(run_dir);
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(&dir)
+        .with_context(|| format!("creating {}", dir.display()))?;
+    let read = |p: &Path| std::fs::read_to_string(p).ok();
+    let existing = read(&credentials_path(run_dir))
+        .and_then(|t| Credentials::from_toml(&t).ok())
+        .filter(|c| c.run == run && c.token == token && c.tls.is_some() == tls);
+    let listener = read(&listener_path(run_dir)).and_then(|t| toml::from_str::<Tls>(&t).ok());
+    match (existing, listener) {
+        (Some(c), _) if !tls => Ok((c, None)),
+        (Some(c), Some(l)) => Ok((c, Some(l))),
+        _ => {
+            let (listener, joiner) = if tls {
+                let (l, j) = transport::net::generate_tls(run).map_err(anyhow::Error::msg)?;
+                (Some(l), Some(j))
+            } else {
+                (None, None)
+            };
+            let c = Credentials {
+                run: run.to_string(),
+                token: token.to_string(),
+                tls: joiner,
+            };
+            if let Some(l) = &listener {
+                write_private(&listener_path(run_dir), &toml::to_string(l)?)?;
+            }
+            write_private(&credentials_path(run_dir), &c.to_toml())?;
+            Ok((c, listener))
+        }
+    }
+}
+
+/// Starts listening for other hosts' actors; prints what they need.
+pub fn listen(
+    run_dir: &Path,
+    run: &str,
+    token: &str,
+    endpoint: &Endpoint,
+    actors: u32,
+) -> anyhow::Result<Listener> {
+    let (_, tls) = credentials(run_dir, run, token, endpoint.is_tls())?;
+    let listener = Listener::start(run, endpoint, tls.as_ref())
+        .with_context(|| format!("listening on {endpoint}"))?;
+    println!(
+        "listening on {endpoint} ({}); other hosts join with:\n  orchestrator join --connect {} --run {run} --credentials FILE --actors K --index-base {actors}\n  with FILE a copy of {} (owner-only: it holds the run token{})",
+        if endpoint.is_tls() {
+            "mutual TLS, the run's own CA"
+        } else {
+            "plain TCP: for trusted networks only"
+        },
+        connect_hint(endpoint),
+        credentials_path(run_dir).display(),
+        if endpoint.is_tls() {
+            " and a TLS key"
+        } else {
+            ""
+        }
+    );
+    Ok(listener)
+}
+
+/// `tls/0.0.0.0:7447` → `tls/HOST:7447` (the address others connect to).
+fn connect_hint(endpoint: &Endpoint) -> String {
+    let text = endpoint.to_string();
+    let (proto, addr) = text.split_once('/').unwrap_or(("tls", &text));
+    let port = addr.rsplit_once(':').map_or("7447", |(_, p)| p);
+    let host = addr.rsplit_once(':').map_or("", |(h, _)| h);
+    if matches!(host, "0.0.0.0" | "[::]" | "") {
+        format!("{proto}/{}:{port}", hostname())
+    } else {
+        text.clone()
+    }
+}
