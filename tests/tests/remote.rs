@@ -1,0 +1,435 @@
+//! Actors on another host: `orchestrator join` in its own mount and PID namespace, with private
+//! /dev/shm and /tmp (it cannot see the learner's shared memory or processes), over Zenoh on
+//! 127.0.0.1 only. Needs root for `unshare`, as CI runs.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use integration_tests::{
+    Guarded, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, iceoryx_files, pgrep,
+    read_metrics,
+};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn lock() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A free port on 127.0.0.1.
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
+    l.local_addr().expect("local addr").port()
+}
+
+/// One joined "host": `orchestrator join` as PID 1's child in fresh namespaces. Its stdout (a
+/// file) ends with what the namespace held after join exited.
+struct Host {
+    child: Guarded,
+    out: PathBuf,
+    pattern: String,
+}
+
+impl Host {
+    fn start(run: &Run, name: &str, endpoint: &str, credentials: &Path, extra: &[&str]) -> Host {
+        Host::start_for(run, &run.id, name, endpoint, credentials, extra)
+    }
+
+    /// A join for run `id` (another run's id, to test refusals).
+    fn start_for(
+        run: &Run,
+        id: &str,
+        name: &str,
+        endpoint: &str,
+        credentials: &Path,
+        extra: &[&str],
+    ) -> Host {
+        let creds = std::fs::read_to_string(credentials).expect("credentials file");
+        let join = bin("orchestrator");
+        let script = format!(
+            "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp || exit 99\n\
+             umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
+             {join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
+               --host {name} --logs /tmp/logs {extra}\n\
+             rc=$?\n\
+             echo \"join exit $rc\"\n\
+             echo \"iceoryx2 files left: $(ls /dev/shm | grep iox2_ | grep -vc global_mgmt)\"\n\
+             echo \"processes left: $(cat /proc/[0-9]*/comm 2>/dev/null | grep -cE '^(actor|orchestrator)$')\"\n\
+             cat /tmp/logs/*.log >&2 2>/dev/null\n\
+             exit $rc\n",
+            join = join.display(),
+            extra = extra.join(" "),
+        );
+        let out = run.dir.with_extension(format!("{name}.out"));
+        let err = run.dir.with_extension(format!("{name}.err"));
+        let child = Command::new("unshare")
+            .args([
+                "--mount",
+                "--pid",
+                "--fork",
+                "--mount-proc",
+                "--kill-child=SIGKILL",
+            ])
+            .args(["sh", "-c", &script])
+            .env("CREDS", creds)
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(&out).expect("out file"))
+            .stderr(std::fs::File::create(&err).expect("err file"))
+            .spawn()
+            .expect("unshare (the remote tests need root)");
+        Host {
+            child: Guarded(child),
+            out,
+            pattern: format!("^{} join --connect {endpoint} --run {id}", join.display()),
+        }
+    }
+
+    fn output(&self) -> String {
+        let err = std::fs::read_to_string(self.out.with_extension("err")).unwrap_or_default();
+        format!(
+            "{}\n--- stderr:\n{err}",
+            std::fs::read_to_string(&self.out).unwrap_or_default()
+        )
+    }
+
+    /// Waits for join to end; its exit code, checking that nothing was left inside.
+    fn finish(&mut self) -> i32 {
+        let status = self.child.wait_for(WATCHDOG);
+        let out = self.output();
+        assert!(out.contains("iceoryx2 files left: 0"), "{out}");
+        assert!(out.contains("processes left: 0"), "{out}");
+        status.code().unwrap_or(-1)
+    }
+
+    /// Sends `signal` to the join process itself (not its namespace's PID 1).
+    fn signal(&self, signal: &str) {
+        let ok = Command::new("pkill")
+            .args([signal, "-f", &self.pattern])
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "no join process to signal {signal}");
+    }
+}
+
+/// `up` with a listener, waiting for `remote` actors, on `endpoint`.
+fn start_listening(
+    run: &Run,
+    local: u32,
+    remote: u32,
+    total: u64,
+    endpoint: &str,
+    extra: &[&str],
+) -> Guarded {
+    let mut args = vec!["--listen", endpoint, "--seed", "3"];
+    let remote = remote.to_string();
+    if remote != "0" {
+        args.extend(["--remote-actors", &remote]);
+    }
+    args.extend(extra);
+    let child = run.start(local, total, &args);
+    let creds = run.dir.join("remote/credentials.toml");
+    let start = Instant::now();
+    while !creds.exists() {
+        assert!(
+            start.elapsed() < WATCHDOG,
+            "no credentials file:\n{}",
+            run.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The file is renamed into place complete; the listener starts right after.
+    std::thread::sleep(Duration::from_millis(300));
+    child
+}
+
+/// metrics.csv without the wall-clock and placement columns.
+fn learning_columns(dir: &Path) -> Vec<Vec<String>> {
+    let (header, rows) = read_metrics(&dir.join("metrics.csv"));
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| {
+            let c = header[i].as_str();
+            !WALL_CLOCK_COLUMNS.contains(&c) && !PLACEMENT_COLUMNS.contains(&c)
+        })
+        .collect();
+    std::iter::once(header)
+        .chain(rows)
+        .map(|r| keep.iter().map(|&i| r[i].clone()).collect())
+        .collect()
+}
+
+/// Listening TCP sockets of the processes whose command line holds `pattern`.
+fn listening_sockets(pattern: &str) -> usize {
+    let out = Command::new("pgrep")
+        .args(["-f", pattern])
+        .output()
+        .expect("pgrep");
+    let mut inodes = std::collections::BTreeSet::new();
+    for pid in String::from_utf8_lossy(&out.stdout).split_whitespace() {
+        for fd in std::fs::read_dir(format!("/proc/{pid}/fd"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if let Ok(link) = std::fs::read_link(fd.path()) {
+                let link = link.to_string_lossy().into_owned();
+                if let Some(inode) = link
+                    .strip_prefix("socket:[")
+                    .and_then(|l| l.strip_suffix(']'))
+                {
+                    inodes.insert(inode.to_string());
+                }
+            }
+        }
+    }
+    ["/proc/net/tcp", "/proc/net/tcp6"]
+        .iter()
+        .filter_map(|p| std::fs::read_to_string(p).ok())
+        .flat_map(|t| t.lines().skip(1).map(str::to_string).collect::<Vec<_>>())
+        .filter(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            f.get(3) == Some(&"0A") && f.get(9).is_some_and(|i| inodes.contains(*i))
+        })
+        .count()
+}
+
+/// The last metrics row's actors_per_host.
+fn placement(run: &Run) -> String {
+    let Ok(text) = std::fs::read_to_string(run.dir.join("metrics.csv")) else {
+        return String::new();
+    };
+    text.lines()
+        .last()
+        .and_then(|l| l.rsplit(',').next())
+        .unwrap_or("")
+        .to_string()
+}
+
+/// Waits until the newest row's placement satisfies `want`.
+fn wait_placement(run: &Run, what: &str, want: impl Fn(&str) -> bool) {
+    let start = Instant::now();
+    while start.elapsed() < WATCHDOG {
+        if want(&placement(run)) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!(
+        "metrics never showed {what} (last: {}):\n{}",
+        placement(run),
+        run.log()
+    );
+}
+
+#[test]
+fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
+    let _one = lock();
+    let before = iceoryx_files();
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let run = Run::new("remote-one");
+    let mut up = start_listening(&run, 1, 1, 12 * 1024, &endpoint, &[]);
+    let creds = run.dir.join("remote/credentials.toml");
+    let mode = std::fs::metadata(&creds)
+        .expect("credentials")
+        .permissions();
+    assert_eq!(
+        std::os::unix::fs::PermissionsExt::mode(&mode) & 0o077,
+        0,
+        "owner-only"
+    );
+    let mut host = Host::start(
+        &run,
+        "remote1",
+        &endpoint,
+        &creds,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    assert!(host.output().contains("the run ended"), "{}", host.output());
+    let s = run.summary();
+    assert_eq!(s["completed"], true);
+    for actor in ["0", "1"] {
+        assert!(
+            s["chunks_per_actor"][actor].as_u64().unwrap_or(0) > 0,
+            "actor {actor}: {s}"
+        );
+    }
+    assert_eq!(
+        s["actors_per_host"]["remote1"],
+        serde_json::json!([1]),
+        "{s}"
+    );
+    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let col = header
+        .iter()
+        .position(|h| h == "actors_per_host")
+        .expect("column");
+    assert!(
+        rows.iter().all(|r| r[col].ends_with(";remote1=1")),
+        "{rows:?}"
+    );
+
+    // The same seed on one host, two actors: the same learning, bit for bit.
+    let local = Run::new("remote-one-local");
+    let mut up = local.start(2, 12 * 1024, &["--seed", "3"]);
+    let start = Instant::now();
+    while !local.dir.join("metrics.csv").exists() && start.elapsed() < WATCHDOG {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        listening_sockets(&local.id),
+        0,
+        "nothing listens without --listen"
+    );
+    assert!(up.wait_for(WATCHDOG).success(), "{}", local.log());
+    assert_eq!(learning_columns(&run.dir), learning_columns(&local.dir));
+
+    assert!(
+        !pgrep(&run.id) && !pgrep(&local.id),
+        "processes left behind"
+    );
+    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
+}
+
+#[test]
+fn a_killed_or_frozen_host_is_evicted_and_comes_back() {
+    let _one = lock();
+    let before = iceoryx_files();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let run = Run::new("remote-faults");
+    let mut up = start_listening(&run, 1, 0, 4000 * 1024, &endpoint, &["--set", "lease_s=1"]);
+    let creds = run.dir.join("remote/credentials.toml");
+    let has = |host: &'static str| move |p: &str| p.contains(&format!("{host}=1"));
+    let lacks = |host: &'static str| move |p: &str| !p.is_empty() && !p.contains(host);
+
+    // (c) SIGKILL of the whole host: evicted, the run goes on; a new join takes part again.
+    let mut host = Host::start(&run, "hosta", &endpoint, &creds, &["--actors", "1"]);
+    wait_placement(&run, "hosta's actor", has("hosta"));
+    drop(host.child);
+    wait_placement(&run, "hosta's actor evicted", lacks("hosta"));
+    let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+    host = Host::start(&run, "hostb", &endpoint, &creds, &["--actors", "1"]);
+    wait_placement(&run, "hostb's actor", has("hostb"));
+    assert!(
+        read_metrics(&run.dir.join("metrics.csv")).1.len() > rows,
+        "the run went on"
+    );
+
+    // (d) SIGSTOP longer than the lease, then SIGCONT: evicted, then back.
+    host.signal("-STOP");
+    wait_placement(&run, "hostb's actor evicted while stopped", lacks("hostb"));
+    std::thread::sleep(Duration::from_secs(2));
+    host.signal("-CONT");
+    wait_placement(&run, "hostb's actor back", has("hostb"));
+
+    // Ctrl-C on join removes its actors at once and leaves nothing.
+    host.signal("-INT");
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    wait_placement(&run, "hostb's actor gone", lacks("hostb"));
+    let s_evictions = {
+        // The learner keeps going on its own actor.
+        let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+        run.wait_rows(rows + 2);
+        Command::new("kill")
+            .args(["-TERM", &up.0.id().to_string()])
+            .status()
+            .expect("kill");
+        up.wait_for(WATCHDOG);
+        run.summary()["evictions"].as_u64().unwrap_or(0)
+    };
+    assert!(
+        s_evictions >= 2,
+        "the killed and the frozen host were evicted"
+    );
+    let s = run.summary();
+    assert!(
+        s["actors_per_host"]["hosta"].is_array() && s["actors_per_host"]["hostb"].is_array(),
+        "{s}"
+    );
+    assert!(!pgrep(&run.id), "processes left behind");
+    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
+}
+
+#[test]
+fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on() {
+    let _one = lock();
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let run = Run::new("remote-refusals");
+    let mut up = start_listening(&run, 1, 0, 150 * 1024, &endpoint, &[]);
+    let creds_path = run.dir.join("remote/credentials.toml");
+    let creds = std::fs::read_to_string(&creds_path).expect("credentials");
+    let write = |name: &str, text: String| {
+        let p = run.dir.with_extension(name);
+        std::fs::write(&p, text).expect("write");
+        p
+    };
+    let token_line = creds
+        .lines()
+        .find(|l| l.starts_with("token"))
+        .expect("token line");
+    let wrong_token = write(
+        "wrong-token.toml",
+        creds.replace(token_line, &format!("token = \"{}\"", "0".repeat(32))),
+    );
+    let run_line = creds
+        .lines()
+        .find(|l| l.starts_with("run"))
+        .expect("run line");
+    let plain = creds.split("[tls]").next().expect("text").to_string();
+    let other = write(
+        "other.toml",
+        creds.replace(run_line, "run = \"another-run\""),
+    );
+    let cases: Vec<(&str, &str, PathBuf, String, &str)> = vec![
+        (
+            "token",
+            &run.id,
+            wrong_token,
+            endpoint.clone(),
+            "wrong run token",
+        ),
+        // Valid credentials, but for a run this listener does not have.
+        (
+            "other",
+            "another-run",
+            other,
+            endpoint.clone(),
+            "no run 'another-run' answers",
+        ),
+        // No certificate at all, over plain TCP, at the TLS listener: the handshake never completes.
+        (
+            "plain",
+            &run.id,
+            write("plain.toml", plain),
+            format!("tcp/127.0.0.1:{port}"),
+            "could not connect",
+        ),
+    ];
+    run.wait_rows(1);
+    let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+    for (name, id, file, ep, why) in cases {
+        let mut host = Host::start_for(&run, id, name, &ep, &file, &["--actors", "1"]);
+        assert_eq!(host.finish(), 2, "{name}: {}", host.output());
+        assert!(host.output().contains(why), "{name}: {}", host.output());
+    }
+    assert!(
+        up.0.try_wait().expect("try_wait").is_none(),
+        "the run goes on:\n{}",
+        run.log()
+    );
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert_eq!(s["completed"], true);
+    assert!(s["hellos_refused"].as_u64().unwrap_or(0) >= 1, "{s}");
+    assert_eq!(
+        s["actors_per_host"].as_object().map(|o| o.len()),
+        Some(1),
+        "{s}"
+    );
+}
