@@ -418,10 +418,10 @@ fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on()
         assert_eq!(host.finish(), 2, "{name}: {}", host.output());
         assert!(host.output().contains(why), "{name}: {}", host.output());
     }
+    let after = read_metrics(&run.dir.join("metrics.csv")).1.len();
     assert!(
-        up.0.try_wait().expect("try_wait").is_none(),
-        "the run goes on:\n{}",
-        run.log()
+        after > rows,
+        "the run went on while refusing ({rows} → {after} rows)"
     );
     assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
     let s = run.summary();
