@@ -62,9 +62,20 @@ pub struct BenchArgs {
     /// With --scaling: also draw env-steps/s against actors to this PNG.
     #[arg(long, value_name = "FILE")]
     pub plot: Option<std::path::PathBuf>,
+    /// What a second host costs instead: env-steps/s of 2 local actors against 1 local + 1
+    /// joined from a separate mount+PID namespace (Zenoh, TLS, 127.0.0.1), and a chunk's latency
+    /// over the bridges beside the local topic's. Needs root (unshare).
+    #[arg(long)]
+    pub remote: bool,
+    /// Steps of each --remote run.
+    #[arg(long, default_value_t = 300_000)]
+    pub remote_steps: u64,
+    /// The namespace half of --remote's latency bench (internal).
+    #[arg(long, hide = true, value_name = "ENDPOINT")]
+    pub remote_peer: Option<String>,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+pub(crate) fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
@@ -73,7 +84,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 /// A Hopper-shaped chunk of `steps` steps.
-fn synthetic_chunk(steps: usize, obs_dim: usize, act_dim: usize) -> Rollout {
+pub(crate) fn synthetic_chunk(steps: usize, obs_dim: usize, act_dim: usize) -> Rollout {
     let mut r = Rollout::new(0, 0, obs_dim, act_dim);
     r.obs = (0..steps * obs_dim).map(|i| i as f32 * 1e-3).collect();
     r.actions = vec![0.1; steps * act_dim];
@@ -224,6 +235,12 @@ pub(crate) fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    if let Some(endpoint) = &args.remote_peer {
+        return crate::remote_bench::peer(endpoint, args.chunks);
+    }
+    if args.remote {
+        return crate::remote_bench::run(args);
+    }
     if args.scaling {
         let tasks: Vec<String> = crate::cli::list(&args.scaling_tasks, "--scaling-tasks")?;
         return crate::scaling::run(&crate::scaling::Scaling {

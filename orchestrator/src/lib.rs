@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod plot;
 pub mod progress;
 pub mod remote;
+pub mod remote_bench;
 pub mod render;
 pub mod results;
 pub mod runtime;

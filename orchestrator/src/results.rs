@@ -28,6 +28,11 @@ pub struct ResultsArgs {
     /// Write the Markdown table here too (it is always printed).
     #[arg(long, value_name = "FILE")]
     pub md: Option<PathBuf>,
+    /// Per-seed CSVs of earlier rounds (as --csv writes them): a seed OUT has not completed is
+    /// taken from them when they hold it completed, so a suite run over several sessions is
+    /// tabulated as one.
+    #[arg(long, value_name = "FILE")]
+    pub merge: Vec<PathBuf>,
 }
 
 /// One expected run: its values, or why it has none.
@@ -77,10 +82,23 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
             args.out.display()
         );
     }
+    let mut earlier = Vec::new();
+    for path in &args.merge {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        earlier.extend(parse_csv(&text).with_context(|| format!("{}", path.display()))?);
+    }
     let mut results = Vec::new();
     for task in &tasks {
         for &seed in &seeds {
-            results.push(read_seed(&args.out, task, seed));
+            let here = read_seed(&args.out, task, seed);
+            let before = earlier
+                .iter()
+                .find(|r| r.task == *task && r.seed == seed && r.completed());
+            results.push(match before {
+                Some(r) if !here.completed() => r.clone(),
+                _ => here,
+            });
         }
     }
     if let Some(path) = &args.csv {
@@ -167,6 +185,40 @@ pub fn csv(results: &[SeedResult]) -> String {
         );
     }
     text
+}
+
+/// Reads a CSV [`csv`] wrote.
+pub fn parse_csv(text: &str) -> anyhow::Result<Vec<SeedResult>> {
+    let mut lines = text.lines();
+    if lines.next() != Some("task,seed,final,eval,wall_s,steps,status") {
+        bail!(
+            "not a per-seed results CSV (its header must be task,seed,final,eval,wall_s,steps,status)"
+        );
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.splitn(7, ',').collect();
+        let bad = || {
+            anyhow::anyhow!(
+                "line {}: {line:?} is not task,seed,final,eval,wall_s,steps,status",
+                i + 2
+            )
+        };
+        if f.len() != 7 {
+            return Err(bad());
+        }
+        let num = |s: &str| s.parse::<f64>().map_err(|_| bad());
+        out.push(SeedResult {
+            task: f[0].to_string(),
+            seed: f[1].parse().map_err(|_| bad())?,
+            final_return: num(f[2])?,
+            eval: num(f[3])?,
+            wall_s: num(f[4])?,
+            steps: f[5].parse().map_err(|_| bad())?,
+            status: f[6].to_string(),
+        });
+    }
+    Ok(out)
 }
 
 fn interval((lo, hi): (f64, f64)) -> String {
@@ -285,5 +337,19 @@ mod tests {
             csv.contains("Hopper,4,NaN,NaN,10.0,1000,no run dir"),
             "{csv}"
         );
+    }
+
+    #[test]
+    fn a_csv_reads_back_as_written_and_bad_lines_are_named() {
+        let results = vec![
+            seed("Ant", 101, 1490.689, "completed"),
+            seed("Ant", 102, f64::NAN, "stopped: signal"),
+        ];
+        let back = parse_csv(&csv(&results)).expect("parses");
+        assert_eq!(back[0].final_return, 1490.689);
+        assert!(back[1].final_return.is_nan() && back[1].status == "stopped: signal");
+        let bad = parse_csv("task,seed,final,eval,wall_s,steps,status\nAnt,x,1,1,1,1,completed\n");
+        assert!(bad.unwrap_err().to_string().contains("line 2"));
+        assert!(parse_csv("a,b\n").is_err());
     }
 }

@@ -138,6 +138,16 @@ pub struct ChunkLayout {
 }
 
 impl ChunkLayout {
+    /// The payload length a header claims, or `None` when it does not fit in memory (a header
+    /// from the network may claim anything; [`ChunkLayout::of`] expects sane counts).
+    pub fn checked_len(h: &ChunkHeader) -> Option<usize> {
+        let (t, o, a) = (h.steps as u128, h.obs_dim as u128, h.act_dim as u128);
+        let len = t * (o + a + 4) + h.truncations as u128 * o + o + 2 * h.episodes as u128;
+        usize::try_from(len)
+            .ok()
+            .filter(|&n| n <= isize::MAX as usize / 4)
+    }
+
     pub fn of(h: &ChunkHeader) -> ChunkLayout {
         let (t, o, a) = (h.steps as usize, h.obs_dim as usize, h.act_dim as usize);
         let obs = 0;

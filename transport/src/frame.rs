@@ -177,9 +177,13 @@ fn read<'a, H>(
 
 /// Reads a chunk frame; the payload length must be what the header's layout says.
 pub fn read_chunk(bytes: &[u8]) -> Result<Frame<'_, ChunkHeader>, String> {
-    read(bytes, CHUNK_TAG, "chunk", chunk::take, |h| {
-        Some(ChunkLayout::of(h).len)
-    })
+    read(
+        bytes,
+        CHUNK_TAG,
+        "chunk",
+        chunk::take,
+        ChunkLayout::checked_len,
+    )
 }
 
 /// Reads a weights frame; the payload length must be what the header says.

@@ -1,0 +1,354 @@
+//! `orchestrator bench --remote`: what a second host costs, measured on this machine with the
+//! "other host" in its own mount and PID namespace (private /dev/shm and /tmp; root, for
+//! `unshare`), over Zenoh with TLS on 127.0.0.1. In one run: env-steps/s of `up --actors 2`
+//! against `up --actors 1 --listen … --remote-actors 1` plus a joined actor (same seed, so the
+//! learning is identical and only the speed may differ), and a 2048-step chunk's one-way latency
+//! through both bridges beside the local topic's.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use protocol::config::PpoConfig;
+use protocol::wire::ChunkHeader;
+use serde_json::json;
+use transport::net::{Credentials, Endpoint, Listener, Uplink};
+use transport::{ActorLink, ActorPorts, ClientPorts, Control, LearnerLink, LearnerPorts, Side};
+
+use crate::bench::{BenchArgs, ScratchDir, percentile, run_up, synthetic_chunk};
+
+/// CLOCK_MONOTONIC in ns: the same clock in every PID namespace of this machine.
+fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("a free loopback port")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// This executable with `args` in fresh mount and PID namespaces with private /dev/shm and
+/// /tmp; `file` (outside /tmp) is copied to /tmp/credentials.toml inside first.
+fn in_namespace(args: &[String], credentials: &Path, log: &Path) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("this executable")?;
+    let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
+    let script = format!(
+        "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp || exit 99\n\
+         umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
+         exec '{}' {}",
+        exe.display(),
+        quoted.join(" ")
+    );
+    let creds = std::fs::read_to_string(credentials).context("the credentials file")?;
+    Command::new("unshare")
+        .args([
+            "--mount",
+            "--pid",
+            "--fork",
+            "--mount-proc",
+            "--kill-child=SIGKILL",
+        ])
+        .args(["sh", "-c", &script])
+        .env("CREDS", creds)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log)?)
+        .spawn()
+        .context("unshare (bench --remote needs root)")
+}
+
+fn wait_for_file(path: &Path, child: &mut Child) -> anyhow::Result<()> {
+    let start = Instant::now();
+    while !path.exists() {
+        if let Some(status) = child.try_wait()? {
+            bail!(
+                "orchestrator up exited ({status}) before writing {}",
+                path.display()
+            );
+        }
+        if start.elapsed() > Duration::from_secs(60) {
+            bail!("{} never appeared", path.display());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(())
+}
+
+/// env-steps/s of 1 local + 1 joined actor, and the run's summary.
+fn split_run(args: &BenchArgs, dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value> {
+    let endpoint = format!("tls/127.0.0.1:{}", free_port()?);
+    let run = format!("bench-remote-{}", std::process::id());
+    let exe = std::env::current_exe()?;
+    let mut up = Command::new(exe)
+        .arg("up")
+        .args(common)
+        .args([
+            "--actors",
+            "1",
+            "--remote-actors",
+            "1",
+            "--listen",
+            &endpoint,
+            "--name",
+            &run,
+        ])
+        .arg("--run-dir")
+        .arg(dir)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .context("orchestrator up --listen")?;
+    let creds = crate::remote::credentials_path(dir);
+    wait_for_file(&creds, &mut up)?;
+    let shared =
+        std::env::temp_dir().join(format!("ppo-bench-remote-creds-{}", std::process::id()));
+    std::fs::copy(&creds, &shared)?;
+    let join = [
+        "join",
+        "--connect",
+        &endpoint,
+        "--run",
+        &run,
+        "--credentials",
+        "/tmp/credentials.toml",
+        "--actors",
+        "1",
+        "--index-base",
+        "1",
+        "--host",
+        "bench-remote",
+    ]
+    .map(String::from);
+    let joined = in_namespace(&join, &shared, &dir.with_extension("join.log"));
+    let _ = std::fs::remove_file(&shared);
+    let mut joined = joined?;
+    let status = up.wait()?;
+    let _ = joined.wait();
+    if !status.success() {
+        bail!(
+            "the split run failed ({status}); see {}",
+            dir.with_extension("join.log").display()
+        );
+    }
+    let _ = args;
+    let text = std::fs::read_to_string(dir.join("summary.json")).context("summary.json")?;
+    Ok(serde_json::from_str(&text)?)
+}
+
+/// The peer half of the latency bench, inside the namespace (`bench --remote-peer`): an actor
+/// that sends one 2048-step chunk per acknowledgement (weights of the next round), each stamped
+/// with the monotonic clock.
+pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
+    let endpoint = Endpoint::parse(connect).map_err(anyhow::Error::msg)?;
+    let credentials = Credentials::from_toml(&std::fs::read_to_string("/tmp/credentials.toml")?)
+        .map_err(anyhow::Error::msg)?;
+    let (config, layout) = latency_config();
+    let uplink = Uplink::connect(&endpoint, &credentials)?;
+    let _owner = transport::OrchestratorPorts::create(
+        &credentials.run,
+        &transport::Limits::of(&config, &layout),
+    )?;
+    let _relay = uplink.relay()?;
+    let ports = ActorPorts::join(ClientPorts::open(&credentials.run, Side::Actor)?)?;
+    let chunk = synthetic_chunk(2048, layout.obs_dim, layout.act_dim);
+    let mut round = 0;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while round < chunks as u64 {
+        if Instant::now() > deadline {
+            bail!("no acknowledgement for chunk {round}");
+        }
+        let Some(w) = ports.latest_weights(&layout).map_err(anyhow::Error::msg)? else {
+            ports.wait(Duration::from_millis(50))?;
+            continue;
+        };
+        if w.header.round < round {
+            continue;
+        }
+        round = w.header.round;
+        let header = ChunkHeader {
+            layout_hash: layout.layout_hash(),
+            learner_instance: w.header.learner_instance,
+            seq: round,
+            round,
+            wait_ns: monotonic_ns(),
+            ..ChunkHeader::default()
+        };
+        ports.publish_chunk(&chunk, header)?;
+        round += 1;
+    }
+    Ok(())
+}
+
+fn latency_config() -> (PpoConfig, policy::layout::PolicyLayout) {
+    let config = PpoConfig {
+        rollout_len: 2048,
+        chunk_len: 2048,
+        ..PpoConfig::default()
+    };
+    let layout = transport::run_layout(&config, 11, 3).expect("the default layout");
+    (config, layout)
+}
+
+/// One-way latencies (µs) of `chunks` chunks through both bridges.
+fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
+    let (config, layout) = latency_config();
+    let run = format!("bench-latency-{}", std::process::id());
+    let endpoint =
+        Endpoint::parse(&format!("tls/127.0.0.1:{}", free_port()?)).map_err(anyhow::Error::msg)?;
+    let _owner =
+        transport::OrchestratorPorts::create(&run, &transport::Limits::of(&config, &layout))?;
+    let (listener_tls, joiner_tls) =
+        transport::net::generate_tls(&run).map_err(anyhow::Error::msg)?;
+    let credentials = Credentials {
+        run: run.clone(),
+        token: "0".repeat(32),
+        tls: Some(joiner_tls),
+    };
+    let ports = LearnerPorts::join(ClientPorts::open(&run, Side::Learner)?, 1)?;
+    let _listener = Listener::start(&run, &endpoint, Some(&listener_tls))?;
+    let creds_file = dir.join("latency-credentials.toml");
+    std::fs::write(&creds_file, credentials.to_toml())?;
+    let peer_args = [
+        "bench",
+        "--remote-peer",
+        &endpoint.to_string(),
+        "--chunks",
+        &chunks.to_string(),
+    ]
+    .map(String::from);
+    let mut peer = in_namespace(&peer_args, &creds_file, &dir.join("latency-peer.log"))?;
+    let snapshot = learner::ppo::Learner::new(&config, 11, 3).snapshot();
+    let rules = transport::ChunkRules {
+        layout,
+        max_steps: 2048,
+    };
+    let mut latencies = Vec::with_capacity(chunks);
+    let mut round = 0u64;
+    let mut last_publish = Instant::now() - Duration::from_secs(1);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while latencies.len() < chunks {
+        if Instant::now() > deadline || peer.try_wait()?.is_some_and(|s| !s.success()) {
+            bail!(
+                "the latency peer stopped; see {}",
+                dir.join("latency-peer.log").display()
+            );
+        }
+        // The first weights are re-sent until the peer's bridge is up; later ones acknowledge.
+        if latencies.is_empty() && last_publish.elapsed() > Duration::from_millis(500) {
+            ports.refresh()?;
+            ports.publish_weights(&snapshot, 0, 0)?;
+            last_publish = Instant::now();
+        }
+        ports.wait(Duration::from_millis(20))?;
+        ports.refresh()?;
+        for c in ports.receive_chunks(&rules)? {
+            let c = c.map_err(|e| anyhow::anyhow!("a bridged chunk was refused: {e}"))?;
+            let now = monotonic_ns();
+            if c.header.round < round {
+                continue;
+            }
+            latencies.push(now.saturating_sub(c.header.wait_ns) as f64 / 1e3);
+            round = c.header.round + 1;
+            ports.publish_weights(&snapshot, round, 0)?;
+        }
+    }
+    let _ = peer.wait();
+    latencies.sort_by(f64::total_cmp);
+    Ok(latencies)
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let scratch = ScratchDir::new("ppo-bench-remote")?;
+    let tmp = scratch.0.clone();
+    let config = args.config.display().to_string();
+    let common = vec![
+        "--config".to_string(),
+        config.clone(),
+        "--task".into(),
+        args.task.clone(),
+        "--total-steps".into(),
+        args.remote_steps.to_string(),
+        "--seed".into(),
+        "1".into(),
+    ];
+    let mut local_args = common.clone();
+    local_args.extend([
+        "--actors".into(),
+        "2".into(),
+        "--name".into(),
+        format!("bench-local-{}", std::process::id()),
+    ]);
+    let local = run_up(&local_args, &tmp.join("local"))?;
+    let split = split_run(args, &tmp.join("split"), &common)?;
+    let sps = |s: &serde_json::Value| {
+        s["total_steps"].as_f64().unwrap_or(0.0) / s["wall_s"].as_f64().unwrap_or(f64::NAN)
+    };
+    let (local_sps, split_sps) = (sps(&local), sps(&split));
+    let same = std::fs::read_to_string(tmp.join("local/metrics.csv"))
+        .ok()
+        .map(|t| strip(&t))
+        == std::fs::read_to_string(tmp.join("split/metrics.csv"))
+            .ok()
+            .map(|t| strip(&t));
+    let bridged = bridged_latency(args.chunks, &tmp)?;
+    let (p50, p99, _, _) = crate::bench::chunk_topic(args.chunks)?;
+    let (b50, b99) = (percentile(&bridged, 0.5), percentile(&bridged, 0.99));
+    println!(
+        "{task}, {config}, {steps} steps, seed 1:\n  2 local actors:            {local_sps:.0} env-steps/s\n  \
+         1 local + 1 remote (TLS):  {split_sps:.0} env-steps/s ({:.2}x); metrics.csv {}\n  \
+         2048-step chunk, one way:  local p50 {p50:.0} µs, p99 {p99:.0} µs; over the bridges p50 {b50:.0} µs, p99 {b99:.0} µs",
+        split_sps / local_sps,
+        if same {
+            "identical (wall-clock and placement columns aside)"
+        } else {
+            "DIFFERS"
+        },
+        task = args.task,
+        steps = args.remote_steps,
+    );
+    println!(
+        "{}",
+        json!({
+            "task": args.task,
+            "steps": args.remote_steps,
+            "local_steps_per_s": local_sps,
+            "split_steps_per_s": split_sps,
+            "ratio": split_sps / local_sps,
+            "metrics_identical": same,
+            "local_chunk_latency_p50_us": p50,
+            "local_chunk_latency_p99_us": p99,
+            "bridged_chunk_latency_p50_us": b50,
+            "bridged_chunk_latency_p99_us": b99,
+        })
+    );
+    Ok(())
+}
+
+/// metrics.csv without its wall-clock and placement columns.
+fn strip(text: &str) -> Vec<Vec<String>> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let skip = |c: &str| {
+        crate::metrics::WALL_CLOCK_COLUMNS.contains(&c)
+            || crate::metrics::PLACEMENT_COLUMNS.contains(&c)
+    };
+    std::iter::once(header.join(","))
+        .chain(lines.map(str::to_string))
+        .map(|l| {
+            l.split(',')
+                .zip(&header)
+                .filter(|(_, c)| !skip(c))
+                .map(|(v, _)| v.to_string())
+                .collect()
+        })
+        .collect()
+}
