@@ -84,7 +84,7 @@ fn wait_for_file(path: &Path, child: &mut Child) -> anyhow::Result<()> {
 }
 
 /// env-steps/s of 1 local + 1 joined actor, and the run's summary.
-fn split_run(args: &BenchArgs, dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value> {
+fn split_run(dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value> {
     let endpoint = format!("tls/127.0.0.1:{}", free_port()?);
     let run = format!("bench-remote-{}", std::process::id());
     let exe = std::env::current_exe()?;
@@ -139,7 +139,6 @@ fn split_run(args: &BenchArgs, dir: &Path, common: &[String]) -> anyhow::Result<
             dir.with_extension("join.log").display()
         );
     }
-    let _ = args;
     let text = std::fs::read_to_string(dir.join("summary.json")).context("summary.json")?;
     Ok(serde_json::from_str(&text)?)
 }
@@ -288,7 +287,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         format!("bench-local-{}", std::process::id()),
     ]);
     let local = run_up(&local_args, &tmp.join("local"))?;
-    let split = split_run(args, &tmp.join("split"), &common)?;
+    let split = split_run(&tmp.join("split"), &common)?;
     let sps = |s: &serde_json::Value| {
         s["total_steps"].as_f64().unwrap_or(0.0) / s["wall_s"].as_f64().unwrap_or(f64::NAN)
     };

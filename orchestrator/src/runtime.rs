@@ -681,6 +681,14 @@ impl<P: ControlServer> Runtime<P> {
                         to_learner,
                     );
                 }
+                if role == Role::Learner && host.is_some() {
+                    return (
+                        self.refuse(format!(
+                            "a learner (pid {pid}) from another host: the run's learner is the orchestrator's own"
+                        )),
+                        to_learner,
+                    );
+                }
                 self.members.expire(now);
                 let response = match role {
                     Role::Learner => self.welcome_learner(instance, pid, now),
