@@ -89,6 +89,9 @@ struct Seat {
     /// The run refused its Hello (its index is still held by a predecessor whose lease has not
     /// run out): restart it later without counting a crash.
     refused: bool,
+    /// Its last request (a sign of life): one silent for a lease is killed and restarted, as
+    /// the orchestrator does with its own children.
+    last_seen: Instant,
 }
 
 pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
@@ -169,6 +172,7 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
             index,
             instance: None,
             refused: false,
+            last_seen: Instant::now(),
         };
         if let Err(e) = join.spawn(&mut seat.slot, k, index) {
             tracing::error!("starting actor {k}: {e:#}");
@@ -255,9 +259,18 @@ impl Join<'_> {
         let (tx, rx) = mpsc::channel::<Answer>();
         let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
         let mut next_id = 0u64;
+        let mut last_tick = Instant::now();
         loop {
             let timeout = if pending.is_empty() { 100 } else { 2 };
             let wake = ports.wait(Duration::from_millis(timeout)).map_err(failed)?;
+            if last_tick.elapsed() > self.lease / 2 {
+                // Join itself stood still (SIGSTOP, a starved machine): its actors' silence
+                // was not theirs.
+                for seat in &mut self.seats {
+                    seat.last_seen = Instant::now();
+                }
+            }
+            last_tick = Instant::now();
             if wake == Wake::Terminate && self.stopping.is_none() {
                 println!("join: stopping this host's actors");
                 self.stop_actors(libc::SIGTERM);
@@ -272,6 +285,7 @@ impl Join<'_> {
                     );
                     continue;
                 };
+                self.saw(&req);
                 let req = self.outgoing(req);
                 next_id += 1;
                 self.forward(next_id, req.clone(), &tx);
@@ -301,6 +315,21 @@ impl Join<'_> {
             if let Some(outcome) = self.finished() {
                 self.leave_all();
                 return outcome;
+            }
+        }
+    }
+
+    /// A request is a sign of life of the actor it names.
+    fn saw(&mut self, req: &Request) {
+        let now = Instant::now();
+        for seat in &mut self.seats {
+            let sender = match req {
+                Request::Hello { pid, .. } => seat.slot.alive() && seat.slot.pid == *pid,
+                Request::Heartbeat { instance } => seat.instance == Some(*instance),
+                _ => false,
+            };
+            if sender {
+                seat.last_seen = now;
             }
         }
     }
@@ -401,6 +430,14 @@ impl Join<'_> {
         let patience = self.lease / 2;
         for k in 0..self.seats.len() {
             let seat = &mut self.seats[k];
+            let silent = seat.last_seen.elapsed() > self.lease;
+            if seat.instance.is_some() && seat.slot.alive() && !seat.slot.evicted && silent {
+                tracing::warn!(
+                    "actor {k} showed no sign of life for {:?}; killing it",
+                    self.lease
+                );
+                seat.slot.evict();
+            }
             if let Some(status) = seat.slot.reap() {
                 if let Some(instance) = seat.instance.take() {
                     // Answered to nobody: the seat frees at once instead of at its lease's end.
@@ -437,6 +474,7 @@ impl Join<'_> {
                     slot.schedule_restart();
                 }
                 self.seats[k].slot = slot;
+                self.seats[k].last_seen = Instant::now();
             }
         }
         if let Some(since) = self.stopping

@@ -326,6 +326,18 @@ fn a_killed_or_frozen_host_is_evicted_and_comes_back() {
     host.signal("-CONT");
     wait_placement(&run, "hostb's actor back", has("hostb"));
 
+    // A frozen actor on the joined host: evicted by the run, killed and restarted by join.
+    let actor = format!("^{} --run {}$", bin("actor").display(), run.id);
+    assert!(
+        Command::new("pkill")
+            .args(["-STOP", "-f", &actor])
+            .status()
+            .is_ok_and(|s| s.success()),
+        "no remote actor to stop"
+    );
+    wait_placement(&run, "hostb's frozen actor evicted", lacks("hostb"));
+    wait_placement(&run, "hostb's actor restarted", has("hostb"));
+
     // Ctrl-C on join removes its actors at once and leaves nothing.
     host.signal("-INT");
     assert_eq!(host.finish(), 0, "{}", host.output());
