@@ -255,10 +255,18 @@ impl Workers {
 }
 
 impl Drop for Workers {
+    /// Stops the threads; one still blocked after 2 s (a chunk held back by a learner that is
+    /// gone) is left to end with the process rather than hang it.
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while self.threads.iter().any(|t| !t.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         for t in self.threads.drain(..) {
-            let _ = t.join();
+            if t.is_finished() {
+                let _ = t.join();
+            }
         }
     }
 }
