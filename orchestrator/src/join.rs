@@ -7,8 +7,8 @@
 //! orchestrator, which alone decides membership, leases and the KL stop. Join adds its host's
 //! name to its actors' Hellos. An actor that stops is reported with a Leave, so its seat frees at
 //! once; Ctrl-C stops the actors and leaves. Exit codes: 0 the run ended or join was stopped,
-//! 2 bad arguments or refused (token, run id, TLS), 3 failed (the run stopped answering, every
-//! actor was given up).
+//! 2 bad arguments or refused (token, run id, TLS), 3 failed (the run did not answer for
+//! `--patience`, or every actor was given up).
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -55,6 +55,11 @@ pub struct JoinArgs {
     /// set up at build].
     #[arg(long, value_name = "DIR")]
     pub assets: Option<PathBuf>,
+    /// How long join keeps trying while the run does not answer (the link is cut, or the
+    /// learner's host is gone) before it stops its actors and exits 3; within it, a link that
+    /// comes back brings the actors in again.
+    #[arg(long, value_name = "SECONDS", default_value_t = 600.0)]
+    pub patience: f64,
 }
 
 /// How join ended, with its exit code.
@@ -104,6 +109,11 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
     }
     if args.actors == 0 {
         return Err(refused(anyhow::anyhow!("--actors must be ≥ 1")));
+    }
+    if !(args.patience.is_finite() && args.patience > 0.0) {
+        return Err(refused(anyhow::anyhow!(
+            "--patience must be a positive number of seconds"
+        )));
     }
     let text = std::fs::read_to_string(&args.credentials).map_err(|e| {
         refused(anyhow::anyhow!(
@@ -497,12 +507,12 @@ impl Join<'_> {
     }
 
     /// Join is done when its actors have exited after a stop, the run's end, or giving up; or
-    /// when the run has not answered for three leases while it should have.
+    /// when the run has not answered for `--patience`.
     fn finished(&mut self) -> Option<Result<(), JoinError>> {
         let alive = self.seats.iter().any(|s| s.slot.alive());
         let restarting = self.seats.iter().any(|s| s.slot.restart_at.is_some());
         if alive || restarting {
-            let limit = 3 * self.lease.max(Duration::from_secs(10));
+            let limit = Duration::from_secs_f64(self.args.patience);
             if let Some(since) = self.unanswered_since
                 && since.elapsed() > limit
                 && self.stopping.is_none()

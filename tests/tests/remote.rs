@@ -445,3 +445,41 @@ fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on()
         "{s}"
     );
 }
+
+#[test]
+fn a_join_whose_run_vanishes_stops_after_its_patience() {
+    let _one = lock();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let run = Run::new("remote-vanish");
+    let mut up = start_listening(&run, 1, 0, 4000 * 1024, &endpoint, &["--set", "lease_s=1"]);
+    let creds = run.dir.join("remote/credentials.toml");
+    let mut host = Host::start(
+        &run,
+        "hostc",
+        &endpoint,
+        &creds,
+        &["--actors", "1", "--patience", "3"],
+    );
+    wait_placement(&run, "hostc's actor", |p| p.contains("hostc=1"));
+    // The learner's host vanishes at once (its children follow it).
+    let _ = up.0.kill();
+    let _ = up.0.wait();
+    let start = Instant::now();
+    assert_eq!(host.finish(), 3, "{}", host.output());
+    assert!(
+        start.elapsed() < Duration::from_secs(30),
+        "join gave up after {:?}",
+        start.elapsed()
+    );
+    assert!(
+        host.output().contains("stopped answering"),
+        "{}",
+        host.output()
+    );
+    let start = Instant::now();
+    while pgrep(&run.id) && start.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(!pgrep(&run.id), "processes left behind");
+    let _ = transport::cleanup_stale();
+}
