@@ -145,3 +145,48 @@ fn connect_hint(endpoint: &Endpoint) -> String {
         text.clone()
     }
 }
+
+/// A shell script that gives `then` another host's view of this machine: private /dev/shm and
+/// /tmp (no iceoryx2 service or run dir of this host is visible), with `bins`, the model files and
+/// the MuJoCo library this build uses still at their own paths, even when they lie under /tmp.
+/// Run it as root in fresh mount and PID namespaces (`unshare --mount --pid --fork --mount-proc sh
+/// -c SCRIPT`): how the tests and `bench --remote` make a second host on one machine.
+pub fn other_host_script(bins: &Path, then: &str) -> String {
+    let mut keep: Vec<PathBuf> = vec![bins.to_path_buf(), actor::task::assets_dir(None)];
+    keep.extend(mujoco_library_dir());
+    let keep: Vec<PathBuf> = keep
+        .iter()
+        .filter_map(|p| std::fs::canonicalize(p).ok())
+        .collect();
+    let mut outer: Vec<&PathBuf> = Vec::new();
+    for p in &keep {
+        if !keep.iter().any(|q| q != p && p.starts_with(q)) && !outer.contains(&p) {
+            outer.push(p);
+        }
+    }
+    let quote = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', r"'\''"));
+    let mut script = String::from("set -e\nmount -t tmpfs tmpfs /dev/shm\n");
+    for (i, p) in outer.iter().enumerate() {
+        script += &format!(
+            "mkdir /dev/shm/.keep{i}; mount --bind {} /dev/shm/.keep{i}\n",
+            quote(p)
+        );
+    }
+    script += "mount -t tmpfs tmpfs /tmp\n";
+    for (i, p) in outer.iter().enumerate() {
+        script += &format!(
+            "mkdir -p {p}; mount --bind /dev/shm/.keep{i} {p}; umount /dev/shm/.keep{i}; rmdir /dev/shm/.keep{i}\n",
+            p = quote(p)
+        );
+    }
+    script + "set +e\n" + then
+}
+
+/// The folder of the libmujoco this process loaded (from /proc/self/maps).
+fn mujoco_library_dir() -> Option<PathBuf> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    maps.lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .find(|p| p.contains("libmujoco"))
+        .and_then(|p| Path::new(p).parent().map(Path::to_path_buf))
+}

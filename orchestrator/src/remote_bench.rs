@@ -39,12 +39,14 @@ fn free_port() -> anyhow::Result<u16> {
 fn in_namespace(args: &[String], credentials: &Path, log: &Path) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("this executable")?;
     let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
-    let script = format!(
-        "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp || exit 99\n\
-         umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
-         exec '{}' {}",
-        exe.display(),
-        quoted.join(" ")
+    let bins = exe.parent().context("the executable's folder")?;
+    let script = crate::remote::other_host_script(
+        bins,
+        &format!(
+            "umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\nexec '{}' {}",
+            exe.display(),
+            quoted.join(" ")
+        ),
     );
     let creds = std::fs::read_to_string(credentials).context("the credentials file")?;
     Command::new("unshare")

@@ -49,8 +49,7 @@ impl Host {
         let creds = std::fs::read_to_string(credentials).expect("credentials file");
         let join = bin("orchestrator");
         let script = format!(
-            "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp || exit 99\n\
-             umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
+            "umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
              {join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
                --host {name} --logs /tmp/logs {extra}\n\
              rc=$?\n\
@@ -62,6 +61,8 @@ impl Host {
             join = join.display(),
             extra = extra.join(" "),
         );
+        let script =
+            orchestrator::remote::other_host_script(join.parent().expect("bin dir"), &script);
         let out = run.dir.with_extension(format!("{name}.out"));
         let err = run.dir.with_extension(format!("{name}.err"));
         let child = Command::new("unshare")
