@@ -182,11 +182,8 @@ pub fn other_host_script(bins: &Path, then: &str) -> String {
     script + "set +e\n" + then
 }
 
-/// The folder of the libmujoco this process loaded (from /proc/self/maps).
+/// The folder of the libmujoco the binaries were linked against (their rpath; .cargo/config.toml
+/// sets it for every build).
 fn mujoco_library_dir() -> Option<PathBuf> {
-    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
-    maps.lines()
-        .filter_map(|l| l.split_whitespace().nth(5))
-        .find(|p| p.contains("libmujoco"))
-        .and_then(|p| Path::new(p).parent().map(Path::to_path_buf))
+    option_env!("MUJOCO_DYNAMIC_LINK_DIR").map(PathBuf::from)
 }
