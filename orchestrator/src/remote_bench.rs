@@ -238,9 +238,13 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
     let deadline = Instant::now() + Duration::from_secs(120);
     while latencies.len() < chunks {
         if Instant::now() > deadline || peer.try_wait()?.is_some_and(|s| !s.success()) {
+            // The scratch dir goes with the error: quote the peer's last lines.
+            let log = std::fs::read_to_string(dir.join("latency-peer.log")).unwrap_or_default();
+            let tail: Vec<&str> = log.lines().rev().take(5).collect();
             bail!(
-                "the latency peer stopped; see {}",
-                dir.join("latency-peer.log").display()
+                "the latency peer stopped after {} chunks; its last lines:\n{}",
+                latencies.len(),
+                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
             );
         }
         // The first weights are re-sent until the peer's bridge is up; later ones acknowledge.
