@@ -133,16 +133,6 @@ impl<H> Frame<'_, H> {
             dst.write(f32::from_le_bytes([src[0], src[1], src[2], src[3]]));
         }
     }
-
-    /// The payload as floats (tests and tools).
-    pub fn payload(&self) -> Vec<f32> {
-        let mut out = vec![MaybeUninit::uninit(); self.len()];
-        self.write_payload(&mut out);
-        // SAFETY: write_payload initialised every element.
-        out.into_iter()
-            .map(|v| unsafe { v.assume_init() })
-            .collect()
-    }
 }
 
 /// Reads a header off the front of a frame, returning the rest.
@@ -196,6 +186,18 @@ pub fn read_weights(bytes: &[u8]) -> Result<Frame<'_, WeightsHeader>, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    impl<H> Frame<'_, H> {
+        /// The payload as floats.
+        fn payload(&self) -> Vec<f32> {
+            let mut out = vec![MaybeUninit::uninit(); self.len()];
+            self.write_payload(&mut out);
+            // SAFETY: write_payload initialised every element.
+            out.into_iter()
+                .map(|v| unsafe { v.assume_init() })
+                .collect()
+        }
+    }
 
     fn header() -> ChunkHeader {
         ChunkHeader {

@@ -97,6 +97,29 @@ type ChunkService = publish_subscribe::PortFactory<Svc, [f32], ChunkHeader>;
 type WeightsService = publish_subscribe::PortFactory<Svc, [f32], WeightsHeader>;
 type ControlService = request_response::PortFactory<Svc, [u8], (), [u8], ()>;
 type EventService = event::PortFactory<Svc>;
+type ChunkPublisher = iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>;
+type ChunkSubscriber = iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>;
+type WeightsPublisher = iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>;
+type WeightsSubscriber = iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>;
+
+/// Loans a sample of `len` floats from `publisher`, sets `header`, lets `write` fill the payload
+/// (this module's writers write every element and check the length), sends it and wakes `wake`.
+fn send_sample<H: std::fmt::Debug + Default + ZeroCopySend + 'static>(
+    publisher: &iceoryx2::port::publisher::Publisher<Svc, [f32], H>,
+    header: H,
+    len: usize,
+    write: impl FnOnce(&mut [std::mem::MaybeUninit<f32>]),
+    wake: &iceoryx2::port::notifier::Notifier<Svc>,
+) -> Result<(), TransportError> {
+    let mut sample = publisher.loan_slice_uninit(len).map_err(iox)?;
+    *sample.user_header_mut() = header;
+    write(sample.payload_mut());
+    // SAFETY: the writers passed here write every element of the loaned slice.
+    let sample = unsafe { sample.assume_init() };
+    sample.send().map_err(iox)?;
+    wake.notify().map_err(iox)?;
+    Ok(())
+}
 
 /// The run's services, opened (learner, actors) or created (orchestrator).
 struct Services {
@@ -113,6 +136,41 @@ impl Services {
     fn orchestrator_alive(&self, node: &Node<Svc>) -> bool {
         let _ = node.try_cleanup_dead_nodes();
         self.control.dynamic_config().number_of_servers() > 0
+    }
+
+    /// A chunk publisher as every sender of chunks has it: lossless (`RetryUntilDelivered`).
+    fn chunk_publisher(&self) -> Result<ChunkPublisher, TransportError> {
+        self.chunks
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(iox)
+    }
+
+    /// The chunk subscriber; its buffer is the service's: every chunk an actor may have in flight.
+    fn chunk_subscriber(&self) -> Result<ChunkSubscriber, TransportError> {
+        self.chunks.subscriber_builder().create().map_err(iox)
+    }
+
+    fn weights_publisher(&self) -> Result<WeightsPublisher, TransportError> {
+        self.weights
+            .publisher_builder()
+            .initial_max_slice_len(1 << 14)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox)
+    }
+
+    /// A weights subscriber that gets the newest snapshot at once (history 1).
+    fn weights_subscriber(&self) -> Result<WeightsSubscriber, TransportError> {
+        self.weights
+            .subscriber_builder()
+            .buffer_size(2)
+            .history_request(1)
+            .create()
+            .map_err(iox)
     }
 
     fn create(node: &Node<Svc>, run: &str, limits: &Limits) -> Result<Services, TransportError> {
@@ -330,8 +388,8 @@ impl Control for ClientPorts {
 /// The learner's ports: a control line, the chunk subscriber and the weights publisher.
 pub struct LearnerPorts {
     control: ClientPorts,
-    chunks: iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>,
-    weights: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
+    chunks: ChunkSubscriber,
+    weights: WeightsPublisher,
     notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
     /// This learner process; every snapshot it sends carries it.
     pub instance: u64,
@@ -341,15 +399,8 @@ impl LearnerPorts {
     /// Joins the data topics once welcomed. `instance` identifies this learner process.
     pub fn join(control: ClientPorts, instance: u64) -> Result<LearnerPorts, TransportError> {
         let s = &control.services;
-        // The buffer defaults to the service's: every chunk an actor may have in flight.
-        let chunks = s.chunks.subscriber_builder().create().map_err(iox)?;
-        let weights = s
-            .weights
-            .publisher_builder()
-            .initial_max_slice_len(1 << 14)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(iox)?;
+        let chunks = s.chunk_subscriber()?;
+        let weights = s.weights_publisher()?;
         let notify_actors = s.actor_wake.notifier_builder().create().map_err(iox)?;
         Ok(LearnerPorts {
             control,
@@ -395,17 +446,13 @@ impl LearnerLink for LearnerPorts {
         // The handshake: actors holding these weights are known to the chunk subscriber.
         self.chunks.update_connections().map_err(iox)?;
         let header = codec::weights_header(snapshot, self.instance, round, steps_per_actor);
-        let mut sample = self
-            .weights
-            .loan_slice_uninit(header.payload_len())
-            .map_err(iox)?;
-        *sample.user_header_mut() = header;
-        codec::write_weights(snapshot, sample.payload_mut());
-        // SAFETY: write_weights wrote every element of the loaned slice (it checks the length).
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(iox)?;
-        self.notify_actors.notify().map_err(iox)?;
-        Ok(())
+        send_sample(
+            &self.weights,
+            header,
+            header.payload_len(),
+            |p| codec::write_weights(snapshot, p),
+            &self.notify_actors,
+        )
     }
 
     fn receive_chunks(
@@ -434,8 +481,8 @@ impl LearnerLink for LearnerPorts {
 /// An actor's ports: a control line, the chunk publisher and the weights subscriber.
 pub struct ActorPorts {
     control: ClientPorts,
-    chunks: iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>,
-    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
+    chunks: ChunkPublisher,
+    weights: WeightsSubscriber,
     notify_learner: iceoryx2::port::notifier::Notifier<Svc>,
 }
 
@@ -444,21 +491,8 @@ impl ActorPorts {
     /// (the handshake).
     pub fn join(control: ClientPorts) -> Result<ActorPorts, TransportError> {
         let s = &control.services;
-        let chunks = s
-            .chunks
-            .publisher_builder()
-            .initial_max_slice_len(1 << 14)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .create()
-            .map_err(iox)?;
-        let weights = s
-            .weights
-            .subscriber_builder()
-            .buffer_size(2)
-            .history_request(1)
-            .create()
-            .map_err(iox)?;
+        let chunks = s.chunk_publisher()?;
+        let weights = s.weights_subscriber()?;
         let notify_learner = s.learner_wake.notifier_builder().create().map_err(iox)?;
         Ok(ActorPorts {
             control,
@@ -473,14 +507,13 @@ impl ActorLink for ActorPorts {
     fn publish_chunk(&self, r: &Rollout, header: ChunkHeader) -> Result<(), TransportError> {
         let header = codec::chunk_header(r, header);
         let l = ChunkLayout::of(&header);
-        let mut sample = self.chunks.loan_slice_uninit(l.len).map_err(iox)?;
-        *sample.user_header_mut() = header;
-        codec::write_chunk(r, &l, sample.payload_mut());
-        // SAFETY: write_chunk wrote every element of the loaned slice (it checks each segment).
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(iox)?;
-        self.notify_learner.notify().map_err(iox)?;
-        Ok(())
+        send_sample(
+            &self.chunks,
+            header,
+            l.len,
+            |p| codec::write_chunk(r, &l, p),
+            &self.notify_learner,
+        )
     }
 
     fn latest_weights(&self, layout: &PolicyLayout) -> Result<Option<ReceivedWeights>, String> {
@@ -626,21 +659,14 @@ fn bridge_services(role: &str, run: &str) -> Result<(Node<Svc>, Services), Trans
 /// publishes its own (lossless, and the learner woken).
 pub struct ChunkSink {
     _node: Node<Svc>,
-    chunks: iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>,
+    chunks: ChunkPublisher,
     notify_learner: iceoryx2::port::notifier::Notifier<Svc>,
 }
 
 impl ChunkSink {
     pub fn open(run: &str) -> Result<ChunkSink, TransportError> {
         let (node, s) = bridge_services("bridge", run)?;
-        let chunks = s
-            .chunks
-            .publisher_builder()
-            .initial_max_slice_len(1 << 14)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .create()
-            .map_err(iox)?;
+        let chunks = s.chunk_publisher()?;
         let notify_learner = s.learner_wake.notifier_builder().create().map_err(iox)?;
         Ok(ChunkSink {
             _node: node,
@@ -654,34 +680,27 @@ impl ChunkSink {
         &self,
         frame: &crate::frame::Frame<'_, ChunkHeader>,
     ) -> Result<(), TransportError> {
-        let mut sample = self.chunks.loan_slice_uninit(frame.len()).map_err(iox)?;
-        *sample.user_header_mut() = frame.header;
-        frame.write_payload(sample.payload_mut());
-        // SAFETY: write_payload wrote every element of the loaned slice (it checks the length).
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(iox)?;
-        self.notify_learner.notify().map_err(iox)?;
-        Ok(())
+        send_sample(
+            &self.chunks,
+            frame.header,
+            frame.len(),
+            |p| frame.write_payload(p),
+            &self.notify_learner,
+        )
     }
 }
 
 /// The learner host's view of the weights topic, as an actor has it, for other hosts.
 pub struct WeightsTap {
     _node: Node<Svc>,
-    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
+    weights: WeightsSubscriber,
     waiter: Waiter,
 }
 
 impl WeightsTap {
     pub fn open(run: &str) -> Result<WeightsTap, TransportError> {
         let (node, s) = bridge_services("bridge", run)?;
-        let weights = s
-            .weights
-            .subscriber_builder()
-            .buffer_size(2)
-            .history_request(1)
-            .create()
-            .map_err(iox)?;
+        let weights = s.weights_subscriber()?;
         let waiter = Waiter::new(s.actor_wake.listener_builder().create().map_err(iox)?)?;
         Ok(WeightsTap {
             _node: node,
@@ -714,8 +733,8 @@ impl WeightsTap {
 /// the local actors' chunks and publishing the weights that arrive from the network.
 pub struct ChunkTap {
     _node: Node<Svc>,
-    chunks: iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>,
-    weights: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
+    chunks: ChunkSubscriber,
+    weights: WeightsPublisher,
     notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
     waiter: Waiter,
 }
@@ -723,14 +742,8 @@ pub struct ChunkTap {
 impl ChunkTap {
     pub fn open(run: &str) -> Result<ChunkTap, TransportError> {
         let (node, s) = bridge_services("bridge", run)?;
-        let chunks = s.chunks.subscriber_builder().create().map_err(iox)?;
-        let weights = s
-            .weights
-            .publisher_builder()
-            .initial_max_slice_len(1 << 14)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(iox)?;
+        let chunks = s.chunk_subscriber()?;
+        let weights = s.weights_publisher()?;
         let notify_actors = s.actor_wake.notifier_builder().create().map_err(iox)?;
         let waiter = Waiter::new(s.learner_wake.listener_builder().create().map_err(iox)?)?;
         Ok(ChunkTap {
@@ -761,14 +774,13 @@ impl ChunkTap {
     ) -> Result<(), TransportError> {
         self.chunks.update_connections().map_err(iox)?;
         self.weights.update_connections().map_err(iox)?;
-        let mut sample = self.weights.loan_slice_uninit(frame.len()).map_err(iox)?;
-        *sample.user_header_mut() = frame.header;
-        frame.write_payload(sample.payload_mut());
-        // SAFETY: write_payload wrote every element of the loaned slice (it checks the length).
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(iox)?;
-        self.notify_actors.notify().map_err(iox)?;
-        Ok(())
+        send_sample(
+            &self.weights,
+            frame.header,
+            frame.len(),
+            |p| frame.write_payload(p),
+            &self.notify_actors,
+        )
     }
 
     /// Sleeps until a chunk or a wake-up arrives, or `timeout`; refreshes connections.
@@ -780,16 +792,27 @@ impl ChunkTap {
     }
 }
 
-/// Wakes a [`ChunkTap`] from another thread (it listens to the learner's wake-up event).
+/// Wakes, from another thread, whoever waits on a run's learner or orchestrator wake-up event
+/// (a [`ChunkTap`], or `join`'s control loop, which owns [`OrchestratorPorts`]).
 pub struct Waker {
     _node: Node<Svc>,
     notifier: iceoryx2::port::notifier::Notifier<Svc>,
 }
 
 impl Waker {
-    pub fn open(run: &str) -> Result<Waker, TransportError> {
+    /// Wakes the learner's side (a [`ChunkTap`] stands there on a joining host).
+    pub fn learner(run: &str) -> Result<Waker, TransportError> {
+        Waker::open(run, |s| &s.learner_wake)
+    }
+
+    /// Wakes the orchestrator's side.
+    pub fn orchestrator(run: &str) -> Result<Waker, TransportError> {
+        Waker::open(run, |s| &s.orchestrator_wake)
+    }
+
+    fn open(run: &str, event: fn(&Services) -> &EventService) -> Result<Waker, TransportError> {
         let (node, s) = bridge_services("bridge", run)?;
-        let notifier = s.learner_wake.notifier_builder().create().map_err(iox)?;
+        let notifier = event(&s).notifier_builder().create().map_err(iox)?;
         Ok(Waker {
             _node: node,
             notifier,

@@ -14,7 +14,7 @@
 //! [`crate::frame`]s. A link is `tls/…` (mutual TLS with certificates [`generate_tls`] made for
 //! the run) or, on a trusted network, `tcp/…`; the run token in every Hello is checked either way.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -214,17 +214,6 @@ fn config(
     Ok(c)
 }
 
-/// How the bridges are doing (the bench and tests read them).
-#[derive(Debug, Default)]
-pub struct BridgeCounters {
-    pub chunks: AtomicU64,
-    pub chunk_bytes: AtomicU64,
-    pub weights: AtomicU64,
-    pub requests: AtomicU64,
-    /// Frames or requests refused (malformed, another build).
-    pub refused: AtomicU64,
-}
-
 /// Threads that stop when the bridge is dropped.
 struct Workers {
     stop: Arc<AtomicBool>,
@@ -239,18 +228,23 @@ impl Workers {
         }
     }
 
+    /// Starts thread `name` and waits (at most 30 s) until it reports that its ports are set
+    /// up, or why they could not be: a bridge is either running or an error.
     fn spawn(
         &mut self,
         name: &str,
-        f: impl FnOnce(Arc<AtomicBool>) + Send + 'static,
+        f: impl FnOnce(Arc<AtomicBool>, Ready) + Send + 'static,
     ) -> Result<(), TransportError> {
         let stop = self.stop.clone();
+        let (ready, started) = std::sync::mpsc::sync_channel(1);
         let handle = std::thread::Builder::new()
             .name(name.to_string())
-            .spawn(move || f(stop))
+            .spawn(move || f(stop, ready))
             .map_err(|e| TransportError::Network(format!("starting the {name} thread: {e}")))?;
         self.threads.push(handle);
-        Ok(())
+        started
+            .recv_timeout(Duration::from_secs(30))
+            .map_err(|_| TransportError::Network(format!("the {name} thread did not start")))?
     }
 }
 
@@ -277,12 +271,18 @@ const POLL: Duration = Duration::from_millis(100);
 /// Sends `ready` once the thread's first step is done (or failed: the error).
 type Ready = std::sync::mpsc::SyncSender<Result<(), TransportError>>;
 
-fn started(
-    rx: std::sync::mpsc::Receiver<Result<(), TransportError>>,
-    what: &str,
-) -> Result<(), TransportError> {
-    rx.recv_timeout(Duration::from_secs(30))
-        .map_err(|_| TransportError::Network(format!("the {what} thread did not start")))?
+/// Reports a thread's set-up to its starter; the ports when they could be made.
+fn report<T>(ready: Ready, setup: Result<T, TransportError>) -> Option<T> {
+    match setup {
+        Ok(ports) => {
+            let _ = ready.send(Ok(()));
+            Some(ports)
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            None
+        }
+    }
 }
 
 /// The learner host's side of the network: `up --listen`.
@@ -290,7 +290,6 @@ pub struct Listener {
     // Dropped first: the threads stop before the session closes.
     _workers: Workers,
     _session: zenoh::Session,
-    pub counters: Arc<BridgeCounters>,
 }
 
 impl Listener {
@@ -311,37 +310,31 @@ impl Listener {
             .map_err(zerr(&format!(
                 "listening on {endpoint} (is the port free?)"
             )))?;
-        let counters = Arc::new(BridgeCounters::default());
         let mut workers = Workers::new();
         // Chunks first: its publisher exists before any weights leave, so the learner's chunk
         // subscriber knows it before a remote actor holds weights (the iceoryx2 handshake).
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let (s, r, c) = (session.clone(), run.to_string(), counters.clone());
-        workers.spawn("net-chunks-in", move |stop| {
-            chunks_in(&s, &r, &c, &stop, tx)
+        let (s, r) = (session.clone(), run.to_string());
+        workers.spawn("net-chunks-in", move |stop, ready| {
+            chunks_in(&s, &r, &stop, ready)
         })?;
-        started(rx, "chunk bridge")?;
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let (s, r, c) = (session.clone(), run.to_string(), counters.clone());
-        workers.spawn("net-weights-out", move |stop| {
-            weights_out(&s, &r, &c, &stop, tx)
+        let (s, r) = (session.clone(), run.to_string());
+        workers.spawn("net-weights-out", move |stop, ready| {
+            weights_out(&s, &r, &stop, ready)
         })?;
-        started(rx, "weights bridge")?;
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let (s, r, c) = (session.clone(), run.to_string(), counters.clone());
-        workers.spawn("net-control", move |stop| control_in(&s, &r, &c, &stop, tx))?;
-        started(rx, "control bridge")?;
+        let (s, r) = (session.clone(), run.to_string());
+        workers.spawn("net-control", move |stop, ready| {
+            control_in(&s, &r, &stop, ready)
+        })?;
         Ok(Listener {
             _workers: workers,
             _session: session,
-            counters,
         })
     }
 }
 
 /// Remote chunks → the local chunk topic, in arrival order; blocks (and so holds back the
 /// network) while the learner's buffer is full.
-fn chunks_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBool, ready: Ready) {
+fn chunks_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     let setup = || -> Result<_, TransportError> {
         let sink = ChunkSink::open(run)?;
         let sub = s
@@ -351,15 +344,8 @@ fn chunks_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBoo
             .map_err(zerr("subscribing to chunks"))?;
         Ok((sink, sub))
     };
-    let (sink, sub) = match setup() {
-        Ok(x) => {
-            let _ = ready.send(Ok(()));
-            x
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return;
-        }
+    let Some((sink, sub)) = report(ready, setup()) else {
+        return;
     };
     while !stop.load(Ordering::Relaxed) {
         let Ok(Some(sample)) = sub.recv_timeout(POLL) else {
@@ -367,24 +353,18 @@ fn chunks_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBoo
         };
         let bytes = sample.payload().to_bytes();
         match crate::frame::read_chunk(&bytes) {
-            Ok(frame) => match sink.publish(&frame) {
-                Ok(()) => {
-                    c.chunks.fetch_add(1, Ordering::Relaxed);
-                    c.chunk_bytes
-                        .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+            Ok(frame) => {
+                if let Err(e) = sink.publish(&frame) {
+                    tracing::error!("a remote chunk could not be handed to the learner: {e}");
                 }
-                Err(e) => tracing::error!("a remote chunk could not be handed to the learner: {e}"),
-            },
-            Err(why) => {
-                c.refused.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!("a remote chunk refused: {why}");
             }
+            Err(why) => tracing::warn!("a remote chunk refused: {why}"),
         }
     }
 }
 
 /// Local weights → the network, and the newest kept for joins that start mid-run.
-fn weights_out(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBool, ready: Ready) {
+fn weights_out(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     let latest: Arc<Mutex<Option<ZBytes>>> = Arc::default();
     let setup = || -> Result<_, TransportError> {
         let tap = WeightsTap::open(run)?;
@@ -406,15 +386,8 @@ fn weights_out(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicB
             .map_err(zerr("answering for the newest weights"))?;
         Ok((tap, publisher, queryable))
     };
-    let (tap, publisher, _queryable) = match setup() {
-        Ok(x) => {
-            let _ = ready.send(Ok(()));
-            x
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return;
-        }
+    let Some((tap, publisher, _queryable)) = report(ready, setup()) else {
+        return;
     };
     while !stop.load(Ordering::Relaxed) {
         match tap.newest(POLL) {
@@ -423,11 +396,8 @@ fn weights_out(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicB
                 if let Ok(mut l) = latest.lock() {
                     *l = Some(bytes.clone());
                 }
-                match publisher.put(bytes).wait() {
-                    Ok(()) => {
-                        c.weights.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(e) => tracing::error!("sending weights to other hosts: {e}"),
+                if let Err(e) = publisher.put(bytes).wait() {
+                    tracing::error!("sending weights to other hosts: {e}");
                 }
             }
             Ok(None) => {}
@@ -440,7 +410,7 @@ fn weights_out(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicB
 }
 
 /// Remote control requests → the orchestrator, one at a time, answered in order.
-fn control_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBool, ready: Ready) {
+fn control_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     let setup = || -> Result<_, TransportError> {
         let client = ClientPorts::open(run, Side::Client)?;
         let queryable = s
@@ -450,15 +420,8 @@ fn control_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBo
             .map_err(zerr("answering control requests"))?;
         Ok((client, queryable))
     };
-    let (client, queryable) = match setup() {
-        Ok(x) => {
-            let _ = ready.send(Ok(()));
-            x
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return;
-        }
+    let Some((client, queryable)) = report(ready, setup()) else {
+        return;
     };
     while !stop.load(Ordering::Relaxed) {
         let Ok(Some(query)) = queryable.recv_timeout(POLL) else {
@@ -468,13 +431,11 @@ fn control_in(s: &zenoh::Session, run: &str, c: &BridgeCounters, stop: &AtomicBo
             .payload()
             .and_then(|p| decode::<Request>(&p.to_bytes()));
         let Some(req) = req else {
-            c.refused.fetch_add(1, Ordering::Relaxed);
             let _ = query
                 .reply_err("an undecodable request (another build?)")
                 .wait();
             continue;
         };
-        c.requests.fetch_add(1, Ordering::Relaxed);
         let timeout = match req {
             Request::Heartbeat { .. } => Duration::from_secs(10),
             _ => crate::CONTROL_TIMEOUT,
@@ -563,7 +524,6 @@ impl Uplink {
     /// Bridges this host's run services (created by the caller) to the network until dropped:
     /// local chunks go out reliably; the newest weights come in.
     pub fn relay(&self) -> Result<Relay, TransportError> {
-        let counters = Arc::new(BridgeCounters::default());
         let newest: Arc<Mutex<Option<Vec<u8>>>> = Arc::default();
         let mut workers = Workers::new();
         // The weights a join starting mid-run begins with.
@@ -578,34 +538,21 @@ impl Uplink {
         {
             *n = Some(sample.payload().to_bytes().into_owned());
         }
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
         let (s, r, n) = (self.session.clone(), self.run.clone(), newest.clone());
-        workers.spawn("net-weights-in", move |stop| {
-            weights_in(&s, &r, &n, &stop, tx)
+        workers.spawn("net-weights-in", move |stop, ready| {
+            weights_in(&s, &r, &n, &stop, ready)
         })?;
-        started(rx, "weights bridge")?;
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let (s, r, n, c) = (
-            self.session.clone(),
-            self.run.clone(),
-            newest,
-            counters.clone(),
-        );
-        workers.spawn("net-chunks-out", move |stop| {
-            chunks_out(&s, &r, &n, &c, &stop, tx)
+        let (s, r) = (self.session.clone(), self.run.clone());
+        workers.spawn("net-chunks-out", move |stop, ready| {
+            chunks_out(&s, &r, &newest, &stop, ready)
         })?;
-        started(rx, "chunk bridge")?;
-        Ok(Relay {
-            _workers: workers,
-            counters,
-        })
+        Ok(Relay { _workers: workers })
     }
 }
 
 /// The join host's data bridge; stops when dropped.
 pub struct Relay {
     _workers: Workers,
-    pub counters: Arc<BridgeCounters>,
 }
 
 /// Network weights → the newest slot, then a wake-up for the relay thread.
@@ -617,7 +564,7 @@ fn weights_in(
     ready: Ready,
 ) {
     let setup = || -> Result<_, TransportError> {
-        let waker = crate::iox::Waker::open(run)?;
+        let waker = crate::iox::Waker::learner(run)?;
         let sub = s
             .declare_subscriber(keys::weights(run))
             .with(zenoh::handlers::RingChannel::new(1))
@@ -625,15 +572,8 @@ fn weights_in(
             .map_err(zerr("subscribing to weights"))?;
         Ok((waker, sub))
     };
-    let (waker, sub) = match setup() {
-        Ok(x) => {
-            let _ = ready.send(Ok(()));
-            x
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return;
-        }
+    let Some((waker, sub)) = report(ready, setup()) else {
+        return;
     };
     if newest.lock().is_ok_and(|n| n.is_some()) {
         let _ = waker.wake();
@@ -657,7 +597,6 @@ fn chunks_out(
     s: &zenoh::Session,
     run: &str,
     newest: &Mutex<Option<Vec<u8>>>,
-    c: &BridgeCounters,
     stop: &AtomicBool,
     ready: Ready,
 ) {
@@ -670,46 +609,26 @@ fn chunks_out(
             .map_err(zerr("publishing chunks"))?;
         Ok((tap, publisher))
     };
-    let (tap, publisher) = match setup() {
-        Ok(x) => {
-            let _ = ready.send(Ok(()));
-            x
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return;
-        }
+    let Some((tap, publisher)) = report(ready, setup()) else {
+        return;
     };
     let mut last_error = Instant::now() - Duration::from_secs(60);
     while !stop.load(Ordering::Relaxed) {
         let weights = newest.lock().ok().and_then(|mut n| n.take());
         if let Some(bytes) = weights {
-            match crate::frame::read_weights(&bytes)
+            let delivered = crate::frame::read_weights(&bytes)
                 .map_err(TransportError::Network)
-                .and_then(|f| tap.publish_weights(&f))
-            {
-                Ok(()) => {
-                    c.weights.fetch_add(1, Ordering::Relaxed);
-                }
-                Err(e) => {
-                    c.refused.fetch_add(1, Ordering::Relaxed);
-                    tracing::error!("weights from the learner's host not delivered: {e}");
-                }
+                .and_then(|f| tap.publish_weights(&f));
+            if let Err(e) = delivered {
+                tracing::error!("weights from the learner's host not delivered: {e}");
             }
         }
         let sent = tap.drain(|frame| {
-            let n = frame.len() as u64;
-            match publisher.put(frame).wait() {
-                Ok(()) => {
-                    c.chunks.fetch_add(1, Ordering::Relaxed);
-                    c.chunk_bytes.fetch_add(n, Ordering::Relaxed);
-                }
-                Err(e) => {
-                    if last_error.elapsed() > Duration::from_secs(5) {
-                        last_error = Instant::now();
-                        tracing::error!("a chunk could not be sent to the learner's host: {e}");
-                    }
-                }
+            if let Err(e) = publisher.put(frame).wait()
+                && last_error.elapsed() > Duration::from_secs(5)
+            {
+                last_error = Instant::now();
+                tracing::error!("a chunk could not be sent to the learner's host: {e}");
             }
         });
         if let Err(e) = sent {
