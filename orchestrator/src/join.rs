@@ -245,6 +245,38 @@ struct Join<'a> {
 /// A forwarded request's answer, by request id.
 type Answer = (u64, Result<Response, TransportError>);
 
+/// Where forwarding threads deliver answers; each delivery wakes the control loop.
+#[derive(Clone)]
+struct Answers {
+    tx: mpsc::Sender<Answer>,
+    wake: mpsc::Sender<()>,
+}
+
+impl Answers {
+    /// The channel, and a thread that turns each delivery into a wake-up of the loop's WaitSet
+    /// (iceoryx2 ports stay on the thread that made them); it ends when the last sender goes.
+    fn new(run: &str) -> (Answers, mpsc::Receiver<Answer>) {
+        let (tx, rx) = mpsc::channel();
+        let (wake, woken) = mpsc::channel::<()>();
+        let run = run.to_string();
+        std::thread::spawn(move || match transport::iox::Waker::orchestrator(&run) {
+            Ok(waker) => {
+                while woken.recv().is_ok() {
+                    let _ = waker.wake();
+                }
+            }
+            // Answers are then picked up at the loop's next timeout.
+            Err(e) => tracing::warn!("no wake-ups for forwarded answers: {e}"),
+        });
+        (Answers { tx, wake }, rx)
+    }
+
+    fn deliver(&self, answer: Answer) {
+        let _ = self.tx.send(answer);
+        let _ = self.wake.send(());
+    }
+}
+
 impl Join<'_> {
     fn spawn(&self, slot: &mut Slot, k: u32, index: Option<u32>) -> anyhow::Result<()> {
         let index_arg = index.map(|i| i.to_string());
@@ -266,13 +298,12 @@ impl Join<'_> {
 
     /// The loop: forward requests, supervise, stop in order.
     fn serve(&mut self, ports: &OrchestratorPorts) -> Result<(), JoinError> {
-        let (tx, rx) = mpsc::channel::<Answer>();
+        let (answers, rx) = Answers::new(&self.args.run);
         let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
         let mut next_id = 0u64;
         let mut last_tick = Instant::now();
         loop {
-            let timeout = if pending.is_empty() { 100 } else { 2 };
-            let wake = ports.wait(Duration::from_millis(timeout)).map_err(failed)?;
+            let wake = ports.wait(Duration::from_millis(100)).map_err(failed)?;
             if last_tick.elapsed() > self.lease / 2 {
                 // Join itself stood still (SIGSTOP, a starved machine): its actors' silence
                 // was not theirs.
@@ -298,7 +329,7 @@ impl Join<'_> {
                 self.saw(&req);
                 let req = self.outgoing(req);
                 next_id += 1;
-                self.forward(next_id, req.clone(), &tx);
+                self.forward(next_id, req.clone(), &answers);
                 pending.insert(next_id, (incoming, req));
             }
             while let Ok((id, answer)) = rx.try_recv() {
@@ -321,7 +352,7 @@ impl Join<'_> {
                     }
                 }
             }
-            self.supervise(&tx);
+            self.supervise(&answers);
             if let Some(outcome) = self.finished() {
                 self.leave_all();
                 return outcome;
@@ -345,44 +376,26 @@ impl Join<'_> {
     }
 
     /// A local request on its way out: join's host goes into Hellos.
-    fn outgoing(&self, req: Request) -> Request {
-        match req {
-            Request::Hello {
-                protocol_version,
-                build_id,
-                token,
-                role,
-                instance,
-                pid,
-                ..
-            } => Request::Hello {
-                protocol_version,
-                build_id,
-                token,
-                role,
-                instance,
-                pid,
-                host: Some(self.host.clone()),
-            },
-            other => other,
+    fn outgoing(&self, mut req: Request) -> Request {
+        if let Request::Hello { host, .. } = &mut req {
+            *host = Some(self.host.clone());
         }
+        req
     }
 
-    fn forward(&self, id: u64, req: Request, tx: &mpsc::Sender<Answer>) {
+    fn forward(&self, id: u64, req: Request, answers: &Answers) {
         let timeout = match req {
             Request::Heartbeat { .. } => self.lease,
             _ => transport::CONTROL_TIMEOUT,
         };
         let uplink = self.uplink.clone();
-        let tx = tx.clone();
-        std::thread::spawn(move || {
-            let _ = tx.send((id, uplink.request(&req, timeout)));
-        });
+        let answers = answers.clone();
+        std::thread::spawn(move || answers.deliver((id, uplink.request(&req, timeout))));
     }
 
     /// An answer on its way in: note what join needs from it (welcomes, refusals, the run
     /// stopping) and give the actor this host's model files.
-    fn incoming(&mut self, req: &Request, resp: Response) -> Response {
+    fn incoming(&mut self, req: &Request, mut resp: Response) -> Response {
         let stop = matches!(
             resp,
             Response::Lease { stop: true, .. } | Response::Ack { stop: true, .. }
@@ -401,41 +414,28 @@ impl Join<'_> {
             .seats
             .iter_mut()
             .find(|s| s.slot.alive() && s.slot.pid == *pid);
-        match resp {
-            Response::Welcome {
-                mut spec,
-                actor_index,
-                actors,
-                generation,
-                iteration,
-            } => {
+        match &mut resp {
+            Response::Welcome { spec, .. } => {
                 if let Some(seat) = seat {
                     seat.instance = Some(*instance);
                     seat.slot.joined = true;
                 }
                 spec.assets = self.args.assets.as_ref().map(|p| p.display().to_string());
-                Response::Welcome {
-                    spec,
-                    actor_index,
-                    actors,
-                    generation,
-                    iteration,
-                }
             }
             Response::Refused { reason } => {
                 if let Some(seat) = seat {
                     seat.refused = true;
                 }
                 tracing::warn!("the run refused an actor of this host: {reason}");
-                Response::Refused { reason }
             }
-            other => other,
+            _ => {}
         }
+        resp
     }
 
     /// Reaps exited actors: reports each with a Leave, and restarts it unless join or the run is
     /// stopping.
-    fn supervise(&mut self, tx: &mpsc::Sender<Answer>) {
+    fn supervise(&mut self, answers: &Answers) {
         let ending = self.stopping.is_some() || self.run_stopping;
         let patience = self.lease / 2;
         for k in 0..self.seats.len() {
@@ -451,7 +451,7 @@ impl Join<'_> {
             if let Some(status) = seat.slot.reap() {
                 if let Some(instance) = seat.instance.take() {
                     // Answered to nobody: the seat frees at once instead of at its lease's end.
-                    self.forward(u64::MAX, Request::Leave { instance }, tx);
+                    self.forward(u64::MAX, Request::Leave { instance }, answers);
                 }
                 let seat = &mut self.seats[k];
                 if ending {

@@ -61,14 +61,14 @@ fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
 }
 
-/// The run's credentials and the listener's TLS material: the ones in the run dir when they are
-/// this run's (a resumed run), else new ones, written there.
-fn credentials(
+/// Makes sure the run dir holds this run's credentials (kept from before when they are this
+/// run's: a resumed run; else new ones, written there); returns the listener's TLS material.
+fn prepare_credentials(
     run_dir: &Path,
     run: &str,
     token: &str,
     tls: bool,
-) -> anyhow::Result<(Credentials, Option<Tls>)> {
+) -> anyhow::Result<Option<Tls>> {
     let dir = remote_dir(run_dir);
     std::fs::DirBuilder::new()
         .recursive(true)
@@ -81,8 +81,8 @@ fn credentials(
         .filter(|c| c.run == run && c.token == token && c.tls.is_some() == tls);
     let listener = read(&listener_path(run_dir)).and_then(|t| toml::from_str::<Tls>(&t).ok());
     match (existing, listener) {
-        (Some(c), _) if !tls => Ok((c, None)),
-        (Some(c), Some(l)) => Ok((c, Some(l))),
+        (Some(_), _) if !tls => Ok(None),
+        (Some(_), Some(l)) => Ok(Some(l)),
         _ => {
             let (listener, joiner) = if tls {
                 let (l, j) = transport::net::generate_tls(run).map_err(anyhow::Error::msg)?;
@@ -99,7 +99,7 @@ fn credentials(
                 write_private(&listener_path(run_dir), &toml::to_string(l)?)?;
             }
             write_private(&credentials_path(run_dir), &c.to_toml())?;
-            Ok((c, listener))
+            Ok(listener)
         }
     }
 }
@@ -112,7 +112,7 @@ pub fn listen(
     endpoint: &Endpoint,
     actors: u32,
 ) -> anyhow::Result<Listener> {
-    let (_, tls) = credentials(run_dir, run, token, endpoint.is_tls())?;
+    let tls = prepare_credentials(run_dir, run, token, endpoint.is_tls())?;
     let listener = Listener::start(run, endpoint, tls.as_ref())
         .with_context(|| format!("listening on {endpoint}"))?;
     println!(
@@ -146,12 +146,13 @@ fn connect_hint(endpoint: &Endpoint) -> String {
     }
 }
 
-/// A shell script that gives `then` another host's view of this machine: private /dev/shm and
-/// /tmp (no iceoryx2 service or run dir of this host is visible), with `bins`, the model files and
-/// the MuJoCo library this build uses still at their own paths, even when they lie under /tmp.
-/// Run it as root in fresh mount and PID namespaces (`unshare --mount --pid --fork --mount-proc sh
-/// -c SCRIPT`): how the tests and `bench --remote` make a second host on one machine.
-pub fn other_host_script(bins: &Path, then: &str) -> String {
+/// `sh -c THEN` as another host of this machine sees it, for the tests and `bench --remote`:
+/// `unshare` into fresh mount and PID namespaces (root only) with private /dev/shm and /tmp, so no
+/// iceoryx2 service, process or run dir of this host is visible. `bins`, the model files and the
+/// MuJoCo library this build uses stay at their own paths (even under /tmp), and `credentials`
+/// is written to /tmp/credentials.toml inside (owner-only) before THEN runs. The namespace and
+/// all in it are killed when the returned command's process dies.
+pub fn other_host(bins: &Path, credentials: &str, then: &str) -> std::process::Command {
     let mut keep: Vec<PathBuf> = vec![bins.to_path_buf(), actor::task::assets_dir(None)];
     keep.extend(mujoco_library_dir());
     let keep: Vec<PathBuf> = keep
@@ -179,7 +180,18 @@ pub fn other_host_script(bins: &Path, then: &str) -> String {
             p = quote(p)
         );
     }
-    script + "set +e\n" + then
+    script += "set +e\numask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n";
+    let mut cmd = std::process::Command::new("unshare");
+    cmd.args([
+        "--mount",
+        "--pid",
+        "--fork",
+        "--mount-proc",
+        "--kill-child=SIGKILL",
+    ])
+    .args(["sh", "-c", &(script + then)])
+    .env("CREDS", credentials);
+    cmd
 }
 
 /// The folder of the libmujoco the binaries were linked against (their rpath; .cargo/config.toml

@@ -34,31 +34,15 @@ fn free_port() -> anyhow::Result<u16> {
     Ok(l.local_addr()?.port())
 }
 
-/// This executable with `args` in fresh mount and PID namespaces with private /dev/shm and
-/// /tmp; `file` (outside /tmp) is copied to /tmp/credentials.toml inside first.
+/// This executable with `args` as another host sees it ([`crate::remote::other_host`]), the
+/// credentials file at /tmp/credentials.toml there.
 fn in_namespace(args: &[String], credentials: &Path, log: &Path) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("this executable")?;
     let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
     let bins = exe.parent().context("the executable's folder")?;
-    let script = crate::remote::other_host_script(
-        bins,
-        &format!(
-            "umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\nexec '{}' {}",
-            exe.display(),
-            quoted.join(" ")
-        ),
-    );
     let creds = std::fs::read_to_string(credentials).context("the credentials file")?;
-    Command::new("unshare")
-        .args([
-            "--mount",
-            "--pid",
-            "--fork",
-            "--mount-proc",
-            "--kill-child=SIGKILL",
-        ])
-        .args(["sh", "-c", &script])
-        .env("CREDS", creds)
+    let then = format!("exec '{}' {}", exe.display(), quoted.join(" "));
+    crate::remote::other_host(bins, &creds, &then)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())

@@ -49,8 +49,7 @@ impl Host {
         let creds = std::fs::read_to_string(credentials).expect("credentials file");
         let join = bin("orchestrator");
         let script = format!(
-            "umask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n\
-             {join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
+            "{join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
                --host {name} --logs /tmp/logs {extra}\n\
              rc=$?\n\
              echo \"join exit $rc\"\n\
@@ -61,25 +60,15 @@ impl Host {
             join = join.display(),
             extra = extra.join(" "),
         );
-        let script =
-            orchestrator::remote::other_host_script(join.parent().expect("bin dir"), &script);
         let out = run.dir.with_extension(format!("{name}.out"));
         let err = run.dir.with_extension(format!("{name}.err"));
-        let child = Command::new("unshare")
-            .args([
-                "--mount",
-                "--pid",
-                "--fork",
-                "--mount-proc",
-                "--kill-child=SIGKILL",
-            ])
-            .args(["sh", "-c", &script])
-            .env("CREDS", creds)
-            .stdin(Stdio::null())
-            .stdout(std::fs::File::create(&out).expect("out file"))
-            .stderr(std::fs::File::create(&err).expect("err file"))
-            .spawn()
-            .expect("unshare (the remote tests need root)");
+        let child =
+            orchestrator::remote::other_host(join.parent().expect("bin dir"), &creds, &script)
+                .stdin(Stdio::null())
+                .stdout(std::fs::File::create(&out).expect("out file"))
+                .stderr(std::fs::File::create(&err).expect("err file"))
+                .spawn()
+                .expect("unshare (the remote tests need root)");
         Host {
             child: Guarded(child),
             out,
