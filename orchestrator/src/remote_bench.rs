@@ -147,7 +147,9 @@ pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
     let chunk = synthetic_chunk(2048, layout.obs_dim, layout.act_dim);
     let mut round = 0;
     let deadline = Instant::now() + Duration::from_secs(120);
-    while round < chunks as u64 {
+    // Until the acknowledgement of the last chunk: leaving earlier could take that chunk down with
+    // this process's bridge before it left.
+    loop {
         if Instant::now() > deadline {
             bail!("no acknowledgement for chunk {round}");
         }
@@ -159,6 +161,9 @@ pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
             continue;
         }
         round = w.header.round;
+        if round >= chunks as u64 {
+            return Ok(());
+        }
         let header = ChunkHeader {
             layout_hash: layout.layout_hash(),
             learner_instance: w.header.learner_instance,
@@ -170,7 +175,6 @@ pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
         ports.publish_chunk(&chunk, header)?;
         round += 1;
     }
-    Ok(())
 }
 
 fn latency_config() -> (PpoConfig, policy::layout::PolicyLayout) {
@@ -221,12 +225,14 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
     let mut last_publish = Instant::now() - Duration::from_secs(1);
     let deadline = Instant::now() + Duration::from_secs(120);
     while latencies.len() < chunks {
-        if Instant::now() > deadline || peer.try_wait()?.is_some_and(|s| !s.success()) {
+        let exited = peer.try_wait()?;
+        if Instant::now() > deadline || exited.is_some() {
             // The scratch dir goes with the error: quote the peer's last lines.
             let log = std::fs::read_to_string(dir.join("latency-peer.log")).unwrap_or_default();
             let tail: Vec<&str> = log.lines().rev().take(5).collect();
             bail!(
-                "the latency peer stopped after {} chunks; its last lines:\n{}",
+                "the latency peer stopped ({}) after {} chunks; its last lines:\n{}",
+                exited.map_or("timed out".to_string(), |s| s.to_string()),
                 latencies.len(),
                 tail.into_iter().rev().collect::<Vec<_>>().join("\n")
             );
