@@ -5,7 +5,9 @@
 //!
 //! Choices where implementations differ (all documented in README):
 //! - advantages are normalized per minibatch (mean 0, population std 1; with batchify = false the
-//!   minibatch is the whole rollout);
+//!   minibatch is the whole rollout) unless normalize_advantages is off; with recompute_advantages
+//!   the states are valued anew before each later epoch and advantages, returns and the values
+//!   value clipping refers to are estimated again from the same scaled rewards;
 //! - value loss is ½·mean((V − return)²) weighted by vf_coef, clipped as CleanRL's when
 //!   clip_vloss; the two networks share no parameters, so it only moves the value network;
 //! - gradients are clipped by global L2 norm per network (policy incl. log_std, and value), as two
@@ -15,6 +17,8 @@
 //! - a rollout is normalized with the statistics its actor used ([`Learner::update_with`] takes
 //!   them per rollout; the distributed learner keeps those of each version it published), and the
 //!   statistics are updated with the raw observations after the update.
+
+use std::sync::Arc;
 
 use nalgebra::DMatrix;
 use policy::gaussian;
@@ -393,7 +397,7 @@ impl Learner {
             "one set of statistics per rollout"
         );
         let batch = self.prepare(rollouts, obs_stats);
-        let total = batch.returns.len();
+        let total = batch.len();
         assert!(
             orders.len() == self.config.n_updates_per_iteration
                 && orders.iter().all(|o| is_permutation(o, total)),
@@ -464,59 +468,38 @@ impl Learner {
         let values = self.values(&obs);
         let boot_values = self.values(&boot);
 
-        // 3. Rewards scaled per stream, then advantages per stream; returns = A + V.
-        let mut advantages = Vec::with_capacity(total);
-        let (mut offset, mut boot_offset) = (0, 0);
-        for r in rollouts {
-            let n = r.len();
-            let rewards: Vec<f32> = (0..n)
-                .map(|t| {
-                    let reset = match cfg.reward_norm_reset {
-                        RewardNormReset::Episode => r.terminated[t] || r.truncated[t],
-                        RewardNormReset::Termination => r.terminated[t],
-                    };
-                    if cfg.normalize_reward {
-                        self.reward_scaler.scale(r.actor, r.rewards[t], reset)
-                    } else {
-                        r.rewards[t]
-                    }
-                })
-                .collect();
-            let v = &values[offset..offset + n];
-            let n_trunc = r.final_obs.len() / obs_dim;
-            let (next_values, continues) = advantage::bootstrap(
-                &r.terminated,
-                &r.truncated,
-                v,
-                &boot_values[boot_offset..boot_offset + n_trunc],
-                boot_values[boot_offset + n_trunc],
-            );
-            let adv = match cfg.advantage_calc {
-                AdvantageCalc::Gae => advantage::gae(
-                    &rewards,
-                    v,
-                    &next_values,
-                    &continues,
-                    cfg.gamma,
-                    cfg.gae_lambda,
-                ),
-                AdvantageCalc::Classic => {
-                    advantage::classic(&rewards, v, &next_values, &continues, cfg.gamma)
-                }
-            };
-            advantages.extend(adv);
-            offset += n;
-            boot_offset += n_trunc + 1;
-        }
-        let returns: Vec<f32> = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
-        Batch {
+        // 3. Rewards scaled per stream (once: the scaler's state moves), then advantages.
+        let streams = rollouts
+            .iter()
+            .map(|r| Stream {
+                rewards: (0..r.len())
+                    .map(|t| {
+                        let reset = match cfg.reward_norm_reset {
+                            RewardNormReset::Episode => r.terminated[t] || r.truncated[t],
+                            RewardNormReset::Termination => r.terminated[t],
+                        };
+                        if cfg.normalize_reward {
+                            self.reward_scaler.scale(r.actor, r.rewards[t], reset)
+                        } else {
+                            r.rewards[t]
+                        }
+                    })
+                    .collect(),
+                terminated: r.terminated.clone(),
+                truncated: r.truncated.clone(),
+                n_trunc: r.final_obs.len() / obs_dim,
+            })
+            .collect();
+        let mut batch = Batch {
             obs,
             actions,
             old_log_probs,
-            advantages,
-            returns,
-            values,
-        }
+            boot,
+            streams,
+            targets: Arc::new(Targets::default()),
+        };
+        batch.targets = Arc::new(batch.estimate(&cfg, values, &boot_values));
+        batch
     }
 
     /// Step 4: epochs of minibatch steps, the gate asked after each.
@@ -528,7 +511,7 @@ impl Learner {
     ) -> UpdateStats {
         let cfg = &self.config;
         let layout = self.layout;
-        let total = batch.returns.len();
+        let total = batch.len();
         let lr = cfg.lr_at(self.iteration);
         let std = self.params[layout.log_std_range()]
             .iter()
@@ -537,6 +520,7 @@ impl Learner {
             / layout.act_dim as f64;
         let batch_size = if cfg.batchify { cfg.batch_size } else { total };
         let plan = EpochPlan {
+            config: cfg,
             layout,
             batch,
             orders,
@@ -589,13 +573,16 @@ impl Learner {
 
     /// V(s) of every column of `obs`.
     pub fn values(&self, obs: &DMatrix<f32>) -> Vec<f32> {
-        let mut cache = ForwardCache::new(self.layout.obs_dim, obs.ncols());
-        cache.input_mut(obs.ncols()).copy_from(obs);
-        self.layout
-            .value_shape()
-            .forward(&self.params[self.layout.value_range()], &mut cache);
-        cache.output().as_slice().to_vec()
+        values_of(&self.layout, &self.params[self.layout.value_range()], obs)
     }
+}
+
+/// V(s) under the value network's parameters `params` of every column of `obs`.
+fn values_of(layout: &PolicyLayout, params: &[f32], obs: &DMatrix<f32>) -> Vec<f32> {
+    let mut cache = ForwardCache::new(layout.obs_dim, obs.ncols());
+    cache.input_mut(obs.ncols()).copy_from(obs);
+    layout.value_shape().forward(params, &mut cache);
+    cache.output().as_slice().to_vec()
 }
 
 /// log π(a|s) under `params` (the `[policy MLP | log_std]` prefix) of the batch's columns
@@ -638,7 +625,7 @@ fn kl_split(total: usize) -> usize {
 enum ToValue {
     /// Compute the new log-probs of the columns from [`kl_split`] on with these policy
     /// parameters (the KL pass, shared between the threads).
-    KlPass(std::sync::Arc<Vec<f32>>),
+    KlPass(Arc<Vec<f32>>),
     /// The gate's answer: run the next epoch (true) or stop.
     Go(bool),
 }
@@ -697,15 +684,10 @@ fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
     }
 }
 
-/// The policy's minibatch of columns `idx`, advantages normalized within it (no returns or
-/// values: the value network's half gathers those).
-fn gather(
-    idx: &[usize],
-    obs: &DMatrix<f32>,
-    actions: &DMatrix<f32>,
-    old_log_probs: &[f32],
-    advantages: &[f32],
-) -> Minibatch {
+/// The policy's minibatch of columns `idx`, advantages normalized within it when `normalize`
+/// (no returns or values: the value network's half gathers those).
+fn gather(idx: &[usize], batch: &Batch, targets: &Targets, normalize: bool) -> Minibatch {
+    let (obs, actions) = (&batch.obs, &batch.actions);
     let b = idx.len();
     let (obs_dim, act_dim) = (obs.nrows(), actions.nrows());
     let mut mb_obs = DMatrix::zeros(obs_dim, b);
@@ -714,33 +696,38 @@ fn gather(
         mb_obs.column_mut(k).copy_from(&obs.column(i));
         mb_act.column_mut(k).copy_from(&actions.column(i));
     }
-    let adv: Vec<f32> = idx.iter().map(|&i| advantages[i]).collect();
-    let mean = adv.iter().map(|&a| a as f64).sum::<f64>() / b as f64;
-    let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / b as f64;
-    let std = var.sqrt();
+    let mut adv: Vec<f32> = idx.iter().map(|&i| targets.advantages[i]).collect();
+    if normalize {
+        let mean = adv.iter().map(|&a| a as f64).sum::<f64>() / b as f64;
+        let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / b as f64;
+        let std = var.sqrt();
+        adv.iter_mut()
+            .for_each(|a| *a = ((*a as f64 - mean) / (std + 1e-8)) as f32);
+    }
     Minibatch {
         obs: mb_obs,
         actions: mb_act,
-        old_log_probs: idx.iter().map(|&i| old_log_probs[i]).collect(),
-        advantages: adv
-            .iter()
-            .map(|&a| ((a as f64 - mean) / (std + 1e-8)) as f32)
-            .collect(),
+        old_log_probs: idx.iter().map(|&i| batch.old_log_probs[i]).collect(),
+        advantages: adv,
         returns: Vec::new(),
         old_values: Vec::new(),
     }
 }
 
 /// The value network's minibatch: observations, returns and old values of columns `idx`.
-fn gather_value(idx: &[usize], batch: &Batch) -> (DMatrix<f32>, Vec<f32>, Vec<f32>) {
+fn gather_value(
+    idx: &[usize],
+    batch: &Batch,
+    targets: &Targets,
+) -> (DMatrix<f32>, Vec<f32>, Vec<f32>) {
     let mut mb_obs = DMatrix::zeros(batch.obs.nrows(), idx.len());
     for (k, &i) in idx.iter().enumerate() {
         mb_obs.column_mut(k).copy_from(&batch.obs.column(i));
     }
     (
         mb_obs,
-        idx.iter().map(|&i| batch.returns[i]).collect(),
-        idx.iter().map(|&i| batch.values[i]).collect(),
+        idx.iter().map(|&i| targets.returns[i]).collect(),
+        idx.iter().map(|&i| targets.values[i]).collect(),
     )
 }
 
@@ -749,10 +736,83 @@ struct Batch {
     obs: DMatrix<f32>,
     actions: DMatrix<f32>,
     old_log_probs: Vec<f32>,
+    /// The bootstrap states of every stream: its truncated steps' final observations, then the
+    /// observation after its last step.
+    boot: DMatrix<f32>,
+    /// What the advantages of each stream are estimated from, in the batch's order.
+    streams: Vec<Stream>,
+    /// The advantages the epochs train on (shared with the value network's thread).
+    targets: Arc<Targets>,
+}
+
+/// One stream's rewards, scaled, and its episode boundaries.
+struct Stream {
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    /// Its truncated steps: bootstrap states before the one after the cut.
+    n_trunc: usize,
+}
+
+/// Advantages, returns = A + V, and the values V they were estimated with (value clipping's
+/// reference), one per sample.
+#[derive(Default)]
+struct Targets {
     advantages: Vec<f32>,
     returns: Vec<f32>,
-    /// V of each sample before the epochs.
     values: Vec<f32>,
+}
+
+impl Batch {
+    /// Step 3's estimate from the values of every sample and bootstrap state, stream by stream.
+    fn estimate(&self, cfg: &PpoConfig, values: Vec<f32>, boot_values: &[f32]) -> Targets {
+        let mut advantages = Vec::with_capacity(values.len());
+        let (mut offset, mut boot_offset) = (0, 0);
+        for s in &self.streams {
+            let n = s.rewards.len();
+            let v = &values[offset..offset + n];
+            let (next_values, continues) = advantage::bootstrap(
+                &s.terminated,
+                &s.truncated,
+                v,
+                &boot_values[boot_offset..boot_offset + s.n_trunc],
+                boot_values[boot_offset + s.n_trunc],
+            );
+            advantages.extend(match cfg.advantage_calc {
+                AdvantageCalc::Gae => advantage::gae(
+                    &s.rewards,
+                    v,
+                    &next_values,
+                    &continues,
+                    cfg.gamma,
+                    cfg.gae_lambda,
+                ),
+                AdvantageCalc::Classic => {
+                    advantage::classic(&s.rewards, v, &next_values, &continues, cfg.gamma)
+                }
+            });
+            offset += n;
+            boot_offset += s.n_trunc + 1;
+        }
+        let returns = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
+        Targets {
+            advantages,
+            returns,
+            values,
+        }
+    }
+
+    /// The estimate again with the value network's parameters `value_params` (before each later
+    /// epoch with recompute_advantages).
+    fn reestimate(&self, cfg: &PpoConfig, layout: &PolicyLayout, value_params: &[f32]) -> Targets {
+        let values = values_of(layout, value_params, &self.obs);
+        let boot_values = values_of(layout, value_params, &self.boot);
+        self.estimate(cfg, values, &boot_values)
+    }
+
+    fn len(&self) -> usize {
+        self.old_log_probs.len()
+    }
 }
 
 /// One network's parameters, Adam moments and gradient in an update.
@@ -797,6 +857,7 @@ impl<'a> Net<'a> {
 
 /// What every epoch of one update shares.
 struct EpochPlan<'a> {
+    config: &'a PpoConfig,
     layout: PolicyLayout,
     batch: &'a Batch,
     orders: &'a [Vec<usize>],
@@ -819,9 +880,14 @@ struct EpochSums {
 
 impl EpochPlan<'_> {
     /// The policy's loss and gradient (into `net.grad`) on minibatch `idx`: (loss, entropy).
-    fn policy_step(&self, net: &mut Net, idx: &[usize], cache: &mut ForwardCache) -> (f64, f64) {
-        let b = self.batch;
-        let mb = gather(idx, &b.obs, &b.actions, &b.old_log_probs, &b.advantages);
+    fn policy_step(
+        &self,
+        net: &mut Net,
+        idx: &[usize],
+        targets: &Targets,
+        cache: &mut ForwardCache,
+    ) -> (f64, f64) {
+        let mb = gather(idx, self.batch, targets, self.config.normalize_advantages);
         policy_loss_and_grad(
             &self.layout,
             net.params,
@@ -833,8 +899,14 @@ impl EpochPlan<'_> {
     }
 
     /// The value network's loss and gradient (into `net.grad`) on minibatch `idx`.
-    fn value_step(&self, net: &mut Net, idx: &[usize], cache: &mut ForwardCache) -> f64 {
-        let (obs, returns, old_values) = gather_value(idx, self.batch);
+    fn value_step(
+        &self,
+        net: &mut Net,
+        idx: &[usize],
+        targets: &Targets,
+        cache: &mut ForwardCache,
+    ) -> f64 {
+        let (obs, returns, old_values) = gather_value(idx, self.batch, targets);
         let mb = ValueBatch {
             obs: &obs,
             returns: &returns,
@@ -883,6 +955,12 @@ impl EpochPlan<'_> {
         go
     }
 
+    /// The batch's advantages estimated anew with the value network's parameters `value_params`.
+    fn reestimate(&self, value_params: &[f32]) -> Targets {
+        self.batch
+            .reestimate(self.config, &self.layout, value_params)
+    }
+
     /// The policy's log-probs of the batch's columns `cols`.
     fn log_probs(
         &self,
@@ -909,12 +987,17 @@ impl EpochPlan<'_> {
         let mut stats = UpdateStats::default();
         let norm = self.max_grad.is_some();
         let mut k = 0u64;
+        let mut targets = self.batch.targets.clone();
         for (e, ord) in self.orders.iter().enumerate() {
+            if e > 0 && self.config.recompute_advantages {
+                targets = Arc::new(self.reestimate(value.params));
+            }
             let mut sums = EpochSums::default();
             for idx in ord.chunks(self.batch_size) {
                 k += 1;
-                let (loss, entropy) = self.policy_step(&mut policy, idx, &mut policy_cache);
-                let value_loss = self.value_step(&mut value, idx, &mut value_cache);
+                let (loss, entropy) =
+                    self.policy_step(&mut policy, idx, &targets, &mut policy_cache);
+                let value_loss = self.value_step(&mut value, idx, &targets, &mut value_cache);
                 let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
                 let (p, v) = match (joint, p, v) {
                     // One norm over both: a step of either needs both finite.
@@ -941,7 +1024,7 @@ impl EpochPlan<'_> {
                 }
             }
             stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
-            let total = self.batch.returns.len();
+            let total = self.batch.len();
             let log_probs = self.log_probs(policy.params, 0..total, &mut policy_cache);
             let go = self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate);
             if !go {
@@ -964,20 +1047,23 @@ impl EpochPlan<'_> {
     ) -> (UpdateStats, u64) {
         let obs_dim = self.layout.obs_dim;
         let norm = self.max_grad.is_some();
-        let total = self.batch.returns.len();
+        let total = self.batch.len();
         let split = kl_split(total);
+        let recompute = self.config.recompute_advantages;
         let (to_value, value_inbox) = std::sync::mpsc::channel::<ToValue>();
         let (to_policy, policy_inbox) = std::sync::mpsc::channel::<Vec<f32>>();
+        let (targets_out, targets_in) = std::sync::mpsc::channel::<Arc<Targets>>();
         std::thread::scope(|s| {
             let value_thread = s.spawn(move || {
                 let (mut cache, mut kl_cache) =
                     (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
                 let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
+                let mut targets = self.batch.targets.clone();
                 for ord in self.orders {
                     let mut sums = EpochSums::default();
                     for idx in ord.chunks(self.batch_size) {
                         k += 1;
-                        let loss = self.value_step(&mut value, idx, &mut cache);
+                        let loss = self.value_step(&mut value, idx, &targets, &mut cache);
                         let Some(sq) = value.checked(loss, norm) else {
                             skipped += 1;
                             continue;
@@ -996,17 +1082,28 @@ impl EpochPlan<'_> {
                     if !matches!(value_inbox.recv(), Ok(ToValue::Go(true))) {
                         break;
                     }
+                    // The value network is where the next epoch's estimate comes from.
+                    if recompute {
+                        targets = Arc::new(self.reestimate(value.params));
+                        let _ = targets_out.send(targets.clone());
+                    }
                 }
                 (last_loss, skipped)
             });
             let mut cache = ForwardCache::new(obs_dim, 0);
             let mut stats = UpdateStats::default();
             let mut k = 0u64;
+            let mut targets = self.batch.targets.clone();
             for (e, ord) in self.orders.iter().enumerate() {
+                if e > 0 && recompute {
+                    // A closed channel: the value thread is gone; its panic surfaces at the join.
+                    let Ok(next) = targets_in.recv() else { break };
+                    targets = next;
+                }
                 let mut sums = EpochSums::default();
                 for idx in ord.chunks(self.batch_size) {
                     k += 1;
-                    let (loss, entropy) = self.policy_step(&mut policy, idx, &mut cache);
+                    let (loss, entropy) = self.policy_step(&mut policy, idx, &targets, &mut cache);
                     let Some(sq) = policy.checked(loss, norm) else {
                         stats.skipped_steps += 1;
                         continue;
@@ -1016,7 +1113,7 @@ impl EpochPlan<'_> {
                     sums.entropy += entropy;
                     sums.policy_steps += 1;
                 }
-                let shared = std::sync::Arc::new(policy.params.to_vec());
+                let shared = Arc::new(policy.params.to_vec());
                 let _ = to_value.send(ToValue::KlPass(shared));
                 let mut log_probs = self.log_probs(policy.params, 0..split, &mut cache);
                 match policy_inbox.recv() {

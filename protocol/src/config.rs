@@ -184,6 +184,13 @@ pub struct PpoConfig {
     pub vf_clip: f64,
     /// "gae" or "classic".
     pub advantage_calc: AdvantageCalc,
+    /// Normalize advantages per minibatch (mean 0, std 1; CleanRL, SB3); false = as estimated
+    /// (Tianshou's MuJoCo PPO).
+    pub normalize_advantages: bool,
+    /// Value the states anew before each later epoch and recompute advantages and returns from
+    /// the same scaled rewards (Tianshou; "What Matters in On-Policy RL", Andrychowicz et al.
+    /// 2021); false = once per rollout.
+    pub recompute_advantages: bool,
     /// true: state-independent log-std is learned (initialized to ln std_start); false: fixed std
     /// decayed linearly from std_start to std_end over the run.
     pub learn_std: bool,
@@ -254,6 +261,8 @@ impl Default for PpoConfig {
             clip_vloss: false,
             vf_clip: 0.2,
             advantage_calc: AdvantageCalc::Gae,
+            normalize_advantages: true,
+            recompute_advantages: false,
             learn_std: true,
             std_start: 1.0,
             std_end: 1.0,

@@ -10,7 +10,9 @@ then computes in float64
      the observation after the cut),
   3. rewards scaled by the running std of the discounted return per stream, advantages (GAE or
      classic) per stream, returns = A + V,
-  4. epochs of minibatch steps: advantages normalized per minibatch, the clipped surrogate with an
+  4. epochs of minibatch steps (with recompute_advantages, the states valued anew and step 3's
+     advantages and returns recomputed from the same scaled rewards before each later epoch):
+     advantages normalized per minibatch (unless normalize_advantages is off), the clipped surrogate with an
      entropy bonus, the value loss (optionally clipped), gradients by hand-written backprop,
      gradient clipping (each network or both together), Adam; the approximate KL and clip fraction
      over the whole batch after each epoch, and the KL stop,
@@ -221,8 +223,8 @@ def update(case):
     ret_stats = (np.array([state["return_mean"]]), np.array([state["return_var"]]),
                  state["return_count"])
     accum = {int(k): v for k, v in state["stream_returns"].items()}
-    adv = []
-    for s, v, bv in zip(streams, v_of, boot_v):
+    scaled_rewards = []
+    for s in streams:
         rewards = []
         for t, r in enumerate(s["rewards"]):
             reset = s["terminated"][t] or (cfg["reward_norm_reset"] == "episode"
@@ -232,12 +234,21 @@ def update(case):
             ret_stats = merge(ret_stats, np.array([acc]), np.zeros(1), 1.0)
             scaled = r / np.sqrt(ret_stats[1][0] + EPS_VAR)
             rewards.append(np.clip(scaled, -REWARD_CLIP, REWARD_CLIP))
-        adv.append(advantages(s, v, bv[:-1], bv[-1], np.array(rewards), cfg))
+        scaled_rewards.append(np.array(rewards))
+
+    def estimate(v_of, boot_v):
+        """Advantages, returns and values of the whole batch from each stream's values."""
+        adv = [advantages(s, v, bv[:-1], bv[-1], r, cfg)
+               for s, v, bv, r in zip(streams, v_of, boot_v, scaled_rewards)]
+        adv, values = np.concatenate(adv), np.concatenate(v_of)
+        return adv, adv + values, values
+
+    adv, returns, values = estimate(v_of, boot_v)
+    first = (adv, returns)
+    obs_streams = obs
     obs = np.vstack(obs)
     actions = np.concatenate([np.array(s["actions"]) for s in streams]).reshape(-1, act_dim)
     old_lp = np.concatenate([np.array(s["log_probs"]) for s in streams])
-    adv, values = np.concatenate(adv), np.concatenate(v_of)
-    returns = adv + values
 
     # 4. epochs.
     iterations = cfg["total_timesteps"] // cfg["rollout_len"]
@@ -249,13 +260,19 @@ def update(case):
     k, clipped_steps = 0, 0
     figures, epochs_run, kl_stop = {}, 0, False
     for e, order in enumerate(case["orders"]):
+        if e > 0 and cfg.get("recompute_advantages", False):
+            # Before each later epoch: the states valued anew, advantages from the same rewards.
+            adv, returns, values = estimate(
+                [forward(value, o, tanh)[-1][:, 0] for o in obs_streams],
+                [forward(value, b, tanh)[-1][:, 0] for b in boot])
         sums = {"policy": 0.0, "entropy": 0.0, "value": 0.0}
         steps = 0
         for start in range(0, len(order), cfg["batch_size"]):
             idx = np.array(order[start:start + cfg["batch_size"]])
             k += 1
             a = adv[idx]
-            a = (a - a.mean()) / (a.std() + 1e-8)
+            if cfg.get("normalize_advantages", True):
+                a = (a - a.mean()) / (a.std() + 1e-8)
             mb = (obs[idx], actions[idx], old_lp[idx], a, returns[idx], values[idx])
             pl, ent, vl, (gp, gls, gv) = losses(policy, log_std, value, mb, cfg, tanh)
             g_pol, g_val = np.concatenate([gp, gls]), gv
@@ -303,7 +320,7 @@ def update(case):
         "return_count": ret_stats[2],
         "stream_returns": {str(k2): v3 for k2, v3 in sorted(accum.items())},
         "lr": lr, "std": std_mean, "grad_clipped_steps": int(clipped_steps), "epochs_run": epochs_run, "kl_early_stop": kl_stop,
-        "advantages": adv.tolist(), "returns": returns.tolist(),
+        "advantages": first[0].tolist(), "returns": first[1].tolist(),
         **{name: float(x) for name, x in figures.items()},
     }
 
@@ -409,6 +426,14 @@ def main(out_dir):
                        reward_norm_reset="termination", n_updates_per_iteration=4,
                        policy_hidden=[6, 5], value_hidden=[4, 3]),
                   3, 2, [6, 5], [4, 3], [24, 16], 2),
+        # Tianshou's and "What Matters in On-Policy RL"'s choices: advantages (and the values
+        # the value loss is clipped around) recomputed before each later epoch, not normalized.
+        make_case("gae_recompute_unnormalized_vclip", 13,
+                  dict(BASE, advantage_calc="gae", grad_clip="per_network", vf_coef=0.25,
+                       clip_vloss=True, vf_clip=0.05, tanh_acts=True, reward_norm_reset="episode",
+                       recompute_advantages=True, normalize_advantages=False,
+                       policy_hidden=[5, 4], value_hidden=[6, 5]),
+                  3, 2, [5, 4], [6, 5], [24, 16], None),
     ]
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,7 @@
 //! (tests/reference/ppo_update.py; regenerate with `make fixtures`): two environment streams
 //! with terminations and truncations, observation normalization (one stream with older
 //! statistics), reward scaling, GAE and classic advantages, per-minibatch advantage normalization,
+//! advantages recomputed before each later epoch and left unnormalized (Tianshou's choices),
 //! the clipped surrogate with an entropy bonus, value clipping, gradient clipping per network and
 //! joint, Adam from a non-zero state, the KL stop, and the statistics update. Everything the
 //! update leaves behind must agree within 1e-5 (relative to magnitudes above 1; Adam's moments
@@ -278,7 +279,7 @@ fn check(case: &Case, threads: usize) {
 #[test]
 fn one_update_matches_the_numpy_reference() {
     let fixture = load();
-    assert!(fixture.cases.len() >= 2, "the fixture's cases");
+    assert!(fixture.cases.len() >= 3, "the fixture's cases");
     for case in &fixture.cases {
         for threads in [1, 2] {
             check(case, threads);
