@@ -9,6 +9,7 @@
 #   scripts/suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]
 #   scripts/suite.sh configs/default.toml runs/suite/default    (every task: `actor tasks --names`)
 #   scripts/suite.sh configs/paper.toml runs/suite/paper "Hopper Walker2d" "1 2 3" 1000000
+#   ACTORS=8 scripts/suite.sh …                     (another actor count; the default is 2)
 set -euo pipefail
 config=${1:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 out=${2:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
@@ -33,7 +34,7 @@ for task in $tasks; do
     else
       rm -rf "$dir"
       name="suite-$(basename "$out")-$task-s$seed"
-      "$bin" up --actors 2 --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
+      "$bin" up --actors "${ACTORS:-2}" --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
         --run-dir "$dir" --name "$name" >"$dir.out" 2>&1 || true
     fi
     if [ -f "$dir/model.safetensors" ]; then
