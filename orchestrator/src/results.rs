@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
+use crate::plot::{Band, Curve, mean_band, read_curve};
 use crate::stats::{bootstrap_ci, iqm, mean, median, std};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -104,7 +105,8 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.csv {
         write_file(path, &csv(&results))?;
     }
-    let table = markdown(&tasks, &results);
+    let mut table = markdown(&tasks, &results);
+    table.push_str(&best_of_mean_table(&args.out, &tasks, &results));
     if let Some(path) = &args.md {
         write_file(path, &table)?;
     }
@@ -289,6 +291,63 @@ pub fn markdown(tasks: &[String], results: &[SeedResult]) -> String {
     text
 }
 
+/// Points of the mean curve searched for its best: one per ~30k steps of a 1M-step run, as often
+/// as Tianshou evaluates (once per 30,000-step epoch).
+pub const BEST_OF_MEAN_POINTS: usize = 34;
+
+/// The best point of the mean learning curve over seeds: (step, mean, 95% CI of the mean there).
+/// This is how Tianshou and the TD3 paper report ("max average return"): the maximum over the
+/// run of the seeds' average, not the average of each seed's final value.
+pub fn best_of_mean(curves: &[&Curve]) -> Option<(f64, f64, f64, f64)> {
+    mean_band(curves, BEST_OF_MEAN_POINTS, Band::Ci)
+        .into_iter()
+        .filter(|p| p.1.is_finite())
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// A second table: each task's [`best_of_mean`] over the completed seeds that have a run dir
+/// with metrics.csv in `out` (seeds taken from --merge CSVs have none).
+fn best_of_mean_table(out: &Path, tasks: &[String], results: &[SeedResult]) -> String {
+    let mut text = String::from(
+        "
+| task | seeds with curves | best of the mean curve [95% CI] | at step |
+|---|---|---|---|
+",
+    );
+    for task in tasks {
+        let done: Vec<&SeedResult> = results
+            .iter()
+            .filter(|r| &r.task == task && r.completed())
+            .collect();
+        let curves: Vec<Curve> = done
+            .iter()
+            .filter_map(|r| {
+                let dir = out.join(format!("{task}-s{}", r.seed));
+                read_curve(&dir, task.clone(), "episode_return_mean").ok()
+            })
+            .collect();
+        let refs: Vec<&Curve> = curves.iter().collect();
+        let best = match best_of_mean(&refs) {
+            Some((step, m, lo, hi)) => format!("{m:.1} {} | {step:.0}", interval((lo, hi))),
+            None => "— | —".into(),
+        };
+        let _ = writeln!(
+            text,
+            "| {task} | {}/{} | {best} |",
+            curves.len(),
+            done.len()
+        );
+    }
+    text.push_str(
+        "
+Best of the mean curve: episode_return_mean averaged over seeds at 34 evenly spaced \
+         steps (each seed interpolated), and the highest of those averages (Tianshou's and the TD3 \
+         paper's \"max average return\"; they average test episodes, this the last 100 training \
+         episodes).\n",
+    );
+    text
+}
+
 fn write_file(path: &Path, text: &str) -> anyhow::Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)
@@ -337,6 +396,26 @@ mod tests {
             csv.contains("Hopper,4,NaN,NaN,10.0,1000,no run dir"),
             "{csv}"
         );
+    }
+
+    #[test]
+    fn the_best_of_the_mean_curve_is_the_highest_average_not_the_average_of_highs() {
+        let curve = |points: Vec<(f64, f64)>| Curve {
+            task: "Ant".into(),
+            label: "x".into(),
+            points,
+        };
+        // The seeds peak at different times (100 at step 20, 80 at step 46; the grid is every 2
+        // steps to 66): the mean curve's best is 50 at step 20, not the mean of the peaks (90).
+        let early = curve(vec![(0.0, 0.0), (20.0, 100.0), (40.0, 0.0), (66.0, 0.0)]);
+        let late = curve(vec![(0.0, 0.0), (26.0, 0.0), (46.0, 80.0), (66.0, 0.0)]);
+        let (step, m, lo, hi) = best_of_mean(&[&early, &late]).expect("a best point");
+        assert!(
+            (m - 50.0).abs() < 1e-9 && (step - 20.0).abs() < 1e-9,
+            "{step} {m}"
+        );
+        assert!(lo <= m && m <= hi);
+        assert!(best_of_mean(&[]).is_none());
     }
 
     #[test]
