@@ -3,7 +3,9 @@
 # time (a 2-core machine runs one 2-actor run well), then evaluates each final model and writes
 # the per-seed CSV (default OUT/results.csv), OUT/results.md (`orchestrator results`: mean,
 # median, IQM, 95% bootstrap CIs, every seed that did not complete named) and OUT/returns.png.
-# Resumable: a run whose summary.json says completed is skipped. Seeds 101–110 are the report's
+# With policy_every > 0 in the config, each run's kept policies are evaluated into
+# eval_curve.csv too (`results` then adds the best of the mean eval curve). Resumable: a run
+# whose summary.json says completed is skipped. Seeds 101–110 are the report's
 # (never used for tuning).
 #
 #   scripts/suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]
@@ -39,6 +41,10 @@ for task in $tasks; do
     fi
     if [ -f "$dir/model.safetensors" ]; then
       "$bin" eval --run "$dir" --episodes 10 | tail -n 1 >"$dir/eval.json" || true
+    fi
+    # A config with policy_every > 0 kept policies along the way: their evaluation curve.
+    if [ -d "$dir/policies" ] && [ ! -f "$dir/eval_curve.csv" ]; then
+      "$bin" eval --run "$dir" --curve --episodes 10 >"$dir/eval_curve.out" 2>&1 || true
     fi
     echo "suite: $task seed $seed done ($(grep -o '"final_episode_return_mean": [-0-9.e+]*' "$dir/summary.json" 2>/dev/null || echo 'no summary'))"
   done

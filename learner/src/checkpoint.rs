@@ -169,23 +169,47 @@ pub fn video_model_path(run_dir: &Path, iteration: u64) -> PathBuf {
     videos_dir_in(run_dir).join(format!("iter-{iteration:06}.safetensors"))
 }
 
-/// With `video_every` set and a multiple of it done, writes the current policy for its video.
-/// A failure is logged, not raised: a video is not worth a run.
-pub fn save_video_model_if_due(learner: &Learner, run_dir: &Path) {
-    let every = learner.config.video_every;
-    if every == 0 || !learner.iteration.is_multiple_of(every) {
-        return;
-    }
-    let path = video_model_path(run_dir, learner.iteration);
-    let written = std::fs::create_dir_all(videos_dir_in(run_dir))
-        .map_err(|e| e.to_string())
-        .and_then(|_| save_model(learner, &path).map_err(|e| e.to_string()));
-    if let Err(e) = written {
-        tracing::warn!(
-            "no video of iteration {}: writing {}: {e}",
-            learner.iteration,
-            path.display()
-        );
+/// The folder of the policies a run keeps along the way (`policy_every`).
+pub fn policies_dir_in(run_dir: &Path) -> PathBuf {
+    run_dir.join("policies")
+}
+
+/// The policy of an iteration kept for `eval --curve`.
+pub fn kept_policy_path(run_dir: &Path, iteration: u64) -> PathBuf {
+    policies_dir_in(run_dir).join(format!("iter-{iteration:06}.safetensors"))
+}
+
+/// Writes the current policy where `video_every` and `policy_every` want it after this
+/// iteration. A failure is logged, not raised: neither is worth a run.
+pub fn save_policies_if_due(learner: &Learner, run_dir: &Path) {
+    let due = [
+        (
+            learner.config.video_every,
+            "video",
+            video_model_path(run_dir, learner.iteration),
+        ),
+        (
+            learner.config.policy_every,
+            "kept policy",
+            kept_policy_path(run_dir, learner.iteration),
+        ),
+    ];
+    for (every, what, path) in due {
+        if every == 0 || !learner.iteration.is_multiple_of(every) {
+            continue;
+        }
+        let written = path
+            .parent()
+            .map_or(Ok(()), std::fs::create_dir_all)
+            .map_err(|e| e.to_string())
+            .and_then(|_| save_model(learner, &path).map_err(|e| e.to_string()));
+        if let Err(e) = written {
+            tracing::warn!(
+                "no {what} of iteration {}: writing {}: {e}",
+                learner.iteration,
+                path.display()
+            );
+        }
     }
 }
 

@@ -314,7 +314,7 @@ fn serve(
         if done || learner.iteration.is_multiple_of(config.checkpoint_every) {
             checkpoint::save(&learner, ckpt)?;
         }
-        checkpoint::save_video_model_if_due(&learner, ckpt.parent().unwrap_or(Path::new(".")));
+        checkpoint::save_policies_if_due(&learner, ckpt.parent().unwrap_or(Path::new(".")));
         let (chunks_stale, chunks_invalid) = gather.take_counts();
         let report = IterationReport {
             iteration: learner.iteration,

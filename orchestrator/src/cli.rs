@@ -141,6 +141,12 @@ pub fn main_with(cli: Cli) -> ExitCode {
             code: e.code,
             error: e.error,
         }),
+        Command::Eval(args) if args.curve => crate::eval::run_curve(&args)
+            .map(|(path, n)| {
+                let json = serde_json::json!({ "curve": path, "policies": n });
+                transport::print_stdout(&format!("{json}\n"));
+            })
+            .map_err(usage),
         Command::Eval(args) => crate::eval::run(&args)
             .map(|r| crate::eval::print(&r))
             .map_err(usage),

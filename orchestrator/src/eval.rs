@@ -37,6 +37,18 @@ pub struct EvalArgs {
     /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
     #[arg(long, value_name = "DIR")]
     pub assets: Option<PathBuf>,
+    /// Evaluate every policy the run kept along the way (config key policy_every: <run
+    /// dir>/policies/), each on the same --seed, and write <run dir>/eval_curve.csv.
+    #[arg(long, requires = "run", conflicts_with = "model")]
+    pub curve: bool,
+}
+
+/// The header of `eval_curve.csv`: one row per kept policy, in iteration order.
+pub const CURVE_HEADER: &str = "iteration,global_step,return_mean,return_std,length_mean";
+
+/// Where `eval --curve` writes a run's evaluation curve.
+pub fn curve_path_in(run_dir: &Path) -> PathBuf {
+    run_dir.join("eval_curve.csv")
 }
 
 /// The figures of an evaluation.
@@ -163,9 +175,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<EvalResult> {
     if args.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
+    evaluate(args, args.model.as_deref())
+}
+
+/// The episodes of `model` (None: the run's model.safetensors).
+fn evaluate(args: &EvalArgs, model: Option<&Path>) -> anyhow::Result<EvalResult> {
     let mut runner = PolicyRunner::load(
         args.run.as_deref(),
-        args.model.as_deref(),
+        model,
         args.task.as_deref(),
         args.seed,
         args.stochastic,
@@ -189,6 +206,50 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<EvalResult> {
         length_mean: lengths.iter().sum::<f64>() / n,
         deterministic: !args.stochastic,
     })
+}
+
+/// `eval --run D --curve`: every kept policy of the run evaluated, one line each, and
+/// eval_curve.csv written; returns its path and the number of policies.
+pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
+    if args.episodes == 0 {
+        bail!("--episodes must be ≥ 1");
+    }
+    let run = args.run.as_deref().context("--curve needs --run DIR")?;
+    let dir = learner::checkpoint::policies_dir_in(run);
+    let mut policies: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map(|entries| {
+            entries
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                .collect()
+        })
+        .unwrap_or_default();
+    if policies.is_empty() {
+        bail!(
+            "no kept policies in {}: run with --set policy_every=N (e.g. 15, about every 30k \
+             steps at rollout_len 2048) to keep them",
+            dir.display()
+        );
+    }
+    // iter-NNNNNN: the zero-padded names sort in iteration order.
+    policies.sort();
+    let mut text = format!("{CURVE_HEADER}\n");
+    for path in &policies {
+        let (_, _, info) = policy::export::load_model(path)?;
+        let r = evaluate(args, Some(path))?;
+        transport::print_stdout(&format!(
+            "iteration {} (step {}): return {:.1} ± {:.1}, length {:.1}\n",
+            info.policy_version, info.global_step, r.return_mean, r.return_std, r.length_mean
+        ));
+        text.push_str(&format!(
+            "{},{},{},{},{}\n",
+            info.policy_version, info.global_step, r.return_mean, r.return_std, r.length_mean
+        ));
+    }
+    let out = curve_path_in(run);
+    std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
+    Ok((out, policies.len()))
 }
 
 /// A model trained on another task, or of other dimensions, is refused.

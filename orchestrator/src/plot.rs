@@ -91,9 +91,20 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
     let config = PpoConfig::load(Some(&dir.join("config.toml")), &[])
         .with_context(|| format!("{} is not a run directory", dir.display()))?;
     let task = actor::task::find_task(&config.task)?.name.to_string();
-    let path = dir.join("metrics.csv");
+    let points = read_points(&dir.join("metrics.csv"), "global_step", metric)?;
+    Ok(Curve {
+        task,
+        label,
+        points,
+    })
+}
+
+/// The (x, y) rows of two columns of a CSV file with a header (metrics.csv, eval_curve.csv),
+/// rows whose y is not finite left out.
+pub fn read_points(path: &Path, x_column: &str, y_column: &str) -> anyhow::Result<Vec<(f64, f64)>> {
+    let metric = y_column;
     let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let column = |name: &str| {
@@ -105,7 +116,7 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
             )
         })
     };
-    let (step_col, metric_col) = (column("global_step")?, column(metric)?);
+    let (step_col, metric_col) = (column(x_column)?, column(metric)?);
     let mut points = Vec::new();
     for (i, line) in lines.enumerate() {
         let fields: Vec<&str> = line.split(',').collect();
@@ -122,11 +133,7 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
     if points.is_empty() {
         bail!("{} has no finite {metric} yet", path.display());
     }
-    Ok(Curve {
-        task,
-        label,
-        points,
-    })
+    Ok(points)
 }
 
 pub(crate) fn load_font(explicit: Option<&Path>) -> anyhow::Result<()> {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use crate::plot::{Band, Curve, mean_band, read_curve};
+use crate::plot::{Band, Curve, mean_band, read_points};
 use crate::stats::{bootstrap_ci, iqm, mean, median, std};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -106,7 +106,9 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
         write_file(path, &csv(&results))?;
     }
     let mut table = markdown(&tasks, &results);
-    table.push_str(&best_of_mean_table(&args.out, &tasks, &results));
+    for source in [CurveSource::Training, CurveSource::Eval] {
+        table.push_str(&best_of_mean_table(&args.out, &tasks, &results, source));
+    }
     if let Some(path) = &args.md {
         write_file(path, &table)?;
     }
@@ -305,15 +307,44 @@ pub fn best_of_mean(curves: &[&Curve]) -> Option<(f64, f64, f64, f64)> {
         .max_by(|a, b| a.1.total_cmp(&b.1))
 }
 
-/// A second table: each task's [`best_of_mean`] over the completed seeds that have a run dir
-/// with metrics.csv in `out` (seeds taken from --merge CSVs have none).
-fn best_of_mean_table(out: &Path, tasks: &[String], results: &[SeedResult]) -> String {
-    let mut text = String::from(
-        "
-| task | seeds with curves | best of the mean curve [95% CI] | at step |
-|---|---|---|---|
-",
-    );
+/// Where a best-of-the-mean table takes each seed's curve from.
+#[derive(Clone, Copy)]
+enum CurveSource {
+    /// metrics.csv's episode_return_mean (the last 100 training episodes).
+    Training,
+    /// eval_curve.csv's return_mean (`eval --curve`'s deterministic evaluations).
+    Eval,
+}
+
+impl CurveSource {
+    fn points(self, run_dir: &Path) -> Option<Vec<(f64, f64)>> {
+        match self {
+            CurveSource::Training => read_points(
+                &run_dir.join("metrics.csv"),
+                "global_step",
+                "episode_return_mean",
+            ),
+            CurveSource::Eval => read_points(
+                &crate::eval::curve_path_in(run_dir),
+                "global_step",
+                "return_mean",
+            ),
+        }
+        .ok()
+    }
+}
+
+/// A table of each task's [`best_of_mean`] over the completed seeds whose run dir in `out` has
+/// the source's curve (seeds taken from --merge CSVs have none). The eval table is left out
+/// when no run has an eval curve.
+fn best_of_mean_table(
+    out: &Path,
+    tasks: &[String],
+    results: &[SeedResult],
+    source: CurveSource,
+) -> String {
+    let mut rows = String::new();
+    let mut any = false;
     for task in tasks {
         let done: Vec<&SeedResult> = results
             .iter()
@@ -321,31 +352,45 @@ fn best_of_mean_table(out: &Path, tasks: &[String], results: &[SeedResult]) -> S
             .collect();
         let curves: Vec<Curve> = done
             .iter()
-            .filter_map(|r| {
-                let dir = out.join(format!("{task}-s{}", r.seed));
-                read_curve(&dir, task.clone(), "episode_return_mean").ok()
+            .filter_map(|r| source.points(&out.join(format!("{task}-s{}", r.seed))))
+            .map(|points| Curve {
+                task: task.clone(),
+                label: String::new(),
+                points,
             })
             .collect();
+        any |= !curves.is_empty();
         let refs: Vec<&Curve> = curves.iter().collect();
         let best = match best_of_mean(&refs) {
             Some((step, m, lo, hi)) => format!("{m:.1} {} | {step:.0}", interval((lo, hi))),
             None => "— | —".into(),
         };
         let _ = writeln!(
-            text,
+            rows,
             "| {task} | {}/{} | {best} |",
             curves.len(),
             done.len()
         );
     }
-    text.push_str(
-        "
-Best of the mean curve: episode_return_mean averaged over seeds at 34 evenly spaced \
-         steps (each seed interpolated), and the highest of those averages (Tianshou's and the TD3 \
-         paper's \"max average return\"; they average test episodes, this the last 100 training \
-         episodes).\n",
-    );
-    text
+    let (what, note) = match source {
+        CurveSource::Training => (
+            "curve",
+            "episode_return_mean averaged over seeds at 34 evenly spaced steps (each seed \
+             interpolated), and the highest of those averages (Tianshou's and the TD3 paper's \
+             \"max average return\"; they average test episodes, this the last 100 training \
+             episodes)",
+        ),
+        CurveSource::Eval if !any => return String::new(),
+        CurveSource::Eval => (
+            "eval curve",
+            "the same over `eval --curve`'s deterministic evaluations of the kept policies \
+             (eval_curve.csv), as Tianshou's test episodes",
+        ),
+    };
+    format!(
+        "\n| task | seeds with {what}s | best of the mean {what} [95% CI] | at step |\n\
+         |---|---|---|---|\n{rows}\nBest of the mean {what}: {note}.\n"
+    )
 }
 
 fn write_file(path: &Path, text: &str) -> anyhow::Result<()> {

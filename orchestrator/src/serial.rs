@@ -97,7 +97,7 @@ pub fn run(
         };
         metrics.write(&row)?;
         progress.update(&row, None);
-        learner::checkpoint::save_video_model_if_due(&learner, run_dir);
+        learner::checkpoint::save_policies_if_due(&learner, run_dir);
         video.on_iteration(learner.iteration);
     }
     progress.finish();

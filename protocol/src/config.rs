@@ -229,6 +229,10 @@ pub struct PpoConfig {
     /// `<run dir>/videos/` (the policy as `iter-NNNNNN.safetensors`, the video as `.mp4`); 0 = never.
     /// Learning is unchanged; the rendering runs beside the run on the same cores.
     pub video_every: u64,
+    /// Keep the policy every this many iterations as `<run dir>/policies/iter-NNNNNN.safetensors`,
+    /// for `orchestrator eval --run D --curve` (a deterministic evaluation curve); 0 = never.
+    /// Learning is unchanged.
+    pub policy_every: u64,
     /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight; `actor tasks`
     /// lists each task's.
     pub task_params: TaskParams,
@@ -277,6 +281,7 @@ impl Default for PpoConfig {
             max_actors: 64,
             lease_s: 5.0,
             video_every: 0,
+            policy_every: 0,
             task_params: TaskParams::default(),
         }
     }

@@ -679,3 +679,68 @@ fn videos_every_n_iterations_leave_learning_unchanged() {
     assert!(frames >= 2, "{} has {frames} frames", mp4.display());
     assert!(!pgrep("orchestrator render"), "a render is still running");
 }
+
+#[test]
+fn kept_policies_give_an_eval_curve_whose_last_point_is_the_final_model() {
+    let _one = lock();
+    let run = Run::new("eval-curve");
+    let mut child = run.start(2, 6 * 1024, &["--set", "policy_every=2"]);
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let eval = |extra: &[&str]| {
+        Command::new(bin("orchestrator"))
+            .args(["eval", "--run"])
+            .arg(&run.dir)
+            .args(["--episodes", "2"])
+            .args(extra)
+            .output()
+            .expect("run eval")
+    };
+    let out = eval(&["--curve"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (header, rows) = read_metrics(&run.dir.join("eval_curve.csv"));
+    let iterations: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "iteration"))
+        .collect();
+    let steps: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert_eq!(iterations, [2.0, 4.0, 6.0], "policies every 2 iterations");
+    assert_eq!(steps, [2048.0, 4096.0, 6144.0]);
+    // The last kept policy is the final model: the same episodes give the same return.
+    let last = field(&header, rows.last().expect("rows"), "return_mean");
+    let out = eval(&[]);
+    let text = String::from_utf8(out.stdout).expect("utf8");
+    let final_eval: serde_json::Value =
+        serde_json::from_str(text.lines().last().expect("json line")).expect("json");
+    assert_eq!(final_eval["return_mean"].as_f64(), Some(last));
+    // `results` on a suite holding the run adds the eval curve's table.
+    let suite = run.dir.with_file_name("suite");
+    std::fs::create_dir_all(&suite).expect("suite dir");
+    std::os::unix::fs::symlink(&run.dir, suite.join("Hopper-s1")).expect("symlink");
+    let out = Command::new(bin("orchestrator"))
+        .arg("results")
+        .arg(&suite)
+        .output()
+        .expect("run results");
+    let table = String::from_utf8(out.stdout).expect("utf8");
+    assert!(out.status.success(), "{table}");
+    assert!(
+        table.contains("best of the mean eval curve") && table.contains("| Hopper | 1/1 |"),
+        "{table}"
+    );
+    // Without kept policies there is no curve, and the message says how to keep them.
+    std::fs::remove_dir_all(run.dir.join("policies")).expect("remove policies");
+    let out = eval(&["--curve"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("policy_every"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
