@@ -464,12 +464,8 @@ impl Learner {
             boot_offset += n;
         }
 
-        // 2. Values of all states in two batched passes.
-        let values = self.values(&obs);
-        let boot_values = self.values(&boot);
-
-        // 3. Rewards scaled per stream (once: the scaler's state moves), then advantages.
-        let streams = rollouts
+        // 2. Rewards scaled per stream (once: the scaler's state moves).
+        let streams: Vec<Stream> = rollouts
             .iter()
             .map(|r| Stream {
                 rewards: (0..r.len())
@@ -490,16 +486,18 @@ impl Learner {
                 n_trunc: r.final_obs.len() / obs_dim,
             })
             .collect();
-        let mut batch = Batch {
+
+        // 3. Values of all states in two batched passes, then advantages per stream.
+        let value_params = &self.params[layout.value_range()];
+        let targets = Targets::estimate(&cfg, &layout, value_params, &obs, &boot, &streams);
+        Batch {
             obs,
             actions,
             old_log_probs,
             boot,
             streams,
-            targets: Arc::new(Targets::default()),
-        };
-        batch.targets = Arc::new(batch.estimate(&cfg, values, &boot_values));
-        batch
+            targets: Arc::new(targets),
+        }
     }
 
     /// Step 4: epochs of minibatch steps, the gate asked after each.
@@ -569,11 +567,6 @@ impl Learner {
         self.global_step += rollouts.iter().map(Rollout::len).sum::<usize>() as u64;
         self.iteration += 1;
         self.set_scheduled_std();
-    }
-
-    /// V(s) of every column of `obs`.
-    pub fn values(&self, obs: &DMatrix<f32>) -> Vec<f32> {
-        values_of(&self.layout, &self.params[self.layout.value_range()], obs)
     }
 }
 
@@ -756,19 +749,28 @@ struct Stream {
 
 /// Advantages, returns = A + V, and the values V they were estimated with (value clipping's
 /// reference), one per sample.
-#[derive(Default)]
 struct Targets {
     advantages: Vec<f32>,
     returns: Vec<f32>,
     values: Vec<f32>,
 }
 
-impl Batch {
-    /// Step 3's estimate from the values of every sample and bootstrap state, stream by stream.
-    fn estimate(&self, cfg: &PpoConfig, values: Vec<f32>, boot_values: &[f32]) -> Targets {
+impl Targets {
+    /// Step 3: the value network (`value_params`) values every state (`obs`) and bootstrap state
+    /// (`boot`) of the streams, then advantages are estimated stream by stream.
+    fn estimate(
+        cfg: &PpoConfig,
+        layout: &PolicyLayout,
+        value_params: &[f32],
+        obs: &DMatrix<f32>,
+        boot: &DMatrix<f32>,
+        streams: &[Stream],
+    ) -> Targets {
+        let values = values_of(layout, value_params, obs);
+        let boot_values = values_of(layout, value_params, boot);
         let mut advantages = Vec::with_capacity(values.len());
         let (mut offset, mut boot_offset) = (0, 0);
-        for s in &self.streams {
+        for s in streams {
             let n = s.rewards.len();
             let v = &values[offset..offset + n];
             let (next_values, continues) = advantage::bootstrap(
@@ -801,15 +803,9 @@ impl Batch {
             values,
         }
     }
+}
 
-    /// The estimate again with the value network's parameters `value_params` (before each later
-    /// epoch with recompute_advantages).
-    fn reestimate(&self, cfg: &PpoConfig, layout: &PolicyLayout, value_params: &[f32]) -> Targets {
-        let values = values_of(layout, value_params, &self.obs);
-        let boot_values = values_of(layout, value_params, &self.boot);
-        self.estimate(cfg, values, &boot_values)
-    }
-
+impl Batch {
     fn len(&self) -> usize {
         self.old_log_probs.len()
     }
@@ -957,8 +953,15 @@ impl EpochPlan<'_> {
 
     /// The batch's advantages estimated anew with the value network's parameters `value_params`.
     fn reestimate(&self, value_params: &[f32]) -> Targets {
-        self.batch
-            .reestimate(self.config, &self.layout, value_params)
+        let b = self.batch;
+        Targets::estimate(
+            self.config,
+            &self.layout,
+            value_params,
+            &b.obs,
+            &b.boot,
+            &b.streams,
+        )
     }
 
     /// The policy's log-probs of the batch's columns `cols`.

@@ -65,6 +65,8 @@ pub struct EvalResult {
 /// A saved policy driving one task's environment: what `eval` and `render` share.
 pub struct PolicyRunner {
     pub env: Env,
+    /// What the model file says of its training (task, policy version, global step).
+    pub info: policy::export::ModelInfo,
     snapshot: policy::snapshot::PolicySnapshot,
     sampler: Sampler,
     rng: Pcg64,
@@ -135,6 +137,7 @@ impl PolicyRunner {
             high,
             snapshot,
             env,
+            info,
         })
     }
 
@@ -175,11 +178,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<EvalResult> {
     if args.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
-    evaluate(args, args.model.as_deref())
+    evaluate(args, args.model.as_deref()).map(|(r, _)| r)
 }
 
-/// The episodes of `model` (None: the run's model.safetensors).
-fn evaluate(args: &EvalArgs, model: Option<&Path>) -> anyhow::Result<EvalResult> {
+/// The episodes of `model` (None: the run's model.safetensors), and what the model file says of
+/// its training.
+fn evaluate(
+    args: &EvalArgs,
+    model: Option<&Path>,
+) -> anyhow::Result<(EvalResult, policy::export::ModelInfo)> {
     let mut runner = PolicyRunner::load(
         args.run.as_deref(),
         model,
@@ -198,14 +205,15 @@ fn evaluate(args: &EvalArgs, model: Option<&Path>) -> anyhow::Result<EvalResult>
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    Ok(EvalResult {
+    let result = EvalResult {
         task: runner.env.spec().gym_id(),
         episodes: returns.len(),
         return_mean: mean,
         return_std: std,
         length_mean: lengths.iter().sum::<f64>() / n,
         deterministic: !args.stochastic,
-    })
+    };
+    Ok((result, runner.info))
 }
 
 /// `eval --run D --curve`: every kept policy of the run evaluated, one line each, and
@@ -236,15 +244,15 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
     policies.sort();
     let mut text = format!("{CURVE_HEADER}\n");
     for path in &policies {
-        let (_, _, info) = policy::export::load_model(path)?;
-        let r = evaluate(args, Some(path))?;
+        let (r, info) = evaluate(args, Some(path))?;
+        let (version, step) = (info.policy_version, info.global_step);
         transport::print_stdout(&format!(
-            "iteration {} (step {}): return {:.1} ± {:.1}, length {:.1}\n",
-            info.policy_version, info.global_step, r.return_mean, r.return_std, r.length_mean
+            "iteration {version} (step {step}): return {:.1} ± {:.1}, length {:.1}\n",
+            r.return_mean, r.return_std, r.length_mean
         ));
         text.push_str(&format!(
-            "{},{},{},{},{}\n",
-            info.policy_version, info.global_step, r.return_mean, r.return_std, r.length_mean
+            "{version},{step},{},{},{}\n",
+            r.return_mean, r.return_std, r.length_mean
         ));
     }
     let out = curve_path_in(run);

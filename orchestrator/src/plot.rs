@@ -102,7 +102,6 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
 /// The (x, y) rows of two columns of a CSV file with a header (metrics.csv, eval_curve.csv),
 /// rows whose y is not finite left out.
 pub fn read_points(path: &Path, x_column: &str, y_column: &str) -> anyhow::Result<Vec<(f64, f64)>> {
-    let metric = y_column;
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
@@ -116,7 +115,7 @@ pub fn read_points(path: &Path, x_column: &str, y_column: &str) -> anyhow::Resul
             )
         })
     };
-    let (step_col, metric_col) = (column(x_column)?, column(metric)?);
+    let (x_col, y_col) = (column(x_column)?, column(y_column)?);
     let mut points = Vec::new();
     for (i, line) in lines.enumerate() {
         let fields: Vec<&str> = line.split(',').collect();
@@ -125,13 +124,13 @@ pub fn read_points(path: &Path, x_column: &str, y_column: &str) -> anyhow::Resul
                 format!("{} line {}: unreadable row {line:?}", path.display(), i + 2)
             })
         };
-        let (x, y) = (parse(step_col)?, parse(metric_col)?);
+        let (x, y) = (parse(x_col)?, parse(y_col)?);
         if y.is_finite() {
             points.push((x, y));
         }
     }
     if points.is_empty() {
-        bail!("{} has no finite {metric} yet", path.display());
+        bail!("{} has no finite {y_column} yet", path.display());
     }
     Ok(points)
 }
