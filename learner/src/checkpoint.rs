@@ -1,9 +1,11 @@
 //! Checkpoints: the learner's whole state in one file, written atomically (temp file, fsync,
 //! rename) and checked on reading (magic, length, checksum), so a crash mid-write never leaves a
-//! half checkpoint behind and a damaged file is refused with a clear error.
+//! half checkpoint behind and a damaged file is refused with a clear error. During a run a
+//! [`Writer`] thread writes them, so training does not wait for the disk.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex};
 
 use policy::normalizer::RunningMeanStd;
 use protocol::config::PpoConfig;
@@ -65,7 +67,11 @@ pub fn path_in(run_dir: &Path) -> PathBuf {
 }
 
 pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
-    let l = learner.clone();
+    write_file(path, &encode(learner.clone()))
+}
+
+/// The checkpoint file's bytes: magic, body length, body checksum, body.
+fn encode(l: Learner) -> Vec<u8> {
     let stored = Stored {
         config_toml: l.config.to_toml(),
         layout: StoredLayout {
@@ -83,13 +89,20 @@ pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
     };
     let body = bincode::serde::encode_to_vec(&stored, bincode::config::standard())
         .expect("learner state encodes");
+    let mut file = Vec::with_capacity(24 + body.len());
+    file.extend_from_slice(MAGIC);
+    file.extend_from_slice(&(body.len() as u64).to_le_bytes());
+    file.extend_from_slice(&protocol::wire::fnv1a(&body).to_le_bytes());
+    file.extend_from_slice(&body);
+    file
+}
+
+/// Writes `bytes` to `path` atomically: a temp file, fsync, rename.
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let tmp = path.with_extension("bin.tmp");
     let write = || -> std::io::Result<()> {
         let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(MAGIC)?;
-        f.write_all(&(body.len() as u64).to_le_bytes())?;
-        f.write_all(&protocol::wire::fnv1a(&body).to_le_bytes())?;
-        f.write_all(&body)?;
+        f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     };
@@ -100,6 +113,112 @@ pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
             source,
         }
     })
+}
+
+/// Writes a learner's checkpoints to one file on a thread of its own, in order, so the fsync
+/// (milliseconds each iteration, longer on a busy disk) stays off the path between one update and
+/// the next.
+/// Only the newest checkpoint waiting to be written is kept: a newer one supersedes it. A failed
+/// write is returned by the next [`Writer::submit`] or [`Writer::flush`]; dropping the writer
+/// finishes what is pending.
+pub struct Writer {
+    path: PathBuf,
+    shared: Arc<(Mutex<Slot>, Condvar)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+#[derive(Default)]
+struct Slot {
+    pending: Option<Learner>,
+    writing: bool,
+    failed: Option<CheckpointError>,
+    closed: bool,
+}
+
+impl Writer {
+    /// A writer of checkpoints to `path`.
+    pub fn new(path: &Path) -> Writer {
+        let shared = Arc::new((Mutex::new(Slot::default()), Condvar::new()));
+        let (theirs, to) = (Arc::clone(&shared), path.to_path_buf());
+        let thread = std::thread::Builder::new()
+            .name("checkpoint".into())
+            .spawn(move || Writer::write_pending(&to, &theirs))
+            .expect("spawning the checkpoint writer thread");
+        Writer {
+            path: path.to_path_buf(),
+            shared,
+            thread: Some(thread),
+        }
+    }
+
+    /// The checkpoint file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn write_pending(path: &Path, shared: &(Mutex<Slot>, Condvar)) {
+        let (slot, wake) = shared;
+        let mut s = slot.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(learner) = s.pending.take() {
+                s.writing = true;
+                drop(s);
+                let written = write_file(path, &encode(learner));
+                s = slot.lock().unwrap_or_else(|e| e.into_inner());
+                s.writing = false;
+                if let Err(e) = written {
+                    s.failed.get_or_insert(e);
+                }
+                wake.notify_all();
+            } else if s.closed {
+                return;
+            } else {
+                s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
+            }
+        }
+    }
+
+    /// Queues `learner`'s checkpoint; fails if an earlier write failed.
+    pub fn submit(&self, learner: &Learner) -> Result<(), CheckpointError> {
+        let copy = learner.clone();
+        let (slot, wake) = &*self.shared;
+        let mut s = slot.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(e) = s.failed.take() {
+            return Err(e);
+        }
+        s.pending = Some(copy);
+        wake.notify_all();
+        Ok(())
+    }
+
+    /// Waits until every queued checkpoint is on disk; the first failed write, if any.
+    pub fn flush(&self) -> Result<(), CheckpointError> {
+        let (slot, wake) = &*self.shared;
+        let mut s = slot.lock().unwrap_or_else(|e| e.into_inner());
+        while s.pending.is_some() || s.writing {
+            s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+        s.failed.take().map_or(Ok(()), Err)
+    }
+
+    /// Writes `learner`'s checkpoint and waits until it and everything before it is on disk.
+    pub fn save(&self, learner: &Learner) -> Result<(), CheckpointError> {
+        self.submit(learner)?;
+        self.flush()
+    }
+}
+
+impl Drop for Writer {
+    fn drop(&mut self) {
+        {
+            let (slot, wake) = &*self.shared;
+            slot.lock().unwrap_or_else(|e| e.into_inner()).closed = true;
+            wake.notify_all();
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
@@ -222,4 +341,52 @@ pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::
         config_hash: protocol::wire::fnv1a(learner.config.to_toml().as_bytes()),
     };
     policy::export::save_model(path, &learner.snapshot(), &learner.obs_rms, &info)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{CheckpointError, Writer, load, path_in};
+    use crate::ppo::Learner;
+    use protocol::config::PpoConfig;
+
+    fn learner_at(iteration: u64) -> Learner {
+        let mut l = Learner::new(&PpoConfig::default(), 3, 2);
+        l.iteration = iteration;
+        l.params[0] = iteration as f32;
+        l
+    }
+
+    #[test]
+    fn the_writer_leaves_the_newest_checkpoint_whole_on_disk() {
+        let dir = std::env::temp_dir().join(format!("ckpt-writer-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = path_in(&dir);
+        let writer = Writer::new(&path);
+        for k in 1..=20 {
+            writer.submit(&learner_at(k)).expect("queued");
+        }
+        writer.flush().expect("written");
+        let got = load(&path).expect("a whole checkpoint");
+        assert_eq!((got.iteration, got.params[0]), (20, 20.0));
+        writer.save(&learner_at(21)).expect("written");
+        assert_eq!(load(&path).expect("loads").iteration, 21);
+        drop(writer);
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+
+    #[test]
+    fn a_failed_write_is_reported_by_the_next_call() {
+        let path = std::env::temp_dir()
+            .join(format!("ckpt-missing-{}", std::process::id()))
+            .join("checkpoint.bin");
+        let writer = Writer::new(&path);
+        writer.submit(&learner_at(1)).expect("queued");
+        match writer.flush() {
+            Err(CheckpointError::Write { path: p, .. }) => assert_eq!(p, path),
+            other => panic!("expected a write error, got {other:?}"),
+        }
+        // Reported once; a later write that fails again reports again.
+        assert!(writer.save(&learner_at(2)).is_err());
+        assert!(!path.exists());
+    }
 }

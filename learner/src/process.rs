@@ -211,7 +211,14 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
     };
     // Data ports only once welcomed: a refused learner never touches a topic.
     let ports = LearnerPorts::join(control, instance)?;
-    serve(&ports, instance, &config, learner, actors, &ckpt)
+    serve(
+        &ports,
+        instance,
+        &config,
+        learner,
+        actors,
+        &checkpoint::Writer::new(&ckpt),
+    )
 }
 
 /// How one gathering of a round ended.
@@ -230,7 +237,7 @@ fn serve(
     config: &PpoConfig,
     mut learner: Learner,
     actors: u32,
-    ckpt: &Path,
+    ckpt: &checkpoint::Writer,
 ) -> anyhow::Result<()> {
     let lease = Duration::from_secs_f64(config.lease_s);
     let iterations = config.iterations();
@@ -312,9 +319,9 @@ fn serve(
         // 3. Checkpoint, report, next weights.
         let done = learner.iteration >= iterations;
         if done || learner.iteration.is_multiple_of(config.checkpoint_every) {
-            checkpoint::save(&learner, ckpt)?;
+            ckpt.submit(&learner)?;
         }
-        checkpoint::save_policies_if_due(&learner, ckpt.parent().unwrap_or(Path::new(".")));
+        checkpoint::save_policies_if_due(&learner, run_dir_of(ckpt));
         let (chunks_stale, chunks_invalid) = gather.take_counts();
         let report = IterationReport {
             iteration: learner.iteration,
@@ -688,10 +695,14 @@ impl ChunkSeqs {
     }
 }
 
+/// The run directory: the checkpoint's folder.
+fn run_dir_of(ckpt: &checkpoint::Writer) -> &Path {
+    ckpt.path().parent().unwrap_or(Path::new("."))
+}
+
 /// model.safetensors beside the checkpoint.
-fn save_model(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
-    let dir = ckpt.parent().unwrap_or(Path::new("."));
-    checkpoint::save_model(learner, &checkpoint::model_path_in(dir))?;
+fn save_model(learner: &Learner, ckpt: &checkpoint::Writer) -> anyhow::Result<()> {
+    checkpoint::save_model(learner, &checkpoint::model_path_in(run_dir_of(ckpt)))?;
     Ok(())
 }
 
@@ -700,9 +711,9 @@ fn finish(
     link: &impl LearnerLink,
     instance: u64,
     learner: &Learner,
-    ckpt: &Path,
+    ckpt: &checkpoint::Writer,
 ) -> anyhow::Result<()> {
-    checkpoint::save(learner, ckpt)?;
+    ckpt.save(learner)?;
     save_model(learner, ckpt)?;
     let req = Request::Finished {
         instance,
@@ -717,8 +728,8 @@ fn finish(
 
 /// SIGINT/SIGTERM or a lost orchestrator: write `learner` (the last completed iteration) so the
 /// run can be resumed.
-fn shutdown(learner: &Learner, ckpt: &Path) -> anyhow::Result<()> {
-    checkpoint::save(learner, ckpt)?;
+fn shutdown(learner: &Learner, ckpt: &checkpoint::Writer) -> anyhow::Result<()> {
+    ckpt.save(learner)?;
     save_model(learner, ckpt)?;
     tracing::info!(
         iteration = learner.iteration,
