@@ -5,7 +5,9 @@
 # median, IQM, 95% bootstrap CIs, every seed that did not complete named) and OUT/returns.png.
 # With policy_every > 0 in the config, each run's kept policies are evaluated into
 # eval_curve.csv too (`results` then adds the best of the mean eval curve). Resumable: a run
-# whose summary.json says completed is skipped. Seeds 101–110 are the report's
+# whose summary.json says completed is skipped, an interrupted one resumes from its checkpoint
+# (new episodes: not an uninterrupted run's numbers; delete its folder to redo it from scratch).
+# Seeds 101–110 are the report's
 # (never used for tuning).
 #
 #   scripts/suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]
