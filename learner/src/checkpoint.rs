@@ -196,7 +196,17 @@ impl Writer {
         let (slot, wake) = &*self.shared;
         let mut s = slot.lock().unwrap_or_else(|e| e.into_inner());
         while s.pending.is_some() || s.writing {
-            s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
+            // A writer thread that died (a panic) would never finish: say so instead of waiting.
+            if self.thread.as_ref().is_none_or(|t| t.is_finished()) {
+                return Err(CheckpointError::Write {
+                    path: self.path.clone(),
+                    source: std::io::Error::other("the checkpoint writer thread stopped"),
+                });
+            }
+            s = wake
+                .wait_timeout(s, std::time::Duration::from_millis(100))
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
         }
         s.failed.take().map_or(Ok(()), Err)
     }
