@@ -24,7 +24,8 @@ venv=${PEERS_VENV:-"$work/venv"}
 trap 'rm -rf "$work"' EXIT
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet "sample-factory==2.1.1" "stable-baselines3==2.9.2"
+  # gymnasium[mujoco]: neither peer pulls in the MuJoCo bindings its Hopper-v4 needs.
+  "$venv/bin/pip" install --quiet "sample-factory==2.1.1" "stable-baselines3==2.9.2" "gymnasium[mujoco]"
 fi
 py="$venv/bin/python"
 
