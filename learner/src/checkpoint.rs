@@ -66,10 +66,6 @@ pub fn path_in(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoint.bin")
 }
 
-pub fn save(learner: &Learner, path: &Path) -> Result<(), CheckpointError> {
-    write_file(path, &encode(learner.clone()))
-}
-
 /// The checkpoint file's bytes: magic, body length, body checksum, body.
 fn encode(l: Learner) -> Vec<u8> {
     let stored = Stored {
