@@ -25,7 +25,7 @@ use policy::gaussian;
 use policy::layout::PolicyLayout;
 use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
-use policy::rollout::Rollout;
+use policy::rollout::{AsStream, Stream};
 use policy::snapshot::PolicySnapshot;
 use protocol::config::{AdvantageCalc, GradClip, PpoConfig, RewardNormReset};
 /// One update's figures; a wire type, as the learner process reports it.
@@ -362,7 +362,7 @@ impl Learner {
 
     /// One PPO update from rollouts collected with the current snapshot (one per environment
     /// stream, in a fixed order), then the statistics update; returns the update's figures.
-    pub fn update(&mut self, rollouts: &[Rollout], gate: &mut dyn EpochGate) -> UpdateStats {
+    pub fn update(&mut self, rollouts: &[impl AsStream], gate: &mut dyn EpochGate) -> UpdateStats {
         let current = vec![self.obs_stats(); rollouts.len()];
         self.update_with(rollouts, &current, gate)
     }
@@ -372,11 +372,11 @@ impl Learner {
     /// normalized as its actor normalized it.
     pub fn update_with(
         &mut self,
-        rollouts: &[Rollout],
+        rollouts: &[impl AsStream],
         obs_stats: &[ObsStats],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
-        let total = rollouts.iter().map(Rollout::len).sum();
+        let total = rollouts.iter().map(|r| r.stream().len()).sum();
         let orders = self.minibatch_orders(total);
         self.update_in_order(rollouts, obs_stats, &orders, gate)
     }
@@ -386,7 +386,7 @@ impl Learner {
     /// replays an independent implementation's orders.
     pub fn update_in_order(
         &mut self,
-        rollouts: &[Rollout],
+        rollouts: &[impl AsStream],
         obs_stats: &[ObsStats],
         orders: &[Vec<usize>],
         gate: &mut dyn EpochGate,
@@ -396,7 +396,8 @@ impl Learner {
             obs_stats.len(),
             "one set of statistics per rollout"
         );
-        let batch = self.prepare(rollouts, obs_stats);
+        let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
+        let batch = self.prepare(&streams, obs_stats);
         let total = batch.len();
         assert!(
             orders.len() == self.config.n_updates_per_iteration
@@ -404,7 +405,7 @@ impl Learner {
             "one permutation of the {total} samples per epoch"
         );
         let stats = self.run_epochs(&batch, orders, gate);
-        self.finish(rollouts);
+        self.finish(&streams);
         stats
     }
 
@@ -421,69 +422,66 @@ impl Learner {
 
     /// Steps 1–3: the rollouts as one batch of normalized observations, actions, behaviour
     /// log-probs, advantages, returns and the values they were estimated with.
-    fn prepare(&mut self, rollouts: &[Rollout], obs_stats: &[ObsStats]) -> Batch {
+    fn prepare(&mut self, rollouts: &[Stream], obs_stats: &[ObsStats]) -> Batch {
         let cfg = self.config.clone();
         let layout = self.layout;
         let (obs_dim, act_dim) = (layout.obs_dim, layout.act_dim);
-        let total: usize = rollouts.iter().map(Rollout::len).sum();
+        let total: usize = rollouts.iter().map(Stream::len).sum();
 
-        // 1. Normalized observations of every step, and of every bootstrap state.
+        // 1. Normalized observations of every step, and of every bootstrap state, written
+        // straight from where the steps are (a received chunk's shared memory, or a Rollout).
         let mut obs = DMatrix::<f32>::zeros(obs_dim, total);
         let mut actions = DMatrix::<f32>::zeros(act_dim, total);
         let mut old_log_probs = Vec::with_capacity(total);
-        let n_boot: usize = rollouts
-            .iter()
-            .map(|r| (r.final_obs.len() + r.next_obs.len()) / obs_dim)
-            .sum();
+        let n_boot: usize = rollouts.iter().map(|r| r.bootstraps().count()).sum();
         let mut boot = DMatrix::<f32>::zeros(obs_dim, n_boot);
-        let (mut offset, mut boot_offset) = (0, 0);
+        let mut obs_cols = obs.as_mut_slice().chunks_exact_mut(obs_dim);
+        let mut action_cols = actions.as_mut_slice().chunks_exact_mut(act_dim);
+        let mut boot_cols = boot.as_mut_slice().chunks_exact_mut(obs_dim);
         for (r, stats) in rollouts.iter().zip(obs_stats) {
-            let cols = offset * obs_dim..(offset + r.len()) * obs_dim;
-            for (out, raw) in obs.as_mut_slice()[cols]
-                .chunks_exact_mut(obs_dim)
-                .zip(r.obs.chunks_exact(obs_dim))
-            {
+            for part in &r.parts {
+                // The part's iterator first: zip would drop a column of the shared one.
+                for (raw, out) in part.obs.chunks_exact(obs_dim).zip(obs_cols.by_ref()) {
+                    stats.normalize(raw, out);
+                }
+                for (a, out) in part.actions.chunks_exact(act_dim).zip(action_cols.by_ref()) {
+                    out.copy_from_slice(a);
+                }
+                old_log_probs.extend_from_slice(part.log_probs);
+            }
+            for (raw, out) in r.bootstraps().zip(boot_cols.by_ref()) {
                 stats.normalize(raw, out);
             }
-            actions.as_mut_slice()[offset * act_dim..(offset + r.len()) * act_dim]
-                .copy_from_slice(&r.actions);
-            old_log_probs.extend_from_slice(&r.log_probs);
-            let bootstraps = r
-                .final_obs
-                .chunks_exact(obs_dim)
-                .chain(r.next_obs.chunks_exact(obs_dim));
-            let n = (r.final_obs.len() + r.next_obs.len()) / obs_dim;
-            let cols = boot_offset * obs_dim..(boot_offset + n) * obs_dim;
-            for (out, raw) in boot.as_mut_slice()[cols]
-                .chunks_exact_mut(obs_dim)
-                .zip(bootstraps)
-            {
-                stats.normalize(raw, out);
-            }
-            offset += r.len();
-            boot_offset += n;
         }
 
         // 2. Rewards scaled per stream (once: the scaler's state moves).
-        let streams: Vec<Stream> = rollouts
+        let streams: Vec<ScaledStream> = rollouts
             .iter()
-            .map(|r| Stream {
-                rewards: (0..r.len())
-                    .map(|t| {
-                        let reset = match cfg.reward_norm_reset {
-                            RewardNormReset::Episode => r.terminated[t] || r.truncated[t],
-                            RewardNormReset::Termination => r.terminated[t],
-                        };
-                        if cfg.normalize_reward {
-                            self.reward_scaler.scale(r.actor, r.rewards[t], reset)
-                        } else {
-                            r.rewards[t]
-                        }
-                    })
-                    .collect(),
-                terminated: r.terminated.clone(),
-                truncated: r.truncated.clone(),
-                n_trunc: r.final_obs.len() / obs_dim,
+            .map(|r| {
+                let steps = || {
+                    r.parts
+                        .iter()
+                        .flat_map(|p| (0..p.len()).map(move |t| (p, t)))
+                };
+                ScaledStream {
+                    rewards: steps()
+                        .map(|(p, t)| {
+                            let (terminated, truncated) = (p.terminated.get(t), p.truncated.get(t));
+                            let reset = match cfg.reward_norm_reset {
+                                RewardNormReset::Episode => terminated || truncated,
+                                RewardNormReset::Termination => terminated,
+                            };
+                            if cfg.normalize_reward {
+                                self.reward_scaler.scale(r.actor, p.rewards[t], reset)
+                            } else {
+                                p.rewards[t]
+                            }
+                        })
+                        .collect(),
+                    terminated: steps().map(|(p, t)| p.terminated.get(t)).collect(),
+                    truncated: steps().map(|(p, t)| p.truncated.get(t)).collect(),
+                    n_trunc: r.parts.iter().map(|p| p.final_obs.len() / obs_dim).sum(),
+                }
             })
             .collect();
 
@@ -558,13 +556,14 @@ impl Learner {
     }
 
     /// Step 5: statistics for the next policy, and the next iteration's schedule.
-    fn finish(&mut self, rollouts: &[Rollout]) {
+    fn finish(&mut self, rollouts: &[Stream]) {
         if self.config.normalize_obs {
             for r in rollouts {
-                self.obs_rms.update(&r.obs);
+                let parts: Vec<&[f32]> = r.parts.iter().map(|p| p.obs).collect();
+                self.obs_rms.update_parts(&parts);
             }
         }
-        self.global_step += rollouts.iter().map(Rollout::len).sum::<usize>() as u64;
+        self.global_step += rollouts.iter().map(Stream::len).sum::<usize>() as u64;
         self.iteration += 1;
         self.set_scheduled_std();
     }
@@ -733,13 +732,13 @@ struct Batch {
     /// observation after its last step.
     boot: DMatrix<f32>,
     /// What the advantages of each stream are estimated from, in the batch's order.
-    streams: Vec<Stream>,
+    streams: Vec<ScaledStream>,
     /// The advantages the epochs train on (shared with the value network's thread).
     targets: Arc<Targets>,
 }
 
 /// One stream's rewards, scaled, and its episode boundaries.
-struct Stream {
+struct ScaledStream {
     rewards: Vec<f32>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
@@ -764,7 +763,7 @@ impl Targets {
         value_params: &[f32],
         obs: &DMatrix<f32>,
         boot: &DMatrix<f32>,
-        streams: &[Stream],
+        streams: &[ScaledStream],
     ) -> Targets {
         let values = values_of(layout, value_params, obs);
         let boot_values = values_of(layout, value_params, boot);

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use policy::normalizer::ObsStats;
-use policy::rollout::Rollout;
+use policy::rollout::{AsStream, Stream};
 use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
 use protocol::wire::{ActorTime, IterationReport, Member, Request, Response, Role, build_id};
@@ -103,8 +103,93 @@ impl<L: LearnerLink> EpochGate for RemoteGate<'_, L> {
     }
 }
 
+/// One environment stream of a round: consecutive chunks of one actor process and policy
+/// version, read in place; the last one cut to `last_len` steps when the round was trimmed.
+#[derive(Debug)]
+pub struct StreamChunks {
+    chunks: Vec<ReceivedChunk>,
+    last_len: usize,
+}
+
+impl StreamChunks {
+    fn new(first: ReceivedChunk) -> StreamChunks {
+        StreamChunks {
+            last_len: first.len(),
+            chunks: vec![first],
+        }
+    }
+
+    fn push(&mut self, c: ReceivedChunk) {
+        self.last_len = c.len();
+        self.chunks.push(c);
+    }
+
+    pub fn len(&self) -> usize {
+        let whole = &self.chunks[..self.chunks.len() - 1];
+        whole.iter().map(ReceivedChunk::len).sum::<usize>() + self.last_len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn policy_version(&self) -> u64 {
+        self.chunks[0].header.policy_version
+    }
+
+    /// Return and length of each episode that finished inside the kept steps, in step order.
+    pub fn episodes(&self) -> impl Iterator<Item = (f64, u32)> + '_ {
+        let last = self.chunks.len() - 1;
+        self.chunks.iter().enumerate().flat_map(move |(i, c)| {
+            let kept = if i == last {
+                c.steps().ends_before(self.last_len)
+            } else {
+                c.header.episodes as usize
+            };
+            c.episodes().take(kept)
+        })
+    }
+
+    /// Keeps the first `len` steps (no-op when it has no more).
+    fn truncate(&mut self, len: usize) {
+        let mut left = len;
+        let mut kept = 0;
+        for c in &self.chunks {
+            if left == 0 {
+                break;
+            }
+            kept += 1;
+            self.last_len = c.len().min(left);
+            left -= self.last_len;
+        }
+        self.chunks.truncate(kept);
+    }
+}
+
+impl AsStream for StreamChunks {
+    fn stream(&self) -> Stream<'_> {
+        let last = self.chunks.len() - 1;
+        Stream {
+            actor: self.chunks[0].stream,
+            parts: self
+                .chunks
+                .iter()
+                .enumerate()
+                .map(|(i, c)| {
+                    let steps = c.steps();
+                    if i == last {
+                        steps.prefix(self.last_len)
+                    } else {
+                        steps
+                    }
+                })
+                .collect(),
+        }
+    }
+}
+
 /// Chunks of one round, in actor-index order, consecutive chunks of one actor process joined.
-pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
+pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<StreamChunks> {
     // Instance order: first arrival, so a restarted actor's stretch follows its predecessor's.
     let mut first_seen: BTreeMap<(u32, u64), usize> = BTreeMap::new();
     for (i, c) in chunks.iter().enumerate() {
@@ -116,7 +201,7 @@ pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
         let h = &c.header;
         (h.actor, first_seen[&(h.actor, h.actor_instance)], h.seq)
     });
-    let mut streams: Vec<Rollout> = Vec::new();
+    let mut streams: Vec<StreamChunks> = Vec::new();
     let mut last: Option<(u32, u64, u64)> = None;
     for c in chunks {
         let h = c.header;
@@ -127,11 +212,11 @@ pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
                 if a == h.actor
                     && inst == h.actor_instance
                     && seq + 1 == h.seq
-                    && stream.policy_version == h.policy_version =>
+                    && stream.policy_version() == h.policy_version =>
             {
-                stream.append(&c.rollout)
+                stream.push(c)
             }
-            _ => streams.push(c.rollout),
+            _ => streams.push(StreamChunks::new(c)),
         }
         last = Some((h.actor, h.actor_instance, h.seq));
     }
@@ -140,7 +225,7 @@ pub fn assemble(mut chunks: Vec<ReceivedChunk>) -> Vec<Rollout> {
 
 /// Cuts streams (in order) to exactly `len` steps in all: the tail past it is dropped, so every
 /// iteration trains on rollout_len samples whatever the actor count.
-pub fn trim(mut streams: Vec<Rollout>, len: usize) -> Vec<Rollout> {
+pub fn trim(mut streams: Vec<StreamChunks>, len: usize) -> Vec<StreamChunks> {
     let mut left = len;
     streams.retain_mut(|s| {
         if left == 0 {
@@ -270,23 +355,17 @@ fn serve(
             policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
         }
         let chunks_received = chunks.len() as u64;
-        let steps_collected: usize = chunks.iter().map(|c| c.rollout.len()).sum();
+        let steps_collected: usize = chunks.iter().map(ReceivedChunk::len).sum();
         let mut chunks = chunks;
         let replaced = keys.assign(&mut chunks);
         let streams = trim(assemble(chunks), config.rollout_len);
         let stats: Vec<ObsStats> = streams
             .iter()
-            .map(|s| published.stats(s.policy_version, &learner))
+            .map(|s| published.stats(s.policy_version(), &learner))
             .collect();
         // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
-        let returns: Vec<f64> = streams
-            .iter()
-            .flat_map(|s| s.episode_returns.iter().copied())
-            .collect();
-        let lengths: Vec<u32> = streams
-            .iter()
-            .flat_map(|s| s.episode_lengths.iter().copied())
-            .collect();
+        let (returns, lengths): (Vec<f64>, Vec<u32>) =
+            streams.iter().flat_map(StreamChunks::episodes).unzip();
 
         // 2. Update; the orchestrator decides after each epoch. A signal mid-update discards it:
         // the checkpoint is of the last completed iteration.
@@ -428,7 +507,7 @@ impl StreamKeys {
                     key
                 }
             };
-            c.rollout.actor = key;
+            c.stream = key;
         }
         replaced
     }
@@ -509,7 +588,7 @@ impl Gather {
     fn have(&self) -> usize {
         self.pending
             .get(&self.round)
-            .map_or(0, |cs| cs.iter().map(|c| c.rollout.len()).sum())
+            .map_or(0, |cs| cs.iter().map(ReceivedChunk::len).sum())
     }
 
     /// Gathers until round `round` holds rollout_len steps.
@@ -649,7 +728,7 @@ impl Gather {
     fn rebalance(&mut self, link: &impl LearnerLink, learner: &Learner) -> anyhow::Result<()> {
         let mut contributed: HashMap<u64, u64> = HashMap::new();
         for c in self.pending.get(&self.round).into_iter().flatten() {
-            *contributed.entry(c.header.actor_instance).or_default() += c.rollout.len() as u64;
+            *contributed.entry(c.header.actor_instance).or_default() += c.len() as u64;
         }
         let have = self.have();
         let coming: u64 = self
@@ -742,24 +821,22 @@ fn shutdown(learner: &Learner, ckpt: &checkpoint::Writer) -> anyhow::Result<()> 
 mod tests {
     use super::{ChunkSeqs, Gather, trim};
     use crate::ppo::Learner;
-    use policy::rollout::Rollout;
+    use policy::rollout::{AsStream, Rollout};
     use protocol::config::PpoConfig;
     use protocol::wire::ChunkHeader;
     use transport::ReceivedChunk;
 
     fn chunk(actor: u32, instance: u64, seq: u64, round: u64) -> ReceivedChunk {
-        ReceivedChunk {
-            header: ChunkHeader {
-                actor,
-                actor_instance: instance,
-                learner_instance: 99,
-                policy_version: round,
-                seq,
-                round,
-                ..ChunkHeader::default()
-            },
-            rollout: stream(actor, 8),
-        }
+        let header = ChunkHeader {
+            actor,
+            actor_instance: instance,
+            learner_instance: 99,
+            policy_version: round,
+            seq,
+            round,
+            ..ChunkHeader::default()
+        };
+        ReceivedChunk::of_rollout(&stream(actor, 8), header)
     }
 
     #[test]
@@ -843,7 +920,7 @@ mod tests {
         let mut keys = super::StreamKeys::default();
         let mut round = vec![chunk(0, 10, 0, 0), chunk(1, 11, 0, 0), chunk(0, 10, 1, 0)];
         assert!(keys.assign(&mut round).is_empty());
-        let streams: Vec<u32> = round.iter().map(|c| c.rollout.actor).collect();
+        let streams: Vec<u32> = round.iter().map(|c| c.stream).collect();
         assert_eq!(streams, vec![0, 1, 0], "first processes keep their index");
         // Actor 0 was restarted: its old instance's last chunk, then the new one's.
         let mut round = vec![chunk(0, 10, 2, 1), chunk(0, 12, 0, 1), chunk(1, 11, 1, 1)];
@@ -852,25 +929,128 @@ mod tests {
             vec![0],
             "the old stream is forgotten after"
         );
-        let new_key = round[1].rollout.actor;
+        let new_key = round[1].stream;
         assert!(new_key != 0 && new_key != 1);
-        assert_eq!((round[0].rollout.actor, round[2].rollout.actor), (0, 1));
+        assert_eq!((round[0].stream, round[2].stream), (0, 1));
         let mut again = vec![chunk(0, 12, 1, 2)];
         assert!(keys.assign(&mut again).is_empty());
-        assert_eq!(again[0].rollout.actor, new_key);
+        assert_eq!(again[0].stream, new_key);
+    }
+
+    /// `len` steps of actor `actor` from step `from` on: obs = [t], a truncation every 7th step
+    /// and a termination every 11th, each ending an episode.
+    fn steps(actor: u32, from: usize, len: usize) -> Rollout {
+        let mut r = Rollout::new(actor, 0, 1, 1);
+        for t in from..from + len {
+            let (terminated, truncated) = (t % 11 == 10, t % 7 == 6 && t % 11 != 10);
+            r.obs.push(t as f32);
+            r.actions.push(-(t as f32));
+            r.log_probs.push(0.25);
+            r.rewards.push(t as f32 * 0.5);
+            r.terminated.push(terminated);
+            r.truncated.push(truncated);
+            if truncated {
+                r.final_obs.push(1000.0 + t as f32);
+            }
+            if terminated || truncated {
+                r.episode_returns.push(t as f64);
+                r.episode_lengths.push(t as u32 + 1);
+            }
+        }
+        r.next_obs = vec![(from + len) as f32];
+        r
+    }
+
+    /// What the learner trains on from `s`, owned (the reference's form).
+    fn owned(s: &super::StreamChunks) -> Rollout {
+        let view = s.stream();
+        let mut r = Rollout::new(view.actor, s.policy_version(), 1, 1);
+        for p in &view.parts {
+            r.obs.extend_from_slice(p.obs);
+            r.actions.extend_from_slice(p.actions);
+            r.log_probs.extend_from_slice(p.log_probs);
+            r.rewards.extend_from_slice(p.rewards);
+            r.terminated.extend(p.terminated.to_vec());
+            r.truncated.extend(p.truncated.to_vec());
+            r.final_obs.extend_from_slice(p.final_obs);
+            r.next_obs = p.next_obs.to_vec();
+        }
+        (r.episode_returns, r.episode_lengths) = s.episodes().unzip();
+        r
+    }
+
+    /// Chunks of `lens` steps per actor (in seq order, shuffled across actors as arrival would),
+    /// and each actor's whole stretch built by Rollout::append, the reference.
+    fn round_of(lens: &[&[usize]]) -> (Vec<ReceivedChunk>, Vec<Rollout>) {
+        let (mut chunks, mut whole) = (Vec::new(), Vec::new());
+        for (actor, lens) in lens.iter().enumerate() {
+            let actor = actor as u32;
+            let mut stretch = Rollout::new(actor, 0, 1, 1);
+            let mut from = 0;
+            for (seq, &len) in lens.iter().enumerate() {
+                let piece = steps(actor, from, len);
+                stretch.append(&piece);
+                let header = ChunkHeader {
+                    actor,
+                    actor_instance: 10 + actor as u64,
+                    seq: seq as u64,
+                    ..ChunkHeader::default()
+                };
+                chunks.push(ReceivedChunk::of_rollout(&piece, header));
+                from += len;
+            }
+            whole.push(stretch);
+        }
+        chunks.reverse();
+        (chunks, whole)
+    }
+
+    #[test]
+    fn streams_read_in_place_equal_joined_and_cut_rollouts() {
+        let cases: [(&[&[usize]], usize); 4] = [
+            (&[&[5, 8, 3], &[16]], 24),
+            (&[&[5, 8, 3], &[16]], 32),
+            (&[&[12, 12], &[12, 12], &[12]], 30),
+            (&[&[9], &[4, 4, 4]], 9),
+        ];
+        for (lens, len) in cases {
+            let (chunks, whole) = round_of(lens);
+            let got: Vec<Rollout> = trim(super::assemble(chunks), len)
+                .iter()
+                .map(owned)
+                .collect();
+            let mut left = len;
+            let mut want = Vec::new();
+            for mut r in whole {
+                if left == 0 {
+                    break;
+                }
+                r.truncate(left);
+                left -= r.len();
+                want.push(r);
+            }
+            assert_eq!(got, want, "{lens:?} cut to {len}");
+        }
     }
 
     #[test]
     fn three_actors_shares_are_cut_to_exactly_rollout_len() {
         // rollout_len 1024 over 3 actors: shares of 342 make 1026 steps.
-        let streams = trim(vec![stream(0, 342), stream(1, 342), stream(2, 342)], 1024);
-        let lens: Vec<usize> = streams.iter().map(Rollout::len).collect();
-        assert_eq!(lens, vec![342, 342, 340]);
-        assert_eq!(streams[2].next_obs, vec![340.0]);
-        let streams = trim(vec![stream(0, 600), stream(1, 600), stream(2, 10)], 1024);
-        let lens: Vec<usize> = streams.iter().map(Rollout::len).collect();
-        assert_eq!(lens, vec![600, 424], "a stream past the cut is dropped");
-        let exact = trim(vec![stream(0, 512), stream(1, 512)], 1024);
-        assert_eq!(exact, vec![stream(0, 512), stream(1, 512)]);
+        let lens = |streams: &[super::StreamChunks]| -> Vec<usize> {
+            streams.iter().map(super::StreamChunks::len).collect()
+        };
+        let (chunks, _) = round_of(&[&[342], &[342], &[342]]);
+        let streams = trim(super::assemble(chunks), 1024);
+        assert_eq!(lens(&streams), vec![342, 342, 340]);
+        assert_eq!(streams[2].stream().parts[0].next_obs, &[340.0]);
+        let (chunks, _) = round_of(&[&[600], &[600], &[10]]);
+        let streams = trim(super::assemble(chunks), 1024);
+        assert_eq!(
+            lens(&streams),
+            vec![600, 424],
+            "a stream past the cut is dropped"
+        );
+        let (chunks, _) = round_of(&[&[512], &[512]]);
+        assert_eq!(lens(&trim(super::assemble(chunks), 1024)), vec![512, 512]);
     }
 }

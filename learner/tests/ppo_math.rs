@@ -508,3 +508,61 @@ fn joint_clipping_is_per_network_clipping_when_no_norm_reaches_the_limit_and_dif
     assert_ne!(c.params, d.params, "one norm over both clips otherwise");
     assert!(c.params.iter().all(|p| p.is_finite()));
 }
+
+/// Steps a..b of `r` as a Rollout of their own (what one chunk of it would carry).
+fn piece(r: &policy::rollout::Rollout, a: usize, b: usize) -> policy::rollout::Rollout {
+    let (o, d) = (r.obs_dim, r.act_dim);
+    let trunc_before = |t: usize| r.truncated[..t].iter().filter(|&&x| x).count();
+    let mut p = policy::rollout::Rollout::new(r.actor, r.policy_version, o, d);
+    p.obs = r.obs[a * o..b * o].to_vec();
+    p.actions = r.actions[a * d..b * d].to_vec();
+    p.log_probs = r.log_probs[a..b].to_vec();
+    p.rewards = r.rewards[a..b].to_vec();
+    p.terminated = r.terminated[a..b].to_vec();
+    p.truncated = r.truncated[a..b].to_vec();
+    p.final_obs = r.final_obs[trunc_before(a) * o..trunc_before(b) * o].to_vec();
+    p.next_obs = if b == r.len() {
+        r.next_obs.clone()
+    } else {
+        r.obs[b * o..(b + 1) * o].to_vec()
+    };
+    p
+}
+
+#[test]
+fn streams_read_in_parts_update_exactly_as_joined_rollouts() {
+    use learner::ppo::{KlLimit, Learner};
+    use policy::rollout::{AsStream, Stream};
+    let config = protocol::config::PpoConfig {
+        rollout_len: 80,
+        batch_size: 20,
+        ..Default::default()
+    };
+    let joined = two_streams();
+    // The first stream as three chunks (cuts before and after its termination and truncation),
+    // the second as two.
+    let pieces = [
+        vec![
+            piece(&joined[0], 0, 13),
+            piece(&joined[0], 13, 30),
+            piece(&joined[0], 30, 40),
+        ],
+        vec![piece(&joined[1], 0, 29), piece(&joined[1], 29, 40)],
+    ];
+    let parts: Vec<Stream> = pieces
+        .iter()
+        .map(|ps| Stream {
+            actor: ps[0].actor,
+            parts: ps.iter().map(|p| p.stream().parts[0]).collect(),
+        })
+        .collect();
+    let mut a = Learner::new(&config, 3, 2);
+    let mut b = a.clone();
+    for _ in 0..3 {
+        let sa = a.update(&joined, &mut KlLimit(f64::INFINITY));
+        let sb = b.update(&parts, &mut KlLimit(f64::INFINITY));
+        assert_eq!(sa, sb, "the same figures");
+    }
+    assert_eq!(a.params, b.params, "the same weights");
+    assert_eq!(a.obs_rms, b.obs_rms, "the same observation statistics");
+}

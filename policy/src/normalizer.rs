@@ -32,20 +32,27 @@ impl RunningMeanStd {
 
     /// Merges a batch of rows (`values.len()` a multiple of dim).
     pub fn update(&mut self, values: &[f32]) {
+        self.update_parts(&[values]);
+    }
+
+    /// Merges the rows of `parts`, read in order as one batch (the same figures as
+    /// [`RunningMeanStd::update`] of their concatenation, without concatenating).
+    pub fn update_parts(&mut self, parts: &[&[f32]]) {
         let dim = self.dim();
-        let n = values.len() / dim;
+        let n: usize = parts.iter().map(|p| p.len() / dim).sum();
         if n == 0 {
             return;
         }
+        let rows = || parts.iter().flat_map(|p| p.chunks_exact(dim));
         let mut batch_mean = vec![0.0f64; dim];
-        for row in values.chunks_exact(dim) {
+        for row in rows() {
             for (m, &x) in batch_mean.iter_mut().zip(row) {
                 *m += x as f64;
             }
         }
         batch_mean.iter_mut().for_each(|m| *m /= n as f64);
         let mut batch_var = vec![0.0f64; dim];
-        for row in values.chunks_exact(dim) {
+        for row in rows() {
             for ((v, &x), m) in batch_var.iter_mut().zip(row).zip(&batch_mean) {
                 *v += (x as f64 - m).powi(2);
             }

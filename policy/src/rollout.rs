@@ -90,6 +90,159 @@ impl Rollout {
     }
 }
 
+/// Per-step flags as they are stored: bools in a [`Rollout`], 0.0/1.0 in a chunk's payload.
+#[derive(Debug, Clone, Copy)]
+pub enum Flags<'a> {
+    Bools(&'a [bool]),
+    Floats(&'a [f32]),
+}
+
+impl<'a> Flags<'a> {
+    pub fn len(&self) -> usize {
+        match self {
+            Flags::Bools(b) => b.len(),
+            Flags::Floats(f) => f.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn get(&self, t: usize) -> bool {
+        match self {
+            Flags::Bools(b) => b[t],
+            Flags::Floats(f) => f[t] != 0.0,
+        }
+    }
+
+    /// The first `len` flags.
+    fn prefix(self, len: usize) -> Flags<'a> {
+        match self {
+            Flags::Bools(b) => Flags::Bools(&b[..len]),
+            Flags::Floats(f) => Flags::Floats(&f[..len]),
+        }
+    }
+
+    pub fn to_vec(&self) -> Vec<bool> {
+        (0..self.len()).map(|t| self.get(t)).collect()
+    }
+}
+
+/// A borrowed stretch of one environment's steps, wherever it lives: a [`Rollout`], or a
+/// received chunk still in the shared-memory sample it arrived in. The fields mean what
+/// [`Rollout`]'s do.
+#[derive(Debug, Clone, Copy)]
+pub struct Steps<'a> {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: &'a [f32],
+    pub actions: &'a [f32],
+    pub log_probs: &'a [f32],
+    pub rewards: &'a [f32],
+    pub terminated: Flags<'a>,
+    pub truncated: Flags<'a>,
+    pub final_obs: &'a [f32],
+    pub next_obs: &'a [f32],
+}
+
+impl<'a> Steps<'a> {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Episode ends (terminations or truncations) among the first `len` steps.
+    pub fn ends_before(&self, len: usize) -> usize {
+        (0..len)
+            .filter(|&t| self.terminated.get(t) || self.truncated.get(t))
+            .count()
+    }
+
+    /// The first `len` steps (all when it has no more), as [`Rollout::truncate`] cuts: the
+    /// bootstrap of the new cut is the observation before step `len`.
+    pub fn prefix(self, len: usize) -> Steps<'a> {
+        if len >= self.len() {
+            return self;
+        }
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let truncations = (0..len).filter(|&t| self.truncated.get(t)).count();
+        Steps {
+            obs: &self.obs[..len * o],
+            actions: &self.actions[..len * a],
+            log_probs: &self.log_probs[..len],
+            rewards: &self.rewards[..len],
+            terminated: self.terminated.prefix(len),
+            truncated: self.truncated.prefix(len),
+            final_obs: &self.final_obs[..truncations * o],
+            next_obs: &self.obs[len * o..(len + 1) * o],
+            ..self
+        }
+    }
+}
+
+/// One environment stream as the learner trains on it: consecutive stretches (each continuing
+/// the one before), read in order as one. `actor` is its reward-scaling stream.
+#[derive(Debug, Clone)]
+pub struct Stream<'a> {
+    pub actor: u32,
+    pub parts: Vec<Steps<'a>>,
+}
+
+impl Stream<'_> {
+    pub fn len(&self) -> usize {
+        self.parts.iter().map(Steps::len).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The bootstrap observations in order: every part's final observations, then the last
+    /// part's next_obs (the ones between parts are the next part's first observation).
+    pub fn bootstraps(&self) -> impl Iterator<Item = &[f32]> + '_ {
+        let last = self.parts.last().map_or(&[][..], |p| p.next_obs);
+        self.parts
+            .iter()
+            .flat_map(|p| p.final_obs.chunks_exact(p.obs_dim))
+            .chain(last.chunks_exact(self.parts.first().map_or(1, |p| p.obs_dim)))
+    }
+}
+
+/// What the learner can train on: anything that reads as one [`Stream`].
+pub trait AsStream {
+    fn stream(&self) -> Stream<'_>;
+}
+
+impl AsStream for Stream<'_> {
+    fn stream(&self) -> Stream<'_> {
+        self.clone()
+    }
+}
+
+impl AsStream for Rollout {
+    fn stream(&self) -> Stream<'_> {
+        Stream {
+            actor: self.actor,
+            parts: vec![Steps {
+                obs_dim: self.obs_dim,
+                act_dim: self.act_dim,
+                obs: &self.obs,
+                actions: &self.actions,
+                log_probs: &self.log_probs,
+                rewards: &self.rewards,
+                terminated: Flags::Bools(&self.terminated),
+                truncated: Flags::Bools(&self.truncated),
+                final_obs: &self.final_obs,
+                next_obs: &self.next_obs,
+            }],
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::Rollout;

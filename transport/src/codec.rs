@@ -9,7 +9,7 @@ use std::mem::MaybeUninit;
 use policy::layout::{PolicyLayout, Widths};
 use policy::mlp::Activation;
 use policy::normalizer::ObsStats;
-use policy::rollout::Rollout;
+use policy::rollout::{Flags, Rollout, Steps};
 use policy::snapshot::PolicySnapshot;
 use protocol::PROTOCOL_VERSION;
 use protocol::wire::{ChunkHeader, ChunkLayout, WeightsHeader, build_id};
@@ -43,11 +43,120 @@ pub struct ChunkRules {
     pub max_steps: usize,
 }
 
-/// A chunk as received: its header and the rollout it carries.
-#[derive(Debug, Clone)]
+/// Where a received chunk's floats are: still in the shared-memory sample they arrived in (held
+/// until the chunk is dropped), or an owned copy.
+pub trait ChunkPayload {
+    fn floats(&self) -> &[f32];
+}
+
+impl ChunkPayload for Vec<f32> {
+    fn floats(&self) -> &[f32] {
+        self
+    }
+}
+
+/// A chunk that passed every check of [`check_chunk`], read in place: the learner builds its
+/// batch from these without another copy.
 pub struct ReceivedChunk {
     pub header: ChunkHeader,
-    pub rollout: Rollout,
+    /// The reward-scaling stream it continues: its actor index unless the learner assigns
+    /// another (a restarted actor's stream is a new one).
+    pub stream: u32,
+    obs_dim: usize,
+    act_dim: usize,
+    layout: ChunkLayout,
+    payload: Box<dyn ChunkPayload>,
+}
+
+impl std::fmt::Debug for ReceivedChunk {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReceivedChunk")
+            .field("header", &self.header)
+            .field("stream", &self.stream)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ReceivedChunk {
+    /// `payload` must have passed [`check_chunk`] with header `h`.
+    fn checked(h: &ChunkHeader, payload: Box<dyn ChunkPayload>) -> ReceivedChunk {
+        ReceivedChunk {
+            header: *h,
+            stream: h.actor,
+            obs_dim: h.obs_dim as usize,
+            act_dim: h.act_dim as usize,
+            layout: ChunkLayout::of(h),
+            payload,
+        }
+    }
+
+    /// `r` as a chunk with `header`'s routing fields, as a local peer would have sent it (tests,
+    /// benchmarks: no checks).
+    pub fn of_rollout(r: &Rollout, header: ChunkHeader) -> ReceivedChunk {
+        let (h, payload) = encode_chunk(r, header);
+        let mut c = ReceivedChunk::checked(&h, Box::new(payload));
+        c.stream = r.actor;
+        c
+    }
+
+    /// Its steps.
+    pub fn len(&self) -> usize {
+        self.header.steps as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Its steps, borrowed from the payload.
+    pub fn steps(&self) -> Steps<'_> {
+        let (p, l) = (self.payload.floats(), &self.layout);
+        Steps {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            obs: &p[l.obs..l.actions],
+            actions: &p[l.actions..l.log_probs],
+            log_probs: &p[l.log_probs..l.rewards],
+            rewards: &p[l.rewards..l.terminated],
+            terminated: Flags::Floats(&p[l.terminated..l.truncated]),
+            truncated: Flags::Floats(&p[l.truncated..l.final_obs]),
+            final_obs: &p[l.final_obs..l.next_obs],
+            next_obs: &p[l.next_obs..l.episode_returns],
+        }
+    }
+
+    /// Return and length of the episodes that finished inside it, in step order.
+    pub fn episodes(&self) -> impl Iterator<Item = (f64, u32)> + '_ {
+        let (p, l) = (self.payload.floats(), &self.layout);
+        let returns = &p[l.episode_returns..l.episode_lengths];
+        let lengths = &p[l.episode_lengths..l.len];
+        returns
+            .iter()
+            .zip(lengths)
+            .map(|(&r, &n)| (r as f64, n as u32))
+    }
+
+    /// An owned copy, as the actor had it (tests, tools).
+    pub fn to_rollout(&self) -> Rollout {
+        let s = self.steps();
+        let (episode_returns, episode_lengths) = self.episodes().unzip();
+        Rollout {
+            actor: self.stream,
+            policy_version: self.header.policy_version,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            obs: s.obs.to_vec(),
+            actions: s.actions.to_vec(),
+            log_probs: s.log_probs.to_vec(),
+            rewards: s.rewards.to_vec(),
+            terminated: s.terminated.to_vec(),
+            truncated: s.truncated.to_vec(),
+            final_obs: s.final_obs.to_vec(),
+            next_obs: s.next_obs.to_vec(),
+            episode_returns,
+            episode_lengths,
+        }
+    }
 }
 
 /// Why a chunk was not accepted.
@@ -185,12 +294,36 @@ pub fn encode_chunk(r: &Rollout, header: ChunkHeader) -> (ChunkHeader, Vec<f32>)
     (h, owned(l.len, |p| write_chunk(r, &l, p)))
 }
 
-/// Checks a received chunk completely, then unpacks it.
+/// Checks a received chunk completely, then takes it in as an owned copy (a sample that must be
+/// released at once, tests).
 pub fn decode_chunk(
     h: &ChunkHeader,
     payload: &[f32],
     rules: &ChunkRules,
 ) -> Result<ReceivedChunk, ChunkRejection> {
+    check_chunk(h, payload, rules)?;
+    Ok(ReceivedChunk::checked(h, Box::new(payload.to_vec())))
+}
+
+/// Checks a received chunk completely, then takes it in where it is: `payload` (a held sample)
+/// is read in place from then on.
+pub fn accept_chunk(
+    h: &ChunkHeader,
+    payload: Box<dyn ChunkPayload>,
+    rules: &ChunkRules,
+) -> Result<ReceivedChunk, ChunkRejection> {
+    check_chunk(h, payload.floats(), rules)?;
+    Ok(ReceivedChunk::checked(h, payload))
+}
+
+/// Everything a buggy or hostile peer could get wrong in a chunk, checked before any of it is
+/// used: version and build, dimensions, counts, payload length, finiteness, flags, episode
+/// lengths.
+pub fn check_chunk(
+    h: &ChunkHeader,
+    payload: &[f32],
+    rules: &ChunkRules,
+) -> Result<(), ChunkRejection> {
     use ChunkRejection::{Malformed, NonFinite};
     check_peer(h.protocol_version, h.build_id).map_err(ChunkRejection::Incompatible)?;
     let layout = &rules.layout;
@@ -232,26 +365,21 @@ pub fn decode_chunk(
     if let Some(i) = first_non_finite(payload) {
         return Err(NonFinite(format!("payload[{i}] = {}", payload[i])));
     }
-    let flags = |at: usize| -> Result<Vec<bool>, ChunkRejection> {
-        payload[at..at + t]
-            .iter()
-            .map(|&x| match x {
-                0.0 => Ok(false),
-                1.0 => Ok(true),
-                _ => Err(Malformed(format!("a flag of {x}, not 0 or 1"))),
-            })
-            .collect()
-    };
-    let terminated = flags(l.terminated)?;
-    let truncated = flags(l.truncated)?;
-    let trunc = truncated.iter().filter(|&&x| x).count();
+    let flags = &payload[l.terminated..l.final_obs];
+    if let Some(&x) = flags.iter().find(|&&x| x != 0.0 && x != 1.0) {
+        return Err(Malformed(format!("a flag of {x}, not 0 or 1")));
+    }
+    let (terminated, truncated) = flags.split_at(t);
+    let trunc = truncated.iter().filter(|&&x| x == 1.0).count();
     if trunc != h.truncations as usize {
         return Err(Malformed(format!(
             "{trunc} truncated steps, header says {}",
             h.truncations
         )));
     }
-    let ends = (0..t).filter(|&i| terminated[i] || truncated[i]).count();
+    let ends = (0..t)
+        .filter(|&i| terminated[i] == 1.0 || truncated[i] == 1.0)
+        .count();
     if ends != h.episodes as usize {
         return Err(Malformed(format!(
             "{ends} episode ends, header says {} episodes",
@@ -265,29 +393,7 @@ pub fn decode_chunk(
     {
         return Err(Malformed(format!("an episode length of {n}")));
     }
-    let rollout = Rollout {
-        actor: h.actor,
-        policy_version: h.policy_version,
-        obs_dim: layout.obs_dim,
-        act_dim: layout.act_dim,
-        obs: payload[l.obs..l.actions].to_vec(),
-        actions: payload[l.actions..l.log_probs].to_vec(),
-        log_probs: payload[l.log_probs..l.rewards].to_vec(),
-        rewards: payload[l.rewards..l.terminated].to_vec(),
-        terminated,
-        truncated,
-        final_obs: payload[l.final_obs..l.next_obs].to_vec(),
-        next_obs: payload[l.next_obs..l.episode_returns].to_vec(),
-        episode_returns: payload[l.episode_returns..l.episode_lengths]
-            .iter()
-            .map(|&r| r as f64)
-            .collect(),
-        episode_lengths: lengths.iter().map(|&n| n as u32).collect(),
-    };
-    Ok(ReceivedChunk {
-        header: *h,
-        rollout,
-    })
+    Ok(())
 }
 
 /// Weights as an actor receives them.
@@ -447,7 +553,7 @@ mod tests {
         let (h, payload) = encode_chunk(&r, header());
         assert_eq!((h.steps, h.truncations, h.episodes), (5, 1, 2));
         let got = decode_chunk(&h, &payload, &RULES).expect("valid");
-        assert_eq!(got.rollout, r);
+        assert_eq!(got.to_rollout(), r);
         assert_eq!(got.header, h);
     }
 

@@ -10,8 +10,12 @@
 //! before every weights delivery, so an actor that holds weights is known to the learner's
 //! subscriber before it sends its first chunk.
 
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
@@ -217,7 +221,9 @@ impl Services {
                 .max_subscribers(2)
                 .max_nodes(nodes)
                 .subscriber_max_buffer_size(limits.chunk_buffer)
-                .subscriber_max_borrowed_samples(2)
+                // The learner reads a round's chunks in place until its update: it may hold
+                // every chunk an actor has in flight.
+                .subscriber_max_borrowed_samples(limits.chunk_buffer)
                 .history_size(0)
                 .enable_safe_overflow(false)
                 .create()
@@ -389,6 +395,7 @@ impl Control for ClientPorts {
 pub struct LearnerPorts {
     control: ClientPorts,
     chunks: ChunkSubscriber,
+    held: Held,
     weights: WeightsPublisher,
     notify_actors: iceoryx2::port::notifier::Notifier<Svc>,
     /// This learner process; every snapshot it sends carries it.
@@ -402,9 +409,11 @@ impl LearnerPorts {
         let chunks = s.chunk_subscriber()?;
         let weights = s.weights_publisher()?;
         let notify_actors = s.actor_wake.notifier_builder().create().map_err(iox)?;
+        let held = Held::new(s.chunks.static_config().subscriber_max_borrowed_samples());
         Ok(LearnerPorts {
             control,
             chunks,
+            held,
             weights,
             notify_actors,
             instance,
@@ -461,11 +470,11 @@ impl LearnerLink for LearnerPorts {
     ) -> Result<Vec<Result<ReceivedChunk, ChunkRejection>>, TransportError> {
         let mut out = Vec::new();
         while let Some(sample) = self.chunks.receive().map_err(iox)? {
-            out.push(codec::decode_chunk(
-                sample.user_header(),
-                sample.payload(),
-                rules,
-            ));
+            let header = *sample.user_header();
+            out.push(match self.held.take(sample) {
+                Ok(held) => codec::accept_chunk(&header, Box::new(held), rules),
+                Err(sample) => codec::decode_chunk(&header, sample.payload(), rules),
+            });
         }
         Ok(out)
     }
@@ -475,6 +484,68 @@ impl LearnerLink for LearnerPorts {
         self.chunks.update_connections().map_err(iox)?;
         self.weights.update_connections().map_err(iox)?;
         Ok(())
+    }
+}
+
+type ChunkSample = iceoryx2::sample::Sample<Svc, [f32], ChunkHeader>;
+
+/// The chunk samples the learner holds, per publisher. A round's chunks are read in place until
+/// its update has built the batch (the one copy), but iceoryx2 stops delivering a publisher's
+/// samples once `limit` of them are borrowed: one short of that, a chunk is copied out and its
+/// sample released instead, so receiving never stalls.
+#[derive(Clone)]
+struct Held {
+    limit: usize,
+    count: Rc<RefCell<HashMap<UniquePublisherId, usize>>>,
+}
+
+impl Held {
+    fn new(limit: usize) -> Held {
+        Held {
+            limit,
+            count: Rc::default(),
+        }
+    }
+
+    /// `sample` to hold, or back when its publisher has as many held as may be.
+    fn take(&self, sample: ChunkSample) -> Result<HeldSample, ChunkSample> {
+        let origin = sample.origin();
+        let mut count = self.count.borrow_mut();
+        let n = count.entry(origin).or_default();
+        if *n + 1 >= self.limit {
+            return Err(sample);
+        }
+        *n += 1;
+        Ok(HeldSample {
+            sample,
+            origin,
+            held: self.clone(),
+        })
+    }
+}
+
+/// A chunk's sample while the learner reads it; dropping it releases the sample.
+struct HeldSample {
+    sample: ChunkSample,
+    origin: UniquePublisherId,
+    held: Held,
+}
+
+impl codec::ChunkPayload for HeldSample {
+    fn floats(&self) -> &[f32] {
+        self.sample.payload()
+    }
+}
+
+impl Drop for HeldSample {
+    fn drop(&mut self) {
+        let mut count = self.held.count.borrow_mut();
+        if let Some(n) = count.get_mut(&self.origin) {
+            *n -= 1;
+            if *n == 0 {
+                count.remove(&self.origin);
+            }
+        }
     }
 }
 

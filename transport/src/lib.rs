@@ -70,7 +70,8 @@ pub enum Beat {
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
     pub max_actors: usize,
-    /// Chunks one actor may have in flight: two rounds of its largest share.
+    /// Chunks one actor may have in flight: two rounds of its largest share. The learner's
+    /// subscriber buffers this many per actor, and may hold as many (read in place).
     pub chunk_buffer: usize,
     /// Expected floats of one chunk (the publisher grows past it by powers of two).
     pub chunk_floats: usize,
@@ -89,9 +90,10 @@ impl Limits {
         }
     }
 
-    /// Shared memory one actor's chunk publisher preallocates, in bytes (one subscriber).
+    /// Shared memory one actor's chunk publisher preallocates, in bytes (one subscriber: its
+    /// buffer and what it may hold, and one sample on loan).
     pub fn chunk_bytes_per_actor(&self) -> usize {
-        let samples = self.chunk_buffer + 2 + 1;
+        let samples = 2 * self.chunk_buffer + 1;
         samples * (self.chunk_floats * 4).next_power_of_two()
     }
 }
