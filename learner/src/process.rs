@@ -640,15 +640,18 @@ impl Gather {
             {
                 return Ok(g);
             }
-            if last_chunk.elapsed() > Duration::from_secs(5) {
-                // No chunk for 5 s though every member is live: ask them all for the rest.
+            if last_chunk.elapsed() > self.lease {
+                // No chunk for a whole lease though every member renewed its own: ask them all
+                // for the rest. A lease, not less: raising shares changes what the round holds,
+                // so on a busy machine it must take as long as an eviction would (lease_s).
                 let have = self.have();
                 self.share += quota(self.rollout_len - have, self.members.len());
                 tracing::warn!(
                     round = self.round,
                     have,
                     share = self.share,
-                    "round stalled for 5 s; raising each actor's share"
+                    "round stalled for a lease ({:.1} s); raising each actor's share",
+                    self.lease.as_secs_f64()
                 );
                 link.publish_weights(&learner.snapshot(), self.round, self.share)?;
                 last_chunk = Instant::now();

@@ -224,6 +224,7 @@ pub struct PpoConfig {
     pub max_actors: usize,
     /// Seconds a peer (actor or learner) may show no sign of life (heartbeat, epoch or iteration
     /// report) before the orchestrator evicts it; spawned ones are then killed and restarted.
+    /// Also how long a round may get no chunk before the learner raises every actor's share.
     pub lease_s: f64,
     /// Record one deterministic evaluation episode every this many iterations into
     /// `<run dir>/videos/` (the policy as `iter-NNNNNN.safetensors`, the video as `.mp4`); 0 = never.
