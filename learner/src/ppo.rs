@@ -376,9 +376,10 @@ impl Learner {
         obs_stats: &[ObsStats],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
-        let total = rollouts.iter().map(|r| r.stream().len()).sum();
+        let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
+        let total = streams.iter().map(Stream::len).sum();
         let orders = self.minibatch_orders(total);
-        self.update_in_order(rollouts, obs_stats, &orders, gate)
+        self.update_streams(&streams, obs_stats, &orders, gate)
     }
 
     /// [`Learner::update_with`] with the minibatch order of each epoch given (a permutation of
@@ -391,13 +392,23 @@ impl Learner {
         orders: &[Vec<usize>],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
+        let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
+        self.update_streams(&streams, obs_stats, orders, gate)
+    }
+
+    fn update_streams(
+        &mut self,
+        streams: &[Stream],
+        obs_stats: &[ObsStats],
+        orders: &[Vec<usize>],
+        gate: &mut dyn EpochGate,
+    ) -> UpdateStats {
         assert_eq!(
-            rollouts.len(),
+            streams.len(),
             obs_stats.len(),
             "one set of statistics per rollout"
         );
-        let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
-        let batch = self.prepare(&streams, obs_stats);
+        let batch = self.prepare(streams, obs_stats);
         let total = batch.len();
         assert!(
             orders.len() == self.config.n_updates_per_iteration
@@ -405,7 +416,7 @@ impl Learner {
             "one permutation of the {total} samples per epoch"
         );
         let stats = self.run_epochs(&batch, orders, gate);
-        self.finish(&streams);
+        self.finish(streams);
         stats
     }
 

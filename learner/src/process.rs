@@ -982,8 +982,47 @@ mod tests {
         r
     }
 
+    /// The reference join: `next`, which continues `r`, appended to it, owned.
+    fn append(r: &mut Rollout, next: &Rollout) {
+        r.obs.extend_from_slice(&next.obs);
+        r.actions.extend_from_slice(&next.actions);
+        r.log_probs.extend_from_slice(&next.log_probs);
+        r.rewards.extend_from_slice(&next.rewards);
+        r.terminated.extend_from_slice(&next.terminated);
+        r.truncated.extend_from_slice(&next.truncated);
+        r.final_obs.extend_from_slice(&next.final_obs);
+        r.next_obs.clone_from(&next.next_obs);
+        r.episode_returns.extend_from_slice(&next.episode_returns);
+        r.episode_lengths.extend_from_slice(&next.episode_lengths);
+        r.policy_version = r.policy_version.min(next.policy_version);
+    }
+
+    /// The reference cut: the first `len` steps of `r`, owned; the bootstrap of the cut is the
+    /// observation before step `len`, and only the final observations and episodes of the kept
+    /// steps stay.
+    fn truncate(r: &mut Rollout, len: usize) {
+        if len >= r.len() {
+            return;
+        }
+        let (o, a) = (r.obs_dim, r.act_dim);
+        r.next_obs = r.obs[len * o..(len + 1) * o].to_vec();
+        r.obs.truncate(len * o);
+        r.actions.truncate(len * a);
+        r.log_probs.truncate(len);
+        r.rewards.truncate(len);
+        r.terminated.truncate(len);
+        r.truncated.truncate(len);
+        let truncations = r.truncated.iter().filter(|&&t| t).count();
+        r.final_obs.truncate(truncations * o);
+        let ends = (0..len)
+            .filter(|&t| r.terminated[t] || r.truncated[t])
+            .count();
+        r.episode_returns.truncate(ends);
+        r.episode_lengths.truncate(ends);
+    }
+
     /// Chunks of `lens` steps per actor (in seq order, shuffled across actors as arrival would),
-    /// and each actor's whole stretch built by Rollout::append, the reference.
+    /// and each actor's whole stretch joined by [`append`], the reference.
     fn round_of(lens: &[&[usize]]) -> (Vec<ReceivedChunk>, Vec<Rollout>) {
         let (mut chunks, mut whole) = (Vec::new(), Vec::new());
         for (actor, lens) in lens.iter().enumerate() {
@@ -992,7 +1031,7 @@ mod tests {
             let mut from = 0;
             for (seq, &len) in lens.iter().enumerate() {
                 let piece = steps(actor, from, len);
-                stretch.append(&piece);
+                append(&mut stretch, &piece);
                 let header = ChunkHeader {
                     actor,
                     actor_instance: 10 + actor as u64,
@@ -1028,7 +1067,7 @@ mod tests {
                 if left == 0 {
                     break;
                 }
-                r.truncate(left);
+                truncate(&mut r, left);
                 left -= r.len();
                 want.push(r);
             }

@@ -46,52 +46,10 @@ impl Rollout {
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }
-
-    /// Appends `next`, which must continue this stretch (same environment, starting where this
-    /// one's next_obs left off).
-    pub fn append(&mut self, next: &Rollout) {
-        self.obs.extend_from_slice(&next.obs);
-        self.actions.extend_from_slice(&next.actions);
-        self.log_probs.extend_from_slice(&next.log_probs);
-        self.rewards.extend_from_slice(&next.rewards);
-        self.terminated.extend_from_slice(&next.terminated);
-        self.truncated.extend_from_slice(&next.truncated);
-        self.final_obs.extend_from_slice(&next.final_obs);
-        self.next_obs.clone_from(&next.next_obs);
-        self.episode_returns
-            .extend_from_slice(&next.episode_returns);
-        self.episode_lengths
-            .extend_from_slice(&next.episode_lengths);
-        self.policy_version = self.policy_version.min(next.policy_version);
-    }
-
-    /// Keeps the first `len` steps (no-op when it has no more): the bootstrap of the new cut is
-    /// the observation before step `len`, and only the final observations and episodes of the
-    /// kept steps stay.
-    pub fn truncate(&mut self, len: usize) {
-        if len >= self.len() {
-            return;
-        }
-        let (o, a) = (self.obs_dim, self.act_dim);
-        self.next_obs = self.obs[len * o..(len + 1) * o].to_vec();
-        self.obs.truncate(len * o);
-        self.actions.truncate(len * a);
-        self.log_probs.truncate(len);
-        self.rewards.truncate(len);
-        self.terminated.truncate(len);
-        self.truncated.truncate(len);
-        let truncations = self.truncated.iter().filter(|&&t| t).count();
-        self.final_obs.truncate(truncations * o);
-        let ends = (0..len)
-            .filter(|&t| self.terminated[t] || self.truncated[t])
-            .count();
-        self.episode_returns.truncate(ends);
-        self.episode_lengths.truncate(ends);
-    }
 }
 
 /// Per-step flags as they are stored: bools in a [`Rollout`], 0.0/1.0 in a chunk's payload.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Flags<'a> {
     Bools(&'a [bool]),
     Floats(&'a [f32]),
@@ -132,7 +90,7 @@ impl<'a> Flags<'a> {
 /// A borrowed stretch of one environment's steps, wherever it lives: a [`Rollout`], or a
 /// received chunk still in the shared-memory sample it arrived in. The fields mean what
 /// [`Rollout`]'s do.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Steps<'a> {
     pub obs_dim: usize,
     pub act_dim: usize,
@@ -162,8 +120,9 @@ impl<'a> Steps<'a> {
             .count()
     }
 
-    /// The first `len` steps (all when it has no more), as [`Rollout::truncate`] cuts: the
-    /// bootstrap of the new cut is the observation before step `len`.
+    /// The first `len` steps (all when it has no more): the bootstrap of the new cut is the
+    /// observation before step `len`, and only the final observations of the kept steps stay
+    /// (their episodes are the first [`Steps::ends_before`]`(len)`).
     pub fn prefix(self, len: usize) -> Steps<'a> {
         if len >= self.len() {
             return self;
@@ -204,11 +163,11 @@ impl Stream<'_> {
     /// The bootstrap observations in order: every part's final observations, then the last
     /// part's next_obs (the ones between parts are the next part's first observation).
     pub fn bootstraps(&self) -> impl Iterator<Item = &[f32]> + '_ {
-        let last = self.parts.last().map_or(&[][..], |p| p.next_obs);
+        let last = self.parts.last().into_iter();
         self.parts
             .iter()
             .flat_map(|p| p.final_obs.chunks_exact(p.obs_dim))
-            .chain(last.chunks_exact(self.parts.first().map_or(1, |p| p.obs_dim)))
+            .chain(last.flat_map(|p| p.next_obs.chunks_exact(p.obs_dim)))
     }
 }
 
@@ -245,7 +204,7 @@ impl AsStream for Rollout {
 
 #[cfg(test)]
 mod tests {
-    use super::Rollout;
+    use super::{AsStream, Rollout};
 
     /// Steps 0..6 of one environment, obs = [t], with a truncation at 1 and a termination at 3.
     fn six_steps() -> Rollout {
@@ -266,26 +225,21 @@ mod tests {
     }
 
     #[test]
-    fn truncating_keeps_what_belongs_to_the_kept_steps() {
-        let mut r = six_steps();
-        r.truncate(3);
-        assert_eq!(r.obs, vec![0.0, 1.0, 2.0]);
+    fn a_prefix_keeps_what_belongs_to_the_kept_steps() {
+        let r = six_steps();
+        let whole = r.stream().parts[0];
+        let s = whole.prefix(3);
+        assert_eq!(s.obs, &[0.0, 1.0, 2.0]);
         assert_eq!(
-            r.next_obs,
-            vec![3.0],
+            s.next_obs,
+            &[3.0],
             "the cut bootstraps from the next step's obs"
         );
-        assert_eq!(r.final_obs, vec![10.0], "the truncation at step 1 is kept");
-        assert_eq!(r.episode_returns.len(), 1);
-        let mut r = six_steps();
-        r.truncate(1);
-        assert!(r.final_obs.is_empty() && r.episode_returns.is_empty());
-        let mut r = six_steps();
-        r.truncate(4);
-        assert_eq!((r.episode_returns.len(), r.episode_lengths.len()), (2, 2));
-        let whole = six_steps();
-        let mut r = whole.clone();
-        r.truncate(6);
-        assert_eq!(r, whole);
+        assert_eq!(s.final_obs, &[10.0], "the truncation at step 1 is kept");
+        assert_eq!(whole.ends_before(3), 1);
+        let s = whole.prefix(1);
+        assert!(s.final_obs.is_empty() && whole.ends_before(1) == 0);
+        assert_eq!(whole.ends_before(4), 2);
+        assert_eq!(whole.prefix(6), whole);
     }
 }

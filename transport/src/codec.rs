@@ -62,8 +62,6 @@ pub struct ReceivedChunk {
     /// The reward-scaling stream it continues: its actor index unless the learner assigns
     /// another (a restarted actor's stream is a new one).
     pub stream: u32,
-    obs_dim: usize,
-    act_dim: usize,
     layout: ChunkLayout,
     payload: Box<dyn ChunkPayload>,
 }
@@ -83,8 +81,6 @@ impl ReceivedChunk {
         ReceivedChunk {
             header: *h,
             stream: h.actor,
-            obs_dim: h.obs_dim as usize,
-            act_dim: h.act_dim as usize,
             layout: ChunkLayout::of(h),
             payload,
         }
@@ -112,8 +108,8 @@ impl ReceivedChunk {
     pub fn steps(&self) -> Steps<'_> {
         let (p, l) = (self.payload.floats(), &self.layout);
         Steps {
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
+            obs_dim: self.header.obs_dim as usize,
+            act_dim: self.header.act_dim as usize,
             obs: &p[l.obs..l.actions],
             actions: &p[l.actions..l.log_probs],
             log_probs: &p[l.log_probs..l.rewards],
@@ -143,8 +139,8 @@ impl ReceivedChunk {
         Rollout {
             actor: self.stream,
             policy_version: self.header.policy_version,
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
+            obs_dim: s.obs_dim,
+            act_dim: s.act_dim,
             obs: s.obs.to_vec(),
             actions: s.actions.to_vec(),
             log_probs: s.log_probs.to_vec(),
