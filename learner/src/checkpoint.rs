@@ -15,7 +15,10 @@ use crate::adam::Adam;
 use crate::ppo::Learner;
 use crate::reward_scale::RewardScaler;
 
-const MAGIC: &[u8; 8] = b"PPOCKPT1";
+/// Version 2 appends the return statistics (normalize_value) after the version-1 body, so a
+/// version-1 checkpoint still loads (with fresh return statistics: its runs could not use them).
+const MAGIC: &[u8; 8] = b"PPOCKPT2";
+const MAGIC_V1: &[u8; 8] = b"PPOCKPT1";
 
 /// The stored form: the configuration as TOML (it has optional keys, which bincode cannot skip).
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -67,7 +70,16 @@ pub fn path_in(run_dir: &Path) -> PathBuf {
 }
 
 /// The checkpoint file's bytes: magic, body length, body checksum, body.
-fn encode(l: Learner) -> Vec<u8> {
+fn encode(mut l: Learner) -> Vec<u8> {
+    let return_rms = std::mem::replace(&mut l.return_rms, RunningMeanStd::new(1));
+    let mut body = version1_body(l);
+    bincode::serde::encode_into_std_write(&return_rms, &mut body, bincode::config::standard())
+        .expect("return statistics encode");
+    framed(MAGIC, &body)
+}
+
+/// The body of a version-1 checkpoint: everything but the return statistics.
+fn version1_body(l: Learner) -> Vec<u8> {
     let stored = Stored {
         config_toml: l.config.to_toml(),
         layout: StoredLayout {
@@ -83,13 +95,17 @@ fn encode(l: Learner) -> Vec<u8> {
         iteration: l.iteration,
         global_step: l.global_step,
     };
-    let body = bincode::serde::encode_to_vec(&stored, bincode::config::standard())
-        .expect("learner state encodes");
+    bincode::serde::encode_to_vec(&stored, bincode::config::standard())
+        .expect("learner state encodes")
+}
+
+/// Magic, body length, body checksum, body.
+fn framed(magic: &[u8; 8], body: &[u8]) -> Vec<u8> {
     let mut file = Vec::with_capacity(24 + body.len());
-    file.extend_from_slice(MAGIC);
+    file.extend_from_slice(magic);
     file.extend_from_slice(&(body.len() as u64).to_le_bytes());
-    file.extend_from_slice(&protocol::wire::fnv1a(&body).to_le_bytes());
-    file.extend_from_slice(&body);
+    file.extend_from_slice(&protocol::wire::fnv1a(body).to_le_bytes());
+    file.extend_from_slice(body);
     file
 }
 
@@ -236,7 +252,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         path: path.to_path_buf(),
         why: why.to_string(),
     };
-    if bytes.len() < 24 || &bytes[..8] != MAGIC {
+    if bytes.len() < 24 || (&bytes[..8] != MAGIC && &bytes[..8] != MAGIC_V1) {
         return Err(corrupt("no checkpoint header"));
     }
     let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
@@ -251,9 +267,16 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     if protocol::wire::fnv1a(body) != sum {
         return Err(corrupt("checksum mismatch"));
     }
-    let (s, _): (Stored, usize) =
+    let (s, used): (Stored, usize) =
         bincode::serde::decode_from_slice(body, bincode::config::standard())
             .map_err(|e| corrupt(&e.to_string()))?;
+    let return_rms = if &bytes[..8] == MAGIC_V1 {
+        RunningMeanStd::new(1)
+    } else {
+        bincode::serde::decode_from_slice(&body[used..], bincode::config::standard())
+            .map_err(|e| corrupt(&e.to_string()))?
+            .0
+    };
     let config = PpoConfig::from_toml(&s.config_toml)
         .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
     let layout = transport::run_layout(&config, s.layout.obs_dim, s.layout.act_dim)
@@ -262,6 +285,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         || s.params.len() != layout.param_count()
         || s.adam.m.len() != s.params.len()
         || s.obs_rms.dim() != layout.obs_dim
+        || return_rms.dim() != 1
     {
         return Err(corrupt("sizes do not match its layout"));
     }
@@ -272,6 +296,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         adam: s.adam,
         obs_rms: s.obs_rms,
         reward_scaler: s.reward_scaler,
+        return_rms,
         rng: s.rng,
         iteration: s.iteration,
         global_step: s.global_step,
@@ -351,7 +376,7 @@ pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::
 
 #[cfg(test)]
 mod tests {
-    use super::{CheckpointError, Writer, load, path_in};
+    use super::{CheckpointError, MAGIC_V1, Writer, framed, load, path_in, version1_body};
     use crate::ppo::Learner;
     use protocol::config::PpoConfig;
 
@@ -377,6 +402,22 @@ mod tests {
         writer.save(&learner_at(21)).expect("written");
         assert_eq!(load(&path).expect("loads").iteration, 21);
         drop(writer);
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+
+    #[test]
+    fn the_return_statistics_round_trip_and_a_version_1_checkpoint_still_loads() {
+        let dir = std::env::temp_dir().join(format!("ckpt-v1-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = path_in(&dir);
+        let mut l = learner_at(7);
+        l.return_rms.update(&[3.0, 5.0, 10.0]);
+        Writer::new(&path).save(&l).expect("written");
+        assert_eq!(load(&path).expect("loads"), l);
+        std::fs::write(&path, framed(MAGIC_V1, &version1_body(l.clone()))).expect("written");
+        let old = load(&path).expect("a version-1 checkpoint loads");
+        assert_eq!(old.return_rms, policy::normalizer::RunningMeanStd::new(1));
+        assert_eq!((old.params, old.iteration), (l.params, 7));
         std::fs::remove_dir_all(&dir).expect("clean up");
     }
 

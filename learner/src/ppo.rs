@@ -8,6 +8,10 @@
 //!   minibatch is the whole rollout) unless normalize_advantages is off; with recompute_advantages
 //!   the states are valued anew before each later epoch and advantages, returns and the values
 //!   value clipping refers to are estimated again from the same scaled rewards;
+//! - with normalize_value the value network learns returns over the running std σ of the returns
+//!   seen before the update (Tianshou's rew_norm; σ is fixed for the update's epochs and its
+//!   statistics take the update's returns afterwards), and its outputs are multiplied by σ
+//!   before advantages are estimated;
 //! - value loss is ½·mean((V − return)²) weighted by vf_coef, clipped as CleanRL's when
 //!   clip_vloss; the two networks share no parameters, so it only moves the value network;
 //! - gradients are clipped by global L2 norm per network (policy incl. log_std, and value), as two
@@ -296,6 +300,9 @@ pub struct Learner {
     pub adam: Adam,
     pub obs_rms: RunningMeanStd,
     pub reward_scaler: RewardScaler,
+    /// Statistics of the (unnormalized) returns the value network learns scaled by, with
+    /// normalize_value.
+    pub return_rms: RunningMeanStd,
     pub rng: Pcg64,
     /// Updates done = version of the current policy.
     pub iteration: u64,
@@ -321,6 +328,7 @@ impl Learner {
             params,
             obs_rms: RunningMeanStd::new(obs_dim),
             reward_scaler: RewardScaler::new(config.gamma),
+            return_rms: RunningMeanStd::new(1),
             rng,
             iteration: 0,
             global_step: 0,
@@ -416,6 +424,9 @@ impl Learner {
             "one permutation of the {total} samples per epoch"
         );
         let stats = self.run_epochs(&batch, orders, gate);
+        if self.config.normalize_value {
+            self.return_rms.update(&batch.targets.raw_returns());
+        }
         self.finish(streams);
         stats
     }
@@ -497,15 +508,34 @@ impl Learner {
             .collect();
 
         // 3. Values of all states in two batched passes, then advantages per stream.
+        let value_scale = self.value_scale();
         let value_params = &self.params[layout.value_range()];
-        let targets = Targets::estimate(&cfg, &layout, value_params, &obs, &boot, &streams);
+        let targets = Targets::estimate(
+            &cfg,
+            &layout,
+            value_params,
+            (&obs, &boot, value_scale),
+            &streams,
+        );
         Batch {
+            value_scale,
             obs,
             actions,
             old_log_probs,
             boot,
             streams,
             targets: Arc::new(targets),
+        }
+    }
+
+    /// What the value network's outputs are multiplied by to be in the rewards' units: the std
+    /// of the returns seen before this update with normalize_value (fixed for all its epochs),
+    /// else 1.
+    fn value_scale(&self) -> f32 {
+        if self.config.normalize_value {
+            (self.return_rms.var[0] + policy::normalizer::EPSILON).sqrt() as f32
+        } else {
+            1.0
         }
     }
 
@@ -736,6 +766,8 @@ fn gather_value(
 
 /// One update's batch (steps 1–3), every sample a column or an entry.
 struct Batch {
+    /// See [`Learner::value_scale`].
+    value_scale: f32,
     obs: DMatrix<f32>,
     actions: DMatrix<f32>,
     old_log_probs: Vec<f32>,
@@ -758,11 +790,14 @@ struct ScaledStream {
 }
 
 /// Advantages, returns = A + V, and the values V they were estimated with (value clipping's
-/// reference), one per sample.
+/// reference), one per sample. With normalize_value, V is `scale` × the network's output:
+/// `returns` and `values` are in the network's units (divided by `scale`), the advantages in the
+/// rewards'.
 struct Targets {
     advantages: Vec<f32>,
     returns: Vec<f32>,
     values: Vec<f32>,
+    scale: f32,
 }
 
 impl Targets {
@@ -772,12 +807,15 @@ impl Targets {
         cfg: &PpoConfig,
         layout: &PolicyLayout,
         value_params: &[f32],
-        obs: &DMatrix<f32>,
-        boot: &DMatrix<f32>,
+        (obs, boot, scale): (&DMatrix<f32>, &DMatrix<f32>, f32),
         streams: &[ScaledStream],
     ) -> Targets {
-        let values = values_of(layout, value_params, obs);
-        let boot_values = values_of(layout, value_params, boot);
+        let net_values = values_of(layout, value_params, obs);
+        let values: Vec<f32> = net_values.iter().map(|v| v * scale).collect();
+        let boot_values: Vec<f32> = values_of(layout, value_params, boot)
+            .iter()
+            .map(|v| v * scale)
+            .collect();
         let mut advantages = Vec::with_capacity(values.len());
         let (mut offset, mut boot_offset) = (0, 0);
         for s in streams {
@@ -806,12 +844,27 @@ impl Targets {
             offset += n;
             boot_offset += s.n_trunc + 1;
         }
-        let returns = advantages.iter().zip(&values).map(|(a, v)| a + v).collect();
+        let returns = advantages
+            .iter()
+            .zip(&values)
+            .map(|(a, v)| (a + v) / scale)
+            .collect();
         Targets {
             advantages,
             returns,
-            values,
+            values: net_values,
+            scale,
         }
+    }
+
+    /// The returns in the rewards' units.
+    fn raw_returns(&self) -> Vec<f32> {
+        let values = self.values.iter().map(|v| v * self.scale);
+        self.advantages
+            .iter()
+            .zip(values)
+            .map(|(a, v)| a + v)
+            .collect()
     }
 }
 
@@ -968,8 +1021,7 @@ impl EpochPlan<'_> {
             self.config,
             &self.layout,
             value_params,
-            &b.obs,
-            &b.boot,
+            (&b.obs, &b.boot, b.value_scale),
             &b.streams,
         )
     }

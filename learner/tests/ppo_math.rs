@@ -566,3 +566,93 @@ fn streams_read_in_parts_update_exactly_as_joined_rollouts() {
     assert_eq!(a.params, b.params, "the same weights");
     assert_eq!(a.obs_rms, b.obs_rms, "the same observation statistics");
 }
+
+/// A configuration where the value network's scale alone decides the value targets: raw rewards,
+/// raw advantages, one full-batch step.
+fn value_norm_config(normalize_value: bool) -> protocol::config::PpoConfig {
+    protocol::config::PpoConfig {
+        rollout_len: 80,
+        batchify: false,
+        batch_size: 80,
+        n_updates_per_iteration: 1,
+        normalize_reward: false,
+        normalize_advantages: false,
+        normalize_value,
+        ..Default::default()
+    }
+}
+
+/// The value network's output layer (64 → 1, its last 65 parameters) scaled by `k`.
+fn scale_value_output(l: &mut learner::Learner, k: f32) {
+    let end = l.layout.value_range().end;
+    l.params[end - 65..end].iter_mut().for_each(|p| *p *= k);
+}
+
+#[test]
+fn value_normalization_fits_returns_over_their_std_and_keeps_advantages_in_reward_units() {
+    // With the returns' std at 2, a network whose outputs are half those of another sees the
+    // same values in reward units: the same advantages, hence the same policy step, while its
+    // own targets are the returns halved (a quarter of the squared error; powers of two are exact).
+    let mut a = learner::Learner::new(&value_norm_config(true), 3, 2);
+    a.return_rms.var[0] = 4.0;
+    let mut b = learner::Learner::new(&value_norm_config(false), 3, 2);
+    b.params = a.params.clone();
+    scale_value_output(&mut b, 2.0);
+    let sa = a.update(&two_streams(), &mut learner::KlLimit(f64::INFINITY));
+    let sb = b.update(&two_streams(), &mut learner::KlLimit(f64::INFINITY));
+    let split = a.layout.value_range().start;
+    assert_eq!(a.params[..split], b.params[..split], "the same policy step");
+    assert_eq!(sa.figures.policy_loss, sb.figures.policy_loss);
+    assert_eq!(4.0 * sa.figures.value_loss, sb.figures.value_loss);
+    assert_eq!(
+        b.return_rms,
+        policy::normalizer::RunningMeanStd::new(1),
+        "off: untouched"
+    );
+    // Without it, b's value network would learn a's targets only if they were the same.
+    let mut c = learner::Learner::new(&value_norm_config(false), 3, 2);
+    c.params = a.params.clone();
+    assert_ne!(
+        c.update(&two_streams(), &mut learner::KlLimit(f64::INFINITY))
+            .figures
+            .value_loss,
+        sa.figures.value_loss
+    );
+}
+
+#[test]
+fn value_normalization_keeps_statistics_of_the_returns_in_reward_units() {
+    // A zero value network: the returns are the λ-discounted reward sums of each episode piece.
+    let mut l = learner::Learner::new(&value_norm_config(true), 3, 2);
+    scale_value_output(&mut l, 0.0);
+    // One stream: two_streams' rewards are of opposite signs, their returns' mean near 0.
+    l.update(&[stream()], &mut learner::KlLimit(f64::INFINITY));
+    let (gamma, lambda) = (l.config.gamma, l.config.gae_lambda);
+    let mut returns = Vec::new();
+    for r in [stream()] {
+        let mut g = vec![0.0f64; r.rewards.len()];
+        for t in (0..r.rewards.len()).rev() {
+            let ends = r.terminated[t] || r.truncated[t] || t + 1 == r.rewards.len();
+            let next = if ends { 0.0 } else { g[t + 1] };
+            g[t] = r.rewards[t] as f64 + gamma * lambda * next;
+        }
+        returns.extend(g);
+    }
+    // Merged into the prior (mean 0, variance 1, count 1e-4) as running statistics merge.
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let var = returns.iter().map(|g| (g - mean).powi(2)).sum::<f64>() / n;
+    let total = 1e-4 + n;
+    let want_mean = mean * n / total;
+    let want_var = (1e-4 + var * n + mean * mean * 1e-4 * n / total) / total;
+    let got = &l.return_rms;
+    assert!((got.count - total).abs() < 1e-9, "{}", got.count);
+    assert!(
+        (got.mean[0] - want_mean).abs() < 1e-5 * want_mean.abs(),
+        "{got:?} {want_mean}"
+    );
+    assert!(
+        (got.var[0] - want_var).abs() < 1e-5 * want_var,
+        "{got:?} {want_var}"
+    );
+}

@@ -204,6 +204,11 @@ pub struct PpoConfig {
     pub normalize_obs: bool,
     /// Divide rewards by the running std of the discounted return (clipped to ±10).
     pub normalize_reward: bool,
+    /// The value network learns returns divided by the running std of the returns, and its
+    /// values are multiplied back before advantages are estimated, so advantages stay in the
+    /// rewards' units (Tianshou's rew_norm, OpenAI Baselines' value normalization without the
+    /// mean); usually with normalize_reward = false.
+    pub normalize_value: bool,
     /// When reward scaling's return accumulator starts over: "episode" (termination or
     /// truncation, SB3) or "termination" (Gymnasium's NormalizeReward, CleanRL).
     pub reward_norm_reset: RewardNormReset,
@@ -274,6 +279,7 @@ impl Default for PpoConfig {
             tanh_acts: true,
             normalize_obs: true,
             normalize_reward: true,
+            normalize_value: false,
             reward_norm_reset: RewardNormReset::Episode,
             chunk_len: 512,
             max_policy_lag: 0,
