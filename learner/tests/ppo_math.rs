@@ -621,6 +621,27 @@ fn value_normalization_fits_returns_over_their_std_and_keeps_advantages_in_rewar
 }
 
 #[test]
+fn with_value_normalization_the_two_thread_update_still_equals_the_one_thread_update() {
+    // Three updates: from the second on σ ≠ 1, and recomputed epochs reuse the update's σ.
+    let config = protocol::config::PpoConfig {
+        rollout_len: 80,
+        batch_size: 16,
+        normalize_reward: false,
+        normalize_value: true,
+        recompute_advantages: true,
+        ..Default::default()
+    };
+    let (a, sa) = update_of(&config, 2, f64::INFINITY);
+    let (b, sb) = update_of(&config, 1, f64::INFINITY);
+    assert!(
+        a.return_rms.var[0] > 1.5,
+        "the statistics moved: {:?}",
+        a.return_rms
+    );
+    assert_eq!((a.params, a.return_rms, sa), (b.params, b.return_rms, sb));
+}
+
+#[test]
 fn value_normalization_keeps_statistics_of_the_returns_in_reward_units() {
     // A zero value network: the returns are the λ-discounted reward sums of each episode piece.
     let mut l = learner::Learner::new(&value_norm_config(true), 3, 2);
