@@ -6,14 +6,20 @@ use std::process::{Command, Stdio};
 
 use actor::task::{Env, EnvOptions, TASKS, find_task};
 use integration_tests::{Line, bin, fixture_paths, load_fixture, max_deviation};
+use protocol::config::TaskParams;
 
 const TOLERANCE: f64 = 1e-9;
 
 fn replay(fixture: &integration_tests::Fixture) -> Vec<Line> {
+    replay_with(fixture, TaskParams::default())
+}
+
+fn replay_with(fixture: &integration_tests::Fixture, params: TaskParams) -> Vec<Line> {
     let spec = find_task(&fixture.task).expect("known task");
     let options = EnvOptions {
         zero_reset_noise: true,
         max_episode_len: Some(fixture.max_episode_len),
+        params,
         ..EnvOptions::default()
     };
     let mut env = Env::new(spec, &options).expect("env");
@@ -70,6 +76,35 @@ fn every_task_matches_its_gymnasium_trace() {
             fixture.task
         );
     }
+}
+
+/// Ant-v5 with `include_cfrc_ext_in_observation = False`: Gymnasium's `_get_obs` then leaves
+/// the contact forces off the end (its obs_size drops cfrc_ext[1:]) and the reward is untouched,
+/// so its trace is the recorded one with each observation cut to qpos[2:] and qvel.
+#[test]
+fn ant_without_contact_forces_observed_matches_the_cut_gymnasium_trace() {
+    let path = fixture_paths()
+        .into_iter()
+        .find(|p| p.ends_with("Ant-v5.json"))
+        .expect("the Ant fixture");
+    let fixture = load_fixture(&path);
+    let mut params = TaskParams::default();
+    params.set(
+        "include_cfrc_ext_in_observation",
+        protocol::config::ParamValue::Bool(false),
+    );
+    let got = replay_with(&fixture, params);
+    let cut: Vec<Line> = fixture
+        .transcript
+        .iter()
+        .map(|l| Line {
+            obs: l.obs[..27].to_vec(),
+            ..l.clone()
+        })
+        .collect();
+    assert!(got.iter().all(|l| l.obs.len() == 27), "27 numbers a step");
+    let dev = max_deviation(&fixture.task, &cut, &got);
+    assert!(dev <= TOLERANCE, "deviation {dev:e}");
 }
 
 /// Sizes, bounds, dt, frame skip and time limit as Gymnasium reports them for each task.

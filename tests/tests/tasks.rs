@@ -246,11 +246,7 @@ fn each_task_declares_exactly_the_parameters_it_reads() {
         let mut read: Vec<&str> = spec.rewards.iter().flat_map(|t| t.params()).collect();
         read.extend(spec.health.params());
         read.extend(spec.reset.params());
-        for part in spec.observation {
-            if let actor::task::ObsPart::Bodies { clip: Some(c), .. } = part {
-                read.push(c);
-            }
-        }
+        read.extend(spec.observation.iter().flat_map(|part| part.params()));
         for name in &read {
             assert!(
                 spec.param_names().contains(name),
@@ -259,7 +255,11 @@ fn each_task_declares_exactly_the_parameters_it_reads() {
             );
         }
         for name in spec.param_names() {
-            let optional = ["terminate_when_unhealthy", "healthy_state_range"];
+            let optional = [
+                "terminate_when_unhealthy",
+                "healthy_state_range",
+                "include_cfrc_ext_in_observation",
+            ];
             assert!(
                 read.contains(&name) || optional.contains(&name),
                 "{} declares {name} but nothing reads it",

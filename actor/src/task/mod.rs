@@ -49,11 +49,14 @@ pub enum ObsPart {
     QfrcConstraint(Range<usize>, Option<f64>),
     /// `qfrc_actuator[range]`.
     QfrcActuator(Range<usize>),
-    /// `field[bodies].flatten()`, each number clipped to the range parameter named by `clip`.
+    /// `field[bodies].flatten()`, each number clipped to the range parameter named by `clip`;
+    /// left out when the switch parameter named by `include` is false (Gymnasium's
+    /// `include_*_in_observation`).
     Bodies {
         field: BodyField,
         bodies: Range<usize>,
         clip: Option<&'static str>,
+        include: Option<&'static str>,
     },
     /// `xpos[body]`: a body frame's position (Gymnasium's `get_body_com`).
     BodyPos(&'static str),
@@ -63,6 +66,18 @@ pub enum ObsPart {
         minus: &'static str,
         dims: usize,
     },
+}
+
+impl ObsPart {
+    /// The parameters this part reads.
+    pub fn params(&self) -> Vec<&'static str> {
+        match self {
+            ObsPart::Bodies { clip, include, .. } => {
+                [*clip, *include].into_iter().flatten().collect()
+            }
+            _ => Vec::new(),
+        }
+    }
 }
 
 /// Where a forward reward measures the x coordinate.
@@ -1100,11 +1115,19 @@ fn resolve_parts(spec: &TaskSpec, model: &MjModel, p: &Resolved) -> Result<Vec<P
                 field,
                 bodies,
                 clip,
-            } => Part::Bodies {
-                field: *field,
-                bodies: clamp(bodies, nbody),
-                clip: clip.map(|name| p.range(name)).transpose()?,
-            },
+                include,
+            } => {
+                if let Some(name) = include
+                    && p.switch(name)? == Some(false)
+                {
+                    continue;
+                }
+                Part::Bodies {
+                    field: *field,
+                    bodies: clamp(bodies, nbody),
+                    clip: clip.map(|name| p.range(name)).transpose()?,
+                }
+            }
             ObsPart::BodyPos(b) => Part::BodyPos(body_id(model, b)?),
             ObsPart::BodyDelta { body, minus, dims } => Part::BodyDelta {
                 body: body_id(model, body)?,

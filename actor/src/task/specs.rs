@@ -31,17 +31,20 @@ const HUMANOID_OBS: [ObsPart; 6] = [
         field: BodyField::Cinert,
         bodies: 1..END,
         clip: None,
+        include: None,
     },
     ObsPart::Bodies {
         field: BodyField::Cvel,
         bodies: 1..END,
         clip: None,
+        include: None,
     },
     ObsPart::QfrcActuator(6..END),
     ObsPart::Bodies {
         field: BodyField::CfrcExt,
         bodies: 1..END,
         clip: None,
+        include: None,
     },
 ];
 
@@ -232,8 +235,10 @@ pub static TASKS: [TaskSpec; 11] = [
             Param::range("healthy_z_range", 0.2, 1.0),
             Param::range("contact_force_range", -1.0, 1.0),
             Param::scale("reset_noise_scale", 0.1),
+            Param::switch("include_cfrc_ext_in_observation", true),
         ],
-        // 105 numbers: qpos[2:], qvel, and cfrc_ext[1:] clipped to contact_force_range.
+        // 105 numbers: qpos[2:], qvel, and cfrc_ext[1:] clipped to contact_force_range (27
+        // without the contact forces).
         observation: &[
             ObsPart::Qpos(2..END),
             ObsPart::Qvel(0..END, None),
@@ -241,6 +246,7 @@ pub static TASKS: [TaskSpec; 11] = [
                 field: BodyField::CfrcExt,
                 bodies: 1..END,
                 clip: Some("contact_force_range"),
+                include: Some("include_cfrc_ext_in_observation"),
             },
         ],
         rewards: &[
