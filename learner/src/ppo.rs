@@ -518,7 +518,6 @@ impl Learner {
             &streams,
         );
         Batch {
-            value_scale,
             obs,
             actions,
             old_log_probs,
@@ -766,8 +765,6 @@ fn gather_value(
 
 /// One update's batch (steps 1–3), every sample a column or an entry.
 struct Batch {
-    /// See [`Learner::value_scale`].
-    value_scale: f32,
     obs: DMatrix<f32>,
     actions: DMatrix<f32>,
     old_log_probs: Vec<f32>,
@@ -797,6 +794,7 @@ struct Targets {
     advantages: Vec<f32>,
     returns: Vec<f32>,
     values: Vec<f32>,
+    /// See [`Learner::value_scale`]: fixed for the update, so re-estimates reuse it.
     scale: f32,
 }
 
@@ -1021,7 +1019,7 @@ impl EpochPlan<'_> {
             self.config,
             &self.layout,
             value_params,
-            (&b.obs, &b.boot, b.value_scale),
+            (&b.obs, &b.boot, b.targets.scale),
             &b.streams,
         )
     }

@@ -255,11 +255,7 @@ fn each_task_declares_exactly_the_parameters_it_reads() {
             );
         }
         for name in spec.param_names() {
-            let optional = [
-                "terminate_when_unhealthy",
-                "healthy_state_range",
-                "include_cfrc_ext_in_observation",
-            ];
+            let optional = ["terminate_when_unhealthy", "healthy_state_range"];
             assert!(
                 read.contains(&name) || optional.contains(&name),
                 "{} declares {name} but nothing reads it",
