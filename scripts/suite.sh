@@ -14,6 +14,8 @@
 #   scripts/suite.sh configs/default.toml runs/suite/default    (every task: `actor tasks --names`)
 #   scripts/suite.sh configs/paper.toml runs/suite/paper "Hopper Walker2d" "1 2 3" 1000000
 #   ACTORS=8 scripts/suite.sh …                     (another actor count; the default is 2)
+#   SET="policy_every=15 task_params.include_cfrc_ext_in_observation=false" scripts/suite.sh …
+#                                                   (config keys overridden, as `up --set`)
 set -euo pipefail
 config=${1:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 out=${2:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
@@ -27,6 +29,8 @@ steps=${5:-1000000}
 csv=${6:-"$out/results.csv"}
 [ -f "$config" ] || { echo "suite: no config file $config" >&2; exit 2; }
 mkdir -p "$out"
+sets=()
+for kv in ${SET:-}; do sets+=(--set "$kv"); done
 for task in $tasks; do
   for seed in $seeds; do
     dir="$out/$task-s$seed"
@@ -39,7 +43,7 @@ for task in $tasks; do
       rm -rf "$dir"
       name="suite-$(basename "$out")-$task-s$seed"
       "$bin" up --actors "${ACTORS:-2}" --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
-        --run-dir "$dir" --name "$name" >"$dir.out" 2>&1 || true
+        --run-dir "$dir" --name "$name" "${sets[@]}" >"$dir.out" 2>&1 || true
     fi
     if [ -f "$dir/model.safetensors" ]; then
       "$bin" eval --run "$dir" --episodes 10 | tail -n 1 >"$dir/eval.json" || true
