@@ -2,6 +2,7 @@
 //! (tests/gymnasium/make_fixtures.py): obs and reward within 1e-9, flags exact.
 
 use std::io::Write;
+use std::ops::Range;
 use std::process::{Command, Stdio};
 
 use actor::task::{Env, EnvOptions, TASKS, find_task};
@@ -78,33 +79,71 @@ fn every_task_matches_its_gymnasium_trace() {
     }
 }
 
-/// Ant-v5 with `include_cfrc_ext_in_observation = False`: Gymnasium's `_get_obs` then leaves
-/// the contact forces off the end (its obs_size drops cfrc_ext[1:]) and the reward is untouched,
-/// so its trace is the recorded one with each observation cut to qpos[2:] and qvel.
-#[test]
-fn ant_without_contact_forces_observed_matches_the_cut_gymnasium_trace() {
+/// Gymnasium's `include_*_in_observation = False` drops that part from `_get_obs` and leaves
+/// the rewards untouched, so its trace is the recorded one with those numbers cut out. Each
+/// switch is tried off alone, then all of them off together.
+fn switched_off_parts_match_the_cut_gymnasium_trace(file: &str, parts: &[(&str, Range<usize>)]) {
     let path = fixture_paths()
         .into_iter()
-        .find(|p| p.ends_with("Ant-v5.json"))
-        .expect("the Ant fixture");
+        .find(|p| p.ends_with(file))
+        .expect("the fixture");
     let fixture = load_fixture(&path);
-    let mut params = TaskParams::default();
-    params.set(
-        "include_cfrc_ext_in_observation",
-        protocol::config::ParamValue::Bool(false),
+    let alone = parts.iter().map(std::slice::from_ref);
+    for off in alone.chain([parts]) {
+        let mut params = TaskParams::default();
+        for (switch, _) in off {
+            params.set(switch, protocol::config::ParamValue::Bool(false));
+        }
+        let kept = |i: &usize| !off.iter().any(|(_, r)| r.contains(i));
+        let cut: Vec<Line> = fixture
+            .transcript
+            .iter()
+            .map(|l| Line {
+                obs: (0..l.obs.len()).filter(kept).map(|i| l.obs[i]).collect(),
+                ..l.clone()
+            })
+            .collect();
+        let got = replay_with(&fixture, params);
+        let names: Vec<&str> = off.iter().map(|(s, _)| *s).collect();
+        let want = cut[0].obs.len();
+        assert!(
+            got.iter().all(|l| l.obs.len() == want),
+            "{file} without {names:?}: {want} numbers a step"
+        );
+        let dev = max_deviation(&fixture.task, &cut, &got);
+        assert!(
+            dev <= TOLERANCE,
+            "{file} without {names:?}: deviation {dev:e}"
+        );
+    }
+}
+
+/// Ant-v5's 105 numbers end with cfrc_ext[1:] (13 bodies × 6).
+#[test]
+fn ant_without_contact_forces_observed_matches_the_cut_gymnasium_trace() {
+    switched_off_parts_match_the_cut_gymnasium_trace(
+        "Ant-v5.json",
+        &[("include_cfrc_ext_in_observation", 27..105)],
     );
-    let got = replay_with(&fixture, params);
-    let cut: Vec<Line> = fixture
-        .transcript
-        .iter()
-        .map(|l| Line {
-            obs: l.obs[..27].to_vec(),
-            ..l.clone()
-        })
-        .collect();
-    assert!(got.iter().all(|l| l.obs.len() == 27), "27 numbers a step");
-    let dev = max_deviation(&fixture.task, &cut, &got);
-    assert!(dev <= TOLERANCE, "deviation {dev:e}");
+}
+
+/// Humanoid's and HumanoidStandup's 348 numbers: qpos[2:] and qvel (45), cinert[1:] (13 × 10),
+/// cvel[1:] (13 × 6), qfrc_actuator[6:] (17), cfrc_ext[1:] (13 × 6).
+const HUMANOID_PARTS: [(&str, Range<usize>); 4] = [
+    ("include_cinert_in_observation", 45..175),
+    ("include_cvel_in_observation", 175..253),
+    ("include_qfrc_actuator_in_observation", 253..270),
+    ("include_cfrc_ext_in_observation", 270..348),
+];
+
+#[test]
+fn humanoid_with_parts_switched_off_matches_the_cut_gymnasium_trace() {
+    switched_off_parts_match_the_cut_gymnasium_trace("Humanoid-v5.json", &HUMANOID_PARTS);
+}
+
+#[test]
+fn humanoid_standup_with_parts_switched_off_matches_the_cut_gymnasium_trace() {
+    switched_off_parts_match_the_cut_gymnasium_trace("HumanoidStandup-v5.json", &HUMANOID_PARTS);
 }
 
 /// Sizes, bounds, dt, frame skip and time limit as Gymnasium reports them for each task.

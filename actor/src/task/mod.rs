@@ -49,14 +49,17 @@ pub enum ObsPart {
     QfrcConstraint(Range<usize>, Option<f64>),
     /// `qfrc_actuator[range]`.
     QfrcActuator(Range<usize>),
-    /// `field[bodies].flatten()`, each number clipped to the range parameter named by `clip`;
-    /// left out when the switch parameter named by `include` is false (Gymnasium's
-    /// `include_*_in_observation`).
+    /// `field[bodies].flatten()`, each number clipped to the range parameter named by `clip`.
     Bodies {
         field: BodyField,
         bodies: Range<usize>,
         clip: Option<&'static str>,
-        include: Option<&'static str>,
+    },
+    /// `part`, left out when the switch parameter named `switch` is false (Gymnasium's
+    /// `include_*_in_observation`).
+    Optional {
+        switch: &'static str,
+        part: &'static ObsPart,
     },
     /// `xpos[body]`: a body frame's position (Gymnasium's `get_body_com`).
     BodyPos(&'static str),
@@ -72,8 +75,9 @@ impl ObsPart {
     /// The parameters this part reads.
     pub fn params(&self) -> Vec<&'static str> {
         match self {
-            ObsPart::Bodies { clip, include, .. } => {
-                [*clip, *include].into_iter().flatten().collect()
+            ObsPart::Bodies { clip, .. } => clip.iter().copied().collect(),
+            ObsPart::Optional { switch, part } => {
+                std::iter::once(*switch).chain(part.params()).collect()
             }
             _ => Vec::new(),
         }
@@ -1096,47 +1100,52 @@ fn body_id(model: &MjModel, name: &'static str) -> Result<usize, EnvError> {
 }
 
 fn resolve_parts(spec: &TaskSpec, model: &MjModel, p: &Resolved) -> Result<Vec<Part>, EnvError> {
+    let mut parts = Vec::new();
+    for part in spec.observation {
+        if let Some(part) = resolve_part(part, model, p)? {
+            parts.push(part);
+        }
+    }
+    Ok(parts)
+}
+
+/// One observation part with its parameters read; `None` when a switch leaves it out.
+fn resolve_part(part: &ObsPart, model: &MjModel, p: &Resolved) -> Result<Option<Part>, EnvError> {
     let (nq, nv, nbody) = (
         model.ffi().nq as usize,
         model.ffi().nv as usize,
         model.ffi().nbody as usize,
     );
     let clamp = |r: &Range<usize>, n: usize| r.start.min(n)..r.end.min(n);
-    let mut parts = Vec::new();
-    for part in spec.observation {
-        parts.push(match part {
-            ObsPart::Qpos(r) => Part::Qpos(clamp(r, nq)),
-            ObsPart::CosQpos(r) => Part::CosQpos(clamp(r, nq)),
-            ObsPart::SinQpos(r) => Part::SinQpos(clamp(r, nq)),
-            ObsPart::Qvel(r, c) => Part::Qvel(clamp(r, nv), *c),
-            ObsPart::QfrcConstraint(r, c) => Part::QfrcConstraint(clamp(r, nv), *c),
-            ObsPart::QfrcActuator(r) => Part::QfrcActuator(clamp(r, nv)),
-            ObsPart::Bodies {
-                field,
-                bodies,
-                clip,
-                include,
-            } => {
-                if let Some(name) = include
-                    && p.switch(name)? == Some(false)
-                {
-                    continue;
-                }
-                Part::Bodies {
-                    field: *field,
-                    bodies: clamp(bodies, nbody),
-                    clip: clip.map(|name| p.range(name)).transpose()?,
-                }
-            }
-            ObsPart::BodyPos(b) => Part::BodyPos(body_id(model, b)?),
-            ObsPart::BodyDelta { body, minus, dims } => Part::BodyDelta {
-                body: body_id(model, body)?,
-                minus: body_id(model, minus)?,
-                dims: *dims,
-            },
-        });
-    }
-    Ok(parts)
+    Ok(Some(match part {
+        ObsPart::Qpos(r) => Part::Qpos(clamp(r, nq)),
+        ObsPart::CosQpos(r) => Part::CosQpos(clamp(r, nq)),
+        ObsPart::SinQpos(r) => Part::SinQpos(clamp(r, nq)),
+        ObsPart::Qvel(r, c) => Part::Qvel(clamp(r, nv), *c),
+        ObsPart::QfrcConstraint(r, c) => Part::QfrcConstraint(clamp(r, nv), *c),
+        ObsPart::QfrcActuator(r) => Part::QfrcActuator(clamp(r, nv)),
+        ObsPart::Bodies {
+            field,
+            bodies,
+            clip,
+        } => Part::Bodies {
+            field: *field,
+            bodies: clamp(bodies, nbody),
+            clip: clip.map(|name| p.range(name)).transpose()?,
+        },
+        ObsPart::Optional { switch, part } => {
+            return match p.switch(switch)? {
+                Some(false) => Ok(None),
+                _ => resolve_part(part, model, p),
+            };
+        }
+        ObsPart::BodyPos(b) => Part::BodyPos(body_id(model, b)?),
+        ObsPart::BodyDelta { body, minus, dims } => Part::BodyDelta {
+            body: body_id(model, body)?,
+            minus: body_id(model, minus)?,
+            dims: *dims,
+        },
+    }))
 }
 
 fn resolve_terms(spec: &TaskSpec, model: &MjModel, p: &Resolved) -> Result<Vec<Term>, EnvError> {

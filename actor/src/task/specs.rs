@@ -23,28 +23,37 @@ const LOCOMOTION_HEALTHY: [RewardTerm; 3] = [
 const LOCOMOTION: [RewardTerm; 2] = [RewardTerm::Forward(Position::Qpos0), RewardTerm::CtrlCost];
 
 /// Humanoid's and HumanoidStandup's 348 numbers: qpos[2:], qvel, cinert[1:], cvel[1:],
-/// qfrc_actuator[6:] (the actuated joints), cfrc_ext[1:].
+/// qfrc_actuator[6:] (the actuated joints), cfrc_ext[1:]; the last four each behind its switch.
 const HUMANOID_OBS: [ObsPart; 6] = [
     ObsPart::Qpos(2..END),
     ObsPart::Qvel(0..END, None),
-    ObsPart::Bodies {
-        field: BodyField::Cinert,
-        bodies: 1..END,
-        clip: None,
-        include: None,
+    ObsPart::Optional {
+        switch: "include_cinert_in_observation",
+        part: &ObsPart::Bodies {
+            field: BodyField::Cinert,
+            bodies: 1..END,
+            clip: None,
+        },
     },
-    ObsPart::Bodies {
-        field: BodyField::Cvel,
-        bodies: 1..END,
-        clip: None,
-        include: None,
+    ObsPart::Optional {
+        switch: "include_cvel_in_observation",
+        part: &ObsPart::Bodies {
+            field: BodyField::Cvel,
+            bodies: 1..END,
+            clip: None,
+        },
     },
-    ObsPart::QfrcActuator(6..END),
-    ObsPart::Bodies {
-        field: BodyField::CfrcExt,
-        bodies: 1..END,
-        clip: None,
-        include: None,
+    ObsPart::Optional {
+        switch: "include_qfrc_actuator_in_observation",
+        part: &ObsPart::QfrcActuator(6..END),
+    },
+    ObsPart::Optional {
+        switch: "include_cfrc_ext_in_observation",
+        part: &ObsPart::Bodies {
+            field: BodyField::CfrcExt,
+            bodies: 1..END,
+            clip: None,
+        },
     },
 ];
 
@@ -242,11 +251,13 @@ pub static TASKS: [TaskSpec; 11] = [
         observation: &[
             ObsPart::Qpos(2..END),
             ObsPart::Qvel(0..END, None),
-            ObsPart::Bodies {
-                field: BodyField::CfrcExt,
-                bodies: 1..END,
-                clip: Some("contact_force_range"),
-                include: Some("include_cfrc_ext_in_observation"),
+            ObsPart::Optional {
+                switch: "include_cfrc_ext_in_observation",
+                part: &ObsPart::Bodies {
+                    field: BodyField::CfrcExt,
+                    bodies: 1..END,
+                    clip: Some("contact_force_range"),
+                },
             },
         ],
         rewards: &[
@@ -285,6 +296,11 @@ pub static TASKS: [TaskSpec; 11] = [
             Param::switch("terminate_when_unhealthy", true),
             Param::range("healthy_z_range", 1.0, 2.0),
             Param::scale("reset_noise_scale", 1e-2),
+            // HUMANOID_OBS's switches.
+            Param::switch("include_cinert_in_observation", true),
+            Param::switch("include_cvel_in_observation", true),
+            Param::switch("include_qfrc_actuator_in_observation", true),
+            Param::switch("include_cfrc_ext_in_observation", true),
         ],
         observation: &HUMANOID_OBS,
         rewards: &[
@@ -321,6 +337,11 @@ pub static TASKS: [TaskSpec; 11] = [
             Param::weight("impact_cost_weight", 0.5e-6),
             Param::range("impact_cost_range", f64::NEG_INFINITY, 10.0),
             Param::scale("reset_noise_scale", 1e-2),
+            // HUMANOID_OBS's switches.
+            Param::switch("include_cinert_in_observation", true),
+            Param::switch("include_cvel_in_observation", true),
+            Param::switch("include_qfrc_actuator_in_observation", true),
+            Param::switch("include_cfrc_ext_in_observation", true),
         ],
         observation: &HUMANOID_OBS,
         rewards: &[
