@@ -29,8 +29,10 @@ steps=${5:-1000000}
 csv=${6:-"$out/results.csv"}
 [ -f "$config" ] || { echo "suite: no config file $config" >&2; exit 2; }
 mkdir -p "$out"
+# Split on whitespace only: an unquoted $SET would also glob-expand a value like policy_hidden=[64,64].
+read -r -a pairs <<<"${SET:-}"
 sets=()
-for kv in ${SET:-}; do sets+=(--set "$kv"); done
+for kv in "${pairs[@]}"; do sets+=(--set "$kv"); done
 for task in $tasks; do
   for seed in $seeds; do
     dir="$out/$task-s$seed"
