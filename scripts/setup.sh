@@ -12,9 +12,11 @@ die() { echo "setup: $*" >&2; exit 1; }
 
 verified() { (cd "$tp" && sha256sum --check --quiet --status "$sums") 2>/dev/null && [ -L "$tp/mujoco/lib/libmujoco.so" ]; }
 
-# System packages for `orchestrator render` and `up --video-every`: EGL on Mesa's software
-# rasterizer (no display, no GPU) and ffmpeg for MP4. Installed with apt-get when missing.
-system_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri ffmpeg)
+# System packages for `orchestrator render` and `up --video-every` only: EGL on Mesa's software
+# rasterizer (no display, no GPU) and ffmpeg for MP4, listed in render-packages.txt (which the
+# orchestrator's error messages quote too). Installed with apt-get as root; without root, set-up
+# warns and goes on, since training and every test but rendering work without them.
+read -r -a system_packages <"$root/scripts/render-packages.txt"
 missing_packages() {
   for p in "${system_packages[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || echo "$p"
@@ -22,10 +24,9 @@ missing_packages() {
 }
 if command -v dpkg-query >/dev/null; then
   mapfile -t missing < <(missing_packages)
-  if [ "${#missing[@]}" -gt 0 ]; then
-    if [ "$(id -u)" -ne 0 ]; then
-      die "missing system packages for rendering: ${missing[*]}; install them as root (apt-get install -y ${missing[*]})"
-    fi
+  if [ "${#missing[@]}" -gt 0 ] && [ "$(id -u)" -ne 0 ]; then
+    echo "setup: warning: rendering (orchestrator render, up --video-every) needs ${missing[*]}; as root: apt-get install -y ${missing[*]}" >&2
+  elif [ "${#missing[@]}" -gt 0 ]; then
     echo "setup: installing ${missing[*]} (apt-get)"
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq || die "apt-get update failed; check that the Debian package registry is reachable"
@@ -33,7 +34,7 @@ if command -v dpkg-query >/dev/null; then
       || die "apt-get install ${missing[*]} failed"
   fi
 else
-  echo "setup: not a Debian system; install EGL (Mesa) and ffmpeg yourself for rendering" >&2
+  echo "setup: warning: not a Debian system; rendering needs EGL (Mesa) and ffmpeg: $(cat "$root/scripts/render-packages.txt")" >&2
 fi
 
 if verified; then

@@ -53,6 +53,15 @@ pub enum Command {
     Tasks(TasksArgs),
 }
 
+/// `--assets DIR`, the same wherever a task's model files are loaded (here and in the
+/// orchestrator's up, join, eval and render).
+#[derive(Args, Debug, Clone, Default)]
+pub struct Assets {
+    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
+    #[arg(long = "assets", value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+}
+
 #[derive(Args, Debug)]
 pub struct TasksArgs {
     /// Only the names, one per line (for scripts).
@@ -61,9 +70,8 @@ pub struct TasksArgs {
     /// One JSON object per line and task.
     #[arg(long)]
     pub json: bool,
-    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
-    #[arg(long, value_name = "DIR")]
-    pub assets: Option<PathBuf>,
+    #[command(flatten)]
+    pub assets: Assets,
 }
 
 #[derive(Args, Debug)]
@@ -74,9 +82,8 @@ pub struct TaskArgs {
     /// Seed of the reset-noise RNG.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
-    #[arg(long, value_name = "DIR")]
-    pub assets: Option<PathBuf>,
+    #[command(flatten)]
+    pub assets: Assets,
 }
 
 #[derive(Args, Debug)]
@@ -150,7 +157,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
 fn make_env(args: &TaskArgs, options: EnvOptions) -> Result<Env, Failure> {
     let spec = find_task(&args.task).map_err(Failure::usage)?;
     let options = EnvOptions {
-        assets: args.assets.clone(),
+        assets: args.assets.dir.clone(),
         seed: args.seed,
         ..options
     };
@@ -168,7 +175,7 @@ fn tasks(args: &TasksArgs) -> Result<(), Failure> {
             continue;
         }
         let options = EnvOptions {
-            assets: args.assets.clone(),
+            assets: args.assets.dir.clone(),
             ..EnvOptions::default()
         };
         let env = Env::new(spec, &options).map_err(anyhow::Error::new)?;

@@ -9,9 +9,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
-use protocol::wire::{ChunkHeader, Request, Response, Role, RunSpec, build_id};
+use protocol::wire::{ChunkHeader, Request, Response, Role, RunSpec};
 use transport::{ActorLink, ActorPorts, Beat, ClientPorts, Control, ReceivedWeights, Side, Wake};
 
 use crate::rollout::{Collector, actor_seeds};
@@ -23,15 +22,7 @@ pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::
     let control = ClientPorts::open(run, Side::Actor)?;
     let token = protocol::token::find(token_file, run).map_err(anyhow::Error::msg)?;
     let instance = protocol::wire::instance_id("actor");
-    let hello = Request::Hello {
-        protocol_version: PROTOCOL_VERSION,
-        build_id: build_id(),
-        token,
-        role: Role::Actor { index },
-        instance,
-        pid: std::process::id(),
-        host: None,
-    };
+    let hello = Request::hello(token, Role::Actor { index }, instance, None);
     let (spec, index, start) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {
             spec,

@@ -9,6 +9,7 @@ use std::sync::{Arc, Condvar, Mutex};
 
 use policy::normalizer::RunningMeanStd;
 use protocol::config::PpoConfig;
+use protocol::run_dir::RunDir;
 use rand_pcg::Pcg64;
 
 use crate::adam::Adam;
@@ -62,11 +63,6 @@ pub enum CheckpointError {
         "{path} is not a valid checkpoint ({why}); restore it from a backup or start a new run"
     )]
     Corrupt { path: PathBuf, why: String },
-}
-
-/// The checkpoint of a run directory.
-pub fn path_in(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoint.bin")
 }
 
 /// The checkpoint file's bytes: magic, body length, body checksum, body.
@@ -304,44 +300,20 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     })
 }
 
-/// The model file of a run directory.
-pub fn model_path_in(run_dir: &Path) -> PathBuf {
-    run_dir.join("model.safetensors")
-}
-
-/// The folder of a run's videos (`up --video-every`).
-pub fn videos_dir_in(run_dir: &Path) -> PathBuf {
-    run_dir.join("videos")
-}
-
-/// The policy of an iteration kept for its video; the video is the same name with `.mp4`.
-pub fn video_model_path(run_dir: &Path, iteration: u64) -> PathBuf {
-    videos_dir_in(run_dir).join(format!("iter-{iteration:06}.safetensors"))
-}
-
-/// The folder of the policies a run keeps along the way (`policy_every`).
-pub fn policies_dir_in(run_dir: &Path) -> PathBuf {
-    run_dir.join("policies")
-}
-
-/// The policy of an iteration kept for `eval --curve`.
-pub fn kept_policy_path(run_dir: &Path, iteration: u64) -> PathBuf {
-    policies_dir_in(run_dir).join(format!("iter-{iteration:06}.safetensors"))
-}
-
 /// Writes the current policy where `video_every` and `policy_every` want it after this
 /// iteration. A failure is logged, not raised: neither is worth a run.
 pub fn save_policies_if_due(learner: &Learner, run_dir: &Path) {
+    let run_dir = RunDir::new(run_dir);
     let due = [
         (
             learner.config.video_every,
             "video",
-            video_model_path(run_dir, learner.iteration),
+            run_dir.video_model(learner.iteration),
         ),
         (
             learner.config.policy_every,
             "kept policy",
-            kept_policy_path(run_dir, learner.iteration),
+            run_dir.policy(learner.iteration),
         ),
     ];
     for (every, what, path) in due {
@@ -376,9 +348,10 @@ pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::
 
 #[cfg(test)]
 mod tests {
-    use super::{CheckpointError, MAGIC_V1, Writer, framed, load, path_in, version1_body};
+    use super::{CheckpointError, MAGIC_V1, Writer, framed, load, version1_body};
     use crate::ppo::Learner;
     use protocol::config::PpoConfig;
+    use protocol::run_dir::RunDir;
 
     fn learner_at(iteration: u64) -> Learner {
         let mut l = Learner::new(&PpoConfig::default(), 3, 2);
@@ -391,7 +364,7 @@ mod tests {
     fn the_writer_leaves_the_newest_checkpoint_whole_on_disk() {
         let dir = std::env::temp_dir().join(format!("ckpt-writer-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
-        let path = path_in(&dir);
+        let path = RunDir::new(&dir).checkpoint();
         let writer = Writer::new(&path);
         for k in 1..=20 {
             writer.submit(&learner_at(k)).expect("queued");
@@ -409,7 +382,7 @@ mod tests {
     fn the_return_statistics_round_trip_and_a_version_1_checkpoint_still_loads() {
         let dir = std::env::temp_dir().join(format!("ckpt-v1-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
-        let path = path_in(&dir);
+        let path = RunDir::new(&dir).checkpoint();
         let mut l = learner_at(7);
         l.return_rms.update(&[3.0, 5.0, 10.0]);
         Writer::new(&path).save(&l).expect("written");
@@ -425,7 +398,7 @@ mod tests {
     fn a_failed_write_is_reported_by_the_next_call() {
         let path = std::env::temp_dir()
             .join(format!("ckpt-missing-{}", std::process::id()))
-            .join("checkpoint.bin");
+            .join(protocol::run_dir::CHECKPOINT);
         let writer = Writer::new(&path);
         writer.submit(&learner_at(1)).expect("queued");
         match writer.flush() {

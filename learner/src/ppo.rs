@@ -3,7 +3,7 @@
 //! `n_updates_per_iteration` epochs of the clipped surrogate with Adam, asking an [`EpochGate`]
 //! after each epoch whether to go on.
 //!
-//! Choices where implementations differ (all documented in README):
+//! Choices where implementations differ (all documented in docs/ARCHITECTURE.md):
 //! - advantages are normalized per minibatch (mean 0, population std 1; with batchify = false the
 //!   minibatch is the whole rollout) unless normalize_advantages is off; with recompute_advantages
 //!   the states are valued anew before each later epoch and advantages, returns and the values

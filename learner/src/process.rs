@@ -21,9 +21,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use policy::normalizer::ObsStats;
 use policy::rollout::{AsStream, Stream};
-use protocol::PROTOCOL_VERSION;
 use protocol::config::PpoConfig;
-use protocol::wire::{ActorTime, IterationReport, Member, Request, Response, Role, build_id};
+use protocol::run_dir::RunDir;
+use protocol::wire::{ActorTime, IterationReport, Member, Request, Response, Role};
 use transport::{
     Beat, ChunkRules, ClientPorts, Control, LearnerLink, LearnerPorts, ReceivedChunk, Side,
     TransportError, Wake,
@@ -247,15 +247,7 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
     let control = ClientPorts::open(run, Side::Learner)?;
     let token = protocol::token::find(token_file, run).map_err(anyhow::Error::msg)?;
     let instance = protocol::wire::instance_id("learner");
-    let hello = Request::Hello {
-        protocol_version: PROTOCOL_VERSION,
-        build_id: build_id(),
-        token,
-        role: Role::Learner,
-        instance,
-        pid: std::process::id(),
-        host: None,
-    };
+    let hello = Request::hello(token, Role::Learner, instance, None);
     let (spec, actors, generation) = match control.request(&hello, transport::CONTROL_TIMEOUT)? {
         Response::Welcome {
             spec,
@@ -268,7 +260,7 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
     };
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
     let run_dir = PathBuf::from(&spec.run_dir);
-    let ckpt = checkpoint::path_in(&run_dir);
+    let ckpt = RunDir::new(&run_dir).checkpoint();
     let learner = if resume && ckpt.exists() {
         let mut l = checkpoint::load(&ckpt)?;
         tracing::info!(
@@ -784,7 +776,7 @@ fn run_dir_of(ckpt: &checkpoint::Writer) -> &Path {
 
 /// model.safetensors beside the checkpoint.
 fn save_model(learner: &Learner, ckpt: &checkpoint::Writer) -> anyhow::Result<()> {
-    checkpoint::save_model(learner, &checkpoint::model_path_in(run_dir_of(ckpt)))?;
+    checkpoint::save_model(learner, &RunDir::new(run_dir_of(ckpt)).model())?;
     Ok(())
 }
 

@@ -1,24 +1,23 @@
 //! The orchestrator: resolves a run's configuration and directory, then spawns and supervises the
-//! learner and actor processes ([`runtime`]) or runs everything in one process ([`serial`]).
-//! [`metrics`] writes the run dir's files; [`bench`] measures the runtime. [`remote`] lets a run
-//! take actors from other hosts (`up --listen`), and [`join`] is those hosts' side.
+//! learner and actor processes, or brings actors of this host into a run on another; replays,
+//! reports and measures what runs wrote. The folders follow those concerns:
+//!
+//! - [`cli`]: parsing and dispatch; `up`'s resolving apart from its launch; `attach`, `clean`;
+//! - [`run`]: a training run on this host: the runtime (membership, supervision, the control
+//!   service, the reporter of metrics, progress, videos and summary) and the serial runner;
+//! - [`remote`]: other hosts: `up --listen`'s credentials and listener, and `join`;
+//! - [`replay`]: a trained policy again: `eval` and `render`;
+//! - [`report`]: what run directories hold, as tables and plots: `results`, `plot`, statistics;
+//! - [`bench`]: `bench runtime | chunks | scaling | remote`, on a shared harness;
+//! - [`args`], [`exit`]: argument groups and exit codes the commands share (leaves).
+//!
+//! The run directory's file names are protocol's ([`protocol::run_dir`]).
 
+pub mod args;
 pub mod bench;
 pub mod cli;
-pub mod eval;
-pub mod join;
-pub mod membership;
-pub mod metrics;
-pub mod plot;
-pub mod progress;
+pub mod exit;
 pub mod remote;
-pub mod remote_bench;
-pub mod render;
-pub mod results;
-pub mod runtime;
-pub mod scaling;
-pub mod serial;
-pub mod stats;
-pub mod supervise;
-pub mod tensorboard;
-pub mod video;
+pub mod replay;
+pub mod report;
+pub mod run;

@@ -177,6 +177,114 @@ pub fn save_model(
         })
 }
 
+/// A model file being read: its metadata and tensors, each check's error naming the file.
+struct ModelReader<'a> {
+    path: String,
+    meta: HashMap<String, String>,
+    tensors: SafeTensors<'a>,
+}
+
+impl ModelReader<'_> {
+    fn invalid(&self, why: String) -> ModelError {
+        ModelError::Invalid {
+            path: self.path.clone(),
+            why,
+        }
+    }
+
+    fn get(&self, k: &str) -> Result<String, ModelError> {
+        (self.meta.get(k).cloned()).ok_or_else(|| self.invalid(format!("no metadata key {k}")))
+    }
+
+    fn num(&self, k: &str) -> Result<u64, ModelError> {
+        (self.get(k)?.parse::<u64>())
+            .map_err(|_| self.invalid(format!("metadata {k} is not a number")))
+    }
+
+    /// A network's hidden widths; files from before widths were recorded have the default.
+    fn widths(&self, k: &str) -> Result<Widths, ModelError> {
+        let Some(text) = self.meta.get(k) else {
+            return Ok(Widths::DEFAULT);
+        };
+        let list: Result<Vec<usize>, _> = text.split(',').map(|w| w.trim().parse()).collect();
+        list.map_err(|_| self.invalid(format!("metadata {k} = {text:?} is not a list of widths")))
+            .and_then(|l| Widths::new(&l).map_err(|e| self.invalid(format!("metadata {k}: {e}"))))
+    }
+
+    fn layout(&self) -> Result<PolicyLayout, ModelError> {
+        let activation = match self.get("activation")?.as_str() {
+            "tanh" => Activation::Tanh,
+            "relu" => Activation::Relu,
+            other => return Err(self.invalid(format!("unknown activation {other}"))),
+        };
+        Ok(PolicyLayout {
+            obs_dim: self.num("obs_dim")? as usize,
+            act_dim: self.num("act_dim")? as usize,
+            activation,
+            policy_hidden: self.widths("policy_hidden")?,
+            value_hidden: self.widths("value_hidden")?,
+        })
+    }
+
+    /// Tensor `name`'s bytes, checked to be of `dtype` and `shape`.
+    fn read(&self, name: &str, dtype: Dtype, shape: &[usize]) -> Result<Vec<u8>, ModelError> {
+        let t =
+            (self.tensors.tensor(name)).map_err(|_| self.invalid(format!("no tensor {name}")))?;
+        if t.dtype() != dtype || t.shape() != shape {
+            return Err(self.invalid(format!(
+                "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                t.dtype(),
+                t.shape()
+            )));
+        }
+        Ok(t.data().to_vec())
+    }
+
+    fn f32s(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
+        let bytes = self.read(name, Dtype::F32, shape)?;
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect())
+    }
+
+    fn f64s(&self, name: &str, shape: &[usize]) -> Result<Vec<f64>, ModelError> {
+        let bytes = self.read(name, Dtype::F64, shape)?;
+        Ok(bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect())
+    }
+
+    /// The flat parameter vector: each `nn.Linear`'s `[out, in]` weight back into our
+    /// column-major layout, its bias, and log_std.
+    fn params(&self, layout: &PolicyLayout) -> Result<Vec<f32>, ModelError> {
+        let mut params = vec![0.0f32; layout.param_count()];
+        for (prefix, shape, range) in [
+            ("policy", layout.policy_shape(), layout.policy_range()),
+            ("value", layout.value_shape(), layout.value_range()),
+        ] {
+            let base = range.start;
+            for (k, l) in shape.layers().iter().enumerate() {
+                let w = self.f32s(
+                    &format!("{prefix}.{}.weight", 2 * k),
+                    &[l.outputs, l.inputs],
+                )?;
+                let b = self.f32s(&format!("{prefix}.{}.bias", 2 * k), &[l.outputs])?;
+                for o in 0..l.outputs {
+                    for i in 0..l.inputs {
+                        params[base + l.weight + o + i * l.outputs] = w[o * l.inputs + i];
+                    }
+                }
+                params[base + l.bias..base + l.bias + l.outputs].copy_from_slice(&b);
+            }
+        }
+        let log_std = self.f32s("log_std", &[layout.act_dim])?;
+        params[layout.log_std_range()].copy_from_slice(&log_std);
+        Ok(params)
+    }
+}
+
 /// Reads a model file back into a snapshot (and its statistics and info).
 pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelInfo), ModelError> {
     let p = path.display().to_string();
@@ -190,105 +298,32 @@ pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelI
     };
     let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| invalid(e.to_string()))?;
     let meta = header.metadata().clone().unwrap_or_default();
-    let get = |k: &str| {
-        meta.get(k)
-            .cloned()
-            .ok_or_else(|| invalid(format!("no metadata key {k}")))
-    };
-    if get("format")? != FORMAT {
-        return Err(invalid(format!(
-            "format {:?}, expected {FORMAT}",
-            meta.get("format")
-        )));
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(invalid(match meta.get("format") {
+            None => "no metadata key format".to_string(),
+            found => format!("format {found:?}, expected {FORMAT}"),
+        }));
     }
-    let num = |k: &str| -> Result<u64, ModelError> {
-        get(k)?
-            .parse::<u64>()
-            .map_err(|_| invalid(format!("metadata {k} is not a number")))
-    };
-    let activation = match get("activation")?.as_str() {
-        "tanh" => Activation::Tanh,
-        "relu" => Activation::Relu,
-        other => return Err(invalid(format!("unknown activation {other}"))),
-    };
-    let widths = |k: &str| -> Result<Widths, ModelError> {
-        let Some(text) = meta.get(k) else {
-            return Ok(Widths::DEFAULT);
-        };
-        let list: Result<Vec<usize>, _> = text.split(',').map(|w| w.trim().parse()).collect();
-        list.map_err(|_| invalid(format!("metadata {k} = {text:?} is not a list of widths")))
-            .and_then(|l| Widths::new(&l).map_err(|e| invalid(format!("metadata {k}: {e}"))))
-    };
-    let layout = PolicyLayout {
-        obs_dim: num("obs_dim")? as usize,
-        act_dim: num("act_dim")? as usize,
-        activation,
-        policy_hidden: widths("policy_hidden")?,
-        value_hidden: widths("value_hidden")?,
-    };
     let tensors = SafeTensors::deserialize(&bytes).map_err(|e| invalid(e.to_string()))?;
-    let read = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, ModelError> {
-        let t = tensors
-            .tensor(name)
-            .map_err(|_| invalid(format!("no tensor {name}")))?;
-        if t.dtype() != dtype || t.shape() != shape {
-            return Err(invalid(format!(
-                "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
-                t.dtype(),
-                t.shape()
-            )));
-        }
-        Ok(t.data().to_vec())
+    let r = ModelReader {
+        path: p.clone(),
+        meta,
+        tensors,
     };
-    let f32s = |b: Vec<u8>| {
-        b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect::<Vec<f32>>()
-    };
-    let f64s = |b: Vec<u8>| {
-        b.chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-            .collect::<Vec<f64>>()
-    };
-    let mut params = vec![0.0f32; layout.param_count()];
-    for (prefix, shape, range) in [
-        ("policy", layout.policy_shape(), layout.policy_range()),
-        ("value", layout.value_shape(), layout.value_range()),
-    ] {
-        let base = range.start;
-        for (k, l) in shape.layers().iter().enumerate() {
-            let w = f32s(read(
-                &format!("{prefix}.{}.weight", 2 * k),
-                Dtype::F32,
-                &[l.outputs, l.inputs],
-            )?);
-            let b = f32s(read(
-                &format!("{prefix}.{}.bias", 2 * k),
-                Dtype::F32,
-                &[l.outputs],
-            )?);
-            for o in 0..l.outputs {
-                for i in 0..l.inputs {
-                    params[base + l.weight + o + i * l.outputs] = w[o * l.inputs + i];
-                }
-            }
-            params[base + l.bias..base + l.bias + l.outputs].copy_from_slice(&b);
-        }
-    }
-    let log_std = f32s(read("log_std", Dtype::F32, &[layout.act_dim])?);
-    params[layout.log_std_range()].copy_from_slice(&log_std);
+    let layout = r.layout()?;
+    let params = r.params(&layout)?;
     let obs_rms = RunningMeanStd {
-        mean: f64s(read("obs_norm.mean", Dtype::F64, &[layout.obs_dim])?),
-        var: f64s(read("obs_norm.var", Dtype::F64, &[layout.obs_dim])?),
-        count: f64s(read("obs_norm.count", Dtype::F64, &[1])?)[0],
+        mean: r.f64s("obs_norm.mean", &[layout.obs_dim])?,
+        var: r.f64s("obs_norm.var", &[layout.obs_dim])?,
+        count: r.f64s("obs_norm.count", &[1])?[0],
     };
-    let normalize = get("normalize_obs")? == "true";
+    let normalize = r.get("normalize_obs")? == "true";
     let info = ModelInfo {
-        task: get("task")?,
-        policy_version: num("policy_version")?,
-        global_step: num("global_step")?,
-        config_hash: u64::from_str_radix(&get("config_hash")?, 16)
-            .map_err(|_| invalid("config_hash".into()))?,
+        task: r.get("task")?,
+        policy_version: r.num("policy_version")?,
+        global_step: r.num("global_step")?,
+        config_hash: u64::from_str_radix(&r.get("config_hash")?, 16)
+            .map_err(|_| r.invalid("config_hash".into()))?,
     };
     let snapshot = PolicySnapshot {
         version: info.policy_version,

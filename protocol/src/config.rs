@@ -17,6 +17,26 @@ pub enum AdvantageCalc {
     Gae,
 }
 
+/// One key's range: whether a configuration keeps it, its value as the error shows it, and the
+/// rule in words.
+struct Rule {
+    key: &'static str,
+    ok: bool,
+    value: String,
+    rule: &'static str,
+}
+
+impl Rule {
+    fn new(key: &'static str, ok: bool, value: impl std::fmt::Display, rule: &'static str) -> Rule {
+        Rule {
+            key,
+            ok,
+            value: value.to_string(),
+            rule,
+        }
+    }
+}
+
 /// How gradients are clipped to `max_grad`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -400,127 +420,166 @@ impl PpoConfig {
         toml::to_string(self).expect("PpoConfig serializes to TOML")
     }
 
-    /// Rejects values outside each key's range; NaN is rejected everywhere.
+    /// Rejects values outside each key's range; NaN is rejected everywhere. The first rule a
+    /// value breaks, in the order of [`PpoConfig::rules`], is the error.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn bad(
-            key: &'static str,
-            value: impl std::fmt::Display,
-            rule: &'static str,
-        ) -> ConfigError {
-            ConfigError::Invalid {
-                key,
-                value: value.to_string(),
-                rule,
-            }
+        match self.rules().into_iter().find(|r| !r.ok) {
+            Some(r) => Err(ConfigError::Invalid {
+                key: r.key,
+                value: r.value,
+                rule: r.rule,
+            }),
+            None => Ok(()),
         }
+    }
+
+    /// Every key's rule, with whether this configuration keeps it.
+    fn rules(&self) -> Vec<Rule> {
         let c = self;
-        if c.task.trim().is_empty() {
-            return Err(bad("task", "\"\"", "must name a task, e.g. Hopper"));
-        }
-        if c.rollout_len < 1 {
-            return Err(bad("rollout_len", c.rollout_len, "must be ≥ 1"));
-        }
-        if c.total_timesteps < c.rollout_len as u64 {
-            return Err(bad(
+        let finite_positive = |x: f64| x > 0.0 && x.is_finite();
+        let widths_ok = |w: &[usize]| {
+            !w.is_empty() && w.len() <= 8 && w.iter().all(|&w| (1..=4096).contains(&w))
+        };
+        // policy::layout's MAX_DEPTH and MAX_WIDTH.
+        let widths_rule = "must be 1 to 8 widths of 1 to 4096 units, e.g. [64, 64]";
+        let positive_rule = "must be a finite number > 0";
+        vec![
+            Rule::new(
+                "task",
+                !c.task.trim().is_empty(),
+                "\"\"",
+                "must name a task, e.g. Hopper",
+            ),
+            Rule::new(
+                "rollout_len",
+                c.rollout_len >= 1,
+                c.rollout_len,
+                "must be ≥ 1",
+            ),
+            Rule::new(
                 "total_timesteps",
+                c.total_timesteps >= c.rollout_len as u64,
                 c.total_timesteps,
                 "must be ≥ rollout_len (one iteration)",
-            ));
-        }
-        if c.max_episode_len == Some(0) {
-            return Err(bad(
+            ),
+            Rule::new(
                 "max_episode_len",
+                c.max_episode_len != Some(0),
                 0,
                 "must be ≥ 1 (or absent for the task's limit)",
-            ));
-        }
-        if !(c.gamma > 0.0 && c.gamma <= 1.0) {
-            return Err(bad("gamma", c.gamma, "must be in (0, 1]"));
-        }
-        if !(0.0..=1.0).contains(&c.gae_lambda) {
-            return Err(bad("gae_lambda", c.gae_lambda, "must be in [0, 1]"));
-        }
-        if c.n_updates_per_iteration < 1 {
-            return Err(bad(
+            ),
+            Rule::new(
+                "gamma",
+                c.gamma > 0.0 && c.gamma <= 1.0,
+                c.gamma,
+                "must be in (0, 1]",
+            ),
+            Rule::new(
+                "gae_lambda",
+                (0.0..=1.0).contains(&c.gae_lambda),
+                c.gae_lambda,
+                "must be in [0, 1]",
+            ),
+            Rule::new(
                 "n_updates_per_iteration",
+                c.n_updates_per_iteration >= 1,
                 c.n_updates_per_iteration,
                 "must be ≥ 1",
-            ));
-        }
-        if !(c.clip > 0.0 && c.clip.is_finite()) {
-            return Err(bad("clip", c.clip, "must be a finite number > 0"));
-        }
-        if !(c.lr > 0.0 && c.lr.is_finite()) {
-            return Err(bad("lr", c.lr, "must be a finite number > 0"));
-        }
-        if !(c.min_lr >= 0.0 && c.min_lr <= c.lr) {
-            return Err(bad("min_lr", c.min_lr, "must be in [0, lr]"));
-        }
-        if c.batchify && (c.batch_size < 1 || c.batch_size > c.rollout_len) {
-            return Err(bad(
+            ),
+            Rule::new("clip", finite_positive(c.clip), c.clip, positive_rule),
+            Rule::new("lr", finite_positive(c.lr), c.lr, positive_rule),
+            Rule::new(
+                "min_lr",
+                c.min_lr >= 0.0 && c.min_lr <= c.lr,
+                c.min_lr,
+                "must be in [0, lr]",
+            ),
+            Rule::new(
                 "batch_size",
+                !c.batchify || (1..=c.rollout_len).contains(&c.batch_size),
                 c.batch_size,
                 "must be in [1, rollout_len] when batchify = true",
-            ));
-        }
-        if !(c.max_grad > 0.0 && c.max_grad.is_finite()) {
-            return Err(bad("max_grad", c.max_grad, "must be a finite number > 0"));
-        }
-        for (key, widths) in [
-            ("policy_hidden", &c.policy_hidden),
-            ("value_hidden", &c.value_hidden),
-        ] {
-            if widths.is_empty() || widths.len() > 8 || widths.iter().any(|&w| w == 0 || w > 4096) {
-                return Err(bad(
-                    key,
-                    format!("{widths:?}"),
-                    // policy::layout's MAX_DEPTH and MAX_WIDTH.
-                    "must be 1 to 8 widths of 1 to 4096 units, e.g. [64, 64]",
-                ));
-            }
-        }
-        if !(c.vf_coef > 0.0 && c.vf_coef.is_finite()) {
-            return Err(bad("vf_coef", c.vf_coef, "must be a finite number > 0"));
-        }
-        if !(c.vf_clip > 0.0 && c.vf_clip.is_finite()) {
-            return Err(bad("vf_clip", c.vf_clip, "must be a finite number > 0"));
-        }
-        if c.max_kl_divergence.is_nan() || c.max_kl_divergence <= 0.0 {
-            return Err(bad(
+            ),
+            Rule::new(
+                "max_grad",
+                finite_positive(c.max_grad),
+                c.max_grad,
+                positive_rule,
+            ),
+            Rule::new(
+                "policy_hidden",
+                widths_ok(&c.policy_hidden),
+                format!("{:?}", c.policy_hidden),
+                widths_rule,
+            ),
+            Rule::new(
+                "value_hidden",
+                widths_ok(&c.value_hidden),
+                format!("{:?}", c.value_hidden),
+                widths_rule,
+            ),
+            Rule::new(
+                "vf_coef",
+                finite_positive(c.vf_coef),
+                c.vf_coef,
+                positive_rule,
+            ),
+            Rule::new(
+                "vf_clip",
+                finite_positive(c.vf_clip),
+                c.vf_clip,
+                positive_rule,
+            ),
+            Rule::new(
                 "max_kl_divergence",
+                c.max_kl_divergence > 0.0,
                 c.max_kl_divergence,
                 "must be > 0 (inf: never stop early)",
-            ));
-        }
-        if !(c.ent_coeff >= 0.0 && c.ent_coeff.is_finite()) {
-            return Err(bad("ent_coeff", c.ent_coeff, "must be a finite number ≥ 0"));
-        }
-        if !(c.std_start > 0.0 && c.std_start.is_finite()) {
-            return Err(bad("std_start", c.std_start, "must be a finite number > 0"));
-        }
-        if !(c.std_end > 0.0 && c.std_end.is_finite()) {
-            return Err(bad("std_end", c.std_end, "must be a finite number > 0"));
-        }
-        if c.chunk_len < 1 {
-            return Err(bad("chunk_len", c.chunk_len, "must be ≥ 1"));
-        }
-        if c.pipelined && c.max_policy_lag != 1 {
-            return Err(bad(
+            ),
+            Rule::new(
+                "ent_coeff",
+                c.ent_coeff >= 0.0 && c.ent_coeff.is_finite(),
+                c.ent_coeff,
+                "must be a finite number ≥ 0",
+            ),
+            Rule::new(
+                "std_start",
+                finite_positive(c.std_start),
+                c.std_start,
+                positive_rule,
+            ),
+            Rule::new(
+                "std_end",
+                finite_positive(c.std_end),
+                c.std_end,
+                positive_rule,
+            ),
+            Rule::new("chunk_len", c.chunk_len >= 1, c.chunk_len, "must be ≥ 1"),
+            Rule::new(
                 "max_policy_lag",
+                !c.pipelined || c.max_policy_lag == 1,
                 c.max_policy_lag,
                 "must be 1 with pipelined = true (chunks are then exactly one version old)",
-            ));
-        }
-        if c.checkpoint_every < 1 {
-            return Err(bad("checkpoint_every", c.checkpoint_every, "must be ≥ 1"));
-        }
-        if !(1..=1024).contains(&c.max_actors) {
-            return Err(bad("max_actors", c.max_actors, "must be in [1, 1024]"));
-        }
-        if !(0.5..=3600.0).contains(&c.lease_s) {
-            return Err(bad("lease_s", c.lease_s, "must be in [0.5, 3600] seconds"));
-        }
-        Ok(())
+            ),
+            Rule::new(
+                "checkpoint_every",
+                c.checkpoint_every >= 1,
+                c.checkpoint_every,
+                "must be ≥ 1",
+            ),
+            Rule::new(
+                "max_actors",
+                (1..=1024).contains(&c.max_actors),
+                c.max_actors,
+                "must be in [1, 1024]",
+            ),
+            Rule::new(
+                "lease_s",
+                (0.5..=3600.0).contains(&c.lease_s),
+                c.lease_s,
+                "must be in [0.5, 3600] seconds",
+            ),
+        ]
     }
 
     /// How often a peer shows a sign of life: four times per lease, at least once a second.

@@ -1,8 +1,9 @@
 //! Wire contract between the actor, learner and orchestrator processes: the run configuration
 //! every process reads ([`config`]), and the service names, `#[repr(C)]` headers and control
-//! messages of the topics between them ([`wire`]).
+//! messages of the topics between them ([`wire`]), and the run directory's layout ([`run_dir`]).
 
 pub mod config;
+pub mod run_dir;
 pub mod token;
 pub mod wire;
 

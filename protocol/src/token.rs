@@ -6,8 +6,6 @@ use std::io::Write;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
-/// The token's file in a run dir (mode 0600).
-pub const TOKEN_FILE: &str = "token";
 /// The environment variable a spawned child finds the token in.
 pub const TOKEN_ENV: &str = "PPO_RUN_TOKEN";
 
@@ -20,7 +18,7 @@ pub fn generate() -> std::io::Result<String> {
 
 /// Writes `token` to `dir/token`, readable by its owner alone.
 pub fn write(dir: &Path, token: &str) -> std::io::Result<PathBuf> {
-    let path = dir.join(TOKEN_FILE);
+    let path = dir.join(crate::run_dir::TOKEN);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
@@ -59,12 +57,13 @@ pub fn find(file: Option<&Path>, run: &str) -> Result<String, String> {
             Err(format!("${TOKEN_ENV} does not hold a run token"))
         };
     }
-    let default = Path::new("runs").join(run).join(TOKEN_FILE);
+    let default = Path::new("runs").join(run).join(crate::run_dir::TOKEN);
     if default.is_file() {
         return from_file(&default);
     }
     Err(format!(
-        "no run token: pass --token-file <run dir>/{TOKEN_FILE} (`up` printed the run dir)"
+        "no run token: pass --token-file <run dir>/{} (`up` printed the run dir)",
+        crate::run_dir::TOKEN
     ))
 }
 

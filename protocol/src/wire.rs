@@ -338,6 +338,22 @@ pub enum Request {
     Leave { instance: u64 },
 }
 
+impl Request {
+    /// This process's Hello: this build, its pid, and `instance` (from [`instance_id`]). `host`
+    /// names the host of a process that is not on the orchestrator's.
+    pub fn hello(token: String, role: Role, instance: u64, host: Option<String>) -> Request {
+        Request::Hello {
+            protocol_version: crate::PROTOCOL_VERSION,
+            build_id: build_id(),
+            token,
+            role,
+            instance,
+            pid: std::process::id(),
+            host,
+        }
+    }
+}
+
 /// A live actor as the orchestrator's membership has it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Member {

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-pub use orchestrator::metrics::{PLACEMENT_COLUMNS, WALL_CLOCK_COLUMNS};
+pub use orchestrator::run::metrics::{PLACEMENT_COLUMNS, WALL_CLOCK_COLUMNS};
 
 /// Path of a workspace binary (`actor`, `learner`, `orchestrator`) built next to this test.
 pub fn bin(name: &str) -> PathBuf {
@@ -19,6 +19,32 @@ pub fn bin(name: &str) -> PathBuf {
         path.display()
     );
     path
+}
+
+/// Whether rendering's system packages (scripts/render-packages.txt: EGL and ffmpeg) are missing
+/// here, so a rendering test must be skipped: only where set-up could not install them (not
+/// root). In CI (`CI` set) they must be there, and a missing one fails the test instead.
+pub fn rendering_missing(test: &str) -> bool {
+    let ffmpeg = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    let listed = |ldconfig: &str| {
+        let out = std::process::Command::new(ldconfig).arg("-p").output();
+        out.is_ok_and(|o| String::from_utf8_lossy(&o.stdout).contains("libEGL.so.1"))
+    };
+    let egl = listed("ldconfig") || listed("/sbin/ldconfig");
+    if ffmpeg && egl {
+        return false;
+    }
+    let missing = format!(
+        "rendering's system packages are missing (ffmpeg runs: {ffmpeg}, libEGL.so.1: {egl}); \
+         as root: apt-get install -y {}",
+        include_str!("../../scripts/render-packages.txt").trim()
+    );
+    assert!(std::env::var_os("CI").is_none(), "{test}: {missing}");
+    eprintln!("{test}: skipped: {missing}");
+    true
 }
 
 /// The repository root.
@@ -383,7 +409,7 @@ pub fn read_events(dir: &Path) -> Vec<Event> {
 /// The run's TensorBoard events hold every metrics.csv row: one event per row at its global_step,
 /// with a `group/column` scalar for each finite column.
 pub fn assert_events_match_metrics(run_dir: &Path) {
-    let (header, rows) = read_metrics(&run_dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run_dir.join(protocol::run_dir::METRICS));
     let events = read_events(&run_dir.join("tb"));
     let versions: Vec<&Event> = events.iter().filter(|e| e.file_version.is_some()).collect();
     assert!(!versions.is_empty());
@@ -497,7 +523,8 @@ impl Run {
     }
 
     pub fn summary(&self) -> serde_json::Value {
-        let text = std::fs::read_to_string(self.dir.join("summary.json")).expect("summary.json");
+        let text = std::fs::read_to_string(self.dir.join(protocol::run_dir::SUMMARY))
+            .expect("summary.json");
         serde_json::from_str(&text).expect("summary json")
     }
 
@@ -516,7 +543,7 @@ impl Run {
     /// metrics.csv's global_step rises strictly, row by row (across restarts and resumes), and
     /// ends at `total`.
     pub fn assert_steps_rise_to(&self, total: u64) {
-        let (header, rows) = read_metrics(&self.dir.join("metrics.csv"));
+        let (header, rows) = read_metrics(&self.dir.join(protocol::run_dir::METRICS));
         let steps: Vec<f64> = rows
             .iter()
             .map(|r| field(&header, r, "global_step"))
@@ -532,7 +559,7 @@ impl Run {
     pub fn wait_rows(&self, rows: usize) {
         let start = std::time::Instant::now();
         while start.elapsed() < WATCHDOG {
-            if let Ok(text) = std::fs::read_to_string(self.dir.join("metrics.csv"))
+            if let Ok(text) = std::fs::read_to_string(self.dir.join(protocol::run_dir::METRICS))
                 && text.lines().count() > rows
             {
                 return;

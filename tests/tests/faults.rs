@@ -15,7 +15,9 @@ fn lock() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn rows(run: &Run) -> usize {
-    read_metrics(&run.dir.join("metrics.csv")).1.len()
+    read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+        .1
+        .len()
 }
 
 fn signal(sig: &str, pid: u32) {
@@ -182,8 +184,8 @@ fn a_run_whose_every_actor_is_given_up_stops_with_exit_3_and_keeps_checkpoint_an
         "{}",
         run.log()
     );
-    assert!(run.dir.join("checkpoint.bin").is_file());
-    assert!(run.dir.join("model.safetensors").is_file());
+    assert!(run.dir.join(protocol::run_dir::CHECKPOINT).is_file());
+    assert!(run.dir.join(protocol::run_dir::MODEL).is_file());
     let s = run.summary();
     assert_eq!(s["actors_given_up"], serde_json::json!([0]));
     assert_eq!(s["completed"], false);
@@ -204,7 +206,7 @@ fn sigterm_inside_a_long_update_leaves_checkpoint_and_model_and_resume_completes
     run.wait_rows(1);
     // Iterations are mostly update now; no checkpoint exists before the stop writes one.
     std::thread::sleep(Duration::from_millis(150));
-    assert!(!run.dir.join("checkpoint.bin").exists());
+    assert!(!run.dir.join(protocol::run_dir::CHECKPOINT).exists());
     let t = Instant::now();
     signal("-TERM", child.0.id());
     let status = child.wait_for(WATCHDOG);
@@ -214,8 +216,16 @@ fn sigterm_inside_a_long_update_leaves_checkpoint_and_model_and_resume_completes
         "stopping took {:?}",
         t.elapsed()
     );
-    assert!(run.dir.join("checkpoint.bin").is_file(), "{}", run.log());
-    assert!(run.dir.join("model.safetensors").is_file(), "{}", run.log());
+    assert!(
+        run.dir.join(protocol::run_dir::CHECKPOINT).is_file(),
+        "{}",
+        run.log()
+    );
+    assert!(
+        run.dir.join(protocol::run_dir::MODEL).is_file(),
+        "{}",
+        run.log()
+    );
     assert_eq!(run.summary()["stopped"], "signal");
     let done = rows(&run) as u64;
     let total = (done + 2) * 1024;
@@ -243,15 +253,15 @@ fn resuming_a_finished_run_with_more_steps_replans_the_lr_schedule() {
         run.log()
     );
     run.resume_to(4096);
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert_eq!(rows.len(), 4);
     // Iteration i of N = 4 anneals lr 3e-4 → 0 as 3e-4 · (1 − i/4): iterations 2 and 3 train.
     for (row, want) in rows[2..].iter().zip([1.5e-4, 0.75e-4]) {
         let lr = field(&header, row, "lr");
         assert!((lr - want).abs() < 1e-12, "lr {lr}, want {want}");
     }
-    assert!(run.dir.join("config.toml").is_file());
-    let config = std::fs::read_to_string(run.dir.join("config.toml")).expect("config");
+    assert!(run.dir.join(protocol::run_dir::CONFIG).is_file());
+    let config = std::fs::read_to_string(run.dir.join(protocol::run_dir::CONFIG)).expect("config");
     assert!(config.contains("total_timesteps = 4096"), "{config}");
 }
 
@@ -293,7 +303,7 @@ fn three_actors_train_on_exactly_rollout_len_samples_per_iteration() {
         "{}",
         run.log()
     );
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     for (i, row) in rows.iter().enumerate() {
         assert_eq!(field(&header, row, "global_step") as usize, (i + 1) * 1024);
         assert_eq!(field(&header, row, "chunks_invalid"), 0.0);
@@ -348,7 +358,7 @@ fn a_stop_shorter_than_the_lease_changes_nothing() {
 #[test]
 fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
     use policy::rollout::Rollout;
-    use protocol::wire::{ChunkHeader, Request, Response, Role, build_id};
+    use protocol::wire::{ChunkHeader, Request, Response, Role};
     use transport::{ActorLink, ActorPorts, ClientPorts, Control, Side};
     let _one = lock();
     let run = Run::new("buggy-peer");
@@ -357,15 +367,8 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
     run.wait_rows(1);
     let control = ClientPorts::open(&run.id, Side::Actor).expect("open the run");
     let instance = 0x0bad_c0de;
-    let hello = Request::Hello {
-        protocol_version: protocol::PROTOCOL_VERSION,
-        build_id: build_id(),
-        token: std::fs::read_to_string(run.dir.join("token")).expect("token"),
-        role: Role::Actor { index: None },
-        instance,
-        pid: std::process::id(),
-        host: None,
-    };
+    let token = std::fs::read_to_string(run.dir.join(protocol::run_dir::TOKEN)).expect("token");
+    let hello = Request::hello(token, Role::Actor { index: None }, instance, None);
     let index = match control
         .request(&hello, Duration::from_secs(20))
         .expect("hello")
@@ -438,7 +441,7 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
     let s = run.summary();
     assert!(s["chunks_invalid"].as_u64().unwrap_or(0) >= 4, "{s}");
     assert_eq!(s["completed"], true);
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     let last = rows.last().expect("rows");
     for column in [
         "episode_return_mean",

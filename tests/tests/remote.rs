@@ -136,7 +136,7 @@ fn start_listening(
 
 /// metrics.csv without the wall-clock and placement columns.
 fn learning_columns(dir: &Path) -> Vec<Vec<String>> {
-    let (header, rows) = read_metrics(&dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&dir.join(protocol::run_dir::METRICS));
     let keep: Vec<usize> = (0..header.len())
         .filter(|&i| {
             let c = header[i].as_str();
@@ -186,7 +186,7 @@ fn listening_sockets(pattern: &str) -> usize {
 
 /// The last metrics row's actors_per_host.
 fn placement(run: &Run) -> String {
-    let Ok(text) = std::fs::read_to_string(run.dir.join("metrics.csv")) else {
+    let Ok(text) = std::fs::read_to_string(run.dir.join(protocol::run_dir::METRICS)) else {
         return String::new();
     };
     text.lines()
@@ -252,7 +252,7 @@ fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
         serde_json::json!([1]),
         "{s}"
     );
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     let col = header
         .iter()
         .position(|h| h == "actors_per_host")
@@ -266,7 +266,7 @@ fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
     let local = Run::new("remote-one-local");
     let mut up = local.start(2, 12 * 1024, &["--seed", "3"]);
     let start = Instant::now();
-    while !local.dir.join("metrics.csv").exists() && start.elapsed() < WATCHDOG {
+    while !local.dir.join(protocol::run_dir::METRICS).exists() && start.elapsed() < WATCHDOG {
         std::thread::sleep(Duration::from_millis(20));
     }
     assert_eq!(
@@ -301,11 +301,16 @@ fn a_killed_or_frozen_host_is_evicted_and_comes_back() {
     wait_placement(&run, "hosta's actor", has("hosta"));
     drop(host.child);
     wait_placement(&run, "hosta's actor evicted", lacks("hosta"));
-    let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+    let rows = read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+        .1
+        .len();
     host = Host::start(&run, "hostb", &endpoint, &creds, &["--actors", "1"]);
     wait_placement(&run, "hostb's actor", has("hostb"));
     assert!(
-        read_metrics(&run.dir.join("metrics.csv")).1.len() > rows,
+        read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+            .1
+            .len()
+            > rows,
         "the run went on"
     );
 
@@ -334,7 +339,9 @@ fn a_killed_or_frozen_host_is_evicted_and_comes_back() {
     wait_placement(&run, "hostb's actor gone", lacks("hostb"));
     let s_evictions = {
         // The learner keeps going on its own actor.
-        let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+        let rows = read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+            .1
+            .len();
         run.wait_rows(rows + 2);
         Command::new("kill")
             .args(["-TERM", &up.0.id().to_string()])
@@ -414,13 +421,17 @@ fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on()
         ),
     ];
     run.wait_rows(1);
-    let rows = read_metrics(&run.dir.join("metrics.csv")).1.len();
+    let rows = read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+        .1
+        .len();
     for (name, id, file, ep, why) in cases {
         let mut host = Host::start_for(&run, id, name, &ep, &file, &["--actors", "1"]);
         assert_eq!(host.finish(), 2, "{name}: {}", host.output());
         assert!(host.output().contains(why), "{name}: {}", host.output());
     }
-    let after = read_metrics(&run.dir.join("metrics.csv")).1.len();
+    let after = read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+        .1
+        .len();
     assert!(
         after > rows,
         "the run went on while refusing ({rows} → {after} rows)"

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use integration_tests::{TempDir, bin};
+use integration_tests::{TempDir, bin, rendering_missing};
 
 fn orchestrator(args: &[&str]) -> Output {
     Command::new(bin("orchestrator"))
@@ -100,6 +100,9 @@ fn render(run: &str, out: &Path) -> serde_json::Value {
 
 #[test]
 fn a_gif_render_has_every_frame_and_decodes() {
+    if rendering_missing("a_gif_render_has_every_frame_and_decodes") {
+        return;
+    }
     let tmp = TempDir::new("render-gif");
     let run = trained_run(&tmp);
     let want = expected_frames(&run);
@@ -129,6 +132,9 @@ fn a_gif_render_has_every_frame_and_decodes() {
 
 #[test]
 fn an_mp4_render_has_every_frame_and_decodes() {
+    if rendering_missing("an_mp4_render_has_every_frame_and_decodes") {
+        return;
+    }
     let tmp = TempDir::new("render-mp4");
     let run = trained_run(&tmp);
     let want = expected_frames(&run);
@@ -171,6 +177,9 @@ fn an_mp4_render_has_every_frame_and_decodes() {
 
 #[test]
 fn bad_render_arguments_are_usage_errors_and_write_nothing() {
+    if rendering_missing("bad_render_arguments_are_usage_errors_and_write_nothing") {
+        return;
+    }
     let tmp = TempDir::new("render-bad");
     let run = trained_run(&tmp);
     let model = format!("{run}/model.safetensors");

@@ -23,7 +23,7 @@ fn a_learner_and_one_actor_exchange_chunks_and_weights() {
     let run = Run::new("one-actor");
     let mut child = run.start(1, 3 * 1024, &[]);
     assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert_eq!(rows.len(), 3);
     for (i, row) in rows.iter().enumerate() {
         assert_eq!(field(&header, row, "iteration") as usize, i + 1);
@@ -48,7 +48,7 @@ fn up_with_two_actors_trains_and_leaves_no_shared_memory() {
     let run = Run::new("two-actors");
     let mut child = run.start(2, 20 * 1024, &[]);
     assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert_eq!(rows.len(), 20, "one row per iteration");
     let last = rows.last().expect("rows");
     assert_eq!(field(&header, last, "global_step"), 20.0 * 1024.0);
@@ -63,9 +63,9 @@ fn up_with_two_actors_trains_and_leaves_no_shared_memory() {
         s["iterations"], 20,
         "the policy version advanced every iteration"
     );
-    assert!(run.dir.join("checkpoint.bin").is_file());
+    assert!(run.dir.join(protocol::run_dir::CHECKPOINT).is_file());
     assert!(
-        run.dir.join("model.safetensors").is_file(),
+        run.dir.join(protocol::run_dir::MODEL).is_file(),
         "the final model is written"
     );
     // The policy learned something: Hopper's random policy scores ~20.
@@ -83,7 +83,7 @@ fn a_tiny_max_kl_divergence_stops_epochs_early_and_is_recorded() {
     let run = Run::new("kl-stop");
     let mut child = run.start(2, 4 * 1024, &["--set", "max_kl_divergence=1e-7"]);
     assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     for row in &rows {
         assert_eq!(
             field(&header, row, "epochs_run"),
@@ -137,7 +137,7 @@ fn an_actor_attached_mid_run_contributes() {
         s["chunks_per_actor"]["2"].as_u64().unwrap_or(0) > 0,
         "the hand-started actor contributed: {s}"
     );
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert!(
         rows.iter()
             .any(|r| field(&header, r, "actors_alive") >= 2.0)
@@ -232,7 +232,7 @@ fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
 
 /// A run's metrics.csv rows without the wall-clock columns.
 fn timeless(run: &Run) -> Vec<Vec<String>> {
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     let keep: Vec<usize> = (0..header.len())
         .filter(|&i| !WALL_CLOCK_COLUMNS.contains(&header[i].as_str()))
         .collect();
@@ -316,11 +316,11 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
     let status = child.wait_for(WATCHDOG);
     assert!(!status.success(), "a stopped run is not a completed one");
     assert!(
-        run.dir.join("checkpoint.bin").is_file(),
+        run.dir.join(protocol::run_dir::CHECKPOINT).is_file(),
         "SIGTERM leaves a checkpoint to resume from"
     );
     assert_eq!(run.summary()["completed"], false);
-    let (_, before) = read_metrics(&run.dir.join("metrics.csv"));
+    let (_, before) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
 
     // `up --resume D` continues it to the end, appending to metrics.csv.
     let total = (before.len() as u64 + 3) * 1024;
@@ -343,7 +343,7 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
         "resume failed; see {}/logs",
         run.dir.display()
     );
-    let (_, after) = read_metrics(&run.dir.join("metrics.csv"));
+    let (_, after) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert!(after.len() > before.len(), "the resumed run appended rows");
     run.assert_steps_rise_to(total);
     assert_eq!(run.summary()["completed"], true);
@@ -395,7 +395,7 @@ fn a_damaged_checkpoint_is_refused_on_resume_and_kept() {
         "{}",
         run.log()
     );
-    let ckpt = run.dir.join("checkpoint.bin");
+    let ckpt = run.dir.join(protocol::run_dir::CHECKPOINT);
     let bytes = std::fs::read(&ckpt).expect("checkpoint");
     std::fs::write(&ckpt, &bytes[..bytes.len() / 2]).expect("truncate");
     let out = Command::new(bin("orchestrator"))
@@ -442,9 +442,12 @@ fn children_die_with_a_sigkilled_orchestrator_and_clean_removes_what_is_left() {
     }
     // The learner stopped in order: a checkpoint and the model to resume or use.
     let learner_log = std::fs::read_to_string(run.dir.join("logs/learner.log")).unwrap_or_default();
-    assert!(run.dir.join("checkpoint.bin").is_file(), "{learner_log}");
     assert!(
-        run.dir.join("model.safetensors").is_file(),
+        run.dir.join(protocol::run_dir::CHECKPOINT).is_file(),
+        "{learner_log}"
+    );
+    assert!(
+        run.dir.join(protocol::run_dir::MODEL).is_file(),
         "{learner_log}\n{}\n{:?}",
         run.log(),
         std::fs::read_dir(&run.dir).map(|d| d.flatten().map(|e| e.file_name()).collect::<Vec<_>>())
@@ -469,7 +472,7 @@ fn an_overlapped_run_trains_on_stale_chunks_with_the_statistics_they_were_collec
     let run = Run::new("lag-1");
     let mut child = run.start(2, 20 * 1024, &["--set", "max_policy_lag=1"]);
     assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
-    let (header, rows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     let lagged = rows
         .iter()
         .filter(|r| field(&header, r, "policy_lag") == 1.0)
@@ -514,7 +517,7 @@ fn a_pipelined_run_collects_each_round_one_version_behind_deterministically() {
     }
     assert_eq!(timeless(&runs[0]), timeless(&runs[1]));
     // Round 0 is collected with version 0 and so is round 1; round k after that with k − 1.
-    let (header, rows) = read_metrics(&runs[0].dir.join("metrics.csv"));
+    let (header, rows) = read_metrics(&runs[0].dir.join(protocol::run_dir::METRICS));
     let lags: Vec<f64> = rows
         .iter()
         .map(|r| field(&header, r, "policy_lag"))
@@ -570,8 +573,8 @@ fn assert_serial_equals_one_actor(name: &str, extra: &[&str]) {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let (sh, srows) = read_metrics(&serial_dir.join("metrics.csv"));
-    let (dh, drows) = read_metrics(&run.dir.join("metrics.csv"));
+    let (sh, srows) = read_metrics(&serial_dir.join(protocol::run_dir::METRICS));
+    let (dh, drows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     assert_eq!(srows.len(), drows.len());
     for (s, d) in srows.iter().zip(&drows) {
         for column in sh
@@ -606,7 +609,7 @@ fn networks_of_any_shape_train_export_evaluate_and_resume() {
         "{}",
         run.log()
     );
-    let model = std::fs::read(run.dir.join("model.safetensors")).expect("model");
+    let model = std::fs::read(run.dir.join(protocol::run_dir::MODEL)).expect("model");
     let text = String::from_utf8_lossy(&model);
     assert!(
         text.contains("\"policy_hidden\":\"32,32,32\"") && text.contains("\"value_hidden\":\"16\""),
@@ -633,6 +636,9 @@ fn networks_of_any_shape_train_export_evaluate_and_resume() {
 /// same as without videos.
 #[test]
 fn videos_every_n_iterations_leave_learning_unchanged() {
+    if integration_tests::rendering_missing("videos_every_n_iterations_leave_learning_unchanged") {
+        return;
+    }
     let _one = lock();
     let plain = Run::new("video-off");
     assert!(

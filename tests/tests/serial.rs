@@ -30,7 +30,7 @@ fn inverted_pendulum_is_solved_within_100k_steps() {
         run.to_str().expect("utf8"),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let (header, rows) = read_metrics(&run.join("metrics.csv"));
+    let (header, rows) = read_metrics(&run.join(protocol::run_dir::METRICS));
     let last = rows.last().expect("rows");
     assert!(field(&header, last, "global_step") <= 100_000.0);
     // recent_return_mean: the last 10 episodes (the 100-episode window spans 100k steps of
@@ -64,7 +64,7 @@ fn inverted_pendulum_is_solved_within_100k_steps() {
     std::fs::write(&bad, "garbage").expect("write");
     for (model, needle) in [
         (
-            run.join("model.safetensors"),
+            run.join(protocol::run_dir::MODEL),
             "was trained on InvertedPendulum",
         ),
         (bad, "not a model file"),
@@ -73,9 +73,10 @@ fn inverted_pendulum_is_solved_within_100k_steps() {
         assert_eq!(out.status.code(), Some(2));
         assert!(stderr(&out).contains(needle), "{}", stderr(&out));
     }
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).expect("summary"))
-            .expect("json");
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join(protocol::run_dir::SUMMARY)).expect("summary"),
+    )
+    .expect("json");
     for key in [
         "total_steps",
         "wall_s",
@@ -124,7 +125,7 @@ fn small_run(dir: &std::path::Path, seed: &str) -> (Vec<String>, Vec<Vec<String>
         dir.to_str().expect("utf8"),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    read_metrics(&dir.join("metrics.csv"))
+    read_metrics(&dir.join(protocol::run_dir::METRICS))
 }
 
 #[test]
@@ -225,7 +226,7 @@ fn the_resolved_config_is_written_to_the_run_dir() {
         run.to_str().expect("utf8"),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let text = std::fs::read_to_string(run.join("config.toml")).expect("config.toml");
+    let text = std::fs::read_to_string(run.join(protocol::run_dir::CONFIG)).expect("config.toml");
     let config = protocol::config::PpoConfig::from_toml(&text).expect("valid config.toml");
     assert_eq!(
         (
@@ -342,7 +343,7 @@ fn an_existing_run_is_never_overwritten() {
     let tmp = TempDir::new("no-overwrite");
     let run = tmp.path().join("run");
     std::fs::create_dir_all(&run).expect("dir");
-    std::fs::write(run.join("metrics.csv"), "precious").expect("write");
+    std::fs::write(run.join(protocol::run_dir::METRICS), "precious").expect("write");
     let out = up(&[
         "--serial",
         "--task",
@@ -359,7 +360,7 @@ fn an_existing_run_is_never_overwritten() {
         stderr(&out)
     );
     assert_eq!(
-        std::fs::read_to_string(run.join("metrics.csv")).expect("read"),
+        std::fs::read_to_string(run.join(protocol::run_dir::METRICS)).expect("read"),
         "precious"
     );
 }

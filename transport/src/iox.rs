@@ -611,14 +611,14 @@ impl crate::Incoming for IncomingRequest<'_> {
         decode(self.active.payload())
     }
 
-    fn respond(self, response: &Response, to_learner: Option<bool>) -> Result<(), TransportError> {
+    fn respond(self, response: &Response, wake: crate::Notify) -> Result<(), TransportError> {
         let bytes = encode(response);
         let sample = self.active.loan_slice_uninit(bytes.len()).map_err(iox)?;
         sample.write_from_slice(&bytes).send().map_err(iox)?;
-        if to_learner != Some(false) {
+        if wake != crate::Notify::Actors {
             self.ports.notify_learner.notify().map_err(iox)?;
         }
-        if to_learner != Some(true) {
+        if wake != crate::Notify::Learner {
             self.ports.notify_actors.notify().map_err(iox)?;
         }
         Ok(())

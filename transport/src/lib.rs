@@ -174,9 +174,18 @@ pub trait ControlServer {
 pub trait Incoming {
     /// The request, or `None` when it does not decode (a peer of another build).
     fn request(&self) -> Option<Request>;
-    /// Answers, then wakes the learner (`Some(true)`), the actors and clients (`Some(false)`),
-    /// or both (`None`: the asker is unknown).
-    fn respond(self, response: &Response, to_learner: Option<bool>) -> Result<(), TransportError>;
+    /// Answers, then wakes whoever waits for the answer.
+    fn respond(self, response: &Response, wake: Notify) -> Result<(), TransportError>;
+}
+
+/// Whom an answer wakes: the learner and the actors (and clients) wait on separate events.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Notify {
+    Learner,
+    /// The actors and clients such as `attach`.
+    Actors,
+    /// Both: the asker is unknown (an undecodable request, or one from no member).
+    Both,
 }
 
 /// Writes `text` to stdout; a closed stdout (`| head`) ends the output quietly instead of

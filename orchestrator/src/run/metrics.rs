@@ -7,9 +7,10 @@ use std::path::Path;
 
 use anyhow::Context;
 
+use protocol::run_dir::RunDir;
 use protocol::wire::UpdateFigures;
 
-use crate::tensorboard::EventWriter;
+use crate::run::tensorboard::EventWriter;
 
 /// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
 pub const EPISODE_WINDOW: usize = 100;
@@ -156,7 +157,7 @@ pub struct MetricsWriter {
 impl MetricsWriter {
     /// A new metrics.csv in `run_dir`; `runtime`: with the distributed runtime's columns.
     pub fn create(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
-        let path = run_dir.join("metrics.csv");
+        let path = RunDir::new(run_dir).metrics();
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
         let extra = if runtime {
@@ -166,14 +167,14 @@ impl MetricsWriter {
         };
         writeln!(out, "{}{extra}", MetricsRow::HEADER).context("writing metrics.csv")?;
         out.flush().context("writing metrics.csv")?;
-        let events = EventWriter::create(&run_dir.join("tb"))?;
+        let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter { out, events })
     }
 
     /// Continues the metrics.csv of a resumed run (and starts a new event file beside the old).
     /// A file an older build wrote with other columns is first rewritten under this build's.
     pub fn append(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
-        let path = run_dir.join("metrics.csv");
+        let path = RunDir::new(run_dir).metrics();
         let header = format!(
             "{}{}",
             MetricsRow::HEADER,
@@ -192,7 +193,7 @@ impl MetricsWriter {
             .append(true)
             .open(&path)
             .with_context(|| format!("opening {}", path.display()))?;
-        let events = EventWriter::create(&run_dir.join("tb"))?;
+        let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
             out: BufWriter::new(file),
             events,
@@ -256,7 +257,8 @@ fn migrate(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
 }
 
 /// The metrics.csv columns that measure wall-clock time, which differ between otherwise identical
-/// runs (the determinism checks leave them out).
+/// runs (the determinism checks leave them out): exactly the columns whose names end in `_s`
+/// (a test holds them to it, so scripts/same-numbers.sh can go by the name).
 pub const WALL_CLOCK_COLUMNS: &[&str] = &[
     "wall_s",
     "steps_per_s",
@@ -310,14 +312,22 @@ pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> anyhow::
 
 #[cfg(test)]
 mod tests {
+
     use super::{MetricsRow, MetricsWriter};
+
+    #[test]
+    fn the_wall_clock_columns_are_the_ones_named_in_seconds() {
+        let header = format!("{}{}", MetricsRow::HEADER, MetricsRow::RUNTIME_HEADER);
+        let seconds: Vec<&str> = header.split(',').filter(|c| c.ends_with("_s")).collect();
+        assert_eq!(seconds, super::WALL_CLOCK_COLUMNS);
+    }
 
     #[test]
     fn an_older_builds_metrics_csv_is_rewritten_under_todays_columns_losing_nothing() {
         let dir = std::env::temp_dir().join(format!("ppo-metrics-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
-        let path = dir.join("metrics.csv");
+        let path = protocol::run_dir::RunDir::new(&dir).metrics();
         // Today's columns less chunks_invalid, one row.
         let header = format!("{}{}", MetricsRow::HEADER, MetricsRow::RUNTIME_HEADER);
         let old: Vec<&str> = header

@@ -1,4 +1,4 @@
-//! `orchestrator bench --remote`: what a second host costs, measured on this machine with the
+//! `orchestrator bench remote`: what a second host costs, measured on this machine with the
 //! "other host" in its own mount and PID namespace (private /dev/shm and /tmp; root, for
 //! `unshare`), over Zenoh with TLS on 127.0.0.1. In one run: env-steps/s of `up --actors 2`
 //! against `up --actors 1 --listen … --remote-actors 1` plus a joined actor (same seed, so the
@@ -16,7 +16,31 @@ use serde_json::json;
 use transport::net::{Credentials, Endpoint, Listener, Uplink};
 use transport::{ActorLink, ActorPorts, ClientPorts, Control, LearnerLink, LearnerPorts, Side};
 
-use crate::bench::{BenchArgs, ScratchDir, percentile, run_up, synthetic_chunk};
+use protocol::run_dir::RunDir;
+
+use super::harness::{ScratchDir, Workload, percentile, run_up, steps_per_s, synthetic_chunk};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct RemoteArgs {
+    #[command(flatten)]
+    pub workload: Workload,
+    /// Steps of each run.
+    #[arg(long, default_value_t = 300_000)]
+    pub steps: u64,
+    /// Chunks timed for latency, over the bridges and on the local topic.
+    #[arg(long, default_value_t = 1000)]
+    pub chunks: usize,
+}
+
+/// The namespace half of the latency measurement.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PeerArgs {
+    /// The bench's listener.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: String,
+    #[arg(long)]
+    pub chunks: usize,
+}
 
 /// CLOCK_MONOTONIC in ns: the same clock in every PID namespace of this machine.
 fn monotonic_ns() -> u64 {
@@ -48,7 +72,7 @@ fn in_namespace(args: &[String], credentials: &Path, log: &Path) -> anyhow::Resu
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(log)?)
         .spawn()
-        .context("unshare (bench --remote needs root)")
+        .context("unshare (bench remote needs root)")
 }
 
 fn wait_for_file(path: &Path, child: &mut Child) -> anyhow::Result<()> {
@@ -93,7 +117,7 @@ fn split_run(dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value>
         .stdout(Stdio::null())
         .spawn()
         .context("orchestrator up --listen")?;
-    let creds = crate::remote::credentials_path(dir);
+    let creds = protocol::run_dir::RunDir::new(dir).credentials();
     wait_for_file(&creds, &mut up)?;
     let shared =
         std::env::temp_dir().join(format!("ppo-bench-remote-creds-{}", std::process::id()));
@@ -125,11 +149,11 @@ fn split_run(dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value>
             dir.with_extension("join.log").display()
         );
     }
-    let text = std::fs::read_to_string(dir.join("summary.json")).context("summary.json")?;
+    let text = std::fs::read_to_string(RunDir::new(dir).summary()).context("summary.json")?;
     Ok(serde_json::from_str(&text)?)
 }
 
-/// The peer half of the latency bench, inside the namespace (`bench --remote-peer`): an actor
+/// The peer half of the latency bench, inside the namespace (`bench remote-peer`): an actor
 /// that sends one 2048-step chunk per acknowledgement (weights of the next round), each stamped
 /// with the monotonic clock.
 pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
@@ -208,7 +232,8 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
     std::fs::write(&creds_file, credentials.to_toml())?;
     let peer_args = [
         "bench",
-        "--remote-peer",
+        "remote-peer",
+        "--connect",
         &endpoint.to_string(),
         "--chunks",
         &chunks.to_string(),
@@ -261,20 +286,12 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
     Ok(latencies)
 }
 
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+pub fn run(args: &RemoteArgs) -> anyhow::Result<()> {
     let scratch = ScratchDir::new("ppo-bench-remote")?;
     let tmp = scratch.0.clone();
-    let config = args.config.display().to_string();
-    let common = vec![
-        "--config".to_string(),
-        config.clone(),
-        "--task".into(),
-        args.task.clone(),
-        "--total-steps".into(),
-        args.remote_steps.to_string(),
-        "--seed".into(),
-        "1".into(),
-    ];
+    let config = args.workload.config.path.display().to_string();
+    let mut common = args.workload.up_args(args.steps);
+    common.extend(["--seed".into(), "1".into()]);
     let mut local_args = common.clone();
     local_args.extend([
         "--actors".into(),
@@ -284,18 +301,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     ]);
     let local = run_up(&local_args, &tmp.join("local"))?;
     let split = split_run(&tmp.join("split"), &common)?;
-    let sps = |s: &serde_json::Value| {
-        s["total_steps"].as_f64().unwrap_or(0.0) / s["wall_s"].as_f64().unwrap_or(f64::NAN)
+    let (local_sps, split_sps) = (steps_per_s(&local), steps_per_s(&split));
+    let metrics = |run: &str| {
+        let text = std::fs::read_to_string(RunDir::new(tmp.join(run)).metrics());
+        text.ok().map(|t| strip(&t))
     };
-    let (local_sps, split_sps) = (sps(&local), sps(&split));
-    let same = std::fs::read_to_string(tmp.join("local/metrics.csv"))
-        .ok()
-        .map(|t| strip(&t))
-        == std::fs::read_to_string(tmp.join("split/metrics.csv"))
-            .ok()
-            .map(|t| strip(&t));
+    let same = metrics("local") == metrics("split");
     let bridged = bridged_latency(args.chunks, &tmp)?;
-    let (p50, p99, _, _) = crate::bench::chunk_topic(args.chunks)?;
+    let (p50, p99, _, _) = super::chunks::chunk_topic(args.chunks)?;
     let (b50, b99) = (percentile(&bridged, 0.5), percentile(&bridged, 0.99));
     println!(
         "{task}, {config}, {steps} steps, seed 1:\n  2 local actors:            {local_sps:.0} env-steps/s\n  \
@@ -307,14 +320,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         } else {
             "DIFFERS"
         },
-        task = args.task,
-        steps = args.remote_steps,
+        task = args.workload.task,
+        steps = args.steps,
     );
     println!(
         "{}",
         json!({
-            "task": args.task,
-            "steps": args.remote_steps,
+            "task": args.workload.task,
+            "steps": args.steps,
             "local_steps_per_s": local_sps,
             "split_steps_per_s": split_sps,
             "ratio": split_sps / local_sps,
@@ -333,8 +346,8 @@ fn strip(text: &str) -> Vec<Vec<String>> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
     let skip = |c: &str| {
-        crate::metrics::WALL_CLOCK_COLUMNS.contains(&c)
-            || crate::metrics::PLACEMENT_COLUMNS.contains(&c)
+        crate::run::metrics::WALL_CLOCK_COLUMNS.contains(&c)
+            || crate::run::metrics::PLACEMENT_COLUMNS.contains(&c)
     };
     std::iter::once(header.join(","))
         .chain(lines.map(str::to_string))

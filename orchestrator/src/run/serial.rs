@@ -10,9 +10,10 @@ use actor::task::{Env, EnvOptions, find_task};
 use anyhow::Context;
 use learner::{KlLimit, Learner};
 use protocol::config::PpoConfig;
+use protocol::run_dir::RunDir;
 
-use crate::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic};
-use crate::progress::Progress;
+use crate::run::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic};
+use crate::run::progress::Progress;
 
 /// What a finished serial run reports.
 #[derive(Debug, Clone)]
@@ -42,15 +43,16 @@ pub fn run(
     let mut collector = Collector::new(env, 0, sampling_seed);
     let mut learner = Learner::new(config, obs_dim, act_dim);
 
-    std::fs::write(run_dir.join("config.toml"), config.to_toml())
-        .with_context(|| format!("writing {}/config.toml", run_dir.display()))?;
+    let files = RunDir::new(run_dir);
+    std::fs::write(files.config(), config.to_toml())
+        .with_context(|| format!("writing {}", files.config().display()))?;
     let mut metrics = MetricsWriter::create(run_dir, false)?;
 
     let iterations = config.iterations();
     let progress = Progress::new(iterations, 0);
     let mut episodes = EpisodeWindow::default();
     let mut gate = KlLimit(config.max_kl_divergence);
-    let mut video = crate::video::VideoRecorder::new(config.video_every, run_dir, config.seed);
+    let mut video = crate::run::video::VideoRecorder::new(config.video_every, run_dir, config.seed);
     let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
     let start = Instant::now();
     // Each rollout is collected with the newest policy, or pipelined with the one before it (round
@@ -89,7 +91,7 @@ pub fn run(
             wall_s: start.elapsed().as_secs_f64(),
             episode_return_mean: ret,
             episode_length_mean: len,
-            recent_return_mean: episodes.recent_return(crate::metrics::RECENT_WINDOW),
+            recent_return_mean: episodes.recent_return(crate::run::metrics::RECENT_WINDOW),
             episodes: episodes.total,
             update: stats.figures,
             steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
@@ -115,8 +117,8 @@ pub fn run(
         kl_early_stops,
         skipped_updates,
     };
-    learner::checkpoint::save_model(&learner, &learner::checkpoint::model_path_in(run_dir))?;
-    write_json_atomic(&run_dir.join("summary.json"), &summary)?;
+    learner::checkpoint::save_model(&learner, &files.model())?;
+    write_json_atomic(&files.summary(), &summary)?;
     Ok(SerialOutcome {
         run_dir: run_dir.to_path_buf(),
         summary,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use actor::task::{Env, EnvOptions, find_task};
 use anyhow::{Context, bail};
 use policy::snapshot::Sampler;
+use protocol::run_dir::RunDir;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde_json::json;
@@ -31,12 +32,10 @@ pub struct EvalArgs {
     /// Sample actions from the policy instead of taking its mean.
     #[arg(long)]
     pub stochastic: bool,
-    /// Seed of the environments' reset noise (and of the sampling with --stochastic).
-    #[arg(long, default_value_t = 12345)]
-    pub seed: u64,
-    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
-    #[arg(long, value_name = "DIR")]
-    pub assets: Option<PathBuf>,
+    #[command(flatten)]
+    pub seed: crate::args::EpisodeSeed,
+    #[command(flatten)]
+    pub assets: actor::cli::Assets,
     /// Evaluate every policy the run kept along the way (config key policy_every: <run
     /// dir>/policies/), each on the same --seed, and write <run dir>/eval_curve.csv.
     #[arg(long, requires = "run", conflicts_with = "model")]
@@ -45,11 +44,6 @@ pub struct EvalArgs {
 
 /// The header of `eval_curve.csv`: one row per kept policy, in iteration order.
 pub const CURVE_HEADER: &str = "iteration,global_step,return_mean,return_std,length_mean";
-
-/// Where `eval --curve` writes a run's evaluation curve.
-pub fn curve_path_in(run_dir: &Path) -> PathBuf {
-    run_dir.join("eval_curve.csv")
-}
 
 /// The figures of an evaluation.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -91,13 +85,11 @@ impl PolicyRunner {
     ) -> anyhow::Result<PolicyRunner> {
         let (model, config_task, max_len, params) = match run {
             Some(dir) => {
-                let config = protocol::config::PpoConfig::load(Some(&dir.join("config.toml")), &[])
-                    .with_context(|| format!("{} is not a run dir", dir.display()))?;
+                let config =
+                    protocol::config::PpoConfig::load(Some(&RunDir::new(dir).config()), &[])
+                        .with_context(|| format!("{} is not a run dir", dir.display()))?;
                 (
-                    model.map_or_else(
-                        || learner::checkpoint::model_path_in(dir),
-                        Path::to_path_buf,
-                    ),
+                    model.map_or_else(|| RunDir::new(dir).model(), Path::to_path_buf),
                     Some(config.task.clone()),
                     config.max_episode_len,
                     config.task_params,
@@ -191,9 +183,9 @@ fn evaluate(
         args.run.as_deref(),
         model,
         args.task.as_deref(),
-        args.seed,
+        args.seed.seed,
         args.stochastic,
-        args.assets.as_deref(),
+        args.assets.dir.as_deref(),
         None,
     )?;
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
@@ -223,7 +215,7 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
         bail!("--episodes must be ≥ 1");
     }
     let run = args.run.as_deref().context("--curve needs --run DIR")?;
-    let dir = learner::checkpoint::policies_dir_in(run);
+    let dir = RunDir::new(run).policies();
     let mut policies: Vec<PathBuf> = std::fs::read_dir(&dir)
         .map(|entries| {
             entries
@@ -255,7 +247,7 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
             r.return_mean, r.return_std, r.length_mean
         ));
     }
-    let out = curve_path_in(run);
+    let out = RunDir::new(run).eval_curve();
     std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
     Ok((out, policies.len()))
 }

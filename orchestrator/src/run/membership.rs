@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use protocol::wire::Member;
 
 /// A role in the run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Seat {
     Learner,
     Actor(u32),
@@ -38,6 +38,10 @@ pub struct Membership {
     lease: Duration,
     learner: Option<Holder>,
     actors: BTreeMap<u32, Holder>,
+    /// The host of each actor seat last taken from another host.
+    hosts: BTreeMap<u32, String>,
+    /// Welcomes per seat, for the generation a restarted process seeds with.
+    welcomes: BTreeMap<Seat, u32>,
 }
 
 impl Membership {
@@ -46,6 +50,8 @@ impl Membership {
             lease,
             learner: None,
             actors: BTreeMap::new(),
+            hosts: BTreeMap::new(),
+            welcomes: BTreeMap::new(),
         }
     }
 
@@ -175,6 +181,40 @@ impl Membership {
 
     pub fn actor_count(&self) -> u32 {
         self.actors.len() as u32
+    }
+
+    /// Notes where actor `index`'s new holder runs: `host` when another host, else this one.
+    pub fn set_host(&mut self, index: u32, host: Option<String>) {
+        match host {
+            Some(h) => self.hosts.insert(index, h),
+            None => self.hosts.remove(&index),
+        };
+    }
+
+    /// A live actor runs on another host.
+    pub fn any_remote(&self) -> bool {
+        self.actors.keys().any(|i| self.hosts.contains_key(i))
+    }
+
+    /// Live actors per host, `host=count;…`, this host (`local`) first.
+    pub fn per_host(&self, local: &str) -> String {
+        let mut counts: BTreeMap<&str, u32> = BTreeMap::new();
+        for i in self.actors.keys() {
+            let host = self.hosts.get(i).map_or("", String::as_str);
+            *counts.entry(host).or_default() += 1;
+        }
+        let here = counts.remove("").unwrap_or(0);
+        std::iter::once(format!("{local}={here}"))
+            .chain(counts.iter().map(|(h, n)| format!("{h}={n}")))
+            .collect::<Vec<_>>()
+            .join(";")
+    }
+
+    /// How often `seat` was welcomed before; counts this welcome.
+    pub fn next_generation(&mut self, seat: Seat) -> u32 {
+        let n = self.welcomes.entry(seat).or_default();
+        *n += 1;
+        *n - 1
     }
 }
 

@@ -12,7 +12,45 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use serde_json::json;
 
-use crate::eval::PolicyRunner;
+use crate::replay::eval::PolicyRunner;
+
+/// The Debian packages rendering needs, as scripts/setup.sh installs them.
+const SYSTEM_PACKAGES: &str = include_str!("../../../scripts/render-packages.txt");
+
+/// What to run when rendering's system packages are missing.
+fn install_hint() -> String {
+    format!(
+        "apt-get install -y {} (as root; scripts/setup.sh does this as root)",
+        SYSTEM_PACKAGES.trim()
+    )
+}
+
+/// Rendering's system libraries are here: EGL can be loaded, and ffmpeg runs when `mp4`. Checked
+/// before a run with `--video-every` starts, so it fails at once with the command that fixes it.
+pub fn check_system(mp4: bool) -> anyhow::Result<()> {
+    // SAFETY: dlopen of a system library by name, closed again; no symbol is used.
+    let egl = unsafe { libc::dlopen(c"libEGL.so.1".as_ptr(), libc::RTLD_LAZY | libc::RTLD_LOCAL) };
+    if egl.is_null() {
+        bail!(
+            "rendering needs EGL (libEGL.so.1 is not installed): {}",
+            install_hint()
+        );
+    }
+    // SAFETY: the handle dlopen returned above.
+    unsafe { libc::dlclose(egl) };
+    let ffmpeg = Command::new("ffmpeg")
+        .arg("-version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status();
+    if mp4 && !ffmpeg.is_ok_and(|s| s.success()) {
+        bail!(
+            "an MP4 needs ffmpeg, which does not run here: {}",
+            install_hint()
+        );
+    }
+    Ok(())
+}
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RenderArgs {
@@ -29,9 +67,8 @@ pub struct RenderArgs {
     /// Episodes to record, one after the other.
     #[arg(long, default_value_t = 1)]
     pub episodes: usize,
-    /// Seed of the environments' reset noise.
-    #[arg(long, default_value_t = 12345)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub seed: crate::args::EpisodeSeed,
     /// End each episode after at most N steps [default: the run's or the task's time limit].
     #[arg(long, value_name = "N")]
     pub max_episode_len: Option<usize>,
@@ -45,9 +82,8 @@ pub struct RenderArgs {
     /// Frame height in pixels (Gymnasium's 480; at most the model's offscreen height, 480).
     #[arg(long, default_value_t = 480)]
     pub height: u32,
-    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
-    #[arg(long, value_name = "DIR")]
-    pub assets: Option<PathBuf>,
+    #[command(flatten)]
+    pub assets: actor::cli::Assets,
 }
 
 /// What a render wrote.
@@ -110,13 +146,14 @@ pub fn check(args: &RenderArgs) -> anyhow::Result<Format> {
 /// The policy and its environment: every error here is the input's (a usage error).
 pub fn prepare(args: &RenderArgs) -> anyhow::Result<(PolicyRunner, Format)> {
     let format = check(args)?;
+    check_system(format == Format::Mp4)?;
     let mut runner = PolicyRunner::load(
         args.run.as_deref(),
         args.model.as_deref(),
         args.task.as_deref(),
-        args.seed,
+        args.seed.seed,
         false,
-        args.assets.as_deref(),
+        args.assets.dir.as_deref(),
         args.max_episode_len,
     )?;
     let global = &runner.env.mujoco().model().vis().global;
@@ -229,8 +266,8 @@ fn new_renderer(
         .build(model)
         .map_err(|e| {
             anyhow::anyhow!(
-                "could not create an offscreen OpenGL context through EGL ({e:?}); install \
-                 libegl1 libegl-mesa0 libgl1-mesa-dri (scripts/setup.sh does)"
+                "could not create an offscreen OpenGL context through EGL ({e:?}): {}",
+                install_hint()
             )
         })
 }
@@ -329,8 +366,8 @@ impl VideoSink {
                     .spawn()
                     .map_err(|e| {
                         anyhow::anyhow!(
-                            "cannot run ffmpeg ({e}); install it (scripts/setup.sh does, \
-                             apt-get install ffmpeg) or write a .gif"
+                            "cannot run ffmpeg ({e}); write a .gif, or {}",
+                            install_hint()
                         )
                     })?;
                 let stdin = child.stdin.take().context("ffmpeg's input")?;

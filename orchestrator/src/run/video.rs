@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use learner::checkpoint::video_model_path;
+use protocol::run_dir::RunDir;
 
 pub struct VideoRecorder {
     every: u64,
@@ -54,7 +54,7 @@ impl VideoRecorder {
     }
 
     fn start(&mut self, iteration: u64) {
-        let model = video_model_path(&self.run_dir, iteration);
+        let model = RunDir::new(&self.run_dir).video_model(iteration);
         if !model.is_file() {
             tracing::warn!(
                 "no video of iteration {iteration}: {} is missing",
@@ -71,8 +71,9 @@ impl VideoRecorder {
     fn spawn(&self, model: &Path, iteration: u64) -> anyhow::Result<Child> {
         use anyhow::Context;
         let exe = std::env::current_exe().context("finding the orchestrator binary")?;
-        let log_path = crate::runtime::logs_dir(&self.run_dir).join("video.log");
-        std::fs::create_dir_all(crate::runtime::logs_dir(&self.run_dir))?;
+        let run_dir = RunDir::new(&self.run_dir);
+        let log_path = run_dir.log("video");
+        std::fs::create_dir_all(run_dir.logs())?;
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)

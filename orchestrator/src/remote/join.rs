@@ -11,18 +11,21 @@
 //! `--patience`, or every actor was given up).
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
 use protocol::config::PpoConfig;
-use protocol::wire::{Request, Response, Role, build_id};
+use protocol::wire::{Request, Response, Role};
 use transport::net::{Credentials, Endpoint, Uplink};
-use transport::{ControlServer, Incoming, OrchestratorPorts, TransportError, Wake};
+use transport::{ControlServer, Incoming, Notify, OrchestratorPorts, TransportError, Wake};
 
-use crate::supervise::{Slot, spawn_child};
+use crate::exit::{Failure, failed, usage};
+use crate::run::supervise::{
+    CRASH_WINDOW, Event, Exit, Launch, MAX_RESTARTS, Policy, Restart, STOP_GRACE, Supervisor,
+};
 
 #[derive(Args, Debug)]
 pub struct JoinArgs {
@@ -51,10 +54,8 @@ pub struct JoinArgs {
     /// Where the actors' logs go [default: $TMPDIR/ppo-join-<run>].
     #[arg(long, value_name = "DIR")]
     pub logs: Option<PathBuf>,
-    /// Folder with Gymnasium's model files on this host [default: $PPO_ASSETS_DIR, else the one
-    /// set up at build].
-    #[arg(long, value_name = "DIR")]
-    pub assets: Option<PathBuf>,
+    #[command(flatten)]
+    pub assets: actor::cli::Assets,
     /// How long join keeps trying while the run does not answer (the link is cut, or the
     /// learner's host is gone) before it stops its actors and exits 3; within it, a link that
     /// comes back brings the actors in again.
@@ -62,32 +63,9 @@ pub struct JoinArgs {
     pub patience: f64,
 }
 
-/// How join ended, with its exit code.
-pub struct JoinError {
-    pub code: u8,
-    pub error: anyhow::Error,
-}
-
-fn refused(error: impl Into<anyhow::Error>) -> JoinError {
-    JoinError {
-        code: 2,
-        error: error.into(),
-    }
-}
-
-fn failed(error: impl Into<anyhow::Error>) -> JoinError {
-    JoinError {
-        code: 3,
-        error: error.into(),
-    }
-}
-
-/// How long join waits for its actors to stop before killing them.
-const STOP_GRACE: Duration = Duration::from_secs(10);
-
-/// One of this host's actors.
-struct Seat {
-    slot: Slot,
+/// What join knows of one of this host's actors beside its process (the [`Supervisor`]'s).
+struct LocalSeat {
+    /// The index it asks for (`--index-base`), or None: the run assigns one.
     index: Option<u32>,
     /// The instance the run welcomed, while it lives (for its Leave).
     instance: Option<u64>,
@@ -99,39 +77,55 @@ struct Seat {
     last_seen: Instant,
 }
 
-pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
-    let endpoint = Endpoint::parse(&args.connect).map_err(|e| refused(anyhow::anyhow!(e)))?;
+/// Actor `k` of this host: `--index I` when it asks for one, its log in join's logs folder.
+fn launch(logs: &Path, k: u32, index: Option<u32>) -> Launch {
+    Launch {
+        bin: "actor",
+        args: index.map_or_else(Vec::new, |i| vec!["--index".into(), i.to_string()]),
+        log: logs.join(format!("actor-{k}.log")),
+    }
+}
+
+/// The arguments checked: the endpoint, this host's name and the credentials for `--run`.
+fn check(args: &JoinArgs) -> Result<(Endpoint, String, Credentials), Failure> {
+    let endpoint = Endpoint::parse(&args.connect).map_err(|e| usage(anyhow::anyhow!(e)))?;
     let host = args.host.clone().unwrap_or_else(crate::remote::hostname);
     if !crate::remote::valid_host(&host) {
-        return Err(refused(anyhow::anyhow!(
+        return Err(usage(anyhow::anyhow!(
             "--host {host:?}: use 1–64 letters, digits, '.', '-' or '_'"
         )));
     }
     if args.actors == 0 {
-        return Err(refused(anyhow::anyhow!("--actors must be ≥ 1")));
+        return Err(usage(anyhow::anyhow!("--actors must be ≥ 1")));
     }
     if !(args.patience.is_finite() && args.patience > 0.0) {
-        return Err(refused(anyhow::anyhow!(
+        return Err(usage(anyhow::anyhow!(
             "--patience must be a positive number of seconds"
         )));
     }
-    let text = std::fs::read_to_string(&args.credentials).map_err(|e| {
-        refused(anyhow::anyhow!(
+    let path = &args.credentials;
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        usage(anyhow::anyhow!(
             "cannot read the credentials {}: {e}",
-            args.credentials.display()
+            path.display()
         ))
     })?;
     let credentials = Credentials::from_toml(&text)
-        .map_err(|e| refused(anyhow::anyhow!("{}: {e}", args.credentials.display())))?;
+        .map_err(|e| usage(anyhow::anyhow!("{}: {e}", path.display())))?;
     if credentials.run != args.run {
-        return Err(refused(anyhow::anyhow!(
+        return Err(usage(anyhow::anyhow!(
             "{} holds the credentials of run '{}', not of --run {}",
-            args.credentials.display(),
+            path.display(),
             credentials.run,
             args.run
         )));
     }
-    let uplink = Uplink::connect(&endpoint, &credentials).map_err(refused)?;
+    Ok((endpoint, host, credentials))
+}
+
+pub fn run(args: &JoinArgs) -> Result<(), Failure> {
+    let (endpoint, host, credentials) = check(args)?;
+    let uplink = Uplink::connect(&endpoint, &credentials).map_err(usage)?;
     let spec = hello(&uplink, &credentials, &host)?;
     let config = PpoConfig::from_toml(&spec.config_toml)
         .context("the run's configuration")
@@ -141,7 +135,7 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
     let _ = transport::cleanup_stale();
     let ports = OrchestratorPorts::create(&args.run, &transport::Limits::of(&config, &layout))
         .map_err(|e| match e {
-            TransportError::RunExists { .. } => refused(anyhow::anyhow!(
+            TransportError::RunExists { .. } => usage(anyhow::anyhow!(
                 "run '{}' is live on this host: join brings actors from other hosts; on the learner's host use `orchestrator attach`",
                 args.run
             )),
@@ -154,22 +148,22 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
         .unwrap_or_else(|| std::env::temp_dir().join(format!("ppo-join-{}", args.run)));
     std::fs::create_dir_all(&logs)
         .with_context(|| format!("creating {}", logs.display()))
-        .map_err(refused)?;
+        .map_err(usage)?;
     println!(
         "joined run {} at {endpoint} as host {host}: {} actor(s), logs in {}",
         args.run,
         args.actors,
         logs.display()
     );
+    let bins = crate::run::supervise::bins().map_err(failed)?;
     let mut join = Join {
         args,
+        children: Supervisor::new(bins, &args.run, &credentials.token),
         uplink,
-        token: credentials.token,
         host,
-        logs,
         lease: Duration::from_secs_f64(config.lease_s),
-        bins: crate::runtime::bins().map_err(failed)?,
         seats: Vec::new(),
+        logs,
         run_stopping: false,
         lost: false,
         stopping: None,
@@ -177,18 +171,16 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
     };
     for k in 0..args.actors {
         let index = args.index_base.map(|b| b + k);
-        let mut seat = Seat {
-            slot: Slot::new(),
+        join.seats.push(LocalSeat {
             index,
             instance: None,
             refused: false,
             last_seen: Instant::now(),
-        };
-        if let Err(e) = join.spawn(&mut seat.slot, k, index) {
+        });
+        if let Err(e) = join.children.start(k, &launch(&join.logs, k, index)) {
             tracing::error!("starting actor {k}: {e:#}");
-            seat.slot.schedule_restart();
+            join.children.retry_later(k);
         }
-        join.seats.push(seat);
     }
     let outcome = join.serve(&ports);
     drop(relay);
@@ -196,42 +188,30 @@ pub fn run(args: &JoinArgs) -> Result<(), JoinError> {
 }
 
 /// Join's own Hello: checks the token and run, and fetches the run's spec.
-fn hello(
-    uplink: &Uplink,
-    c: &Credentials,
-    host: &str,
-) -> Result<protocol::wire::RunSpec, JoinError> {
-    let hello = Request::Hello {
-        protocol_version: protocol::PROTOCOL_VERSION,
-        build_id: build_id(),
-        token: c.token.clone(),
-        role: Role::Attacher,
-        instance: protocol::wire::instance_id("join"),
-        pid: std::process::id(),
-        host: Some(host.to_string()),
-    };
+fn hello(uplink: &Uplink, c: &Credentials, host: &str) -> Result<protocol::wire::RunSpec, Failure> {
+    let instance = protocol::wire::instance_id("join");
+    let hello = Request::hello(c.token.clone(), Role::Attacher, instance, Some(host.into()));
     match uplink.request(&hello, Duration::from_secs(20)) {
         Ok(Response::Welcome { spec, .. }) => Ok(spec),
-        Ok(Response::Refused { reason }) => Err(refused(anyhow::anyhow!(
+        Ok(Response::Refused { reason }) => Err(usage(anyhow::anyhow!(
             "the run refused this host: {reason}"
         ))),
         Ok(other) => Err(failed(anyhow::anyhow!(
             "unexpected answer to hello: {other:?}"
         ))),
-        Err(e @ TransportError::NoRemoteRun { .. }) => Err(refused(e)),
+        Err(e @ TransportError::NoRemoteRun { .. }) => Err(usage(e)),
         Err(e) => Err(failed(e)),
     }
 }
 
 struct Join<'a> {
     args: &'a JoinArgs,
+    children: Supervisor<u32>,
+    seats: Vec<LocalSeat>,
     uplink: Uplink,
-    token: String,
     host: String,
     logs: PathBuf,
     lease: Duration,
-    bins: PathBuf,
-    seats: Vec<Seat>,
     /// The run said it is stopping (a lease or ack with `stop`).
     run_stopping: bool,
     /// The run stopped answering.
@@ -277,27 +257,53 @@ impl Answers {
     }
 }
 
-impl Join<'_> {
-    fn spawn(&self, slot: &mut Slot, k: u32, index: Option<u32>) -> anyhow::Result<()> {
-        let index_arg = index.map(|i| i.to_string());
-        let args: Vec<&str> = match &index_arg {
-            Some(i) => vec!["--index", i],
-            None => vec![],
-        };
-        let log = self.logs.join(format!("actor-{k}.log"));
-        let child = spawn_child(
-            &self.bins.join("actor"),
-            &self.args.run,
-            &args,
-            &self.token,
-            &log,
-        )?;
-        slot.set(child);
-        Ok(())
+/// Sends `req` to the run on a thread of its own; the answer arrives in `answers` under `id`.
+fn forward(uplink: &Uplink, lease: Duration, id: u64, req: Request, answers: &Answers) {
+    let timeout = match req {
+        Request::Heartbeat { .. } => lease,
+        _ => transport::CONTROL_TIMEOUT,
+    };
+    let uplink = uplink.clone();
+    let answers = answers.clone();
+    std::thread::spawn(move || answers.deliver((id, uplink.request(&req, timeout))));
+}
+
+/// Join's side of the restart loop: an exit is reported to the run with a Leave, so the seat
+/// frees at once instead of at its lease's end.
+struct JoinPolicy<'a> {
+    seats: &'a mut [LocalSeat],
+    uplink: &'a Uplink,
+    answers: &'a Answers,
+    logs: &'a Path,
+    lease: Duration,
+    ending: bool,
+}
+
+impl Policy<u32> for JoinPolicy<'_> {
+    fn exited(&mut self, k: u32, _exit: &Exit) -> Restart {
+        let seat = &mut self.seats[k as usize];
+        if let Some(instance) = seat.instance.take() {
+            // Answered to nobody.
+            let leave = Request::Leave { instance };
+            forward(self.uplink, self.lease, u64::MAX, leave, self.answers);
+        }
+        if self.ending {
+            Restart::Never
+        } else if std::mem::take(&mut seat.refused) {
+            Restart::After(self.lease / 2)
+        } else {
+            Restart::Backoff
+        }
     }
 
+    fn relaunch(&self, k: u32) -> Launch {
+        launch(self.logs, k, self.seats[k as usize].index)
+    }
+}
+
+impl Join<'_> {
     /// The loop: forward requests, supervise, stop in order.
-    fn serve(&mut self, ports: &OrchestratorPorts) -> Result<(), JoinError> {
+    fn serve(&mut self, ports: &OrchestratorPorts) -> Result<(), Failure> {
         let (answers, rx) = Answers::new(&self.args.run);
         let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
         let mut next_id = 0u64;
@@ -322,14 +328,14 @@ impl Join<'_> {
                         &Response::Refused {
                             reason: "undecodable request (another build?)".into(),
                         },
-                        Some(false),
+                        Notify::Actors,
                     );
                     continue;
                 };
                 self.saw(&req);
                 let req = self.outgoing(req);
                 next_id += 1;
-                self.forward(next_id, req.clone(), &answers);
+                forward(&self.uplink, self.lease, next_id, req.clone(), &answers);
                 pending.insert(next_id, (incoming, req));
             }
             while let Ok((id, answer)) = rx.try_recv() {
@@ -340,7 +346,7 @@ impl Join<'_> {
                     Ok(resp) => {
                         self.unanswered_since = None;
                         let resp = self.incoming(&req, resp);
-                        if let Err(e) = incoming.respond(&resp, Some(false)) {
+                        if let Err(e) = incoming.respond(&resp, Notify::Actors) {
                             tracing::warn!("answering a local actor: {e}");
                         }
                     }
@@ -363,9 +369,12 @@ impl Join<'_> {
     /// A request is a sign of life of the actor it names.
     fn saw(&mut self, req: &Request) {
         let now = Instant::now();
-        for seat in &mut self.seats {
+        for (k, seat) in self.seats.iter_mut().enumerate() {
             let sender = match req {
-                Request::Hello { pid, .. } => seat.slot.alive() && seat.slot.pid == *pid,
+                Request::Hello { pid, .. } => self
+                    .children
+                    .get(k as u32)
+                    .is_some_and(|s| s.alive() && s.pid == *pid),
                 Request::Heartbeat { instance } => seat.instance == Some(*instance),
                 _ => false,
             };
@@ -381,16 +390,6 @@ impl Join<'_> {
             *host = Some(self.host.clone());
         }
         req
-    }
-
-    fn forward(&self, id: u64, req: Request, answers: &Answers) {
-        let timeout = match req {
-            Request::Heartbeat { .. } => self.lease,
-            _ => transport::CONTROL_TIMEOUT,
-        };
-        let uplink = self.uplink.clone();
-        let answers = answers.clone();
-        std::thread::spawn(move || answers.deliver((id, uplink.request(&req, timeout))));
     }
 
     /// An answer on its way in: note what join needs from it (welcomes, refusals, the run
@@ -410,21 +409,29 @@ impl Join<'_> {
         else {
             return resp;
         };
-        let seat = self
-            .seats
-            .iter_mut()
-            .find(|s| s.slot.alive() && s.slot.pid == *pid);
+        let k = self
+            .children
+            .slots()
+            .find(|(_, s)| s.alive() && s.pid == *pid)
+            .map(|(k, _)| k);
         match &mut resp {
             Response::Welcome { spec, .. } => {
-                if let Some(seat) = seat {
-                    seat.instance = Some(*instance);
-                    seat.slot.joined = true;
+                if let Some(k) = k {
+                    self.seats[k as usize].instance = Some(*instance);
+                    if let Some(slot) = self.children.get_mut(k) {
+                        slot.joined = true;
+                    }
                 }
-                spec.assets = self.args.assets.as_ref().map(|p| p.display().to_string());
+                spec.assets = self
+                    .args
+                    .assets
+                    .dir
+                    .as_ref()
+                    .map(|p| p.display().to_string());
             }
             Response::Refused { reason } => {
-                if let Some(seat) = seat {
-                    seat.refused = true;
+                if let Some(k) = k {
+                    self.seats[k as usize].refused = true;
                 }
                 tracing::warn!("the run refused an actor of this host: {reason}");
             }
@@ -433,85 +440,65 @@ impl Join<'_> {
         resp
     }
 
-    /// Reaps exited actors: reports each with a Leave, and restarts it unless join or the run is
-    /// stopping.
+    /// Kills actors silent for a lease, then one pass of the restart loop: exited actors are
+    /// reported with a Leave and restarted unless join or the run is stopping.
     fn supervise(&mut self, answers: &Answers) {
-        let ending = self.stopping.is_some() || self.run_stopping;
-        let patience = self.lease / 2;
-        for k in 0..self.seats.len() {
-            let seat = &mut self.seats[k];
+        for (k, slot) in self.children.slots_mut() {
+            let seat = &self.seats[k as usize];
             let silent = seat.last_seen.elapsed() > self.lease;
-            if seat.instance.is_some() && seat.slot.alive() && !seat.slot.evicted && silent {
+            if seat.instance.is_some() && slot.alive() && !slot.evicted && silent {
                 tracing::warn!(
                     "actor {k} showed no sign of life for {:?}; killing it",
                     self.lease
                 );
-                seat.slot.evict();
+                slot.evict();
             }
-            if let Some(status) = seat.slot.reap() {
-                if let Some(instance) = seat.instance.take() {
-                    // Answered to nobody: the seat frees at once instead of at its lease's end.
-                    self.forward(u64::MAX, Request::Leave { instance }, answers);
+        }
+        let ending = self.stopping.is_some() || self.run_stopping;
+        let mut policy = JoinPolicy {
+            seats: &mut self.seats,
+            uplink: &self.uplink,
+            answers,
+            logs: &self.logs,
+            lease: self.lease,
+            ending,
+        };
+        for event in self.children.tick(ending, &mut policy) {
+            match event {
+                Event::Restarting { key, why } => {
+                    tracing::warn!("actor {key} {why}; restarting it")
                 }
-                let seat = &mut self.seats[k];
-                if ending {
-                    continue;
+                Event::Waiting { key, after } => {
+                    tracing::info!("actor {key}'s seat is still held; trying again in {after:?}")
                 }
-                if std::mem::take(&mut seat.refused) {
-                    seat.slot.restart_at = Some(Instant::now() + patience);
-                    tracing::info!("actor {k}'s seat is still held; trying again in {patience:?}");
-                } else if seat.slot.schedule_restart() {
-                    tracing::warn!("actor {k} exited ({status}); restarting it");
-                } else {
-                    tracing::error!(
-                        "actor {k} restarted {} times within {:?}; giving up on it (see {})",
-                        crate::supervise::MAX_RESTARTS,
-                        crate::supervise::CRASH_WINDOW,
-                        self.logs.join(format!("actor-{k}.log")).display()
-                    );
+                Event::Stopped { .. } => {}
+                Event::GaveUp { key, why } => tracing::error!(
+                    "actor {key} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
+                    self.logs.join(format!("actor-{key}.log")).display()
+                ),
+                Event::SpawnFailed { key, error } => {
+                    tracing::error!("restarting actor {key}: {error:#}")
                 }
-            }
-            let seat = &mut self.seats[k];
-            if seat.slot.restart_at.is_some_and(|t| Instant::now() >= t) {
-                seat.slot.restart_at = None;
-                if ending {
-                    continue;
-                }
-                let index = seat.index;
-                let mut slot = std::mem::take(&mut seat.slot);
-                if let Err(e) = self.spawn(&mut slot, k as u32, index) {
-                    tracing::error!("restarting actor {k}: {e:#}");
-                    slot.schedule_restart();
-                }
-                self.seats[k].slot = slot;
-                self.seats[k].last_seen = Instant::now();
             }
         }
         if let Some(since) = self.stopping
             && since.elapsed() > STOP_GRACE
-            && self.seats.iter().any(|s| s.slot.alive())
+            && self.children.any_alive()
         {
             tracing::warn!("actors did not stop within {STOP_GRACE:?}; killing them");
-            for s in &self.seats {
-                s.slot.signal(libc::SIGKILL);
-            }
+            self.children.signal_all(libc::SIGKILL);
         }
     }
 
     fn stop_actors(&mut self, signal: i32) {
         self.stopping = Some(Instant::now());
-        for s in &mut self.seats {
-            s.slot.restart_at = None;
-            s.slot.signal(signal);
-        }
+        self.children.signal_all(signal);
     }
 
     /// Join is done when its actors have exited after a stop, the run's end, or giving up; or
     /// when the run has not answered for `--patience`.
-    fn finished(&mut self) -> Option<Result<(), JoinError>> {
-        let alive = self.seats.iter().any(|s| s.slot.alive());
-        let restarting = self.seats.iter().any(|s| s.slot.restart_at.is_some());
-        if alive || restarting {
+    fn finished(&mut self) -> Option<Result<(), Failure>> {
+        if self.children.any_pending() {
             let limit = Duration::from_secs_f64(self.args.patience);
             if let Some(since) = self.unanswered_since
                 && since.elapsed() > limit

@@ -1,6 +1,6 @@
 //! `orchestrator results`: the per-seed values of a suite directory (`scripts/suite.sh` writes
 //! OUT/<task>-s<seed>/ run dirs) as CSV, and a Markdown table per task of mean, median, IQM and
-//! 95% bootstrap confidence intervals ([`crate::stats`]). Every expected seed appears: one that
+//! 95% bootstrap confidence intervals ([`crate::report::stats`]). Every expected seed appears: one that
 //! did not complete or has no run dir is listed as such, never dropped.
 
 use std::collections::BTreeSet;
@@ -8,9 +8,10 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use protocol::run_dir::RunDir;
 
-use crate::plot::{Band, Curve, mean_band, read_points};
-use crate::stats::{bootstrap_ci, iqm, mean, median, std};
+use crate::report::plot::{Band, Curve, mean_band, read_points};
+use crate::report::stats::{bootstrap_ci, iqm, mean, median, std};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ResultsArgs {
@@ -60,7 +61,7 @@ impl SeedResult {
 pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     let found = run_dirs(&args.out)?;
     let tasks: Vec<String> = match &args.tasks {
-        Some(t) => crate::cli::list(t, "--tasks")?,
+        Some(t) => crate::args::list(t, "--tasks")?,
         None => found
             .iter()
             .map(|(t, _)| t.clone())
@@ -69,7 +70,7 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
             .collect(),
     };
     let seeds: Vec<u64> = match &args.seeds {
-        Some(s) => crate::cli::list(s, "--seeds")?,
+        Some(s) => crate::args::list(s, "--seeds")?,
         None => found
             .iter()
             .map(|(_, s)| *s)
@@ -148,11 +149,12 @@ fn read_seed(out: &Path, task: &str, seed: u64) -> SeedResult {
     if !dir.is_dir() {
         return r;
     }
-    let json = |file: &str| -> Option<serde_json::Value> {
-        let text = std::fs::read_to_string(dir.join(file)).ok()?;
+    let files = RunDir::new(&dir);
+    let json = |file: PathBuf| -> Option<serde_json::Value> {
+        let text = std::fs::read_to_string(file).ok()?;
         serde_json::from_str(&text).ok()
     };
-    let Some(summary) = json("summary.json") else {
+    let Some(summary) = json(files.summary()) else {
         r.status = "no summary".into();
         return r;
     };
@@ -172,7 +174,7 @@ fn read_seed(out: &Path, task: &str, seed: u64) -> SeedResult {
             .unwrap_or("not completed");
         format!("stopped: {reason}")
     };
-    if let Some(eval) = json("eval.json") {
+    if let Some(eval) = json(files.eval()) {
         r.eval = number(&eval, "return_mean").unwrap_or(f64::NAN);
     }
     r
@@ -320,12 +322,12 @@ impl CurveSource {
     fn points(self, run_dir: &Path) -> Option<Vec<(f64, f64)>> {
         match self {
             CurveSource::Training => read_points(
-                &run_dir.join("metrics.csv"),
+                &RunDir::new(run_dir).metrics(),
                 "global_step",
                 "episode_return_mean",
             ),
             CurveSource::Eval => read_points(
-                &crate::eval::curve_path_in(run_dir),
+                &RunDir::new(run_dir).eval_curve(),
                 "global_step",
                 "return_mean",
             ),

@@ -1,29 +1,20 @@
 //! A run that takes actors from other hosts: `up --listen ENDPOINT` generates the run's TLS
 //! material and the credentials file a joining host needs into `<run dir>/remote/` (owner-only),
 //! and starts the network bridge ([`transport::net::Listener`]). A resumed run keeps its
-//! credentials, so joined hosts can come back with the file they have.
+//! credentials, so joined hosts can come back with the file they have. [`join`] is the other
+//! hosts' side.
+//!
+//! Owns the run dir's remote/ files and the host names; how bytes cross hosts is transport's.
+
+pub mod join;
 
 use std::io::Write;
 use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use protocol::run_dir::RunDir;
 use transport::net::{Credentials, Endpoint, Listener, Tls};
-
-/// The folder of a run's remote-access files.
-pub fn remote_dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("remote")
-}
-
-/// What a joining host needs (copy it there); owner-only.
-pub fn credentials_path(run_dir: &Path) -> PathBuf {
-    remote_dir(run_dir).join("credentials.toml")
-}
-
-/// The listener's own certificate and key; never leaves this host.
-fn listener_path(run_dir: &Path) -> PathBuf {
-    remote_dir(run_dir).join("listener.toml")
-}
 
 /// This host's name as `actors_per_host` shows it: letters, digits, `.`, `-` and `_`.
 pub fn hostname() -> String {
@@ -69,17 +60,18 @@ fn prepare_credentials(
     token: &str,
     tls: bool,
 ) -> anyhow::Result<Option<Tls>> {
-    let dir = remote_dir(run_dir);
+    let dir = RunDir::new(run_dir).remote();
     std::fs::DirBuilder::new()
         .recursive(true)
         .mode(0o700)
         .create(&dir)
         .with_context(|| format!("creating {}", dir.display()))?;
     let read = |p: &Path| std::fs::read_to_string(p).ok();
-    let existing = read(&credentials_path(run_dir))
+    let existing = read(&RunDir::new(run_dir).credentials())
         .and_then(|t| Credentials::from_toml(&t).ok())
         .filter(|c| c.run == run && c.token == token && c.tls.is_some() == tls);
-    let listener = read(&listener_path(run_dir)).and_then(|t| toml::from_str::<Tls>(&t).ok());
+    let listener =
+        read(&RunDir::new(run_dir).listener()).and_then(|t| toml::from_str::<Tls>(&t).ok());
     match (existing, listener) {
         (Some(_), _) if !tls => Ok(None),
         (Some(_), Some(l)) => Ok(Some(l)),
@@ -96,9 +88,9 @@ fn prepare_credentials(
                 tls: joiner,
             };
             if let Some(l) = &listener {
-                write_private(&listener_path(run_dir), &toml::to_string(l)?)?;
+                write_private(&RunDir::new(run_dir).listener(), &toml::to_string(l)?)?;
             }
-            write_private(&credentials_path(run_dir), &c.to_toml())?;
+            write_private(&RunDir::new(run_dir).credentials(), &c.to_toml())?;
             Ok(listener)
         }
     }
@@ -123,7 +115,7 @@ pub fn listen(
             "plain TCP: for trusted networks only"
         },
         connect_hint(endpoint),
-        credentials_path(run_dir).display(),
+        RunDir::new(run_dir).credentials().display(),
         if endpoint.is_tls() {
             " and a TLS key"
         } else {

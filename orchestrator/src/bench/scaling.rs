@@ -1,4 +1,4 @@
-//! `orchestrator bench --scaling`: how the cost grows. For each task, network width and actor
+//! `orchestrator bench scaling`: how the cost grows. For each task, network width and actor
 //! count, one short `up` run synchronous (max_policy_lag = 0) and one pipelined; the table gives
 //! end-to-end env-steps/s, the update's time, where the two cores' time went (physics, policy,
 //! chunk publishing, update, the rest idle or overhead) and the floor: what the same run's bare
@@ -12,7 +12,7 @@ use anyhow::{Context, anyhow, bail};
 use plotters::prelude::*;
 use serde_json::json;
 
-use crate::bench::{ScratchDir, run_up};
+use super::harness::{ScratchDir, run_up};
 
 /// One configuration's figures.
 #[derive(Debug, Clone)]
@@ -39,7 +39,29 @@ impl Point {
     }
 }
 
-/// Settings of a scaling run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ScalingArgs {
+    /// Config of every run (its widths are replaced by --widths).
+    #[command(flatten)]
+    pub config: super::harness::ConfigFile,
+    /// Tasks, e.g. "Hopper HalfCheetah" or Hopper,HalfCheetah.
+    #[arg(long, default_value = "Hopper HalfCheetah Humanoid")]
+    pub tasks: String,
+    /// Actor counts (more than the cores shows oversubscription).
+    #[arg(long, default_value = "1 2 4 8")]
+    pub actors: String,
+    /// Hidden widths (both networks 2 layers of this width).
+    #[arg(long, default_value = "64 256")]
+    pub widths: String,
+    /// Steps of each run.
+    #[arg(long, default_value_t = 102_400)]
+    pub steps: u64,
+    /// Also draw env-steps/s against actors to this PNG.
+    #[arg(long, value_name = "FILE")]
+    pub plot: Option<std::path::PathBuf>,
+}
+
+/// Settings of a scaling run, parsed.
 pub struct Scaling<'a> {
     pub config: &'a Path,
     pub tasks: &'a [String],
@@ -73,7 +95,7 @@ fn bare_steps_per_s(task: &str) -> anyhow::Result<f64> {
 
 /// Column sums of a run's metrics.csv.
 fn sums(dir: &Path, columns: &[&str]) -> anyhow::Result<Vec<f64>> {
-    let path = dir.join("metrics.csv");
+    let path = protocol::run_dir::RunDir::new(dir).metrics();
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
@@ -100,12 +122,25 @@ fn sums(dir: &Path, columns: &[&str]) -> anyhow::Result<Vec<f64>> {
     Ok(out)
 }
 
-pub fn run(s: &Scaling) -> anyhow::Result<()> {
+pub fn run(args: &ScalingArgs) -> anyhow::Result<()> {
+    let list = crate::args::list::<String>;
+    let s = Scaling {
+        config: &args.config.path,
+        tasks: &list(&args.tasks, "--tasks")?,
+        widths: &crate::args::list(&args.widths, "--widths")?,
+        actors: &crate::args::list(&args.actors, "--actors")?,
+        steps: args.steps,
+        plot: args.plot.as_deref(),
+    };
+    measure_all(&s)
+}
+
+fn measure_all(s: &Scaling) -> anyhow::Result<()> {
     if s.tasks.is_empty() || s.widths.is_empty() || s.actors.is_empty() {
-        bail!("--scaling needs at least one task, width and actor count");
+        bail!("bench scaling needs at least one task, width and actor count");
     }
     if let Some(&a) = s.actors.iter().find(|&&a| a == 0) {
-        bail!("--scaling-actors: {a} actors; each run needs at least 1");
+        bail!("--actors: {a} actors; each run needs at least 1");
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get()) as f64;
     let scratch = ScratchDir::new("ppo-scaling")?;
@@ -260,7 +295,7 @@ pub fn table(points: &[Point], cores: f64) -> String {
 
 fn draw(points: &[Point], out: &Path) -> anyhow::Result<()> {
     let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
-    crate::plot::load_font(None)?;
+    crate::report::plot::load_font(None)?;
     let root = BitMapBackend::new(out, (860, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(e)?;
     let max_actors = points.iter().map(|p| p.actors).max().unwrap_or(1) as f64;
@@ -298,7 +333,7 @@ fn draw(points: &[Point], out: &Path) -> anyhow::Result<()> {
         }
     }
     for (i, (label, xy)) in series.iter().enumerate() {
-        let color = crate::plot::COLORS[i % crate::plot::COLORS.len()];
+        let color = crate::report::plot::COLORS[i % crate::report::plot::COLORS.len()];
         chart
             .draw_series(LineSeries::new(xy.iter().copied(), color.stroke_width(2)))
             .map_err(e)?

@@ -6,7 +6,7 @@ use std::io::IsTerminal;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::metrics::MetricsRow;
+use crate::run::metrics::MetricsRow;
 
 pub struct Progress {
     bar: ProgressBar,

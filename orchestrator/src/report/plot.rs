@@ -8,8 +8,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, anyhow, bail};
 use plotters::prelude::*;
 use protocol::config::PpoConfig;
+use protocol::run_dir::RunDir;
 
-use crate::stats;
+use crate::report::stats;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlotArgs {
@@ -88,10 +89,10 @@ fn interpolate(points: &[(f64, f64)], x: f64) -> f64 {
 
 /// Reads a run dir's task (from config.toml) and its curve of `metric`.
 pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Curve> {
-    let config = PpoConfig::load(Some(&dir.join("config.toml")), &[])
+    let config = PpoConfig::load(Some(&RunDir::new(dir).config()), &[])
         .with_context(|| format!("{} is not a run directory", dir.display()))?;
     let task = actor::task::find_task(&config.task)?.name.to_string();
-    let points = read_points(&dir.join("metrics.csv"), "global_step", metric)?;
+    let points = read_points(&RunDir::new(dir).metrics(), "global_step", metric)?;
     Ok(Curve {
         task,
         label,
@@ -210,6 +211,9 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// One config's curve in a panel: its colour index, label, seed count and mean band.
+type Series<'a> = (usize, &'a str, usize, Vec<(f64, f64, f64, f64)>);
+
 fn draw(curves: &[Curve], metric: &str, band: Band, out: &Path) -> anyhow::Result<()> {
     let mut labels: Vec<&str> = Vec::new();
     for c in curves {
@@ -240,69 +244,82 @@ fn draw(curves: &[Curve], metric: &str, band: Band, out: &Path) -> anyhow::Resul
                 series.push((i, *label, group.len(), mean_band(&group, 200, band)));
             }
         }
-        let points = series.iter().flat_map(|s| s.3.iter());
-        let (mut lo, mut hi, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY, 0f64);
-        for &(x, _, low, high) in points {
-            lo = lo.min(low);
-            hi = hi.max(high);
-            xmax = xmax.max(x);
-        }
-        let pad = ((hi - lo) * 0.05).max(1e-3);
-        let mut chart = ChartBuilder::on(panel)
-            .caption(*task, ("sans-serif", 20))
-            .margin(8)
-            .x_label_area_size(38)
-            .y_label_area_size(58)
-            .build_cartesian_2d(0f64..xmax.max(1.0), (lo - pad)..(hi + pad))
-            .map_err(e)?;
-        chart
-            .configure_mesh()
-            .x_desc("global_step")
-            .y_desc(metric)
-            .x_labels(5)
-            .x_label_formatter(&|x| {
-                if *x >= 1e6 {
-                    format!("{:.1}M", x / 1e6)
-                } else {
-                    format!("{:.0}k", x / 1e3)
-                }
-            })
-            .y_label_formatter(&|y| format!("{y:.0}"))
-            .label_style(("sans-serif", 13))
-            .light_line_style(RGBColor(242, 242, 242))
-            .draw()
-            .map_err(e)?;
-        for (i, label, seeds, stats) in &series {
-            let color = COLORS[i % COLORS.len()];
-            let band: Vec<(f64, f64)> = stats
-                .iter()
-                .map(|p| (p.0, p.3))
-                .chain(stats.iter().rev().map(|p| (p.0, p.2)))
-                .collect();
-            chart
-                .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
-                .map_err(e)?;
-            chart
-                .draw_series(LineSeries::new(
-                    stats.iter().map(|p| (p.0, p.1)),
-                    color.stroke_width(2),
-                ))
-                .map_err(e)?
-                .label(format!("{label} ({seeds} seeds)"))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK.mix(0.4))
-            .label_font(("sans-serif", 13))
-            .draw()
-            .map_err(e)?;
+        draw_panel(panel, task, &series, metric)
+            .with_context(|| format!("drawing {}", out.display()))?;
     }
     root.present().map_err(e)?;
+    Ok(())
+}
+
+/// One task's panel: each config's mean curve over its band, and a legend.
+fn draw_panel(
+    panel: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    task: &str,
+    series: &[Series],
+    metric: &str,
+) -> anyhow::Result<()> {
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
+    let points = series.iter().flat_map(|s| s.3.iter());
+    let (mut lo, mut hi, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY, 0f64);
+    for &(x, _, low, high) in points {
+        lo = lo.min(low);
+        hi = hi.max(high);
+        xmax = xmax.max(x);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-3);
+    let mut chart = ChartBuilder::on(panel)
+        .caption(task, ("sans-serif", 20))
+        .margin(8)
+        .x_label_area_size(38)
+        .y_label_area_size(58)
+        .build_cartesian_2d(0f64..xmax.max(1.0), (lo - pad)..(hi + pad))
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("global_step")
+        .y_desc(metric)
+        .x_labels(5)
+        .x_label_formatter(&|x| {
+            if *x >= 1e6 {
+                format!("{:.1}M", x / 1e6)
+            } else {
+                format!("{:.0}k", x / 1e3)
+            }
+        })
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .label_style(("sans-serif", 13))
+        .light_line_style(RGBColor(242, 242, 242))
+        .draw()
+        .map_err(e)?;
+    for (i, label, seeds, stats) in series {
+        let color = COLORS[i % COLORS.len()];
+        let band: Vec<(f64, f64)> = stats
+            .iter()
+            .map(|p| (p.0, p.3))
+            .chain(stats.iter().rev().map(|p| (p.0, p.2)))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
+            .map_err(e)?;
+        chart
+            .draw_series(LineSeries::new(
+                stats.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))
+            .map_err(e)?
+            .label(format!("{label} ({seeds} seeds)"))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK.mix(0.4))
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(e)?;
     Ok(())
 }
 

@@ -1,0 +1,92 @@
+//! The orchestrator's command line: parsing ([`Cli`]) and dispatch to the command modules, with
+//! each failure's exit code ([`crate::exit`]). Resolving `up`'s arguments is [`up`]'s; what each
+//! command does is its module's.
+
+pub mod attach;
+pub mod up;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use crate::exit::{Failure, error, usage};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "orchestrator",
+    version,
+    about = "Runs PPO training on the Gymnasium-v5 MuJoCo tasks"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Start a training run: a learner and N actor processes (or --serial: one process).
+    Up(up::UpArgs),
+    /// Add actors to a live run; the run's orchestrator spawns and supervises them.
+    Attach(attach::AttachArgs),
+    /// Run K actors on this host for a run whose learner is on another (`up --listen` there):
+    /// supervises them here and bridges them to it over Zenoh. Ctrl-C removes them cleanly.
+    Join(crate::remote::join::JoinArgs),
+    /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
+    /// is JSON with return_mean, return_std, length_mean, episodes.
+    Eval(crate::replay::eval::EvalArgs),
+    /// Render a trained policy's deterministic episodes headless (MuJoCo's renderer, EGL) to an
+    /// MP4 or animated GIF, with the task's Gymnasium camera at its frame rate; the last line is
+    /// JSON with the frame counts and returns.
+    Render(crate::replay::render::RenderArgs),
+    /// Draw learning curves of runs (one panel per task, the mean over seeds per config with a 95%
+    /// bootstrap CI or ± std band) to PNG.
+    Plot(crate::report::plot::PlotArgs),
+    /// Tabulate a suite directory (scripts/suite.sh): per-seed CSV, and per task the mean,
+    /// median, IQM and 95% bootstrap CIs over seeds, with every seed that did not complete named.
+    Results(crate::report::results::ResultsArgs),
+    /// Remove shared-memory resources that dead processes left behind (any run).
+    Clean,
+    /// Measure: the runtime against the serial runner (default), the chunk topic, scaling with
+    /// tasks, widths and actors, or a second host; the last line is JSON.
+    Bench(crate::bench::BenchArgs),
+}
+
+pub fn main_with(cli: Cli) -> ExitCode {
+    transport::init_logging();
+    // SAFETY: first thing in main; no thread and no model exist yet.
+    unsafe { actor::task::route_mujoco_log() };
+    match dispatch(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            eprintln!("orchestrator: error: {:#}", f.error);
+            ExitCode::from(f.code)
+        }
+    }
+}
+
+fn dispatch(command: Command) -> Result<(), Failure> {
+    use crate::replay::{eval, render};
+    match command {
+        Command::Up(args) if args.serial => up::serial(&args),
+        Command::Up(args) => up::launch(up::resolve(&args)?),
+        Command::Attach(args) => attach::attach(&args),
+        Command::Join(args) => crate::remote::join::run(&args),
+        Command::Eval(args) if args.curve => eval::run_curve(&args)
+            .map(|(path, n)| {
+                let json = serde_json::json!({ "curve": path, "policies": n });
+                transport::print_stdout(&format!("{json}\n"));
+            })
+            .map_err(usage),
+        Command::Eval(args) => eval::run(&args).map(|r| eval::print(&r)).map_err(usage),
+        Command::Render(args) => {
+            let runner = render::prepare(&args).map_err(usage)?;
+            let result = render::run(&args, runner).map_err(error)?;
+            render::print(&result);
+            Ok(())
+        }
+        Command::Plot(args) => crate::report::plot::run(&args).map_err(usage),
+        Command::Results(args) => crate::report::results::run(&args).map_err(usage),
+        Command::Clean => attach::clean(),
+        Command::Bench(args) => crate::bench::run(&args).map_err(error),
+    }
+}

@@ -1,0 +1,375 @@
+//! `orchestrator up`: first [`resolve`] (the configuration, a new or resumed run directory, the
+//! task's sizes, the run token; nothing written, nothing started), then [`launch`] (claim the
+//! run's name, write the run dir's launch files, listen for other hosts, run).
+//!
+//! Must not touch: what a run does once it started (the run's modules).
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use protocol::config::PpoConfig;
+use protocol::run_dir::RunDir;
+use transport::net::Endpoint;
+
+use crate::exit::{Failure, error, failed, usage};
+use crate::run::{RunPlan, StopReason};
+
+#[derive(Args, Debug)]
+pub struct UpArgs {
+    /// Run environment stepping and learning in this one process (the in-process baseline).
+    #[arg(long, conflicts_with_all = ["actors", "name", "resume"])]
+    pub serial: bool,
+    /// Number of actor processes [default: 2].
+    #[arg(long, value_name = "N")]
+    pub actors: Option<u32>,
+    /// Run id: names the run's shared-memory services [default: <task>-s<seed>-<unix time>].
+    #[arg(long, value_name = "ID")]
+    pub name: Option<String>,
+    /// Continue the stopped run in this run dir (its config.toml, run.json and checkpoint). With
+    /// a larger --total-steps the lr and std schedules are re-planned over the new total.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "task", "seed", "run_dir", "name"])]
+    pub resume: Option<PathBuf>,
+    /// Task, as `actor tasks` lists them (e.g. Hopper, Humanoid; "-v5" accepted); overrides the
+    /// config's `task`.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// TOML config file (configs/default.toml, configs/paper.toml, configs/optimized.toml);
+    /// without it configs/default.toml, built in. A file's [per_task.<task>] table applies when
+    /// the run's task matches; --set wins over both.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override any config key, e.g. --set lr=1e-3 --set task_params.ctrl_cost_weight=0.01.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Overrides the config's `seed`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Overrides the config's `total_timesteps`.
+    #[arg(long, value_name = "N")]
+    pub total_steps: Option<u64>,
+    /// Record one deterministic episode every N iterations into <run dir>/videos/ as MP4 (the
+    /// config's `video_every`); rendering shares the cores with the run.
+    #[arg(long, value_name = "N")]
+    pub video_every: Option<u64>,
+    /// Run directory (must be new or empty) [default: runs/<task>-s<seed>-<unix time>].
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub assets: actor::cli::Assets,
+    /// Take actors from other hosts (`orchestrator join`) on this endpoint: tls/ADDR:PORT (mutual
+    /// TLS with certificates generated for the run) or tcp/ADDR:PORT (trusted networks only).
+    /// Without it nothing listens.
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "serial")]
+    pub listen: Option<String>,
+    /// Wait for K actors from other hosts before starting the learner, so the first round is
+    /// shared among them too (needs --listen; others may join at any time regardless).
+    #[arg(long, value_name = "K", default_value_t = 0, requires = "listen")]
+    pub remote_actors: u32,
+}
+
+/// run.json: what `--resume` and `attach` need to find a run again.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct RunInfo {
+    run: String,
+    actors: u32,
+    assets: Option<PathBuf>,
+}
+
+/// A `[per_task.<name>]` table names a task, and its task_params are that task's.
+fn check_task(name: &str, config: &PpoConfig) -> Result<(), String> {
+    let spec = actor::task::find_task(name).map_err(|e| format!("names no task: {e}"))?;
+    spec.resolve_params(&config.task_params)
+        .map(|_| ())
+        .map_err(|e| e.to_string())
+}
+
+/// The resolved configuration of `up`: file, then --set, then the flag shorthands.
+fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
+    let mut sets = args.sets.clone();
+    if let Some(task) = &args.task {
+        sets.push(format!("task=\"{task}\""));
+    }
+    if let Some(seed) = args.seed {
+        sets.push(format!("seed={seed}"));
+    }
+    if let Some(n) = args.total_steps {
+        sets.push(format!("total_timesteps={n}"));
+    }
+    if let Some(n) = args.video_every {
+        sets.push(format!("video_every={n}"));
+    }
+    let config = PpoConfig::load_checking_tasks(args.config.as_deref(), &sets, &check_task)?;
+    let spec = actor::task::find_task(&config.task)?;
+    spec.resolve_params(&config.task_params)?;
+    if config.video_every > 0 {
+        crate::replay::render::check_system(true)?;
+    }
+    Ok(config)
+}
+
+/// `up --serial`: the whole run in this process.
+pub fn serial(args: &UpArgs) -> Result<(), Failure> {
+    let config = resolve_config(args).map_err(usage)?;
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| default_run_dir(&config));
+    prepare_run_dir(&run_dir).map_err(usage)?;
+    println!("run dir: {}", run_dir.display());
+    let outcome =
+        crate::run::serial::run(&config, &run_dir, args.assets.dir.as_deref()).map_err(error)?;
+    let s = &outcome.summary;
+    println!(
+        "{}: {} steps in {:.1} s, final episode_return_mean {:.1} (last {} episodes), {} KL early stops",
+        s.task,
+        s.total_steps,
+        s.wall_s,
+        s.final_episode_return_mean,
+        crate::run::metrics::EPISODE_WINDOW.min(s.episodes as usize),
+        s.kl_early_stops
+    );
+    Ok(())
+}
+
+fn default_run_id(config: &PpoConfig) -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    format!("{}-s{}-{secs}", config.task, config.seed)
+}
+
+fn default_run_dir(config: &PpoConfig) -> PathBuf {
+    PathBuf::from("runs").join(default_run_id(config))
+}
+
+/// What `up` decided before anything starts.
+pub struct Resolved {
+    plan: RunPlan,
+    listen: Option<Endpoint>,
+}
+
+/// A stopped run to continue: its config.toml (with a new total), run.json and checkpoint.
+fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
+    let files = RunDir::new(dir);
+    let info_path = files.run_info();
+    let text = std::fs::read_to_string(&info_path).map_err(|e| {
+        usage(anyhow::anyhow!(
+            "{} cannot be read ({e}); is {} a run dir?",
+            info_path.display(),
+            dir.display()
+        ))
+    })?;
+    let info: RunInfo = serde_json::from_str(&text)
+        .map_err(|e| usage(anyhow::anyhow!("{} is damaged: {e}", info_path.display())))?;
+    let sets: Vec<String> = args
+        .total_steps
+        .iter()
+        .map(|n| format!("total_timesteps={n}"))
+        .collect();
+    let config = PpoConfig::load(Some(&files.config()), &sets).map_err(usage)?;
+    let ckpt = files.checkpoint();
+    if !ckpt.exists() {
+        return Err(usage(anyhow::anyhow!(
+            "{} has no {} to resume from",
+            dir.display(),
+            protocol::run_dir::CHECKPOINT
+        )));
+    }
+    // Refuse a damaged checkpoint here, before any process starts.
+    learner::checkpoint::load(&ckpt).map_err(usage)?;
+    Ok((config, info))
+}
+
+/// Everything `up` needs, checked: the configuration, a valid run id and actor count, the task's
+/// sizes (the model loads), a free run dir (or the resumed one) and the run token.
+pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
+    let (config, run, run_dir, actors, assets) = match &args.resume {
+        Some(dir) => {
+            let (config, info) = resume(args, dir)?;
+            let actors = args.actors.unwrap_or(info.actors);
+            let assets = args.assets.dir.clone().or(info.assets);
+            (config, info.run, dir.clone(), actors, assets)
+        }
+        None => {
+            let config = resolve_config(args).map_err(usage)?;
+            let run = args.name.clone().unwrap_or_else(|| default_run_id(&config));
+            let run_dir = args
+                .run_dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("runs").join(&run));
+            let actors = args.actors.unwrap_or(2);
+            (config, run, run_dir, actors, args.assets.dir.clone())
+        }
+    };
+    let resume = args.resume.is_some();
+    if !protocol::wire::valid_run_id(&run) {
+        return Err(usage(anyhow::anyhow!(
+            "run id '{run}': use 1–64 letters, digits, '-' or '_'"
+        )));
+    }
+    if actors == 0 || actors as usize > config.max_actors {
+        return Err(usage(anyhow::anyhow!(
+            "--actors {actors}: must be in [1, max_actors = {}] (raise max_actors with --set)",
+            config.max_actors
+        )));
+    }
+    let listen = args
+        .listen
+        .as_deref()
+        .map(Endpoint::parse)
+        .transpose()
+        .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
+    let spec = actor::task::find_task(&config.task).map_err(usage)?;
+    let options = actor::task::EnvOptions {
+        assets: assets.clone(),
+        params: config.task_params.clone(),
+        ..Default::default()
+    };
+    let probe = actor::task::Env::new(spec, &options).map_err(usage)?;
+    if !resume {
+        check_run_dir_free(&run_dir).map_err(usage)?;
+    }
+    let kept = std::fs::read_to_string(RunDir::new(&run_dir).token()).ok();
+    let token = match kept.as_deref().map(str::trim) {
+        Some(text) if resume && protocol::token::valid(text) => text.to_string(),
+        _ => protocol::token::generate()
+            .map_err(|e| usage(anyhow::anyhow!("cannot make a run token: {e}")))?,
+    };
+    let plan = RunPlan {
+        run,
+        run_dir,
+        config,
+        actors,
+        assets,
+        obs_dim: probe.obs_dim(),
+        act_dim: probe.act_dim(),
+        resume,
+        token,
+        remote_actors: args.remote_actors,
+        host: crate::remote::hostname(),
+    };
+    Ok(Resolved { plan, listen })
+}
+
+/// Claims the run's name, writes the run dir's launch files, listens for other hosts when asked,
+/// and runs to the end; the exit code says how it ended.
+pub fn launch(resolved: Resolved) -> Result<(), Failure> {
+    let Resolved { mut plan, listen } = resolved;
+    // Claim the run's name before writing anything: a refused `up` leaves no file behind.
+    let ports = crate::run::claim(&plan).map_err(|e| {
+        let taken = e
+            .downcast_ref::<transport::TransportError>()
+            .is_some_and(|t| matches!(t, transport::TransportError::RunExists { .. }));
+        if taken { usage(e) } else { error(e) }
+    })?;
+    write_run_dir(&plan).map_err(usage)?;
+    let run_dir = std::mem::take(&mut plan.run_dir);
+    plan.run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
+    let (run, dir) = (plan.run.clone(), plan.run_dir.display().to_string());
+    println!(
+        "run: {run}\nrun dir: {dir}\nrun token: {dir}/{} (owner-only; `actor --run {run} --token-file …` joins by hand)",
+        protocol::run_dir::TOKEN
+    );
+    let listener = match &listen {
+        Some(endpoint) => Some(
+            crate::remote::listen(&plan.run_dir, &run, &plan.token, endpoint, plan.actors)
+                .map_err(error)?,
+        ),
+        None => None,
+    };
+    let runtime = crate::run::runtime::Runtime::new(plan, ports).map_err(error)?;
+    let s = runtime.run().map_err(error)?;
+    drop(listener);
+    println!(
+        "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts, {} evictions{}",
+        s.base.task,
+        s.base.total_steps,
+        s.base.wall_s,
+        s.base.final_episode_return_mean,
+        s.base.kl_early_stops,
+        s.actor_restarts,
+        s.learner_restarts,
+        s.evictions,
+        if s.completed {
+            ""
+        } else {
+            " (stopped early; continue with --resume)"
+        }
+    );
+    match (&s.stopped, s.completed) {
+        (_, true) => Ok(()),
+        (Some(StopReason::Failed(why)), _) => Err(failed(anyhow::anyhow!(
+            "the run failed: {why}; the checkpoint and model are kept"
+        ))),
+        _ => Err(error(anyhow::anyhow!("the run did not complete"))),
+    }
+}
+
+/// Writes config.toml, run.json and the run token (a resumed run: config.toml again, with its
+/// new total_timesteps). A new run dir that cannot be written is removed again.
+fn write_run_dir(plan: &RunPlan) -> anyhow::Result<()> {
+    let dir = &plan.run_dir;
+    let files = RunDir::new(dir);
+    let existed = dir.exists();
+    let write = || -> anyhow::Result<()> {
+        if !plan.resume {
+            prepare_run_dir(dir)?;
+        }
+        std::fs::write(files.config(), plan.config.to_toml())
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", files.config().display()))?;
+        if plan.resume {
+            if !files.token().exists() {
+                protocol::token::write(dir, &plan.token)?;
+            }
+            return Ok(());
+        }
+        let info = RunInfo {
+            run: plan.run.clone(),
+            actors: plan.actors,
+            assets: plan.assets.clone(),
+        };
+        crate::run::metrics::write_json_atomic(&files.run_info(), &info)?;
+        protocol::token::write(dir, &plan.token)
+            .map_err(|e| anyhow::anyhow!("writing the run token into {}: {e}", dir.display()))?;
+        Ok(())
+    };
+    let result = write();
+    if result.is_err() && !plan.resume {
+        if existed {
+            for f in files.launch_files() {
+                let _ = std::fs::remove_file(f);
+            }
+        } else {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+    result
+}
+
+/// A run dir must be new or empty, so no run is overwritten; nothing is created here.
+fn check_run_dir_free(dir: &Path) -> anyhow::Result<()> {
+    if dir.exists() {
+        let mut entries = std::fs::read_dir(dir)
+            .map_err(|e| anyhow::anyhow!("run dir {} cannot be read: {e}", dir.display()))?;
+        if entries.next().is_some() {
+            anyhow::bail!(
+                "run dir {} already holds files; choose another --run-dir (nothing was overwritten)",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Creates the run directory (checked free first) and checks that it is writable.
+fn prepare_run_dir(dir: &Path) -> anyhow::Result<()> {
+    check_run_dir_free(dir)?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| anyhow::anyhow!("cannot create run dir {}: {e}", dir.display()))?;
+    let probe = dir.join(".write-test");
+    std::fs::write(&probe, b"")
+        .map_err(|e| anyhow::anyhow!("run dir {} is not writable: {e}", dir.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}

@@ -1,0 +1,9 @@
+//! What run directories hold, as a person reads it: [`results`] tabulates a suite (per seed, and
+//! per task the mean, median, IQM and bootstrap CIs, every seed that did not complete named),
+//! [`plot`] draws learning curves, [`stats`] holds the statistics both use.
+//!
+//! Only reads run directories (and writes its own outputs); it starts no process.
+
+pub mod plot;
+pub mod results;
+pub mod stats;

@@ -1,0 +1,76 @@
+//! A training run on this host: the distributed runtime ([`runtime::Runtime`], which spawns and
+//! supervises the learner and actor processes and answers their control requests), or the whole
+//! run in one process ([`serial`]).
+//!
+//! - [`membership`]: who is in the run, with leases;
+//! - [`supervise`]: child processes and the restart loop, shared with `join`;
+//! - [`reporter`]: metrics.csv, the progress bar, videos and summary.json of a distributed run
+//!   ([`metrics`], [`progress`], [`video`], [`tensorboard`] are its parts, shared with serial runs).
+//!
+//! Must not touch: argument parsing (the cli's), other hosts' links (remote's).
+
+pub mod control;
+pub mod membership;
+pub mod metrics;
+pub mod progress;
+pub mod reporter;
+pub mod runtime;
+pub mod serial;
+pub mod supervise;
+pub mod tensorboard;
+pub mod video;
+
+use std::path::PathBuf;
+
+use protocol::config::PpoConfig;
+use transport::OrchestratorPorts;
+
+/// What `up` starts with.
+#[derive(Debug, Clone)]
+pub struct RunPlan {
+    pub run: String,
+    pub run_dir: PathBuf,
+    pub config: PpoConfig,
+    pub actors: u32,
+    pub assets: Option<PathBuf>,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Continue from the run dir's checkpoint.
+    pub resume: bool,
+    /// The run token every peer presents.
+    pub token: String,
+    /// Actors from other hosts (`join`) the run waits for before its learner starts, so the
+    /// first round is split among them too (0: start at once; they may join at any time).
+    pub remote_actors: u32,
+    /// This host's name in `actors_per_host`.
+    pub host: String,
+}
+
+/// Why a run stopped before completing.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// SIGINT/SIGTERM: resumable, exit 1.
+    Signal,
+    /// The run cannot go on (the learner crash-looped, every actor was given up): exit 3.
+    Failed(String),
+}
+
+/// Claims run `plan.run` on this machine: its services, created by this orchestrator. Refused
+/// (`RunExists`) when a live run has the name. Nothing is written to the run dir here.
+pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
+    let removed = transport::cleanup_stale().unwrap_or(0);
+    if removed > 0 {
+        tracing::info!("removed stale resources of {removed} dead iceoryx2 node(s)");
+    }
+    supervise::bins()?;
+    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
+        .map_err(anyhow::Error::msg)?;
+    let limits = transport::Limits::of(&plan.config, &layout);
+    let ports = OrchestratorPorts::create(&plan.run, &limits)?;
+    tracing::info!(
+        "shared memory per actor: {:.2} MB of chunk samples",
+        limits.chunk_bytes_per_actor() as f64 / 1e6
+    );
+    Ok(ports)
+}

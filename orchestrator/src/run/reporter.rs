@@ -1,0 +1,238 @@
+//! What a distributed run reports: one metrics.csv row (and TensorBoard event) per iteration,
+//! the progress bar, the videos `--video-every` asks for, and summary.json with the run's
+//! totals, including the counts of what the runtime survived.
+//!
+//! Owns those files of the run dir and the counters behind them. It never spawns, answers or
+//! evicts anyone: the runtime tells it what happened.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use protocol::run_dir::RunDir;
+use protocol::wire::IterationReport;
+
+use super::metrics::{
+    EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, RuntimeColumns, Summary,
+    write_json_atomic,
+};
+use super::progress::Progress;
+use super::video::VideoRecorder;
+use super::{RunPlan, StopReason};
+
+/// summary.json of a distributed run.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RuntimeSummary {
+    pub run: String,
+    /// The fields a serial run's summary has.
+    #[serde(flatten)]
+    pub base: Summary,
+    pub chunks_per_actor: BTreeMap<u32, u64>,
+    pub chunks_stale: u64,
+    pub chunks_invalid: u64,
+    pub actor_restarts: u64,
+    pub learner_restarts: u64,
+    pub actors_given_up: Vec<u32>,
+    /// Per host, the actor indices that joined from it during the run.
+    pub actors_per_host: BTreeMap<String, BTreeSet<u32>>,
+    /// Members whose lease ran out (they were then killed and restarted if spawned here).
+    pub evictions: u64,
+    /// Hellos refused: wrong token or build, or a role someone live holds.
+    pub hellos_refused: u64,
+    /// Errors the loop survived (a log file or child that could not be made, a metrics row that
+    /// could not be written, an undecodable request), each logged.
+    pub errors: u64,
+    /// Iterations whose report arrived twice (redone after a learner restart) and were skipped.
+    pub iterations_redone: u64,
+    pub completed: bool,
+    pub stopped: Option<StopReason>,
+}
+
+/// The live actors as one metrics row shows them.
+pub struct Placement {
+    pub alive: u32,
+    /// `host=count;…`, this host first.
+    pub per_host: String,
+}
+
+pub struct Reporter {
+    run_dir: RunDir,
+    metrics: MetricsWriter,
+    episodes: EpisodeWindow,
+    started: Instant,
+    /// Wall time of the run before a resume.
+    wall_offset: f64,
+    /// Iterations whose epochs the KL rule stopped early (each counted once).
+    kl_stopped: BTreeSet<u64>,
+    progress: Progress,
+    video: VideoRecorder,
+    pub summary: RuntimeSummary,
+}
+
+impl Reporter {
+    /// Opens metrics.csv (continued on a resume) and the logs folder.
+    pub fn new(plan: &RunPlan) -> anyhow::Result<Reporter> {
+        let run_dir = RunDir::new(&plan.run_dir);
+        let (metrics, last_iteration, last_global_step, wall_offset) =
+            if plan.resume && run_dir.metrics().exists() {
+                let (it, step, wall) = last_row(&run_dir.metrics())?;
+                (MetricsWriter::append(&plan.run_dir, true)?, it, step, wall)
+            } else {
+                (MetricsWriter::create(&plan.run_dir, true)?, 0, 0, 0.0)
+            };
+        std::fs::create_dir_all(run_dir.logs()).context("creating the logs dir")?;
+        let config = &plan.config;
+        Ok(Reporter {
+            metrics,
+            episodes: EpisodeWindow::default(),
+            started: Instant::now(),
+            wall_offset,
+            kl_stopped: BTreeSet::new(),
+            progress: Progress::new(config.iterations(), last_iteration),
+            video: VideoRecorder::new(config.video_every, &plan.run_dir, config.seed),
+            summary: RuntimeSummary {
+                run: plan.run.clone(),
+                base: Summary {
+                    task: config.task.clone(),
+                    seed: config.seed,
+                    total_steps: last_global_step,
+                    iterations: last_iteration,
+                    wall_s: 0.0,
+                    final_episode_return_mean: f64::NAN,
+                    final_episode_length_mean: f64::NAN,
+                    episodes: 0,
+                    kl_early_stops: 0,
+                    skipped_updates: 0,
+                },
+                chunks_per_actor: BTreeMap::new(),
+                chunks_stale: 0,
+                chunks_invalid: 0,
+                actor_restarts: 0,
+                learner_restarts: 0,
+                actors_given_up: Vec::new(),
+                actors_per_host: BTreeMap::new(),
+                evictions: 0,
+                hellos_refused: 0,
+                errors: 0,
+                iterations_redone: 0,
+                completed: false,
+                stopped: None,
+            },
+            run_dir,
+        })
+    }
+
+    /// The last iteration recorded (on a resume, the last one before).
+    pub fn last_iteration(&self) -> u64 {
+        self.summary.base.iterations
+    }
+
+    /// A survived error: logged and counted.
+    pub fn error(&mut self, what: impl std::fmt::Display) {
+        self.summary.errors += 1;
+        tracing::error!("{what}");
+    }
+
+    /// The KL rule stopped an epoch of `iteration`; counted once per iteration.
+    pub fn kl_stop(&mut self, iteration: u64, epoch: u32, approx_kl: f64, max_kl: f64) {
+        if self.kl_stopped.insert(iteration) {
+            self.summary.base.kl_early_stops += 1;
+            tracing::info!(iteration, epoch, approx_kl, max_kl, "KL early stop");
+        }
+    }
+
+    /// One metrics row per iteration; an iteration reported again (redone after a learner
+    /// restart) is skipped so global_step rises monotonically.
+    pub fn record(&mut self, r: &IterationReport, actors: Placement) {
+        for (&ret, &len) in r.episode_returns.iter().zip(&r.episode_lengths) {
+            self.episodes.push(ret, len);
+        }
+        let last = self.last_iteration();
+        if r.iteration <= last && last > 0 {
+            self.summary.iterations_redone += 1;
+            return;
+        }
+        let s = &mut self.summary;
+        for &(actor, n) in &r.chunks_per_actor {
+            *s.chunks_per_actor.entry(actor).or_default() += n;
+        }
+        s.chunks_stale += r.chunks_stale;
+        s.chunks_invalid += r.chunks_invalid;
+        s.base.skipped_updates += r.update.skipped_steps as u64;
+        s.base.total_steps = r.global_step;
+        s.base.iterations = r.iteration;
+        self.video.on_iteration(r.iteration);
+        let (ret, len) = self.episodes.means();
+        let row = MetricsRow {
+            iteration: r.iteration,
+            global_step: r.global_step,
+            wall_s: self.wall_s(),
+            episode_return_mean: ret,
+            episode_length_mean: len,
+            recent_return_mean: self.episodes.recent_return(RECENT_WINDOW),
+            episodes: self.episodes.total,
+            update: r.update.figures,
+            steps_per_s: r.steps_collected as f64 / r.iteration_s.max(1e-9),
+            runtime: Some(RuntimeColumns {
+                actors_alive: actors.alive,
+                chunks_received: r.chunks_received,
+                chunks_stale: r.chunks_stale,
+                chunks_invalid: r.chunks_invalid,
+                policy_lag: r.policy_lag,
+                update_s: r.update_s,
+                actor_physics_s: r.actor_time.physics_s,
+                actor_inference_s: r.actor_time.inference_s,
+                actor_publish_s: r.actor_time.publish_s,
+                actor_wait_s: r.actor_time.wait_s,
+                actors_per_host: actors.per_host,
+            }),
+        };
+        if let Err(e) = self.metrics.write(&row) {
+            self.error(format!("iteration {}: {e:#}", r.iteration));
+        }
+        self.progress.update(&row, Some(actors.alive));
+    }
+
+    /// The learner finished: the progress bar ends.
+    pub fn finish_progress(&self) {
+        self.progress.finish();
+    }
+
+    fn wall_s(&self) -> f64 {
+        self.wall_offset + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Waits for the last video, then writes summary.json; returns the summary.
+    pub fn finish(
+        mut self,
+        completed: bool,
+        stopped: Option<StopReason>,
+    ) -> anyhow::Result<RuntimeSummary> {
+        self.progress.finish();
+        self.video.finish();
+        let wall_s = self.wall_s();
+        let (ret, len) = self.episodes.means();
+        let s = &mut self.summary;
+        s.completed = completed;
+        s.stopped = stopped;
+        s.base.wall_s = wall_s;
+        s.base.final_episode_return_mean = ret;
+        s.base.final_episode_length_mean = len;
+        s.base.episodes = self.episodes.total;
+        write_json_atomic(&self.run_dir.summary(), &self.summary)?;
+        Ok(self.summary)
+    }
+}
+
+/// (iteration, global_step, wall_s) of the last row of an existing metrics.csv.
+fn last_row(path: &Path) -> anyhow::Result<(u64, u64, f64)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let Some(last) = text.lines().skip(1).filter(|l| !l.trim().is_empty()).last() else {
+        return Ok((0, 0, 0.0));
+    };
+    let f: Vec<&str> = last.split(',').collect();
+    let parse = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    Ok((parse(0) as u64, parse(1) as u64, parse(2)))
+}

@@ -1,0 +1,389 @@
+//! The distributed runtime's orchestrator: creates the run's services, spawns the learner and
+//! the actors (the real binaries), keeps the run's membership, answers requests ([`super::control`],
+//! including the KL early-stop decision after every epoch), evicts and restarts what stops showing
+//! signs of life or dies, and shuts the run down in order.
+//!
+//! One thread, one loop: it sleeps in an iceoryx2 WaitSet until a request arrives or 100 ms pass,
+//! then answers requests, expires leases, reaps and restarts children, and every second removes
+//! what dead iceoryx2 nodes left behind. Nothing a peer, a user or the filesystem does ends the
+//! loop: such errors are logged, counted (`errors` in summary.json) and answered to whoever
+//! caused them.
+//!
+//! Must not touch: the metrics and summary files (the [`Reporter`]'s), other hosts' links.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use protocol::run_dir::RunDir;
+use protocol::wire::RunSpec;
+use transport::{ControlServer, OrchestratorPorts, Wake};
+
+use super::membership::{Membership, Seat};
+use super::reporter::{Reporter, RuntimeSummary};
+use super::supervise::{
+    CRASH_WINDOW, Event, Exit, Launch, MAX_RESTARTS, Policy, Restart, STOP_GRACE, Supervisor,
+};
+use super::{RunPlan, StopReason};
+
+/// Where the run is in its life.
+#[derive(Default)]
+pub(super) struct Lifecycle {
+    pub learner_started: bool,
+    pub learner_welcomed: bool,
+    /// The learner reported its last iteration (or its stop) and wrote its final files.
+    pub finished: bool,
+    pub stop: Option<StopReason>,
+    stop_deadline: Option<Instant>,
+    term_sent: bool,
+}
+
+impl Lifecycle {
+    pub fn ending(&self) -> bool {
+        self.finished || self.stop.is_some()
+    }
+}
+
+/// The orchestrator's loop over any control transport `P`.
+pub struct Runtime<P: ControlServer = OrchestratorPorts> {
+    pub(super) plan: RunPlan,
+    pub(super) run_dir: RunDir,
+    ports: std::rc::Rc<P>,
+    pub(super) spec: RunSpec,
+    pub(super) children: Supervisor<Seat>,
+    pub(super) members: Membership,
+    /// Where [`Runtime::free_index`] starts looking.
+    pub(super) next_index: u32,
+    pub(super) report: Reporter,
+    pub(super) life: Lifecycle,
+    /// When the loop last looked at the leases.
+    last_tick: Instant,
+}
+
+/// How the run's children start: the learner (with `--resume` to continue from the checkpoint)
+/// and actor `i` (with `--index i`), each logging to logs/.
+fn launch(run_dir: &RunDir, seat: Seat, resume: bool) -> Launch {
+    match seat {
+        Seat::Learner => Launch {
+            bin: "learner",
+            args: if resume {
+                vec!["--resume".into()]
+            } else {
+                vec![]
+            },
+            log: run_dir.log("learner"),
+        },
+        Seat::Actor(i) => Launch {
+            bin: "actor",
+            args: vec!["--index".into(), i.to_string()],
+            log: run_dir.log(&format!("actor-{i}")),
+        },
+    }
+}
+
+/// The run's side of the restart loop: an exit frees the seat; a restarted learner resumes.
+struct RunPolicy<'a> {
+    members: &'a mut Membership,
+    run_dir: &'a RunDir,
+    ending: bool,
+}
+
+impl Policy<Seat> for RunPolicy<'_> {
+    fn exited(&mut self, seat: Seat, exit: &Exit) -> Restart {
+        self.members.leave(seat, exit.pid);
+        if self.ending {
+            Restart::Never
+        } else {
+            Restart::Backoff
+        }
+    }
+
+    fn relaunch(&self, seat: Seat) -> Launch {
+        launch(self.run_dir, seat, true)
+    }
+}
+
+impl<P: ControlServer> Runtime<P> {
+    /// Takes the claimed services and opens the run's metrics file.
+    pub fn new(plan: RunPlan, ports: P) -> anyhow::Result<Runtime<P>> {
+        let spec = RunSpec {
+            run: plan.run.clone(),
+            run_dir: plan.run_dir.display().to_string(),
+            config_toml: plan.config.to_toml(),
+            obs_dim: plan.obs_dim as u32,
+            act_dim: plan.act_dim as u32,
+            assets: plan.assets.as_ref().map(|p| p.display().to_string()),
+        };
+        Ok(Runtime {
+            next_index: plan.actors,
+            members: Membership::new(Duration::from_secs_f64(plan.config.lease_s)),
+            children: Supervisor::new(super::supervise::bins()?, &plan.run, &plan.token),
+            report: Reporter::new(&plan)?,
+            run_dir: RunDir::new(&plan.run_dir),
+            plan,
+            ports: std::rc::Rc::new(ports),
+            spec,
+            life: Lifecycle::default(),
+            last_tick: Instant::now(),
+        })
+    }
+
+    /// Starts `seat` now; `resume`: the learner continues from the checkpoint.
+    pub(super) fn start(&mut self, seat: Seat, resume: bool) -> anyhow::Result<()> {
+        self.children
+            .start(seat, &launch(&self.run_dir, seat, resume))
+    }
+
+    /// Runs the whole run; returns the summary (also written to summary.json).
+    pub fn run(mut self) -> anyhow::Result<RuntimeSummary> {
+        if self.plan.remote_actors > 0 {
+            tracing::info!(
+                "waiting for {} actor(s) from other hosts (`orchestrator join`) before starting the learner",
+                self.plan.remote_actors
+            );
+        }
+        let ports = self.ports.clone();
+        let mut last_cleanup = Instant::now();
+        loop {
+            let wake = ports.wait(Duration::from_millis(100))?;
+            if wake == Wake::Terminate && self.life.stop.is_none() {
+                tracing::warn!("termination requested: stopping the run in order");
+                self.begin_stop(StopReason::Signal);
+            }
+            self.answer_requests(&ports);
+            self.start_learner_when_ready();
+            self.expire_leases();
+            self.supervise();
+            self.check_actors_left();
+            if last_cleanup.elapsed() > Duration::from_secs(1) {
+                self.ports.cleanup_dead_peers();
+                last_cleanup = Instant::now();
+            }
+            let learner_gone = self
+                .children
+                .get(Seat::Learner)
+                .is_none_or(|s| !s.alive() && s.restart_at.is_none());
+            if self.life.ending() && learner_gone {
+                break;
+            }
+            self.enforce_stop_deadline();
+        }
+        self.report.finish_progress();
+        self.children.stop_all(STOP_GRACE);
+        self.release_remote_members(&ports);
+        self.write_model_if_missing();
+        // Finished also follows a stop request mid-run; only the last iteration completes a run.
+        let completed = self.life.finished
+            && self.life.stop.is_none()
+            && self.report.last_iteration() >= self.plan.config.iterations();
+        let summary = self.report.finish(completed, self.life.stop.clone())?;
+        self.ports.cleanup_dead_peers();
+        Ok(summary)
+    }
+
+    /// Starts the learner once the remote actors the run waits for are members.
+    fn start_learner_when_ready(&mut self) {
+        if self.life.learner_started
+            || self.life.stop.is_some()
+            || self.members.actor_count() < self.plan.remote_actors
+        {
+            return;
+        }
+        self.life.learner_started = true;
+        if let Err(e) = self.start(Seat::Learner, self.plan.resume) {
+            self.report.error(format!("{e:#}"));
+            self.begin_stop(StopReason::Failed(format!(
+                "cannot start the learner: {e:#}"
+            )));
+        }
+    }
+
+    /// Begins stopping: on a signal the children get SIGTERM now; otherwise the learner is told
+    /// over the control line (its next heartbeat or report) and signalled only after
+    /// [`STOP_GRACE`].
+    pub(super) fn begin_stop(&mut self, reason: StopReason) {
+        if self.life.stop.is_some() {
+            return;
+        }
+        if reason == StopReason::Signal {
+            self.children.signal_all(libc::SIGTERM);
+            self.life.term_sent = true;
+        }
+        if let StopReason::Failed(why) = &reason {
+            tracing::error!("stopping the run: {why}");
+        }
+        self.life.stop = Some(reason);
+        self.life.stop_deadline = Some(Instant::now() + STOP_GRACE);
+    }
+
+    fn enforce_stop_deadline(&mut self) {
+        let Some(deadline) = self.life.stop_deadline else {
+            return;
+        };
+        if Instant::now() < deadline {
+            return;
+        }
+        let signal = if self.life.term_sent {
+            tracing::warn!("children did not stop in time; killing them");
+            libc::SIGKILL
+        } else {
+            tracing::warn!("the learner did not stop within {STOP_GRACE:?}; signalling it");
+            libc::SIGTERM
+        };
+        self.children.signal_all(signal);
+        self.life.term_sent = true;
+        self.life.stop_deadline = Some(Instant::now() + Duration::from_secs(5));
+    }
+
+    /// Actors on other hosts learn that the run ended from their next heartbeat: answer them
+    /// for up to a lease (they leave, or their lease runs out) before the bridge closes.
+    fn release_remote_members(&mut self, ports: &P) {
+        let deadline = Instant::now() + self.members.lease();
+        while self.members.any_remote() && Instant::now() < deadline {
+            let _ = ports.wait(Duration::from_millis(50));
+            self.answer_requests(ports);
+            self.members.expire(Instant::now());
+        }
+    }
+
+    /// The learner writes model.safetensors whenever it stops in order; when it could not (it
+    /// was killed, or crash-looped), the model comes from the last checkpoint.
+    fn write_model_if_missing(&mut self) {
+        let (ckpt, model) = (self.run_dir.checkpoint(), self.run_dir.model());
+        let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        let Some(ckpt_time) = modified(&ckpt) else {
+            return;
+        };
+        if modified(&model).is_some_and(|m| m >= ckpt_time) {
+            return;
+        }
+        let written = learner::checkpoint::load(&ckpt)
+            .map_err(anyhow::Error::from)
+            .and_then(|l| Ok(learner::checkpoint::save_model(&l, &model)?));
+        match written {
+            Ok(()) => tracing::info!("wrote {} from the last checkpoint", model.display()),
+            Err(e) => self.report.error(format!(
+                "writing {} from the checkpoint: {e:#}",
+                model.display()
+            )),
+        }
+    }
+
+    /// Evicts every member whose lease ran out, and every spawned child that never said hello
+    /// within a lease: spawned ones are killed (the reap restarts them).
+    fn expire_leases(&mut self) {
+        let now = Instant::now();
+        let lease = self.members.lease();
+        let gap = now.saturating_duration_since(self.last_tick);
+        self.last_tick = now;
+        if gap > lease / 2 {
+            // This loop itself stood still (SIGSTOP, a starved machine): nobody's lease can be
+            // judged on that silence.
+            tracing::warn!(
+                "the orchestrator's loop stood still for {:.1} s; renewing every lease",
+                gap.as_secs_f64()
+            );
+            self.members.renew_all(now);
+            return;
+        }
+        for h in self.members.expire(now) {
+            self.report.summary.evictions += 1;
+            tracing::warn!(
+                "{} (instance {:016x}, pid {}) showed no sign of life for {:.1} s; evicting it",
+                h.seat,
+                h.instance,
+                h.pid,
+                lease.as_secs_f64()
+            );
+            if let Some(slot) = self
+                .children
+                .get_mut(h.seat)
+                .filter(|s| s.alive() && s.pid == h.pid)
+            {
+                slot.evict();
+            }
+        }
+        for (seat, slot) in self.children.slots_mut() {
+            if slot.alive() && !slot.joined && !slot.evicted && now - slot.spawned_at > lease {
+                slot.evict();
+                self.report.summary.evictions += 1;
+                tracing::warn!("{seat} did not say hello within the lease; killing it");
+            }
+        }
+    }
+
+    /// One pass of the restart loop over the learner and the actors.
+    fn supervise(&mut self) {
+        let mut policy = RunPolicy {
+            members: &mut self.members,
+            run_dir: &self.run_dir,
+            ending: self.life.ending(),
+        };
+        for event in self.children.tick(self.life.ending(), &mut policy) {
+            self.on_child_event(event);
+        }
+    }
+
+    fn on_child_event(&mut self, event: Event<Seat>) {
+        match event {
+            Event::Restarting {
+                key: Seat::Learner,
+                why,
+            } => {
+                self.report.summary.learner_restarts += 1;
+                tracing::warn!("learner {why}; restarting from the last checkpoint");
+                self.ports.cleanup_dead_peers();
+            }
+            Event::Restarting { key, why } => {
+                self.report.summary.actor_restarts += 1;
+                tracing::warn!("{key} {why}; restarting it");
+                self.ports.cleanup_dead_peers();
+            }
+            Event::Stopped { key, why } => tracing::info!("{key} {why}"),
+            Event::Waiting { .. } => {}
+            Event::GaveUp {
+                key: Seat::Learner,
+                why,
+            } => {
+                self.begin_stop(StopReason::Failed(format!(
+                    "the learner {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {})",
+                    self.run_dir.log("learner").display()
+                )));
+            }
+            Event::GaveUp {
+                key: Seat::Actor(i),
+                why,
+            } => {
+                self.report.summary.actors_given_up.push(i);
+                self.ports.cleanup_dead_peers();
+                tracing::error!(
+                    "actor {i} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
+                    self.run_dir.log(&format!("actor-{i}")).display()
+                );
+            }
+            Event::SpawnFailed { key, error } => {
+                self.report.error(format!("restarting {key}: {error:#}"));
+            }
+        }
+    }
+
+    /// A run whose every actor was given up and that has no other actor cannot progress: it stops
+    /// (checkpoint and model written) instead of waiting forever.
+    fn check_actors_left(&mut self) {
+        let actors: Vec<bool> = (self.children.slots())
+            .filter(|(seat, _)| *seat != Seat::Learner)
+            .map(|(_, s)| s.given_up)
+            .collect();
+        let any = !actors.is_empty();
+        let all_given_up = actors.iter().all(|&g| g);
+        if self.life.ending() || !any {
+            return;
+        }
+        if all_given_up && self.members.actor_count() == 0 {
+            self.begin_stop(StopReason::Failed(format!(
+                "every actor was given up (actors {:?}); see {}",
+                self.report.summary.actors_given_up,
+                self.run_dir.logs().display()
+            )));
+        }
+    }
+}

@@ -1,0 +1,358 @@
+//! Supervision of child processes, for `up` (the learner and the actors of the run) and `join`
+//! (the actors of its host) alike: spawning a real binary with the run token in its environment,
+//! and the restart loop ([`Supervisor::tick`]): reap, restart with backoff or give up on a crash
+//! loop, respawn when due.
+//!
+//! Owns the children's processes and their restart history. Membership, leases and what an exit
+//! means for the run are the caller's ([`Policy`]); this module never talks to a peer.
+
+use std::collections::BTreeMap;
+use std::fs::OpenOptions;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+
+/// A restart loop gives up after this many restarts within [`CRASH_WINDOW`].
+pub const MAX_RESTARTS: usize = 5;
+pub const CRASH_WINDOW: Duration = Duration::from_secs(60);
+/// After a stop begins, children get this long to stop in order before they are signalled, and
+/// again before they are killed.
+pub const STOP_GRACE: Duration = Duration::from_secs(15);
+
+/// The folder with the learner and actor binaries (this executable's).
+pub fn bins() -> anyhow::Result<PathBuf> {
+    let bins = std::env::current_exe()
+        .context("locating this executable")?
+        .parent()
+        .context("executable directory")?
+        .to_path_buf();
+    for bin in ["learner", "actor"] {
+        if !bins.join(bin).is_file() {
+            bail!(
+                "{} is missing next to the orchestrator; build all binaries (make build)",
+                bins.join(bin).display()
+            );
+        }
+    }
+    Ok(bins)
+}
+
+/// `bin --run RUN ARGS…`, its output appended to `log`, the run token in its environment (not on
+/// its command line), and SIGTERM when this process dies.
+pub fn spawn_child(
+    bin: &Path,
+    run: &str,
+    args: &[String],
+    token: &str,
+    log: &Path,
+) -> anyhow::Result<Child> {
+    let file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("opening {}", log.display()))?;
+    let parent = std::process::id();
+    let mut cmd = Command::new(bin);
+    cmd.args(["--run", run])
+        .args(args)
+        .env(protocol::token::TOKEN_ENV, token)
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file);
+    // SAFETY: prctl, getppid and raise are async-signal-safe system calls; nothing is
+    // allocated between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            // The parent died before prctl: nobody would signal us.
+            if libc::getppid() as u32 != parent {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
+        .with_context(|| format!("spawning {}", bin.display()))
+}
+
+/// One supervised child process.
+pub struct Slot {
+    pub child: Option<Child>,
+    pub pid: u32,
+    pub spawned_at: Instant,
+    /// It said hello since it was spawned.
+    pub joined: bool,
+    pub evicted: bool,
+    restarts: Vec<Instant>,
+    pub restart_at: Option<Instant>,
+    pub given_up: bool,
+}
+
+impl Default for Slot {
+    fn default() -> Slot {
+        Slot::new()
+    }
+}
+
+impl Slot {
+    pub fn new() -> Slot {
+        Slot {
+            child: None,
+            pid: 0,
+            spawned_at: Instant::now(),
+            joined: false,
+            evicted: false,
+            restarts: Vec::new(),
+            restart_at: None,
+            given_up: false,
+        }
+    }
+
+    pub fn alive(&self) -> bool {
+        self.child.is_some()
+    }
+
+    fn set(&mut self, child: Child) {
+        self.pid = child.id();
+        self.child = Some(child);
+        self.spawned_at = Instant::now();
+        self.joined = false;
+        self.evicted = false;
+    }
+
+    /// Reaps an exited child; returns its exit status text.
+    fn reap(&mut self) -> Option<String> {
+        let child = self.child.as_mut()?;
+        match child.try_wait() {
+            Ok(Some(status)) => {
+                self.child = None;
+                Some(status.to_string())
+            }
+            _ => None,
+        }
+    }
+
+    /// Schedules a restart with backoff; false when it restarted too often (crash loop).
+    fn schedule_restart(&mut self) -> bool {
+        let now = Instant::now();
+        self.restarts
+            .retain(|t| now.duration_since(*t) <= CRASH_WINDOW);
+        if self.restarts.len() >= MAX_RESTARTS {
+            self.given_up = true;
+            self.restart_at = None;
+            return false;
+        }
+        let backoff = Duration::from_millis(250 << self.restarts.len().min(4));
+        self.restarts.push(now);
+        self.restart_at = Some(now + backoff);
+        true
+    }
+
+    pub fn signal(&self, signal: i32) {
+        if self.child.is_some() {
+            // SAFETY: kill(2) on our own child's pid (not yet reaped, so not reused).
+            unsafe { libc::kill(self.pid as i32, signal) };
+        }
+    }
+
+    /// Kills a child that shows no sign of life; the reap then restarts it.
+    pub fn evict(&mut self) {
+        self.evicted = true;
+        self.signal(libc::SIGKILL);
+    }
+}
+
+/// How to start a child: which binary, its arguments after `--run RUN`, and its log file.
+pub struct Launch {
+    pub bin: &'static str,
+    pub args: Vec<String>,
+    pub log: PathBuf,
+}
+
+/// A child that exited.
+pub struct Exit {
+    pub pid: u32,
+    /// "was evicted" or "exited (STATUS)".
+    pub why: String,
+}
+
+/// What to do after a child exits.
+pub enum Restart {
+    /// Leave it stopped (the run or join is ending).
+    Never,
+    /// Restart it with backoff; too many within [`CRASH_WINDOW`] give up on it.
+    Backoff,
+    /// Try again after this long without counting a crash (its seat is still held elsewhere).
+    After(Duration),
+}
+
+/// The caller's side of the restart loop.
+pub trait Policy<K> {
+    /// Child `key` exited (already reaped): what next.
+    fn exited(&mut self, key: K, exit: &Exit) -> Restart;
+    /// How to start `key` again.
+    fn relaunch(&self, key: K) -> Launch;
+}
+
+/// What one pass of the restart loop did, for the caller to log and count.
+pub enum Event<K> {
+    /// It exited and restarts after a backoff.
+    Restarting { key: K, why: String },
+    /// It exited and is tried again later, not counted as a crash.
+    Waiting { key: K, after: Duration },
+    /// It exited and stays stopped.
+    Stopped { key: K, why: String },
+    /// It restarted [`MAX_RESTARTS`] times within [`CRASH_WINDOW`]: given up.
+    GaveUp { key: K, why: String },
+    /// A due restart could not spawn it (tried again with backoff unless [`Event::GaveUp`]
+    /// follows).
+    SpawnFailed { key: K, error: anyhow::Error },
+}
+
+/// The children of one supervisor, by key (a run's seats, or join's local actors).
+pub struct Supervisor<K> {
+    bins: PathBuf,
+    run: String,
+    token: String,
+    children: BTreeMap<K, Slot>,
+}
+
+impl<K: Ord + Copy> Supervisor<K> {
+    pub fn new(bins: PathBuf, run: &str, token: &str) -> Supervisor<K> {
+        Supervisor {
+            bins,
+            run: run.to_string(),
+            token: token.to_string(),
+            children: BTreeMap::new(),
+        }
+    }
+
+    /// Spawns `key` now (keeping its restart history, if it ran before).
+    pub fn start(&mut self, key: K, launch: &Launch) -> anyhow::Result<()> {
+        let child = spawn_child(
+            &self.bins.join(launch.bin),
+            &self.run,
+            &launch.args,
+            &self.token,
+            &launch.log,
+        )?;
+        self.children.entry(key).or_default().set(child);
+        Ok(())
+    }
+
+    /// `key` could not be started: try again after a backoff.
+    pub fn retry_later(&mut self, key: K) {
+        self.children.entry(key).or_default().schedule_restart();
+    }
+
+    pub fn get(&self, key: K) -> Option<&Slot> {
+        self.children.get(&key)
+    }
+
+    pub fn get_mut(&mut self, key: K) -> Option<&mut Slot> {
+        self.children.get_mut(&key)
+    }
+
+    pub fn contains(&self, key: K) -> bool {
+        self.children.contains_key(&key)
+    }
+
+    pub fn slots(&self) -> impl Iterator<Item = (K, &Slot)> {
+        self.children.iter().map(|(&k, s)| (k, s))
+    }
+
+    pub fn slots_mut(&mut self) -> impl Iterator<Item = (K, &mut Slot)> {
+        self.children.iter_mut().map(|(&k, s)| (k, s))
+    }
+
+    pub fn any_alive(&self) -> bool {
+        self.children.values().any(Slot::alive)
+    }
+
+    /// A child is alive or waits for its restart.
+    pub fn any_pending(&self) -> bool {
+        self.children
+            .values()
+            .any(|s| s.alive() || s.restart_at.is_some())
+    }
+
+    /// One pass of the restart loop: reap what exited and ask `policy` what next, then respawn
+    /// whatever is due (unless `ending`, which cancels due restarts).
+    pub fn tick(&mut self, ending: bool, policy: &mut impl Policy<K>) -> Vec<Event<K>> {
+        let mut events = Vec::new();
+        for (&key, slot) in self.children.iter_mut() {
+            let Some(status) = slot.reap() else { continue };
+            let why = if slot.evicted {
+                "was evicted".to_string()
+            } else {
+                format!("exited ({status})")
+            };
+            let exit = Exit { pid: slot.pid, why };
+            events.push(match policy.exited(key, &exit) {
+                Restart::Never => Event::Stopped { key, why: exit.why },
+                Restart::After(after) => {
+                    slot.restart_at = Some(Instant::now() + after);
+                    Event::Waiting { key, after }
+                }
+                Restart::Backoff if slot.schedule_restart() => {
+                    Event::Restarting { key, why: exit.why }
+                }
+                Restart::Backoff => Event::GaveUp { key, why: exit.why },
+            });
+        }
+        let now = Instant::now();
+        let due: Vec<K> = self
+            .children
+            .iter_mut()
+            .filter(|(_, s)| s.restart_at.is_some_and(|t| now >= t))
+            .map(|(&k, s)| {
+                s.restart_at = None;
+                k
+            })
+            .collect();
+        for key in due.into_iter().filter(|_| !ending) {
+            if let Err(error) = self.start(key, &policy.relaunch(key)) {
+                events.push(Event::SpawnFailed {
+                    key,
+                    error: anyhow::anyhow!("{error:#}"),
+                });
+                if !self.children.entry(key).or_default().schedule_restart() {
+                    events.push(Event::GaveUp {
+                        key,
+                        why: format!("could not be started: {error:#}"),
+                    });
+                }
+            }
+        }
+        events
+    }
+
+    /// Cancels every restart and sends `signal` to every live child.
+    pub fn signal_all(&mut self, signal: i32) {
+        for slot in self.children.values_mut() {
+            slot.restart_at = None;
+            slot.signal(signal);
+        }
+    }
+
+    /// Stops every child: SIGTERM, up to `grace` to exit, then SIGKILL; all are reaped.
+    pub fn stop_all(&mut self, grace: Duration) {
+        self.signal_all(libc::SIGTERM);
+        let deadline = Instant::now() + grace;
+        while self.any_alive() && Instant::now() < deadline {
+            for slot in self.children.values_mut() {
+                slot.reap();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        for slot in self.children.values_mut() {
+            slot.signal(libc::SIGKILL);
+            if let Some(mut child) = slot.child.take() {
+                let _ = child.wait();
+            }
+        }
+    }
+}

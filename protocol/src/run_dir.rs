@@ -1,0 +1,161 @@
+//! The run directory's layout: every file and folder name a run writes, in one place. The
+//! orchestrator, learner, replay and report code ask [`RunDir`] for a path; none spells a name.
+//!
+//! Owns names only: it creates and writes nothing (the file's owner does), so any process may
+//! use it on any run directory, live or finished.
+
+use std::path::{Path, PathBuf};
+
+/// The resolved configuration (`PpoConfig::to_toml`); resumed runs re-read it.
+pub const CONFIG: &str = "config.toml";
+/// What `--resume` and `attach` need to find the run again (run id, actors, assets).
+pub const RUN_INFO: &str = "run.json";
+/// One row per iteration.
+pub const METRICS: &str = "metrics.csv";
+/// The run's totals, written when it stops.
+pub const SUMMARY: &str = "summary.json";
+/// The learner's resumable state.
+pub const CHECKPOINT: &str = "checkpoint.bin";
+/// The trained policy (safetensors), written whenever the learner stops in order.
+pub const MODEL: &str = "model.safetensors";
+/// `orchestrator eval`'s last line, as `scripts/suite.sh` keeps it.
+pub const EVAL: &str = "eval.json";
+/// `orchestrator eval --curve`: the kept policies' deterministic returns.
+pub const EVAL_CURVE: &str = "eval_curve.csv";
+/// TensorBoard event files.
+pub const TENSORBOARD: &str = "tb";
+/// One log per child process (`learner.log`, `actor-N.log`, `video.log`).
+pub const LOGS: &str = "logs";
+/// `--video-every`: the policies kept for videos and their MP4s.
+pub const VIDEOS: &str = "videos";
+/// `policy_every`: the policies kept along the way.
+pub const POLICIES: &str = "policies";
+/// `up --listen`: the credentials a joining host needs, and the listener's address.
+pub const REMOTE: &str = "remote";
+/// The run token every peer presents (owner-only).
+pub const TOKEN: &str = "token";
+
+/// A run directory and the paths in it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunDir(PathBuf);
+
+impl RunDir {
+    pub fn new(path: impl Into<PathBuf>) -> RunDir {
+        RunDir(path.into())
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+
+    fn join(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+
+    pub fn config(&self) -> PathBuf {
+        self.join(CONFIG)
+    }
+
+    pub fn run_info(&self) -> PathBuf {
+        self.join(RUN_INFO)
+    }
+
+    pub fn metrics(&self) -> PathBuf {
+        self.join(METRICS)
+    }
+
+    pub fn summary(&self) -> PathBuf {
+        self.join(SUMMARY)
+    }
+
+    pub fn checkpoint(&self) -> PathBuf {
+        self.join(CHECKPOINT)
+    }
+
+    pub fn model(&self) -> PathBuf {
+        self.join(MODEL)
+    }
+
+    pub fn eval(&self) -> PathBuf {
+        self.join(EVAL)
+    }
+
+    pub fn eval_curve(&self) -> PathBuf {
+        self.join(EVAL_CURVE)
+    }
+
+    pub fn tensorboard(&self) -> PathBuf {
+        self.join(TENSORBOARD)
+    }
+
+    pub fn token(&self) -> PathBuf {
+        self.join(TOKEN)
+    }
+
+    pub fn logs(&self) -> PathBuf {
+        self.join(LOGS)
+    }
+
+    /// The log of child process `name` (`learner`, `actor-3`, `video`).
+    pub fn log(&self, name: &str) -> PathBuf {
+        self.logs().join(format!("{name}.log"))
+    }
+
+    pub fn videos(&self) -> PathBuf {
+        self.join(VIDEOS)
+    }
+
+    /// The policy of an iteration kept for its video; the video is the same name with `.mp4`.
+    pub fn video_model(&self, iteration: u64) -> PathBuf {
+        self.videos().join(iteration_file(iteration))
+    }
+
+    pub fn policies(&self) -> PathBuf {
+        self.join(POLICIES)
+    }
+
+    /// The policy kept at an iteration (`policy_every`).
+    pub fn policy(&self, iteration: u64) -> PathBuf {
+        self.policies().join(iteration_file(iteration))
+    }
+
+    pub fn remote(&self) -> PathBuf {
+        self.join(REMOTE)
+    }
+
+    /// What a joining host needs: the run token and its side's TLS certificate.
+    pub fn credentials(&self) -> PathBuf {
+        self.remote().join("credentials.toml")
+    }
+
+    /// Where the run listens for other hosts.
+    pub fn listener(&self) -> PathBuf {
+        self.remote().join("listener.toml")
+    }
+
+    /// The files `up` writes before any process starts; a refused `up` removes them again.
+    pub fn launch_files(&self) -> [PathBuf; 3] {
+        [self.config(), self.run_info(), self.token()]
+    }
+}
+
+/// A policy kept at an iteration: zero-padded, so the names sort in iteration order.
+fn iteration_file(iteration: u64) -> String {
+    format!("iter-{iteration:06}.safetensors")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kept_policies_sort_in_iteration_order() {
+        let dir = RunDir::new("/r");
+        assert_eq!(
+            dir.policy(12),
+            Path::new("/r/policies/iter-000012.safetensors")
+        );
+        assert!(dir.policy(9) < dir.policy(10) && dir.video_model(99) < dir.video_model(100));
+        assert_eq!(dir.log("actor-3"), Path::new("/r/logs/actor-3.log"));
+    }
+}
