@@ -416,19 +416,16 @@ fn contact_costs_clamp_at_their_cost_range() {
     }
 }
 
-/// README's table of the tasks has a row for every task of the table (a new task is documented).
+/// docs/TASKS.md's table of the tasks has a row for every task of the table (a new task is
+/// documented).
 #[test]
-fn readme_lists_every_task() {
-    let readme = std::fs::read_to_string(integration_tests::repo_root().join("README.md"))
-        .expect("README.md");
-    let section = readme
-        .split("\n## The tasks\n")
-        .nth(1)
-        .expect("README has a section 'The tasks'");
+fn docs_list_every_task() {
+    let doc = std::fs::read_to_string(integration_tests::repo_root().join("docs/TASKS.md"))
+        .expect("docs/TASKS.md");
     for spec in &TASKS {
         assert!(
-            section.contains(&format!("\n| {} |", spec.name)),
-            "README's task table has no row for {}",
+            doc.contains(&format!("\n| {} |", spec.name)),
+            "docs/TASKS.md's task table has no row for {}",
             spec.name
         );
     }
