@@ -420,6 +420,37 @@ impl PpoConfig {
         toml::to_string(self).expect("PpoConfig serializes to TOML")
     }
 
+    /// How often a peer shows a sign of life: four times per lease, at least once a second.
+    pub fn heartbeat_every(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64((self.lease_s / 4.0).min(1.0))
+    }
+
+    /// Number of iterations (updates) of the run.
+    pub fn iterations(&self) -> u64 {
+        self.total_timesteps / self.rollout_len as u64
+    }
+
+    /// Linear schedule from `start` at iteration 0 toward `end`, which it reaches when the run
+    /// ends (as CleanRL anneals): iteration i of N gets start + (end − start) · i / N, so the last
+    /// update still moves when end = 0.
+    pub fn anneal(&self, start: f64, end: f64, iteration: u64) -> f64 {
+        let frac = (iteration as f64 / self.iterations().max(1) as f64).min(1.0);
+        start + (end - start) * frac
+    }
+
+    /// Adam's learning rate at an iteration (0-based).
+    pub fn lr_at(&self, iteration: u64) -> f64 {
+        self.anneal(self.lr, self.min_lr, iteration)
+    }
+
+    /// The fixed policy std at an iteration when learn_std = false.
+    pub fn std_at(&self, iteration: u64) -> f64 {
+        self.anneal(self.std_start, self.std_end, iteration)
+    }
+}
+
+/// The range of every key: [`PpoConfig::validate`] and its rules.
+impl PpoConfig {
     /// Rejects values outside each key's range; NaN is rejected everywhere. The first rule a
     /// value breaks, in the order of [`PpoConfig::rules`], is the error.
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -433,15 +464,20 @@ impl PpoConfig {
         }
     }
 
-    /// Every key's rule, with whether this configuration keeps it.
+    /// Every key's rule, with whether this configuration keeps it, in the order they are checked.
     fn rules(&self) -> Vec<Rule> {
+        let groups = [
+            self.rollout_rules(),
+            self.network_rules(),
+            self.runtime_rules(),
+        ];
+        groups.into_iter().flatten().collect()
+    }
+
+    /// The task, the rollout, the advantages and the optimizer.
+    fn rollout_rules(&self) -> Vec<Rule> {
         let c = self;
         let finite_positive = |x: f64| x > 0.0 && x.is_finite();
-        let widths_ok = |w: &[usize]| {
-            !w.is_empty() && w.len() <= 8 && w.iter().all(|&w| (1..=4096).contains(&w))
-        };
-        // policy::layout's MAX_DEPTH and MAX_WIDTH.
-        let widths_rule = "must be 1 to 8 widths of 1 to 4096 units, e.g. [64, 64]";
         let positive_rule = "must be a finite number > 0";
         vec![
             Rule::new(
@@ -506,6 +542,20 @@ impl PpoConfig {
                 c.max_grad,
                 positive_rule,
             ),
+        ]
+    }
+
+    /// The networks, the loss and the policy's std.
+    fn network_rules(&self) -> Vec<Rule> {
+        let c = self;
+        let finite_positive = |x: f64| x > 0.0 && x.is_finite();
+        let positive_rule = "must be a finite number > 0";
+        let widths_ok = |w: &[usize]| {
+            !w.is_empty() && w.len() <= 8 && w.iter().all(|&w| (1..=4096).contains(&w))
+        };
+        // policy::layout's MAX_DEPTH and MAX_WIDTH.
+        let widths_rule = "must be 1 to 8 widths of 1 to 4096 units, e.g. [64, 64]";
+        vec![
             Rule::new(
                 "policy_hidden",
                 widths_ok(&c.policy_hidden),
@@ -554,6 +604,13 @@ impl PpoConfig {
                 c.std_end,
                 positive_rule,
             ),
+        ]
+    }
+
+    /// Chunks, policy lag, checkpoints, membership.
+    fn runtime_rules(&self) -> Vec<Rule> {
+        let c = self;
+        vec![
             Rule::new("chunk_len", c.chunk_len >= 1, c.chunk_len, "must be ≥ 1"),
             Rule::new(
                 "max_policy_lag",
@@ -580,34 +637,6 @@ impl PpoConfig {
                 "must be in [0.5, 3600] seconds",
             ),
         ]
-    }
-
-    /// How often a peer shows a sign of life: four times per lease, at least once a second.
-    pub fn heartbeat_every(&self) -> std::time::Duration {
-        std::time::Duration::from_secs_f64((self.lease_s / 4.0).min(1.0))
-    }
-
-    /// Number of iterations (updates) of the run.
-    pub fn iterations(&self) -> u64 {
-        self.total_timesteps / self.rollout_len as u64
-    }
-
-    /// Linear schedule from `start` at iteration 0 toward `end`, which it reaches when the run
-    /// ends (as CleanRL anneals): iteration i of N gets start + (end − start) · i / N, so the last
-    /// update still moves when end = 0.
-    pub fn anneal(&self, start: f64, end: f64, iteration: u64) -> f64 {
-        let frac = (iteration as f64 / self.iterations().max(1) as f64).min(1.0);
-        start + (end - start) * frac
-    }
-
-    /// Adam's learning rate at an iteration (0-based).
-    pub fn lr_at(&self, iteration: u64) -> f64 {
-        self.anneal(self.lr, self.min_lr, iteration)
-    }
-
-    /// The fixed policy std at an iteration when learn_std = false.
-    pub fn std_at(&self, iteration: u64) -> f64 {
-        self.anneal(self.std_start, self.std_end, iteration)
     }
 }
 

@@ -101,6 +101,13 @@ pub fn run_up(args: &[String], dir: &Path) -> anyhow::Result<serde_json::Value> 
     if !status.success() {
         bail!("orchestrator up {args:?} failed ({status})");
     }
-    let text = std::fs::read_to_string(RunDir::new(dir).summary()).context("summary.json")?;
-    Ok(serde_json::from_str(&text)?)
+    read_summary(dir)
+}
+
+/// A finished run's summary.json.
+pub fn read_summary(dir: &Path) -> anyhow::Result<serde_json::Value> {
+    let path = RunDir::new(dir).summary();
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
 }

@@ -18,7 +18,9 @@ use transport::{ActorLink, ActorPorts, ClientPorts, Control, LearnerLink, Learne
 
 use protocol::run_dir::RunDir;
 
-use super::harness::{ScratchDir, Workload, percentile, run_up, steps_per_s, synthetic_chunk};
+use super::harness::{
+    ScratchDir, Workload, percentile, read_summary, run_up, steps_per_s, synthetic_chunk,
+};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RemoteArgs {
@@ -149,8 +151,7 @@ fn split_run(dir: &Path, common: &[String]) -> anyhow::Result<serde_json::Value>
             dir.with_extension("join.log").display()
         );
     }
-    let text = std::fs::read_to_string(RunDir::new(dir).summary()).context("summary.json")?;
-    Ok(serde_json::from_str(&text)?)
+    read_summary(dir)
 }
 
 /// The peer half of the latency bench, inside the namespace (`bench remote-peer`): an actor

@@ -62,31 +62,18 @@ impl<P: ControlServer> Runtime<P> {
                 pid,
                 host,
             } => {
-                let wake = if role == Role::Learner {
-                    Notify::Learner
-                } else {
-                    Notify::Actors
+                let wake = match role {
+                    Role::Learner => Notify::Learner,
+                    _ => Notify::Actors,
                 };
-                let response = match check_peer(protocol_version, build_id) {
-                    Err(why) => self.refuse(format!(
-                        "a {role:?} (pid {pid}) of a mismatched build: {why}"
-                    )),
-                    Ok(()) if !protocol::token::matches(&token, &self.plan.token) => {
-                        self.refuse(format!(
-                            "a {role:?} (pid {pid}) with a wrong run token (is it for another run?)"
-                        ))
-                    }
-                    Ok(()) => self.hello(
-                        Hello {
-                            role,
-                            instance,
-                            pid,
-                            host,
-                        },
-                        now,
-                    ),
+                let peer = check_peer(protocol_version, build_id);
+                let hello = Hello {
+                    role,
+                    instance,
+                    pid,
+                    host,
                 };
-                (response, wake)
+                (self.hello(peer, &token, hello, now), wake)
             }
             Request::Heartbeat { instance } => match self.members.touch(instance, now) {
                 Some(h) => {
@@ -161,8 +148,20 @@ impl<P: ControlServer> Runtime<P> {
         }
     }
 
-    /// A Hello of the right build and token: welcomed in its role, or refused naming why.
-    fn hello(&mut self, h: Hello, now: Instant) -> Response {
+    /// A Hello: of the right build (`peer`) and token, welcomed in its role; else refused,
+    /// naming why.
+    fn hello(&mut self, peer: Result<(), String>, token: &str, h: Hello, now: Instant) -> Response {
+        let (role, pid) = (h.role.clone(), h.pid);
+        if let Err(why) = peer {
+            return self.refuse(format!(
+                "a {role:?} (pid {pid}) of a mismatched build: {why}"
+            ));
+        }
+        if !protocol::token::matches(token, &self.plan.token) {
+            return self.refuse(format!(
+                "a {role:?} (pid {pid}) with a wrong run token (is it for another run?)"
+            ));
+        }
         if h.role == Role::Learner && h.host.is_some() {
             return self.refuse(format!(
                 "a learner (pid {}) from another host: the run's learner is the orchestrator's own",

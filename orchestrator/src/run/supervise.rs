@@ -356,3 +356,93 @@ impl<K: Ord + Copy> Supervisor<K> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A child that exits at once (`false` ignores `--run RUN`), restarted as `policy` says.
+    struct Failing {
+        restart: fn(usize) -> Restart,
+        exits: usize,
+        log: PathBuf,
+    }
+
+    impl Policy<u32> for Failing {
+        fn exited(&mut self, _: u32, exit: &Exit) -> Restart {
+            assert!(exit.why.starts_with("exited ("), "{}", exit.why);
+            self.exits += 1;
+            (self.restart)(self.exits)
+        }
+        fn relaunch(&self, _: u32) -> Launch {
+            Launch {
+                bin: "false",
+                args: vec![],
+                log: self.log.clone(),
+            }
+        }
+    }
+
+    fn supervisor(test: &str) -> (Supervisor<u32>, Failing) {
+        let log = std::env::temp_dir().join(format!("supervise-{test}-{}.log", std::process::id()));
+        let mut s = Supervisor::new(PathBuf::from("/usr/bin"), "test", "0");
+        let f = Failing {
+            restart: |_| Restart::Backoff,
+            exits: 0,
+            log,
+        };
+        s.start(0, &f.relaunch(0)).expect("spawn false");
+        (s, f)
+    }
+
+    /// Ticks until `done` holds of the events so far, or `limit` passes.
+    fn tick_until(
+        s: &mut Supervisor<u32>,
+        p: &mut Failing,
+        ending: bool,
+        limit: Duration,
+        done: impl Fn(&[Event<u32>]) -> bool,
+    ) -> Vec<Event<u32>> {
+        let start = Instant::now();
+        let mut events = Vec::new();
+        while !done(&events) && start.elapsed() < limit {
+            events.extend(s.tick(ending, p));
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        events
+    }
+
+    #[test]
+    fn a_crash_loop_is_restarted_with_backoff_then_given_up() {
+        let (mut s, mut p) = supervisor("loop");
+        let gave_up = |e: &[Event<u32>]| e.iter().any(|e| matches!(e, Event::GaveUp { .. }));
+        let events = tick_until(&mut s, &mut p, false, Duration::from_secs(30), gave_up);
+        let restarts = events
+            .iter()
+            .filter(|e| matches!(e, Event::Restarting { .. }))
+            .count();
+        assert_eq!(restarts, MAX_RESTARTS, "restarts before giving up");
+        assert!(gave_up(&events), "never gave up");
+        assert!(s.get(0).is_some_and(|slot| slot.given_up && !slot.alive()));
+        assert!(!s.any_pending(), "a given-up child is not restarted");
+        let _ = std::fs::remove_file(&p.log);
+    }
+
+    #[test]
+    fn a_wait_is_not_counted_and_ending_cancels_a_due_restart() {
+        let (mut s, mut p) = supervisor("wait");
+        p.restart = |_| Restart::After(Duration::from_millis(20));
+        let many = |e: &[Event<u32>]| e.len() > MAX_RESTARTS + 2;
+        let events = tick_until(&mut s, &mut p, false, Duration::from_secs(30), many);
+        assert!(many(&events), "{} exits", events.len());
+        assert!(
+            events.iter().all(|e| matches!(e, Event::Waiting { .. })),
+            "waiting never counts as a crash"
+        );
+        // The next exit waits; a run that is ending never starts it again.
+        let pending = |_: &[Event<u32>]| false;
+        tick_until(&mut s, &mut p, true, Duration::from_millis(300), pending);
+        assert!(!s.any_alive() && !s.any_pending());
+        let _ = std::fs::remove_file(&p.log);
+    }
+}
