@@ -215,3 +215,73 @@ fn bad_render_arguments_are_usage_errors_and_write_nothing() {
         assert!(left.is_empty(), "{args:?} left {left:?}");
     }
 }
+
+/// Without ffmpeg (a PATH that has none), an MP4 render and `up --video-every` fail before
+/// anything starts, with the command that installs rendering's packages; nothing is written.
+/// A GIF needs no ffmpeg and still renders.
+#[test]
+fn without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command() {
+    if rendering_missing("without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command") {
+        return;
+    }
+    let tmp = TempDir::new("render-no-ffmpeg");
+    let run = trained_run(&tmp);
+    let empty = tmp.path().join("empty-path");
+    std::fs::create_dir_all(&empty).expect("dir");
+    let hint = format!(
+        "apt-get install -y {}",
+        include_str!("../../scripts/render-packages.txt").trim()
+    );
+    let without_ffmpeg = |args: &[&str]| {
+        Command::new(bin("orchestrator"))
+            .args(args)
+            .env("PATH", &empty)
+            .output()
+            .expect("run orchestrator")
+    };
+    let mp4 = tmp.path().join("x.mp4");
+    let out = without_ffmpeg(&[
+        "render",
+        "--run",
+        &run,
+        "--out",
+        mp4.to_str().expect("utf8"),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("ffmpeg") && err.contains(&hint), "{err}");
+    assert!(!mp4.exists());
+
+    let run_dir = tmp.path().join("video-run");
+    let dir_s = run_dir.to_str().expect("utf8");
+    let args = [
+        "up",
+        "--task",
+        "InvertedPendulum",
+        "--total-steps",
+        "2048",
+        "--video-every",
+        "1",
+    ];
+    let out = without_ffmpeg(&[&args[..], &["--run-dir", dir_s]].concat());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains(&hint), "{err}");
+    assert!(
+        !run_dir.exists(),
+        "a refused up wrote {}",
+        run_dir.display()
+    );
+
+    let gif = tmp.path().join("x.gif");
+    let gif_s = gif.to_str().expect("utf8");
+    let out = without_ffmpeg(&[
+        "render", "--run", &run, "--out", gif_s, "--width", "64", "--height", "64",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(gif.is_file());
+}
