@@ -216,8 +216,9 @@ fn bad_render_arguments_are_usage_errors_and_write_nothing() {
     }
 }
 
-/// Without ffmpeg (a PATH that has none), an MP4 render and `up --video-every` fail before
-/// anything starts, with the command that installs rendering's packages; nothing is written.
+/// Without ffmpeg (a PATH that has none), an MP4 render, `up --video-every` and the resume of a
+/// run that records videos fail before anything starts, with the command that installs
+/// rendering's packages; nothing is written.
 /// A GIF needs no ffmpeg and still renders.
 #[test]
 fn without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command() {
@@ -272,6 +273,29 @@ fn without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command() {
         "a refused up wrote {}",
         run_dir.display()
     );
+
+    // A run that records videos, resumed where ffmpeg is gone: refused before anything starts.
+    let videos = tmp.path().join("videos-run");
+    let videos_s = videos.to_str().expect("utf8");
+    let name = format!("no-ffmpeg-{}", std::process::id());
+    let first = [
+        &args[..],
+        &["--actors", "1", "--name", &name, "--run-dir", videos_s],
+    ]
+    .concat();
+    let out = orchestrator(&first);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let metrics = std::fs::read_to_string(videos.join(protocol::run_dir::METRICS)).expect("rows");
+    let out = without_ffmpeg(&["up", "--resume", videos_s, "--total-steps", "4096"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains(&hint), "{err}");
+    let after = std::fs::read_to_string(videos.join(protocol::run_dir::METRICS)).expect("rows");
+    assert_eq!(metrics, after, "a refused resume wrote to metrics.csv");
 
     let gif = tmp.path().join("x.gif");
     let gif_s = gif.to_str().expect("utf8");

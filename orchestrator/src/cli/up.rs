@@ -101,10 +101,17 @@ fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
     let config = PpoConfig::load_checking_tasks(args.config.as_deref(), &sets, &check_task)?;
     let spec = actor::task::find_task(&config.task)?;
     spec.resolve_params(&config.task_params)?;
+    check_video(&config)?;
+    Ok(config)
+}
+
+/// A run that records videos (`video_every`) needs rendering's system packages: checked before
+/// anything starts, so it fails at once with the command that installs them.
+fn check_video(config: &PpoConfig) -> anyhow::Result<()> {
     if config.video_every > 0 {
         crate::replay::render::check_system(true)?;
     }
-    Ok(config)
+    Ok(())
 }
 
 /// `up --serial`: the whole run in this process.
@@ -168,6 +175,7 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
         .map(|n| format!("total_timesteps={n}"))
         .collect();
     let config = PpoConfig::load(Some(&files.config()), &sets).map_err(usage)?;
+    check_video(&config).map_err(usage)?;
     let ckpt = files.checkpoint();
     if !ckpt.exists() {
         return Err(usage(anyhow::anyhow!(
