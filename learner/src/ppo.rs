@@ -63,9 +63,16 @@ pub trait EpochGate {
 #[derive(Debug, Clone, Copy)]
 pub struct KlLimit(pub f64);
 
+impl KlLimit {
+    /// The KL rule: another epoch may run while the approximate KL is at most the limit.
+    pub fn allows(&self, approx_kl: f64) -> bool {
+        approx_kl <= self.0
+    }
+}
+
 impl EpochGate for KlLimit {
     fn keep_going(&mut self, report: &EpochReport) -> bool {
-        report.approx_kl <= self.0
+        self.allows(report.approx_kl)
     }
 }
 

@@ -17,26 +17,6 @@ pub enum AdvantageCalc {
     Gae,
 }
 
-/// One key's range: whether a configuration keeps it, its value as the error shows it, and the
-/// rule in words.
-struct Rule {
-    key: &'static str,
-    ok: bool,
-    value: String,
-    rule: &'static str,
-}
-
-impl Rule {
-    fn new(key: &'static str, ok: bool, value: impl std::fmt::Display, rule: &'static str) -> Rule {
-        Rule {
-            key,
-            ok,
-            value: value.to_string(),
-            rule,
-        }
-    }
-}
-
 /// How gradients are clipped to `max_grad`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -446,6 +426,26 @@ impl PpoConfig {
     /// The fixed policy std at an iteration when learn_std = false.
     pub fn std_at(&self, iteration: u64) -> f64 {
         self.anneal(self.std_start, self.std_end, iteration)
+    }
+}
+
+/// One key's range: whether a configuration keeps it, its value as the error shows it, and the
+/// rule in words.
+struct Rule {
+    key: &'static str,
+    ok: bool,
+    value: String,
+    rule: &'static str,
+}
+
+impl Rule {
+    fn new(key: &'static str, ok: bool, value: impl std::fmt::Display, rule: &'static str) -> Rule {
+        Rule {
+            key,
+            ok,
+            value: value.to_string(),
+            rule,
+        }
     }
 }
 

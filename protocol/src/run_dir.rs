@@ -4,7 +4,7 @@
 //! Owns names only: it creates and writes nothing (the file's owner does), so any process may
 //! use it on any run directory, live or finished.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// The resolved configuration (`PpoConfig::to_toml`); resumed runs re-read it.
 pub const CONFIG: &str = "config.toml";
@@ -42,10 +42,6 @@ pub struct RunDir(PathBuf);
 impl RunDir {
     pub fn new(path: impl Into<PathBuf>) -> RunDir {
         RunDir(path.into())
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.0
     }
 
     fn join(&self, name: &str) -> PathBuf {
@@ -147,6 +143,7 @@ fn iteration_file(iteration: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
 
     #[test]
     fn kept_policies_sort_in_iteration_order() {

@@ -18,7 +18,7 @@ pub fn generate() -> std::io::Result<String> {
 
 /// Writes `token` to `dir/token`, readable by its owner alone.
 pub fn write(dir: &Path, token: &str) -> std::io::Result<PathBuf> {
-    let path = dir.join(crate::run_dir::TOKEN);
+    let path = crate::run_dir::RunDir::new(dir).token();
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
@@ -57,7 +57,7 @@ pub fn find(file: Option<&Path>, run: &str) -> Result<String, String> {
             Err(format!("${TOKEN_ENV} does not hold a run token"))
         };
     }
-    let default = Path::new("runs").join(run).join(crate::run_dir::TOKEN);
+    let default = crate::run_dir::RunDir::new(Path::new("runs").join(run)).token();
     if default.is_file() {
         return from_file(&default);
     }

@@ -46,6 +46,17 @@ fn trained_run(tmp: &TempDir) -> String {
     run_s
 }
 
+/// A [`trained_run`] in a new temp dir, or None (the test skipped) where rendering's packages
+/// are missing outside CI.
+fn trained_run_if_rendering(test: &str, tag: &str) -> Option<(TempDir, String)> {
+    if rendering_missing(test) {
+        return None;
+    }
+    let tmp = TempDir::new(tag);
+    let run = trained_run(&tmp);
+    Some((tmp, run))
+}
+
 /// Frames a render of 2 episodes must have: one after each reset and after each step, with the
 /// episode lengths that `eval` (a separate command) measures on the same seed.
 fn expected_frames(run: &str) -> usize {
@@ -100,11 +111,11 @@ fn render(run: &str, out: &Path) -> serde_json::Value {
 
 #[test]
 fn a_gif_render_has_every_frame_and_decodes() {
-    if rendering_missing("a_gif_render_has_every_frame_and_decodes") {
+    let Some((tmp, run)) =
+        trained_run_if_rendering("a_gif_render_has_every_frame_and_decodes", "render-gif")
+    else {
         return;
-    }
-    let tmp = TempDir::new("render-gif");
-    let run = trained_run(&tmp);
+    };
     let want = expected_frames(&run);
     let gif_path = tmp.path().join("episodes.gif");
     let report = render(&run, &gif_path);
@@ -132,11 +143,11 @@ fn a_gif_render_has_every_frame_and_decodes() {
 
 #[test]
 fn an_mp4_render_has_every_frame_and_decodes() {
-    if rendering_missing("an_mp4_render_has_every_frame_and_decodes") {
+    let Some((tmp, run)) =
+        trained_run_if_rendering("an_mp4_render_has_every_frame_and_decodes", "render-mp4")
+    else {
         return;
-    }
-    let tmp = TempDir::new("render-mp4");
-    let run = trained_run(&tmp);
+    };
     let want = expected_frames(&run);
     let mp4 = tmp.path().join("episodes.mp4");
     let report = render(&run, &mp4);
@@ -177,11 +188,12 @@ fn an_mp4_render_has_every_frame_and_decodes() {
 
 #[test]
 fn bad_render_arguments_are_usage_errors_and_write_nothing() {
-    if rendering_missing("bad_render_arguments_are_usage_errors_and_write_nothing") {
+    let Some((tmp, run)) = trained_run_if_rendering(
+        "bad_render_arguments_are_usage_errors_and_write_nothing",
+        "render-bad",
+    ) else {
         return;
-    }
-    let tmp = TempDir::new("render-bad");
-    let run = trained_run(&tmp);
+    };
     let model = format!("{run}/model.safetensors");
     for (args, message) in [
         (vec!["--out", "x.gif", "--model", &model], "pass --task"),
@@ -222,11 +234,12 @@ fn bad_render_arguments_are_usage_errors_and_write_nothing() {
 /// A GIF needs no ffmpeg and still renders.
 #[test]
 fn without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command() {
-    if rendering_missing("without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command") {
+    let Some((tmp, run)) = trained_run_if_rendering(
+        "without_ffmpeg_mp4_videos_fail_at_once_naming_the_install_command",
+        "render-no-ffmpeg",
+    ) else {
         return;
-    }
-    let tmp = TempDir::new("render-no-ffmpeg");
-    let run = trained_run(&tmp);
+    };
     let empty = tmp.path().join("empty-path");
     std::fs::create_dir_all(&empty).expect("dir");
     let hint = format!(

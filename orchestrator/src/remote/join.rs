@@ -371,10 +371,7 @@ impl Join<'_> {
         let now = Instant::now();
         for (k, seat) in self.seats.iter_mut().enumerate() {
             let sender = match req {
-                Request::Hello { pid, .. } => self
-                    .children
-                    .get(k as u32)
-                    .is_some_and(|s| s.alive() && s.pid == *pid),
+                Request::Hello { pid, .. } => self.children.key_of(*pid) == Some(k as u32),
                 Request::Heartbeat { instance } => seat.instance == Some(*instance),
                 _ => false,
             };
@@ -409,11 +406,7 @@ impl Join<'_> {
         else {
             return resp;
         };
-        let k = self
-            .children
-            .slots()
-            .find(|(_, s)| s.alive() && s.pid == *pid)
-            .map(|(k, _)| k);
+        let k = self.children.key_of(*pid);
         match &mut resp {
             Response::Welcome { spec, .. } => {
                 if let Some(k) = k {

@@ -91,7 +91,7 @@ impl<P: ControlServer> Runtime<P> {
                 ..
             } => self.learner_only(instance, now, |rt| {
                 let max_kl = rt.plan.config.max_kl_divergence;
-                let go = approx_kl <= max_kl;
+                let go = learner::KlLimit(max_kl).allows(approx_kl);
                 if !go {
                     rt.report.kl_stop(iteration, epoch, approx_kl, max_kl);
                 }
@@ -214,7 +214,7 @@ impl<P: ControlServer> Runtime<P> {
 impl<P: ControlServer> Runtime<P> {
     fn welcome_learner(&mut self, instance: u64, pid: u32, now: Instant) -> Response {
         let ours = self.children.get(Seat::Learner);
-        if !ours.is_some_and(|s| s.alive() && s.pid == pid) {
+        if !ours.is_some_and(|s| s.runs(pid)) {
             return self.refuse(format!(
                 "a learner (pid {pid}) started by hand: the run's learner is the orchestrator's \
                  own (pid {}); it restarts it itself",
@@ -257,7 +257,7 @@ impl<P: ControlServer> Runtime<P> {
             Some(i) => {
                 if let Some(slot) = self.children.get(Seat::Actor(i))
                     && !slot.given_up
-                    && !(slot.alive() && slot.pid == pid)
+                    && !slot.runs(pid)
                 {
                     return self.refuse(format!(
                         "actor {i} (pid {pid}): index {i} is supervised by the orchestrator \

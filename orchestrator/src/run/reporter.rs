@@ -209,7 +209,6 @@ impl Reporter {
         completed: bool,
         stopped: Option<StopReason>,
     ) -> anyhow::Result<RuntimeSummary> {
-        self.progress.finish();
         self.video.finish();
         let wall_s = self.wall_s();
         let (ret, len) = self.episodes.means();

@@ -294,11 +294,7 @@ impl<P: ControlServer> Runtime<P> {
                 h.pid,
                 lease.as_secs_f64()
             );
-            if let Some(slot) = self
-                .children
-                .get_mut(h.seat)
-                .filter(|s| s.alive() && s.pid == h.pid)
-            {
+            if let Some(slot) = self.children.get_mut(h.seat).filter(|s| s.runs(h.pid)) {
                 slot.evict();
             }
         }

@@ -115,6 +115,11 @@ impl Slot {
         self.child.is_some()
     }
 
+    /// Its live child is process `pid`.
+    pub fn runs(&self, pid: u32) -> bool {
+        self.alive() && self.pid == pid
+    }
+
     fn set(&mut self, child: Child) {
         self.pid = child.id();
         self.child = Some(child);
@@ -243,9 +248,15 @@ impl<K: Ord + Copy> Supervisor<K> {
         Ok(())
     }
 
-    /// `key` could not be started: try again after a backoff.
-    pub fn retry_later(&mut self, key: K) {
-        self.children.entry(key).or_default().schedule_restart();
+    /// `key` could not be started: try again after a backoff; false when it crash-looped and
+    /// was given up instead.
+    pub fn retry_later(&mut self, key: K) -> bool {
+        self.children.entry(key).or_default().schedule_restart()
+    }
+
+    /// The child whose live process is `pid`.
+    pub fn key_of(&self, pid: u32) -> Option<K> {
+        self.slots().find(|(_, s)| s.runs(pid)).map(|(k, _)| k)
     }
 
     pub fn get(&self, key: K) -> Option<&Slot> {
@@ -315,15 +326,10 @@ impl<K: Ord + Copy> Supervisor<K> {
             .collect();
         for key in due.into_iter().filter(|_| !ending) {
             if let Err(error) = self.start(key, &policy.relaunch(key)) {
-                events.push(Event::SpawnFailed {
-                    key,
-                    error: anyhow::anyhow!("{error:#}"),
-                });
-                if !self.children.entry(key).or_default().schedule_restart() {
-                    events.push(Event::GaveUp {
-                        key,
-                        why: format!("could not be started: {error:#}"),
-                    });
+                let why = format!("could not be started: {error:#}");
+                events.push(Event::SpawnFailed { key, error });
+                if !self.retry_later(key) {
+                    events.push(Event::GaveUp { key, why });
                 }
             }
         }
