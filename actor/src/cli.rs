@@ -11,7 +11,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64;
 use serde_json::json;
 
-use crate::task::{Env, EnvError, EnvOptions, TASKS, find_task};
+use crate::task::{Env, EnvOptions, TaskSpec, builtin, find_task};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -50,6 +50,10 @@ pub enum Command {
     Bench(BenchArgs),
     /// The tasks: Gymnasium id, observation and action sizes, action bounds, frame skip, dt,
     /// time limit and every parameter with its default (the names `task_params.*` takes).
+    ///
+    /// With --file, one task file resolved against its model: each observation part with its
+    /// size, the action's size and bounds, the reward terms, the health rule and reset steps.
+    /// With --show, a built-in's task file, to start a task of one's own from.
     Tasks(TasksArgs),
 }
 
@@ -65,8 +69,14 @@ pub struct Assets {
 #[derive(Args, Debug)]
 pub struct TasksArgs {
     /// Only the names, one per line (for scripts).
-    #[arg(long, conflicts_with = "json")]
+    #[arg(long, conflicts_with_all = ["json", "file", "show"])]
     pub names: bool,
+    /// Describe this task file (a path ending in .toml) instead of the built-in tasks.
+    #[arg(long, value_name = "FILE", conflicts_with = "show")]
+    pub file: Option<PathBuf>,
+    /// Print the task file of this built-in task (e.g. Hopper).
+    #[arg(long, value_name = "TASK", conflicts_with = "json")]
+    pub show: Option<String>,
     /// One JSON object per line and task.
     #[arg(long)]
     pub json: bool,
@@ -76,7 +86,8 @@ pub struct TasksArgs {
 
 #[derive(Args, Debug)]
 pub struct TaskArgs {
-    /// Task name, as `actor tasks --names` lists them (case-insensitive, "-v5" suffix accepted).
+    /// Task name, as `actor tasks --names` lists them (case-insensitive, "-v5" suffix accepted),
+    /// or a task file's path ending in .toml.
     #[arg(long)]
     pub task: String,
     /// Seed of the reset-noise RNG.
@@ -161,15 +172,31 @@ fn make_env(args: &TaskArgs, options: EnvOptions) -> Result<Env, Failure> {
         seed: args.seed,
         ..options
     };
-    Env::new(spec, &options).map_err(|e| match e {
-        EnvError::Param(_) | EnvError::EpisodeLen => Failure::usage(e),
-        other => Failure::from(anyhow::Error::new(other)),
-    })
+    Env::new(spec, &options).map_err(env_failure)
+}
+
+/// An environment error with its exit code: 2 where the user's input is at fault.
+fn env_failure(e: crate::task::EnvError) -> Failure {
+    if e.is_usage() {
+        Failure::usage(e)
+    } else {
+        Failure::from(anyhow::Error::new(e))
+    }
 }
 
 fn tasks(args: &TasksArgs) -> Result<(), Failure> {
+    if let Some(name) = &args.show {
+        transport::print_stdout(builtin::text(name).map_err(Failure::usage)?);
+        return Ok(());
+    }
+    let specs = match &args.file {
+        Some(file) => vec![std::sync::Arc::new(
+            TaskSpec::load(file).map_err(Failure::usage)?,
+        )],
+        None => builtin::all().to_vec(),
+    };
     let mut out = String::new();
-    for spec in TASKS.iter() {
+    for spec in specs {
         if args.names {
             out += &format!("{}\n", spec.name);
             continue;
@@ -178,55 +205,141 @@ fn tasks(args: &TasksArgs) -> Result<(), Failure> {
             assets: args.assets.dir.clone(),
             ..EnvOptions::default()
         };
-        let env = Env::new(spec, &options).map_err(anyhow::Error::new)?;
-        let (low, high) = env.action_bounds();
-        let params: serde_json::Map<String, serde_json::Value> = spec
-            .params
-            .iter()
-            .map(|p| (p.name.to_string(), json!(p.default.to_string())))
-            .collect();
-        if args.json {
-            out += &format!(
-                "{}\n",
-                json!({
-                    "task": spec.name,
-                    "gym_id": spec.gym_id(),
-                    "obs_dim": env.obs_dim(),
-                    "act_dim": env.act_dim(),
-                    "action_low": low,
-                    "action_high": high,
-                    "frame_skip": spec.frame_skip,
-                    "dt": env.dt(),
-                    "max_episode_len": spec.max_episode_len,
-                    "params": params,
-                })
-            );
+        let env = Env::new(spec.clone(), &options).map_err(env_failure)?;
+        let described = describe(&spec, &env);
+        out += &if args.json {
+            format!("{described}\n")
+        } else if args.file.is_some() {
+            describe_text(&spec, &env, &described)
         } else {
-            let bounds = if low.iter().all(|&l| l == low[0]) && high.iter().all(|&h| h == high[0]) {
-                format!("[{}, {}]", low[0], high[0])
-            } else {
-                "per actuator".to_string()
-            };
-            let params: Vec<String> = spec
-                .params
-                .iter()
-                .map(|p| format!("{} = {}", p.name, p.default))
-                .collect();
-            out += &format!(
-                "{:<26} obs {:>3}  act {:>2} {bounds:<12} frame_skip {}  dt {:<6} limit {:>4}\n  \
-                 task_params: {}\n",
-                spec.gym_id(),
-                env.obs_dim(),
-                env.act_dim(),
-                spec.frame_skip,
-                env.dt(),
-                spec.max_episode_len,
-                params.join(", ")
-            );
-        }
+            summary_line(&spec, &env)
+        };
     }
     transport::print_stdout(&out);
     Ok(())
+}
+
+/// A task resolved against its model, as JSON.
+fn describe(spec: &TaskSpec, env: &Env) -> serde_json::Value {
+    let (low, high) = env.action_bounds();
+    let params: serde_json::Map<String, serde_json::Value> = spec
+        .params
+        .0
+        .iter()
+        .map(|p| (p.name.clone(), json!(p.default.to_string())))
+        .collect();
+    let parts: Vec<serde_json::Value> = env
+        .obs_parts()
+        .into_iter()
+        .map(|(kind, size)| json!({"kind": kind, "size": size}))
+        .collect();
+    let rewards: Vec<serde_json::Value> = spec
+        .reward
+        .iter()
+        .map(|t| json!({"name": t.name(), "kind": t.kind()}))
+        .collect();
+    json!({
+        "task": spec.name,
+        "gym_id": spec.gym_id(),
+        "obs_dim": env.obs_dim(),
+        "act_dim": env.act_dim(),
+        "action_low": low,
+        "action_high": high,
+        "frame_skip": spec.frame_skip,
+        "dt": env.dt(),
+        "max_episode_len": spec.max_episode_len(),
+        "params": params,
+        "observation": parts,
+        "reward": rewards,
+        "health": spec.health.require.iter().map(|c| c.kind()).collect::<Vec<_>>(),
+        "terminate_when_unhealthy": env.terminates_when_unhealthy(),
+        "reset": spec.reset.iter().map(|r| r.kind()).collect::<Vec<_>>(),
+    })
+}
+
+/// `actor tasks --file`: the task part by part.
+fn describe_text(spec: &TaskSpec, env: &Env, d: &serde_json::Value) -> String {
+    let (low, high) = env.action_bounds();
+    let list = |key: &str| -> String {
+        d[key]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|v| v.as_str().unwrap_or_default().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .unwrap_or_default()
+    };
+    let parts: Vec<String> = env
+        .obs_parts()
+        .into_iter()
+        .map(|(kind, size)| format!("{kind} {size}"))
+        .collect();
+    let rewards: Vec<String> = spec
+        .reward
+        .iter()
+        .map(|t| format!("{} ({})", t.name(), t.kind()))
+        .collect();
+    let bounds: Vec<String> = low
+        .iter()
+        .zip(high)
+        .map(|(l, h)| format!("[{l}, {h}]"))
+        .collect();
+    let params: Vec<String> = spec
+        .params
+        .0
+        .iter()
+        .map(|p| format!("{} = {}", p.name, p.default))
+        .collect();
+    let none = |s: String| if s.is_empty() { "none".to_string() } else { s };
+    format!(
+        "{} ({}), model {}\n  observation {}: {}\n  action {}: {}\n  frame_skip {}  dt {}  \
+         limit {}\n  reward: {}\n  health: {} (terminates when unhealthy: {})\n  reset: {}\n  \
+         task_params: {}\n",
+        spec.gym_id(),
+        spec.origin.label(),
+        spec.model,
+        env.obs_dim(),
+        parts.join(", "),
+        env.act_dim(),
+        bounds.join(" "),
+        spec.frame_skip,
+        env.dt(),
+        spec.max_episode_len(),
+        rewards.join(", "),
+        none(list("health")),
+        env.terminates_when_unhealthy(),
+        none(list("reset")),
+        none(params.join(", ")),
+    )
+}
+
+/// `actor tasks`: one built-in per two lines.
+fn summary_line(spec: &TaskSpec, env: &Env) -> String {
+    let (low, high) = env.action_bounds();
+    let bounds = if low.iter().all(|&l| l == low[0]) && high.iter().all(|&h| h == high[0]) {
+        format!("[{}, {}]", low[0], high[0])
+    } else {
+        "per actuator".to_string()
+    };
+    let params: Vec<String> = spec
+        .params
+        .0
+        .iter()
+        .map(|p| format!("{} = {}", p.name, p.default))
+        .collect();
+    format!(
+        "{:<26} obs {:>3}  act {:>2} {bounds:<12} frame_skip {}  dt {:<6} limit {:>4}\n  \
+         task_params: {}\n",
+        spec.gym_id(),
+        env.obs_dim(),
+        env.act_dim(),
+        spec.frame_skip,
+        env.dt(),
+        spec.max_episode_len(),
+        params.join(", ")
+    )
 }
 
 fn step(args: &StepArgs) -> Result<(), Failure> {

@@ -14,7 +14,7 @@ use protocol::wire::{ChunkHeader, Request, Response, Role, RunSpec};
 use transport::{ActorLink, ActorPorts, Beat, ClientPorts, Control, ReceivedWeights, Side, Wake};
 
 use crate::rollout::{Collector, actor_seeds};
-use crate::task::{Env, EnvOptions, find_task};
+use crate::task::{Env, EnvOptions, find_task_in};
 
 /// Joins run `run` as actor `index` (or one the orchestrator assigns) and collects until the run
 /// ends, this actor is evicted, or a termination signal arrives.
@@ -48,7 +48,8 @@ fn collector(
     index: u32,
     start: (u32, u64),
 ) -> anyhow::Result<Collector> {
-    let task = find_task(&config.task)?;
+    // A task file's copy in the run dir is named relative to it.
+    let task = find_task_in(&config.task, Some(Path::new(&spec.run_dir)))?;
     let (env_seed, sampling_seed) = actor_seeds(config.seed, index, start);
     let options = EnvOptions {
         assets: spec.assets.as_ref().map(PathBuf::from),
@@ -57,7 +58,7 @@ fn collector(
         max_episode_len: config.max_episode_len,
         params: config.task_params.clone(),
     };
-    let env = Env::new(task, &options)?;
+    let env = Env::new(task.clone(), &options)?;
     if (env.obs_dim(), env.act_dim()) != (spec.obs_dim as usize, spec.act_dim as usize) {
         bail!(
             "this actor's {} has obs/act dims {}×{}, the run's are {}×{}",

@@ -115,7 +115,10 @@ fn tasks_lists_every_task_with_sizes_and_parameters() {
         .lines()
         .map(str::to_string)
         .collect();
-    let table: Vec<&str> = actor::task::TASKS.iter().map(|t| t.name).collect();
+    let table: Vec<&str> = actor::task::builtin::all()
+        .iter()
+        .map(|t| t.name.as_str())
+        .collect();
     assert_eq!(names, table);
     let out = actor(&["tasks", "--json"], "");
     assert!(out.status.success(), "{}", stderr(&out));

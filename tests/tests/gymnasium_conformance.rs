@@ -5,7 +5,7 @@ use std::io::Write;
 use std::ops::Range;
 use std::process::{Command, Stdio};
 
-use actor::task::{Env, EnvOptions, TASKS, find_task};
+use actor::task::{Env, EnvOptions, builtin, find_task};
 use integration_tests::{Line, bin, fixture_paths, load_fixture, max_deviation};
 use protocol::config::TaskParams;
 
@@ -51,7 +51,7 @@ fn replay_with(fixture: &integration_tests::Fixture, params: TaskParams) -> Vec<
 #[test]
 fn every_task_matches_its_gymnasium_trace() {
     let fixtures: Vec<_> = fixture_paths().iter().map(|p| load_fixture(p)).collect();
-    for spec in &TASKS {
+    for spec in builtin::all() {
         assert!(
             fixtures.iter().any(|f| f.task == spec.gym_id()),
             "no fixture for {}: run `make fixtures`",
@@ -153,7 +153,7 @@ fn every_task_has_gymnasiums_dimensions_and_time_limit() {
         let fixture = load_fixture(&path);
         let facts = &fixture.gymnasium_facts;
         let spec = find_task(&fixture.task).expect("known task");
-        let mut env = Env::new(spec, &EnvOptions::default()).expect("env");
+        let mut env = Env::new(spec.clone(), &EnvOptions::default()).expect("env");
         let name = &fixture.task;
         assert_eq!(env.reset().len(), facts.obs_dim, "{name} obs");
         assert_eq!(env.act_dim(), facts.act_dim, "{name} act");

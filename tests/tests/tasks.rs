@@ -1,6 +1,6 @@
 //! Task behaviour beyond the recorded traces: names, parameters, reset noise and seeding.
 
-use actor::task::{Env, EnvError, EnvOptions, ParamValue, TASKS, TaskParams, find_task};
+use actor::task::{Env, EnvError, EnvOptions, ParamValue, TaskParams, builtin, find_task};
 
 /// Overrides of one parameter.
 fn one(name: &str, value: ParamValue) -> TaskParams {
@@ -36,15 +36,15 @@ fn names_are_case_insensitive_and_accept_v5() {
         .expect_err("v4 is not ours")
         .to_string();
     assert!(err.contains("unknown task 'Hopper-v4'"), "{err}");
-    for t in &TASKS {
-        assert!(err.contains(t.name), "error should list {}: {err}", t.name);
+    for t in builtin::all() {
+        assert!(err.contains(&t.name), "error should list {}: {err}", t.name);
     }
 }
 
 #[test]
 fn same_seed_repeats_and_different_seeds_differ() {
-    for spec in &TASKS {
-        let (mut a, mut b, mut c) = (env(spec.name, 7), env(spec.name, 7), env(spec.name, 8));
+    for spec in builtin::all() {
+        let (mut a, mut b, mut c) = (env(&spec.name, 7), env(&spec.name, 7), env(&spec.name, 8));
         for _ in 0..3 {
             let (sa, sb, sc) = (
                 reset_state(&mut a),
@@ -136,13 +136,13 @@ fn reacher_draws_arm_and_goal_as_gymnasium() {
 
 #[test]
 fn zero_reset_noise_is_qpos0_and_rest() {
-    for spec in &TASKS {
+    for spec in builtin::all() {
         let options = EnvOptions {
             seed: 1,
             zero_reset_noise: true,
             ..EnvOptions::default()
         };
-        let mut e = Env::new(spec, &options).expect("env");
+        let mut e = Env::new(spec.clone(), &options).expect("env");
         let qpos0 = e.mujoco().model().qpos0().to_vec();
         let (qpos, qvel) = reset_state(&mut e);
         assert_eq!(qpos, qpos0, "{}", spec.name);
@@ -182,8 +182,8 @@ fn control_cost_uses_the_unclipped_action() {
     let (obs1, info1) = run(1.0);
     let (obs3, info3) = run(3.0);
     assert_eq!(obs1, obs3, "ctrlrange must clamp the control");
-    assert_eq!(info1[1], ("reward_ctrl", -0.1 * 6.0));
-    assert_eq!(info3[1], ("reward_ctrl", -0.1 * 54.0));
+    assert_eq!(info1[1], ("reward_ctrl".to_string(), -0.1 * 6.0));
+    assert_eq!(info3[1], ("reward_ctrl".to_string(), -0.1 * 54.0));
     assert_eq!(info1[0].0, "reward_forward");
 }
 
@@ -200,7 +200,7 @@ fn parameters_override_and_unknown_ones_are_refused() {
         Some(Number(1.0)),
         "other defaults kept"
     );
-    assert_eq!(p.0.len(), spec.params.len(), "every parameter resolved");
+    assert_eq!(p.0.len(), spec.params.0.len(), "every parameter resolved");
 
     let reacher = find_task("Reacher").expect("task");
     let msg = reacher
@@ -238,31 +238,16 @@ fn parameters_override_and_unknown_ones_are_refused() {
     }
 }
 
-/// Every parameter a task's terms, health and reset rules read is one it declares, and every one
-/// it declares is read: the table holds no parameter that does nothing.
+/// Every parameter a task's parts, terms and rules read is one it declares, and every one it
+/// declares is read: no built-in holds a parameter that does nothing (a task file that does is
+/// refused).
 #[test]
 fn each_task_declares_exactly_the_parameters_it_reads() {
-    for spec in &TASKS {
-        let mut read: Vec<&str> = spec.rewards.iter().flat_map(|t| t.params()).collect();
-        read.extend(spec.health.params());
-        read.extend(spec.reset.params());
-        read.extend(spec.observation.iter().flat_map(|part| part.params()));
-        for name in &read {
-            assert!(
-                spec.param_names().contains(name),
-                "{} reads {name} but does not declare it",
-                spec.name
-            );
-        }
-        for name in spec.param_names() {
-            let optional = ["terminate_when_unhealthy", "healthy_state_range"];
-            assert!(
-                read.contains(&name) || optional.contains(&name),
-                "{} declares {name} but nothing reads it",
-                spec.name
-            );
-        }
-        Env::new(spec, &EnvOptions::default()).expect("every task builds");
+    for spec in builtin::all() {
+        let mut declared: Vec<String> = spec.param_names().iter().map(|n| n.to_string()).collect();
+        declared.sort();
+        assert_eq!(spec.params_read(), declared, "{}", spec.name);
+        Env::new(spec.clone(), &EnvOptions::default()).expect("every task builds");
     }
 }
 
@@ -422,7 +407,7 @@ fn contact_costs_clamp_at_their_cost_range() {
 fn docs_list_every_task() {
     let doc = std::fs::read_to_string(integration_tests::repo_root().join("docs/TASKS.md"))
         .expect("docs/TASKS.md");
-    for spec in &TASKS {
+    for spec in builtin::all() {
         assert!(
             doc.contains(&format!("\n| {} |", spec.name)),
             "docs/TASKS.md's task table has no row for {}",

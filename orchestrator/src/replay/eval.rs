@@ -115,7 +115,7 @@ impl PolicyRunner {
             params,
             ..EnvOptions::default()
         };
-        let env = Env::new(spec, &options)?;
+        let env = Env::new(spec.clone(), &options)?;
         check_fits(&model, &info.task, &snapshot.layout, &env, spec.gym_id())?;
         let (low, high) = env.action_bounds();
         let (low, high) = (low.to_vec(), high.to_vec());

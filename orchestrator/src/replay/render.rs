@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 
-use actor::task::{Env, RewardTerm, TaskSpec};
+use actor::task::Env;
 use anyhow::{Context, bail};
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
@@ -183,7 +183,7 @@ pub fn run(
         let (ret, len) = runner.episode(|env| {
             // Gymnasium frames its camera on the first frame's geoms, after the first reset.
             if renderer.is_none() {
-                renderer = Some(new_renderer(env, spec, args.width, args.height)?);
+                renderer = Some(new_renderer(env, args.width, args.height)?);
             }
             frames += 1;
             if !sink.wants_next() {
@@ -220,13 +220,8 @@ pub fn run(
 /// body to track, ours follows it (MuJoCo's free camera would ignore trackbodyid); a task that
 /// runs (a forward reward) but names none (HalfCheetah, Swimmer, Ant) follows its root body, so
 /// the runner stays in the frame.
-fn new_renderer(
-    env: &mut Env,
-    spec: &TaskSpec,
-    width: u32,
-    height: u32,
-) -> anyhow::Result<MjRenderer> {
-    let camera = spec.camera;
+fn new_renderer(env: &mut Env, width: u32, height: u32) -> anyhow::Result<MjRenderer> {
+    let camera = env.camera();
     let data = env.mujoco();
     let model = data.model();
     let mut cam = MjvCamera::default();
@@ -245,14 +240,10 @@ fn new_renderer(
     if let Some(e) = camera.elevation {
         cam.elevation = e;
     }
-    let runs = spec
-        .rewards
-        .iter()
-        .any(|t| matches!(t, RewardTerm::Forward(_)));
-    let track = match camera.track_body {
-        Some(b) => Some(b).filter(|&b| b > 0),
-        None => runs.then_some(1),
-    };
+    if let Some(a) = camera.azimuth {
+        cam.azimuth = a;
+    }
+    let track = camera.track_body;
     if let Some(body) = track {
         cam.type_ = MjtCamera::mjCAMERA_TRACKING as i32;
         cam.trackbodyid = body as i32;

@@ -38,7 +38,7 @@ pub fn run(
         max_episode_len: config.max_episode_len,
         params: config.task_params.clone(),
     };
-    let env = Env::new(spec, &options)?;
+    let env = Env::new(spec.clone(), &options)?;
     let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
     let mut collector = Collector::new(env, 0, sampling_seed);
     let mut learner = Learner::new(config, obs_dim, act_dim);

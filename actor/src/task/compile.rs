@@ -1,0 +1,976 @@
+//! A [`TaskSpec`] resolved against its model: names become ids and addresses, parameters
+//! become numbers, so a step reads arrays by index and nothing by name.
+
+use std::ops::Range;
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtJoint;
+
+use super::EnvError;
+use super::spec::*;
+
+/// A state array an observation part copies from.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Array {
+    Qpos,
+    Qvel,
+    QfrcConstraint,
+    QfrcActuator,
+    Sensordata,
+    ActuatorForce,
+}
+
+/// A per-body array, read row by row.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Rows {
+    Cinert,
+    Cvel,
+    CfrcExt,
+}
+
+/// A point, by address.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Pt {
+    /// A one-number joint's qpos address.
+    Qpos(usize),
+    /// A free joint's qpos address (x, y, z, then the quaternion).
+    Free(usize),
+    Body(usize),
+    Site(usize),
+    Com,
+}
+
+/// A point read as one coordinate.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Scalar {
+    pub pt: Pt,
+    pub axis: usize,
+}
+
+#[derive(Debug, Clone)]
+pub(super) enum Part {
+    Array {
+        array: Array,
+        ranges: Vec<Range<usize>>,
+        apply: Option<Apply>,
+        clip: Option<(f64, f64)>,
+    },
+    Rows {
+        field: Rows,
+        rows: Vec<Range<usize>>,
+        clip: (f64, f64),
+    },
+    Quat(usize),
+    Position {
+        of: Pt,
+        minus: Option<Pt>,
+        dims: usize,
+        clip: Option<(f64, f64)>,
+    },
+}
+
+/// A measure of a shaped term; `Velocity` reads its value before the step from `befores`.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Meas {
+    Value(Scalar),
+    Velocity(Scalar, usize),
+    Distance(Pt, Pt),
+    Upright(usize),
+    Sensor(usize),
+    Action,
+}
+
+#[derive(Debug, Clone)]
+pub(super) struct CShape {
+    pub measure: Meas,
+    pub tolerance: Option<Tolerance>,
+    pub scale: f64,
+}
+
+#[derive(Debug, Clone)]
+pub(super) enum Term {
+    /// weight × (after − before) / dt, `before` in slot `usize`.
+    Velocity(Scalar, usize, f64),
+    Healthy(f64),
+    CtrlCost(f64),
+    ActionRate(f64),
+    ContactCost {
+        weight: f64,
+        force_clip: Option<(f64, f64)>,
+        cost_clip: Option<(f64, f64)>,
+    },
+    Distance {
+        of: Pt,
+        minus: Pt,
+        weight: f64,
+    },
+    PositionPenalty {
+        of: Pt,
+        coef: [f64; 3],
+        target: [f64; 3],
+    },
+    VelocityPenalty(Vec<(usize, f64)>),
+    Height {
+        of: Scalar,
+        weight: f64,
+        per_timestep: bool,
+    },
+    Upright(usize, f64),
+    /// (qpos address, low, high) of each limited one-dof joint.
+    JointLimit(Vec<(usize, f64, f64)>, f64),
+    Shaped(Vec<(f64, Vec<CShape>)>, f64),
+    Constant(f64),
+}
+
+#[derive(Debug, Clone)]
+pub(super) enum Cond {
+    Range {
+        of: Scalar,
+        range: (f64, f64),
+        inclusive: bool,
+    },
+    Above(Scalar, f64),
+    StateRange {
+        skip: usize,
+        range: (f64, f64),
+    },
+    Finite,
+    /// Geom ids that must not touch, and (when given) what they must not touch.
+    NoContact(Vec<usize>, Option<Vec<usize>>),
+}
+
+/// A model field domain randomization changes, with each element's value in the model file.
+#[derive(Debug, Clone)]
+pub(super) struct Randomized {
+    pub field: ModelField,
+    pub elements: Vec<(usize, f64)>,
+    pub low: f64,
+    pub high: f64,
+    pub mode: RandomizeMode,
+}
+
+#[derive(Debug, Clone)]
+pub(super) enum Reset {
+    Noise {
+        state: State,
+        noise: Noise,
+        scale: f64,
+        /// Indices into qpos or qvel; `None` = all.
+        indices: Option<Vec<usize>>,
+    },
+    Place {
+        qpos: Vec<usize>,
+        ranges: Vec<[f64; 2]>,
+        min_norm: Option<f64>,
+        max_norm: Option<f64>,
+    },
+    Set(Vec<(usize, f64)>),
+    ZeroVelocity(Vec<usize>),
+    Randomize(Randomized),
+}
+
+/// Gymnasium's camera settings with the tracked body as an id.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CameraView {
+    pub track_body: Option<usize>,
+    pub distance: Option<f64>,
+    pub lookat: Option<[f64; 3]>,
+    pub elevation: Option<f64>,
+    pub azimuth: Option<f64>,
+}
+
+/// Everything a step needs, by index.
+#[derive(Debug, Clone)]
+pub(super) struct Compiled {
+    pub parts: Vec<Part>,
+    /// Each part's kind, as the file names it.
+    pub part_kinds: Vec<&'static str>,
+    pub terms: Vec<Term>,
+    /// The scalar points whose values before a step velocities need.
+    pub befores: Vec<Scalar>,
+    pub health: Vec<Cond>,
+    pub terminate: bool,
+    pub reset: Vec<Reset>,
+    pub camera: CameraView,
+}
+
+/// The model's names of one kind, for lookups and for messages that list them.
+struct Kind {
+    obj: MjtObjBase,
+    word: &'static str,
+    count: usize,
+}
+
+/// Resolves names and parameters of `spec` against `model`.
+pub(super) struct Resolver<'a> {
+    pub spec: &'a TaskSpec,
+    pub model: &'a MjModel,
+    pub params: &'a TaskParams,
+}
+
+impl Resolver<'_> {
+    pub fn compile(&self) -> Result<Compiled, EnvError> {
+        let mut befores = Vec::new();
+        let (mut parts, mut part_kinds) = (Vec::new(), Vec::new());
+        for (i, part) in self.spec.observation.iter().enumerate() {
+            let place = format!("observation[{i}] ({})", part.kind());
+            if let Some(when) = part.when()
+                && !self.switch(&Switch::Param(when.to_string()))?
+            {
+                continue;
+            }
+            parts.push(self.part(part).map_err(|m| self.error(&place, m))?);
+            part_kinds.push(part.kind());
+        }
+        let mut terms = Vec::new();
+        for (i, term) in self.spec.reward.iter().enumerate() {
+            let place = format!("reward[{i}] ({})", term.name());
+            terms.push(
+                self.term(term, &mut befores)
+                    .map_err(|m| self.error(&place, m))?,
+            );
+        }
+        let mut health = Vec::new();
+        for (i, cond) in self.spec.health.require.iter().enumerate() {
+            let place = format!("health.require[{i}]");
+            health.push(self.condition(cond).map_err(|m| self.error(&place, m))?);
+        }
+        let mut reset = Vec::new();
+        for (i, step) in self.spec.reset.iter().enumerate() {
+            let place = format!("reset[{i}]");
+            reset.push(self.reset_step(step).map_err(|m| self.error(&place, m))?);
+        }
+        let camera = self
+            .camera()
+            .map_err(|m| self.error("camera.track_body", m))?;
+        Ok(Compiled {
+            parts,
+            part_kinds,
+            terms,
+            befores,
+            health,
+            terminate: self.switch(&self.spec.health.terminate)?,
+            reset,
+            camera,
+        })
+    }
+
+    fn error(&self, place: &str, message: String) -> EnvError {
+        EnvError::TaskFile {
+            file: self.spec.origin.label(),
+            message: format!("{place}: {message}"),
+        }
+    }
+
+    fn value(&self, name: &str) -> Result<ParamValue, String> {
+        // The file's check made sure every name is declared; resolve_params gave each a value.
+        self.params
+            .get(name)
+            .ok_or_else(|| format!("the parameter {name} has no value"))
+    }
+
+    fn number(&self, v: &Value) -> Result<f64, String> {
+        match v {
+            Value::Number(x) => Ok(*x),
+            Value::Param(name) => match self.value(name)? {
+                ParamValue::Number(x) => Ok(x),
+                other => Err(format!("{name} = {other} is not a number")),
+            },
+        }
+    }
+
+    fn bound(&self, b: &Bound) -> Result<(f64, f64), String> {
+        match b {
+            Bound::Range(lo, hi) if lo <= hi => Ok((*lo, *hi)),
+            Bound::Range(lo, hi) => Err(format!("the range [{lo}, {hi}] has low > high")),
+            Bound::Param(name) => match self.value(name)? {
+                ParamValue::Range(lo, hi) => Ok((lo, hi)),
+                other => Err(format!("{name} = {other} is not a range")),
+            },
+        }
+    }
+
+    fn switch(&self, s: &Switch) -> Result<bool, EnvError> {
+        match s {
+            Switch::Fixed(b) => Ok(*b),
+            Switch::Param(name) => match self.value(name) {
+                Ok(ParamValue::Bool(b)) => Ok(b),
+                Ok(other) => Err(EnvError::Param(format!(
+                    "{name} = {other} is not true/false"
+                ))),
+                Err(m) => Err(EnvError::Param(m)),
+            },
+        }
+    }
+
+    fn kind(&self, obj: MjtObjBase) -> Kind {
+        let m = self.model.ffi();
+        let (word, count) = match obj {
+            MjtObjBase::mjOBJ_BODY => ("body", m.nbody),
+            MjtObjBase::mjOBJ_JOINT => ("joint", m.njnt),
+            MjtObjBase::mjOBJ_SITE => ("site", m.nsite),
+            MjtObjBase::mjOBJ_GEOM => ("geom", m.ngeom),
+            MjtObjBase::mjOBJ_SENSOR => ("sensor", m.nsensor),
+            MjtObjBase::mjOBJ_ACTUATOR => ("actuator", m.nu),
+            _ => ("element", 0),
+        };
+        Kind {
+            obj,
+            word,
+            count: count as usize,
+        }
+    }
+
+    /// The id of a named element; a name the model lacks is an error listing its names.
+    fn id(&self, obj: MjtObjBase, name: &str) -> Result<usize, String> {
+        if let Some(id) = self.model.name_to_id(obj, name) {
+            return Ok(id);
+        }
+        let kind = self.kind(obj);
+        let names: Vec<&str> = (0..kind.count)
+            .filter_map(|i| self.model.id_to_name(kind.obj, i))
+            .filter(|n| !n.is_empty())
+            .collect();
+        Err(format!(
+            "the model has no {} named '{name}'; its {}s are: {}",
+            kind.word,
+            kind.word,
+            if names.is_empty() {
+                "(none named)".to_string()
+            } else {
+                names.join(", ")
+            }
+        ))
+    }
+
+    fn ids(&self, obj: MjtObjBase, names: &[String]) -> Result<Vec<usize>, String> {
+        names.iter().map(|n| self.id(obj, n)).collect()
+    }
+
+    /// A joint's (qpos address, qpos width, dof address, dof width).
+    fn joint(&self, name: &str) -> Result<(usize, usize, usize, usize), String> {
+        let j = self.id(MjtObjBase::mjOBJ_JOINT, name)?;
+        let (nq, nv) = match self.model.jnt_type()[j] {
+            MjtJoint::mjJNT_FREE => (7, 6),
+            MjtJoint::mjJNT_BALL => (4, 3),
+            _ => (1, 1),
+        };
+        Ok((
+            self.model.jnt_qposadr()[j] as usize,
+            nq,
+            self.model.jnt_dofadr()[j] as usize,
+            nv,
+        ))
+    }
+
+    /// A one-number joint's (qpos address, dof address).
+    fn scalar_joint(&self, name: &str) -> Result<(usize, usize), String> {
+        match self.joint(name)? {
+            (q, 1, v, 1) => Ok((q, v)),
+            _ => Err(format!(
+                "joint '{name}' is a free or ball joint; name a hinge or slide joint here"
+            )),
+        }
+    }
+
+    /// The ranges of an array that a part selects by names or by `start..end`.
+    fn select(
+        &self,
+        names: Option<&[String]>,
+        (start, end): (Option<usize>, Option<usize>),
+        len: usize,
+        one: &dyn Fn(&str) -> Result<Range<usize>, String>,
+    ) -> Result<Vec<Range<usize>>, String> {
+        let ranges = match names {
+            Some(names) => {
+                if start.is_some() || end.is_some() {
+                    return Err("give names or start/end, not both".into());
+                }
+                names
+                    .iter()
+                    .map(|n| one(n))
+                    .collect::<Result<Vec<_>, _>>()?
+            }
+            None => {
+                let (s, e) = (start.unwrap_or(0), end.unwrap_or(len));
+                if s > e || e > len {
+                    return Err(format!(
+                        "start..end = {s}..{e} is outside the array's {len} numbers"
+                    ));
+                }
+                std::iter::once(s..e).collect()
+            }
+        };
+        // Adjacent ranges merge, so a step copies whole runs.
+        let mut merged: Vec<Range<usize>> = Vec::new();
+        for r in ranges {
+            match merged.last_mut() {
+                Some(last) if last.end == r.start => last.end = r.end,
+                _ => merged.push(r),
+            }
+        }
+        Ok(merged)
+    }
+
+    fn part(&self, part: &ObsPart) -> Result<Part, String> {
+        let m = self.model.ffi();
+        let (nq, nv, nbody) = (m.nq as usize, m.nv as usize, m.nbody as usize);
+        let clip = part.clip().map(|b| self.bound(b)).transpose()?;
+        let qpos_of = |n: &str| self.joint(n).map(|(q, w, _, _)| q..q + w);
+        let dofs_of = |n: &str| self.joint(n).map(|(_, _, v, w)| v..v + w);
+        let body_of = |n: &str| self.id(MjtObjBase::mjOBJ_BODY, n).map(|b| b..b + 1);
+        let array = |array, ranges, apply| Part::Array {
+            array,
+            ranges,
+            apply,
+            clip,
+        };
+        let rows = |field, rows| Part::Rows {
+            field,
+            rows,
+            clip: clip.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)),
+        };
+        Ok(match part {
+            ObsPart::Qpos {
+                joints,
+                start,
+                end,
+                apply,
+                ..
+            } => array(
+                Array::Qpos,
+                self.select(joints.as_deref(), (*start, *end), nq, &qpos_of)?,
+                *apply,
+            ),
+            ObsPart::Qvel {
+                joints, start, end, ..
+            }
+            | ObsPart::QfrcConstraint {
+                joints, start, end, ..
+            }
+            | ObsPart::QfrcActuator {
+                joints, start, end, ..
+            } => {
+                let which = match part {
+                    ObsPart::Qvel { .. } => Array::Qvel,
+                    ObsPart::QfrcConstraint { .. } => Array::QfrcConstraint,
+                    _ => Array::QfrcActuator,
+                };
+                let r = self.select(joints.as_deref(), (*start, *end), nv, &dofs_of)?;
+                array(which, r, None)
+            }
+            ObsPart::Cinert {
+                bodies, start, end, ..
+            }
+            | ObsPart::Cvel {
+                bodies, start, end, ..
+            }
+            | ObsPart::CfrcExt {
+                bodies, start, end, ..
+            } => {
+                let field = match part {
+                    ObsPart::Cinert { .. } => Rows::Cinert,
+                    ObsPart::Cvel { .. } => Rows::Cvel,
+                    _ => Rows::CfrcExt,
+                };
+                rows(
+                    field,
+                    self.select(bodies.as_deref(), (*start, *end), nbody, &body_of)?,
+                )
+            }
+            ObsPart::BodyQuat { body, .. } => Part::Quat(self.id(MjtObjBase::mjOBJ_BODY, body)?),
+            ObsPart::Position {
+                of, minus, dims, ..
+            } => {
+                let dims = dims.unwrap_or(3);
+                if !(1..=3).contains(&dims) {
+                    return Err(format!("dims = {dims} must be 1, 2 or 3"));
+                }
+                Part::Position {
+                    of: self.vector(of)?,
+                    minus: minus.as_ref().map(|p| self.vector(p)).transpose()?,
+                    dims,
+                    clip,
+                }
+            }
+            ObsPart::Sensor { sensors, .. } => {
+                let ranges = sensors
+                    .iter()
+                    .map(|n| self.sensor(n))
+                    .collect::<Result<Vec<_>, _>>()?;
+                array(Array::Sensordata, ranges, None)
+            }
+            ObsPart::ActuatorForce { actuators, .. } => {
+                let nu = m.nu as usize;
+                let one = |n: &str| self.id(MjtObjBase::mjOBJ_ACTUATOR, n).map(|a| a..a + 1);
+                let r = self.select(actuators.as_deref(), (None, None), nu, &one)?;
+                array(Array::ActuatorForce, r, None)
+            }
+        })
+    }
+
+    fn sensor(&self, name: &str) -> Result<Range<usize>, String> {
+        let s = self.id(MjtObjBase::mjOBJ_SENSOR, name)?;
+        let adr = self.model.sensor_adr()[s] as usize;
+        Ok(adr..adr + self.model.sensor_dim()[s] as usize)
+    }
+
+    /// A point read as a 3-vector.
+    fn vector(&self, p: &Point) -> Result<Pt, String> {
+        if p.axis.is_some() {
+            return Err("a position here is a vector: leave out axis (use dims)".into());
+        }
+        match self.point(p)? {
+            Pt::Qpos(_) => Err(
+                "a hinge or slide joint's qpos is one number, not a position; \
+                 name a body, a site, com, or a free joint"
+                    .into(),
+            ),
+            pt => Ok(pt),
+        }
+    }
+
+    fn point(&self, p: &Point) -> Result<Pt, String> {
+        Ok(if let Some(j) = &p.joint {
+            match self.joint(j)? {
+                (q, 1, _, _) => Pt::Qpos(q),
+                (q, 7, _, _) => Pt::Free(q),
+                _ => {
+                    return Err(format!(
+                        "joint '{j}' is a ball joint, which has no position"
+                    ));
+                }
+            }
+        } else if let Some(b) = &p.body {
+            Pt::Body(self.id(MjtObjBase::mjOBJ_BODY, b)?)
+        } else if let Some(s) = &p.site {
+            Pt::Site(self.id(MjtObjBase::mjOBJ_SITE, s)?)
+        } else {
+            Pt::Com
+        })
+    }
+
+    /// A point read as one number: its `axis`, or a one-number joint's qpos.
+    fn scalar(&self, p: &Point) -> Result<Scalar, String> {
+        let pt = self.point(p)?;
+        match (pt, p.axis) {
+            (Pt::Qpos(_), Some(_)) => {
+                Err("a hinge or slide joint's qpos is one number: leave out axis".into())
+            }
+            (Pt::Qpos(_), None) => Ok(Scalar { pt, axis: 0 }),
+            (_, Some(axis)) => Ok(Scalar {
+                pt,
+                axis: axis.index(),
+            }),
+            (_, None) => Err("this point is a position: give axis = \"x\", \"y\" or \"z\"".into()),
+        }
+    }
+
+    fn term(&self, term: &RewardTerm, befores: &mut Vec<Scalar>) -> Result<Term, String> {
+        let mut before = |s: Scalar| {
+            befores.push(s);
+            befores.len() - 1
+        };
+        Ok(match term {
+            RewardTerm::Velocity { of, weight, .. } => {
+                let s = self.scalar(of)?;
+                Term::Velocity(s, before(s), self.number(weight)?)
+            }
+            RewardTerm::Healthy { weight, .. } => Term::Healthy(self.number(weight)?),
+            RewardTerm::CtrlCost { weight, .. } => Term::CtrlCost(self.number(weight)?),
+            RewardTerm::ActionRate { weight, .. } => Term::ActionRate(self.number(weight)?),
+            RewardTerm::ContactCost {
+                weight,
+                force_clip,
+                cost_clip,
+                ..
+            } => Term::ContactCost {
+                weight: self.number(weight)?,
+                force_clip: force_clip.as_ref().map(|b| self.bound(b)).transpose()?,
+                cost_clip: cost_clip.as_ref().map(|b| self.bound(b)).transpose()?,
+            },
+            RewardTerm::Distance {
+                of, minus, weight, ..
+            } => Term::Distance {
+                of: self.vector(of)?,
+                minus: self.vector(minus)?,
+                weight: self.number(weight)?,
+            },
+            RewardTerm::PositionPenalty {
+                of, coef, target, ..
+            } => Term::PositionPenalty {
+                of: self.vector(of)?,
+                coef: *coef,
+                target: *target,
+            },
+            RewardTerm::VelocityPenalty { joints, coef, .. } => {
+                if joints.len() != coef.len() {
+                    return Err(format!(
+                        "{} joints but {} coefficients",
+                        joints.len(),
+                        coef.len()
+                    ));
+                }
+                let dofs = joints
+                    .iter()
+                    .map(|j| self.scalar_joint(j).map(|(_, v)| v))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Term::VelocityPenalty(dofs.into_iter().zip(coef.iter().copied()).collect())
+            }
+            RewardTerm::Height {
+                of,
+                weight,
+                per_timestep,
+                ..
+            } => Term::Height {
+                of: self.scalar(of)?,
+                weight: self.number(weight)?,
+                per_timestep: *per_timestep,
+            },
+            RewardTerm::Upright { body, weight, .. } => {
+                Term::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?, self.number(weight)?)
+            }
+            RewardTerm::JointLimit { weight, .. } => {
+                let limited = (0..self.model.ffi().njnt as usize)
+                    .filter(|&j| self.model.jnt_limited()[j])
+                    .filter(|&j| {
+                        matches!(
+                            self.model.jnt_type()[j],
+                            MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE
+                        )
+                    })
+                    .map(|j| {
+                        let [lo, hi] = self.model.jnt_range()[j];
+                        (self.model.jnt_qposadr()[j] as usize, lo, hi)
+                    })
+                    .collect();
+                Term::JointLimit(limited, self.number(weight)?)
+            }
+            RewardTerm::Shaped {
+                factors, weight, ..
+            } => {
+                let mut out = Vec::new();
+                for f in factors {
+                    let mut sum = Vec::new();
+                    for s in &f.sum {
+                        if let Some(t) = &s.tolerance {
+                            check_tolerance(t)?;
+                        }
+                        sum.push(CShape {
+                            measure: self.measure(&s.measure, &mut before)?,
+                            tolerance: s.tolerance,
+                            scale: s.scale,
+                        });
+                    }
+                    out.push((f.offset, sum));
+                }
+                Term::Shaped(out, self.number(weight)?)
+            }
+            RewardTerm::Constant { value, .. } => Term::Constant(*value),
+        })
+    }
+
+    fn measure(
+        &self,
+        m: &Measure,
+        before: &mut dyn FnMut(Scalar) -> usize,
+    ) -> Result<Meas, String> {
+        Ok(match m {
+            Measure::Value(p) => Meas::Value(self.scalar(p)?),
+            Measure::Velocity(p) => {
+                let s = self.scalar(p)?;
+                Meas::Velocity(s, before(s))
+            }
+            Measure::Distance { of, minus } => {
+                Meas::Distance(self.vector(of)?, self.vector(minus)?)
+            }
+            Measure::Upright(body) => Meas::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?),
+            Measure::Sensor { name, index } => {
+                let r = self.sensor(name)?;
+                if *index >= r.len() {
+                    return Err(format!(
+                        "sensor '{name}' has {} numbers; index {index} is past them",
+                        r.len()
+                    ));
+                }
+                Meas::Sensor(r.start + index)
+            }
+            Measure::Action => Meas::Action,
+        })
+    }
+
+    fn condition(&self, cond: &Condition) -> Result<Cond, String> {
+        Ok(match cond {
+            Condition::Range { of, range, ends } => Cond::Range {
+                of: self.scalar(of)?,
+                range: self.bound(range)?,
+                inclusive: *ends == Ends::Inclusive,
+            },
+            Condition::Above { of, value } => Cond::Above(self.scalar(of)?, *value),
+            Condition::StateRange { skip, range } => Cond::StateRange {
+                skip: *skip,
+                range: self.bound(range)?,
+            },
+            Condition::Finite => Cond::Finite,
+            Condition::NoContact { geoms, with } => Cond::NoContact(
+                self.ids(MjtObjBase::mjOBJ_GEOM, geoms)?,
+                with.as_ref()
+                    .map(|w| self.ids(MjtObjBase::mjOBJ_GEOM, w))
+                    .transpose()?,
+            ),
+        })
+    }
+
+    fn reset_step(&self, step: &ResetStep) -> Result<Reset, String> {
+        let qpos = |joints: &[String]| -> Result<Vec<usize>, String> {
+            joints
+                .iter()
+                .map(|j| self.scalar_joint(j).map(|(q, _)| q))
+                .collect()
+        };
+        Ok(match step {
+            ResetStep::Noise {
+                state,
+                noise,
+                scale,
+                joints,
+            } => {
+                let scale = self.number(scale)?;
+                if !(scale.is_finite() && scale >= 0.0) {
+                    return Err(format!("the noise scale {scale} must be finite and ≥ 0"));
+                }
+                let indices = match joints {
+                    None => None,
+                    Some(joints) => {
+                        let mut out = Vec::new();
+                        for j in joints {
+                            let (q, nq, v, nv) = self.joint(j)?;
+                            out.extend(match state {
+                                State::Qpos => q..q + nq,
+                                State::Qvel => v..v + nv,
+                            });
+                        }
+                        Some(out)
+                    }
+                };
+                Reset::Noise {
+                    state: *state,
+                    noise: *noise,
+                    scale,
+                    indices,
+                }
+            }
+            ResetStep::Place {
+                joints,
+                ranges,
+                min_norm,
+                max_norm,
+            } => {
+                if joints.len() != ranges.len() {
+                    return Err(format!(
+                        "{} joints but {} ranges",
+                        joints.len(),
+                        ranges.len()
+                    ));
+                }
+                if let Some(r) = ranges
+                    .iter()
+                    .find(|r| r[0].partial_cmp(&r[1]).is_none_or(|o| o.is_gt()))
+                {
+                    return Err(format!("the range {r:?} has low > high"));
+                }
+                Reset::Place {
+                    qpos: qpos(joints)?,
+                    ranges: ranges.clone(),
+                    min_norm: *min_norm,
+                    max_norm: *max_norm,
+                }
+            }
+            ResetStep::Set { joints, values } => {
+                if joints.len() != values.len() {
+                    return Err(format!(
+                        "{} joints but {} values",
+                        joints.len(),
+                        values.len()
+                    ));
+                }
+                Reset::Set(
+                    qpos(joints)?
+                        .into_iter()
+                        .zip(values.iter().copied())
+                        .collect(),
+                )
+            }
+            ResetStep::ZeroVelocity { joints } => {
+                let mut dofs = Vec::new();
+                for j in joints {
+                    let (_, _, v, nv) = self.joint(j)?;
+                    dofs.extend(v..v + nv);
+                }
+                Reset::ZeroVelocity(dofs)
+            }
+            ResetStep::Randomize {
+                field,
+                names,
+                low,
+                high,
+                mode,
+            } => Reset::Randomize(self.randomized(*field, names, (*low, *high), *mode)?),
+        })
+    }
+
+    fn randomized(
+        &self,
+        field: ModelField,
+        names: &[String],
+        (low, high): (f64, f64),
+        mode: RandomizeMode,
+    ) -> Result<Randomized, String> {
+        if !(low.is_finite() && high.is_finite() && low <= high) {
+            return Err(format!(
+                "low = {low}, high = {high} must be finite with low ≤ high"
+            ));
+        }
+        let m = self.model;
+        let mut elements = Vec::new();
+        for name in names {
+            match field {
+                ModelField::BodyMass => {
+                    let b = self.id(MjtObjBase::mjOBJ_BODY, name)?;
+                    elements.push((b, m.body_mass()[b]));
+                }
+                ModelField::GeomFriction => {
+                    let g = self.id(MjtObjBase::mjOBJ_GEOM, name)?;
+                    elements.push((g, m.geom_friction()[g][0]));
+                }
+                ModelField::JointDamping => {
+                    let (_, _, v, nv) = self.joint(name)?;
+                    elements.extend((v..v + nv).map(|d| (d, m.dof_damping()[d])));
+                }
+                ModelField::ActuatorGain => {
+                    let a = self.id(MjtObjBase::mjOBJ_ACTUATOR, name)?;
+                    elements.push((a, m.actuator_gainprm()[a][0]));
+                }
+            }
+        }
+        Ok(Randomized {
+            field,
+            elements,
+            low,
+            high,
+            mode,
+        })
+    }
+
+    /// The camera; a task that runs (a velocity term) but names no body follows body 1, its
+    /// root, so the runner stays in the frame (Gymnasium's free camera would lose it).
+    fn camera(&self) -> Result<CameraView, String> {
+        let c = &self.spec.camera;
+        let nbody = self.model.ffi().nbody as usize;
+        let runs = self
+            .spec
+            .reward
+            .iter()
+            .any(|t| matches!(t, RewardTerm::Velocity { .. }));
+        let track_body = match &c.track_body {
+            Some(BodyRef::Index(b)) if *b >= nbody => {
+                return Err(format!("body {b} does not exist; the model has {nbody}"));
+            }
+            Some(BodyRef::Index(b)) => Some(*b).filter(|&b| b > 0),
+            Some(BodyRef::Name(n)) => Some(self.id(MjtObjBase::mjOBJ_BODY, n)?),
+            None => (runs && nbody > 1).then_some(1),
+        };
+        Ok(CameraView {
+            track_body,
+            distance: c.distance,
+            lookat: c.lookat,
+            elevation: c.elevation,
+            azimuth: c.azimuth,
+        })
+    }
+}
+
+fn check_tolerance(t: &Tolerance) -> Result<(), String> {
+    let [lo, hi] = t.bounds;
+    if lo.partial_cmp(&hi).is_none_or(|o| o.is_gt()) {
+        return Err(format!("tolerance bounds [{lo}, {hi}] have low > high"));
+    }
+    if t.margin.is_nan() || t.margin < 0.0 {
+        return Err(format!("tolerance margin {} must be ≥ 0", t.margin));
+    }
+    let v = t.value_at_margin;
+    let zero_ok = matches!(
+        t.sigmoid,
+        Sigmoid::Cosine | Sigmoid::Linear | Sigmoid::Quadratic
+    );
+    let ok = if zero_ok {
+        (0.0..1.0).contains(&v)
+    } else {
+        v > 0.0 && v < 1.0
+    };
+    if !ok {
+        return Err(format!(
+            "value_at_margin = {v} must be in {} for the {:?} sigmoid",
+            if zero_ok { "[0, 1)" } else { "(0, 1)" },
+            t.sigmoid
+        ));
+    }
+    Ok(())
+}
+
+/// dm_control's `rewards.tolerance(x, bounds, margin, sigmoid, value_at_margin)`.
+pub(super) fn tolerance(x: f64, t: &Tolerance) -> f64 {
+    let [lower, upper] = t.bounds;
+    let in_bounds = lower <= x && x <= upper;
+    if in_bounds {
+        return 1.0;
+    }
+    if t.margin == 0.0 {
+        return 0.0;
+    }
+    let d = if x < lower { lower - x } else { x - upper } / t.margin;
+    sigmoid(d, t.value_at_margin, t.sigmoid)
+}
+
+fn sigmoid(x: f64, value_at_1: f64, kind: Sigmoid) -> f64 {
+    use std::f64::consts::PI;
+    match kind {
+        Sigmoid::Gaussian => {
+            let scale = (-2.0 * value_at_1.ln()).sqrt();
+            (-0.5 * (x * scale).powi(2)).exp()
+        }
+        Sigmoid::Hyperbolic => {
+            let scale = (1.0 / value_at_1).acosh();
+            1.0 / (x * scale).cosh()
+        }
+        Sigmoid::LongTail => {
+            let scale = (1.0 / value_at_1 - 1.0).sqrt();
+            1.0 / ((x * scale).powi(2) + 1.0)
+        }
+        Sigmoid::Reciprocal => {
+            let scale = 1.0 / value_at_1 - 1.0;
+            1.0 / (x.abs() * scale + 1.0)
+        }
+        Sigmoid::Cosine => {
+            let scale = (2.0 * value_at_1 - 1.0).acos() / PI;
+            let s = x * scale;
+            if s.abs() < 1.0 {
+                (1.0 + (PI * s).cos()) / 2.0
+            } else {
+                0.0
+            }
+        }
+        Sigmoid::Linear => {
+            let s = x * (1.0 - value_at_1);
+            if s.abs() < 1.0 { 1.0 - s } else { 0.0 }
+        }
+        Sigmoid::Quadratic => {
+            let s = x * (1.0 - value_at_1).sqrt();
+            if s.abs() < 1.0 { 1.0 - s * s } else { 0.0 }
+        }
+        Sigmoid::TanhSquared => {
+            let scale = (1.0 - value_at_1).sqrt().atanh();
+            1.0 - (x * scale).tanh().powi(2)
+        }
+    }
+}

@@ -1,0 +1,1143 @@
+//! The task file: a TOML document over an MJCF model that names, by joint, body, site, sensor
+//! and actuator, what the observation holds, which reward terms add up, when the agent is healthy
+//! and how a reset draws the first state. docs/TASKS.md is the reference of every key; the
+//! eleven Gymnasium tasks are eleven such files (actor/tasks/), so there is one vocabulary and
+//! one interpreter ([`super::Env`]).
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
+
+pub use protocol::config::{ParamValue, TaskParams};
+
+use super::EnvError;
+
+/// A task, as its file declares it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSpec {
+    /// Short name, e.g. `Hopper` (metrics, videos and `actor tasks` show it).
+    pub name: String,
+    /// The Gymnasium id this task equals, e.g. `Hopper-v5`; absent for a task of one's own.
+    #[serde(default)]
+    pub gym_id: Option<String>,
+    /// The MJCF file, relative to the task file (a built-in's: in the assets folder).
+    pub model: String,
+    pub frame_skip: usize,
+    /// The time limit in steps (Gymnasium's `max_episode_steps`).
+    pub max_episode_steps: usize,
+    /// Parameters a user may override with `--set task_params.NAME=…`, in file order.
+    #[serde(default)]
+    pub params: Params,
+    pub observation: Vec<ObsPart>,
+    pub reward: Vec<RewardTerm>,
+    #[serde(default)]
+    pub health: Health,
+    /// What a reset does after `mj_resetData`, in order (the order the RNG is drawn in).
+    #[serde(default)]
+    pub reset: Vec<ResetStep>,
+    #[serde(default)]
+    pub camera: Camera,
+    /// Where the file came from; not a key of the file.
+    #[serde(skip)]
+    pub origin: Origin,
+    /// The file's text, as hashed and copied into a run dir; not a key of the file.
+    #[serde(skip)]
+    pub text: String,
+}
+
+/// Where a task's file and model live.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum Origin {
+    /// Embedded in the binary; its model is in the assets folder ([`super::assets_dir`]).
+    #[default]
+    Builtin,
+    /// A task file on disk; its model path is relative to the file's folder.
+    File(PathBuf),
+}
+
+/// `x`, `y` or `z`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Axis {
+    X,
+    Y,
+    Z,
+}
+
+impl Axis {
+    pub fn index(self) -> usize {
+        match self {
+            Axis::X => 0,
+            Axis::Y => 1,
+            Axis::Z => 2,
+        }
+    }
+}
+
+/// A number given in the file, or the name of a number parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    Number(f64),
+    Param(String),
+}
+
+/// A range given in the file (`[low, high]`, or `c` for `[-c, c]`), or the name of a range
+/// parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Bound {
+    Range(f64, f64),
+    Param(String),
+}
+
+/// A switch given in the file, or the name of a switch parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Switch {
+    Fixed(bool),
+    Param(String),
+}
+
+/// A point of the model, read as a vector or (with `axis`, or a one-number joint) a scalar:
+/// exactly one of `joint` (its qpos), `body` (its frame's `xpos`), `site` (`site_xpos`) or
+/// `com = true` (the mass-weighted mean of every body's `xipos`).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Point {
+    pub joint: Option<String>,
+    pub body: Option<String>,
+    pub site: Option<String>,
+    #[serde(default)]
+    pub com: bool,
+    pub axis: Option<Axis>,
+}
+
+/// `cos` or `sin`, applied to each number of a part (before its clip).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Apply {
+    Cos,
+    Sin,
+}
+
+/// One piece of the observation, written in file order.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ObsPart {
+    /// `qpos`, of the named joints or `start..end`, optionally through `apply` and `clip`.
+    Qpos {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        apply: Option<Apply>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `qvel` (dofs), by joint or index.
+    Qvel {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `qfrc_constraint` (dofs).
+    QfrcConstraint {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `qfrc_actuator` (dofs).
+    QfrcActuator {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `cinert` rows (10 per body) of the named bodies or `start..end`.
+    Cinert {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `cvel` rows (6 per body: rotational, then linear velocity).
+    Cvel {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `cfrc_ext` rows (6 per body), the contact forces after `mj_rnePostConstraint`.
+    CfrcExt {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `xquat` of a body (4 numbers, w first).
+    BodyQuat { body: String, when: Option<String> },
+    /// A point's position (`of`), less another's (`minus`), its first `dims` coordinates.
+    Position {
+        of: Point,
+        minus: Option<Point>,
+        dims: Option<usize>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `sensordata` of the named sensors (each its `sensor_dim` numbers).
+    Sensor {
+        sensors: Vec<String>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+    /// `actuator_force` of the named actuators, or all.
+    ActuatorForce {
+        actuators: Option<Vec<String>>,
+        clip: Option<Bound>,
+        when: Option<String>,
+    },
+}
+
+impl ObsPart {
+    /// The kind's name, as the file writes it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ObsPart::Qpos { .. } => "qpos",
+            ObsPart::Qvel { .. } => "qvel",
+            ObsPart::QfrcConstraint { .. } => "qfrc_constraint",
+            ObsPart::QfrcActuator { .. } => "qfrc_actuator",
+            ObsPart::Cinert { .. } => "cinert",
+            ObsPart::Cvel { .. } => "cvel",
+            ObsPart::CfrcExt { .. } => "cfrc_ext",
+            ObsPart::BodyQuat { .. } => "body_quat",
+            ObsPart::Position { .. } => "position",
+            ObsPart::Sensor { .. } => "sensor",
+            ObsPart::ActuatorForce { .. } => "actuator_force",
+        }
+    }
+
+    /// The switch parameter that leaves this part out when false (Gymnasium's
+    /// `include_*_in_observation`).
+    pub fn when(&self) -> Option<&str> {
+        match self {
+            ObsPart::Qpos { when, .. }
+            | ObsPart::Qvel { when, .. }
+            | ObsPart::QfrcConstraint { when, .. }
+            | ObsPart::QfrcActuator { when, .. }
+            | ObsPart::Cinert { when, .. }
+            | ObsPart::Cvel { when, .. }
+            | ObsPart::CfrcExt { when, .. }
+            | ObsPart::BodyQuat { when, .. }
+            | ObsPart::Position { when, .. }
+            | ObsPart::Sensor { when, .. }
+            | ObsPart::ActuatorForce { when, .. } => when.as_deref(),
+        }
+    }
+
+    pub fn clip(&self) -> Option<&Bound> {
+        match self {
+            ObsPart::Qpos { clip, .. }
+            | ObsPart::Qvel { clip, .. }
+            | ObsPart::QfrcConstraint { clip, .. }
+            | ObsPart::QfrcActuator { clip, .. }
+            | ObsPart::Cinert { clip, .. }
+            | ObsPart::Cvel { clip, .. }
+            | ObsPart::CfrcExt { clip, .. }
+            | ObsPart::Position { clip, .. }
+            | ObsPart::Sensor { clip, .. }
+            | ObsPart::ActuatorForce { clip, .. } => clip.as_ref(),
+            ObsPart::BodyQuat { .. } => None,
+        }
+    }
+}
+
+/// dm_control's `rewards.tolerance` shapes: 1 inside `bounds`, falling off over `margin` to
+/// `value_at_margin` at one margin's distance.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sigmoid {
+    Gaussian,
+    Hyperbolic,
+    LongTail,
+    Reciprocal,
+    Cosine,
+    Linear,
+    Quadratic,
+    TanhSquared,
+}
+
+/// dm_control's `tolerance(x, bounds, margin, sigmoid, value_at_margin)`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tolerance {
+    pub bounds: [f64; 2],
+    #[serde(default)]
+    pub margin: f64,
+    #[serde(default = "gaussian")]
+    pub sigmoid: Sigmoid,
+    #[serde(default = "tenth")]
+    pub value_at_margin: f64,
+}
+
+/// A quantity a shaped term reads.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Measure {
+    /// A point's coordinate (`of` with an axis, or a one-number joint).
+    Value(Point),
+    /// The velocity of a point's coordinate over the step.
+    Velocity(Point),
+    /// ‖of − minus‖.
+    Distance { of: Point, minus: Point },
+    /// The `zz` element of a body's orientation: 1 upright, −1 upside down.
+    Upright(String),
+    /// One number of a sensor's reading.
+    Sensor {
+        name: String,
+        #[serde(default)]
+        index: usize,
+    },
+    /// Each number of the action, shaped, then their mean (dm_control's `small_control`).
+    Action,
+}
+
+/// One summand of a factor: `scale × tolerance(measure)`, or `scale × measure` without one.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shape {
+    pub measure: Measure,
+    pub tolerance: Option<Tolerance>,
+    #[serde(default = "unit")]
+    pub scale: f64,
+}
+
+/// `offset + Σ sum`; a shaped term multiplies its factors (dm_control's rewards are products
+/// of such sums, e.g. walker's `stand × (5 move + 1) / 6`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Factor {
+    #[serde(default)]
+    pub offset: f64,
+    pub sum: Vec<Shape>,
+}
+
+fn gaussian() -> Sigmoid {
+    Sigmoid::Gaussian
+}
+fn tenth() -> f64 {
+    0.1
+}
+fn unit() -> f64 {
+    1.0
+}
+
+/// One named reward term; the reward is their sum in file order. `name` is the key that
+/// metrics and `actor step` report (Gymnasium's `reward_info` keys for the built-ins).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RewardTerm {
+    /// weight × (coordinate after − before) / dt; `of` a scalar point (x of the root, of a body,
+    /// of the centre of mass; `axis = "y"` for lateral).
+    Velocity {
+        name: String,
+        of: Point,
+        weight: Value,
+    },
+    /// weight while healthy, else 0.
+    Healthy { name: String, weight: Value },
+    /// −weight × Σ action² (the action as given, before ctrlrange clamps it).
+    CtrlCost { name: String, weight: Value },
+    /// −weight × Σ (action − previous action)², 0 at an episode's first step.
+    ActionRate { name: String, weight: Value },
+    /// −clamp(weight × Σ clip(cfrc_ext, force_clip)², cost_clip) over every body.
+    ContactCost {
+        name: String,
+        weight: Value,
+        force_clip: Option<Bound>,
+        cost_clip: Option<Bound>,
+    },
+    /// −weight × ‖of − minus‖.
+    Distance {
+        name: String,
+        of: Point,
+        minus: Point,
+        weight: Value,
+    },
+    /// −Σₖ coef[k] (position[k] − target[k])² over the coordinates with a non-zero coef.
+    PositionPenalty {
+        name: String,
+        of: Point,
+        coef: [f64; 3],
+        target: [f64; 3],
+    },
+    /// −Σᵢ coef[i] qvel[joint i]² (one-dof joints).
+    VelocityPenalty {
+        name: String,
+        joints: Vec<String>,
+        coef: Vec<f64>,
+    },
+    /// weight × the coordinate, divided by the physics timestep when `per_timestep`.
+    Height {
+        name: String,
+        of: Point,
+        weight: Value,
+        #[serde(default)]
+        per_timestep: bool,
+    },
+    /// weight × the `zz` element of the body's orientation (1 upright).
+    Upright {
+        name: String,
+        body: String,
+        weight: Value,
+    },
+    /// −weight × the number of limited one-dof joints outside their range.
+    JointLimit { name: String, weight: Value },
+    /// weight × Π factors, each `offset + Σ scale × tolerance(measure)`: dm_control's shaped
+    /// rewards.
+    Shaped {
+        name: String,
+        factors: Vec<Factor>,
+        #[serde(default = "one")]
+        weight: Value,
+    },
+    /// A constant per step.
+    Constant { name: String, value: f64 },
+}
+
+fn one() -> Value {
+    Value::Number(1.0)
+}
+
+impl RewardTerm {
+    /// The kind's name, as the file writes it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RewardTerm::Velocity { .. } => "velocity",
+            RewardTerm::Healthy { .. } => "healthy",
+            RewardTerm::CtrlCost { .. } => "ctrl_cost",
+            RewardTerm::ActionRate { .. } => "action_rate",
+            RewardTerm::ContactCost { .. } => "contact_cost",
+            RewardTerm::Distance { .. } => "distance",
+            RewardTerm::PositionPenalty { .. } => "position_penalty",
+            RewardTerm::VelocityPenalty { .. } => "velocity_penalty",
+            RewardTerm::Height { .. } => "height",
+            RewardTerm::Upright { .. } => "upright",
+            RewardTerm::JointLimit { .. } => "joint_limit",
+            RewardTerm::Shaped { .. } => "shaped",
+            RewardTerm::Constant { .. } => "constant",
+        }
+    }
+
+    pub fn name(&self) -> &str {
+        match self {
+            RewardTerm::Velocity { name, .. }
+            | RewardTerm::Healthy { name, .. }
+            | RewardTerm::CtrlCost { name, .. }
+            | RewardTerm::ActionRate { name, .. }
+            | RewardTerm::ContactCost { name, .. }
+            | RewardTerm::Distance { name, .. }
+            | RewardTerm::PositionPenalty { name, .. }
+            | RewardTerm::VelocityPenalty { name, .. }
+            | RewardTerm::Height { name, .. }
+            | RewardTerm::Upright { name, .. }
+            | RewardTerm::JointLimit { name, .. }
+            | RewardTerm::Shaped { name, .. }
+            | RewardTerm::Constant { name, .. } => name,
+        }
+    }
+}
+
+/// When the agent is healthy: every condition of `require` holds (none: always). An unhealthy
+/// step ends the episode as terminated when `terminate` is true, else only stops the bonus.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Health {
+    #[serde(default = "terminate")]
+    pub terminate: Switch,
+    #[serde(default)]
+    pub require: Vec<Condition>,
+}
+
+fn terminate() -> Switch {
+    Switch::Fixed(true)
+}
+
+impl Default for Health {
+    fn default() -> Health {
+        Health {
+            terminate: terminate(),
+            require: Vec::new(),
+        }
+    }
+}
+
+/// Whether a range includes its ends.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Ends {
+    /// low < x < high.
+    #[default]
+    Exclusive,
+    /// low ≤ x ≤ high.
+    Inclusive,
+}
+
+/// One health condition.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Condition {
+    /// A scalar point inside `range` (NaN is outside).
+    Range {
+        of: Point,
+        range: Bound,
+        #[serde(default)]
+        ends: Ends,
+    },
+    /// Not `x ≤ value`: Gymnasium's `terminated = y <= 1` form (a NaN never terminates).
+    Above { of: Point, value: f64 },
+    /// Every number of `[qpos, qvel]` after the first `skip` strictly inside `range`.
+    StateRange {
+        #[serde(default)]
+        skip: usize,
+        range: Bound,
+    },
+    /// Every number of qpos and qvel finite.
+    Finite,
+    /// None of the named geoms touches any of `with` (all other geoms when absent).
+    NoContact {
+        geoms: Vec<String>,
+        with: Option<Vec<String>>,
+    },
+}
+
+impl Condition {
+    /// The kind's name, as the file writes it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Condition::Range { .. } => "range",
+            Condition::Above { .. } => "above",
+            Condition::StateRange { .. } => "state_range",
+            Condition::Finite => "finite",
+            Condition::NoContact { .. } => "no_contact",
+        }
+    }
+}
+
+/// Which state vector a reset step changes.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum State {
+    Qpos,
+    Qvel,
+}
+
+/// A noise distribution: `uniform` adds U(−scale, scale), `normal` adds scale · N(0, 1).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Noise {
+    Uniform,
+    Normal,
+}
+
+/// One step of a reset, after qpos = qpos0 and qvel = 0; then `mj_forward`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ResetStep {
+    /// Adds noise to `state` (of the named joints, or all).
+    Noise {
+        state: State,
+        noise: Noise,
+        scale: Value,
+        joints: Option<Vec<String>>,
+    },
+    /// Sets the named one-number joints to a draw from `ranges` (uniform, one range per joint),
+    /// drawn again until its norm lies strictly between `min_norm` and `max_norm`: a target or
+    /// object placed at random, as Reacher's goal and Pusher's object are.
+    Place {
+        joints: Vec<String>,
+        ranges: Vec<[f64; 2]>,
+        min_norm: Option<f64>,
+        max_norm: Option<f64>,
+    },
+    /// Sets the named one-number joints' qpos to `values`.
+    Set {
+        joints: Vec<String>,
+        values: Vec<f64>,
+    },
+    /// Sets the named joints' velocities to zero.
+    ZeroVelocity { joints: Vec<String> },
+    /// Domain randomization: the named elements' model field, scaled by U(low, high) of its
+    /// value in the model file, or set to U(low, high) (`mode = "range"`).
+    Randomize {
+        field: ModelField,
+        names: Vec<String>,
+        low: f64,
+        high: f64,
+        #[serde(default)]
+        mode: RandomizeMode,
+    },
+}
+
+impl ResetStep {
+    /// The kind's name, as the file writes it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ResetStep::Noise { .. } => "noise",
+            ResetStep::Place { .. } => "place",
+            ResetStep::Set { .. } => "set",
+            ResetStep::ZeroVelocity { .. } => "zero_velocity",
+            ResetStep::Randomize { .. } => "randomize",
+        }
+    }
+}
+
+/// The model fields domain randomization may change.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelField {
+    /// `body_mass` of bodies.
+    BodyMass,
+    /// `geom_friction[0]` (sliding) of geoms.
+    GeomFriction,
+    /// `dof_damping` of the named joints' dofs.
+    JointDamping,
+    /// `actuator_gainprm[0]` of actuators.
+    ActuatorGain,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RandomizeMode {
+    /// The file's value × U(low, high).
+    #[default]
+    Scale,
+    /// U(low, high).
+    Range,
+}
+
+/// Gymnasium's `default_camera_config`, for videos: a free camera looking at the median of the
+/// geoms from `model.stat.extent` away, then these set. `track_body` (a body name, or an index
+/// as Gymnasium's `trackbodyid`) makes it follow a body.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Camera {
+    pub track_body: Option<BodyRef>,
+    pub distance: Option<f64>,
+    pub lookat: Option<[f64; 3]>,
+    pub elevation: Option<f64>,
+    pub azimuth: Option<f64>,
+}
+
+/// A body by name or index.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum BodyRef {
+    Index(usize),
+    Name(String),
+}
+
+/// What values a parameter accepts beyond its kind (its default's kind).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// A finite number, with optional bounds.
+    Number { min: Option<f64>, max: Option<f64> },
+    /// A range with low < high, ±inf allowed.
+    Ordered,
+    /// true or false.
+    Switch,
+}
+
+/// A parameter a task exposes, with its default.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Param {
+    pub name: String,
+    pub default: ParamValue,
+    pub rule: Rule,
+}
+
+impl Param {
+    /// `value` if this parameter accepts it, else why not.
+    pub fn check(&self, value: ParamValue) -> Result<ParamValue, String> {
+        let name = &self.name;
+        let ok = match (self.rule, value) {
+            (Rule::Number { min, max }, ParamValue::Number(x)) => {
+                x.is_finite() && min.is_none_or(|m| x >= m) && max.is_none_or(|m| x <= m)
+            }
+            (Rule::Ordered, ParamValue::Range(lo, hi)) => {
+                lo.partial_cmp(&hi) == Some(std::cmp::Ordering::Less)
+            }
+            (Rule::Switch, ParamValue::Bool(_)) => true,
+            _ => {
+                return Err(format!(
+                    "{name} = {value} must be {}, e.g. {}",
+                    self.default.kind(),
+                    self.default
+                ));
+            }
+        };
+        if ok {
+            return Ok(value);
+        }
+        Err(match self.rule {
+            Rule::Number { min, max } => match (min, max) {
+                (None, None) => format!("{name} = {value} must be a finite number"),
+                (Some(lo), None) => format!("{name} = {value} must be finite and ≥ {lo}"),
+                (None, Some(hi)) => format!("{name} = {value} must be finite and ≤ {hi}"),
+                (Some(lo), Some(hi)) => format!("{name} = {value} must be finite, in [{lo}, {hi}]"),
+            },
+            Rule::Ordered => {
+                format!("{name} = {value} must have low < high (±inf allowed, NaN not)")
+            }
+            Rule::Switch => unreachable!("a bool is always a valid switch"),
+        })
+    }
+}
+
+/// The `[params]` table, in file order: `name = default` (a number, true/false or
+/// `[low, high]`), or `name = { default = x, min = a, max = b }` for a bounded number.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Params(pub Vec<Param>);
+
+impl<'de> Deserialize<'de> for Params {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Params, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Bounded {
+            default: f64,
+            min: Option<f64>,
+            max: Option<f64>,
+        }
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Decl {
+            Plain(ParamValue),
+            Bounded(Bounded),
+        }
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Params;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a table of parameters, name = default")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Params, A::Error> {
+                let mut params = Vec::new();
+                while let Some((name, decl)) = map.next_entry::<String, Decl>()? {
+                    let (default, rule) = match decl {
+                        Decl::Plain(v @ ParamValue::Number(_)) => (
+                            v,
+                            Rule::Number {
+                                min: None,
+                                max: None,
+                            },
+                        ),
+                        Decl::Plain(v @ ParamValue::Range(..)) => (v, Rule::Ordered),
+                        Decl::Plain(v @ ParamValue::Bool(_)) => (v, Rule::Switch),
+                        Decl::Bounded(b) => (
+                            ParamValue::Number(b.default),
+                            Rule::Number {
+                                min: b.min,
+                                max: b.max,
+                            },
+                        ),
+                    };
+                    let param = Param {
+                        name,
+                        default,
+                        rule,
+                    };
+                    param.check(default).map_err(|why| {
+                        de::Error::custom(format!("the default of parameter {why}"))
+                    })?;
+                    params.push(param);
+                }
+                Ok(Params(params))
+            }
+        }
+        d.deserialize_map(V)
+    }
+}
+
+macro_rules! number_or_name {
+    ($ty:ident, $expecting:literal, $number:expr, $seq:expr) => {
+        impl<'de> Deserialize<'de> for $ty {
+            fn deserialize<D: Deserializer<'de>>(d: D) -> Result<$ty, D::Error> {
+                struct V;
+                impl<'de> Visitor<'de> for V {
+                    type Value = $ty;
+                    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                        f.write_str($expecting)
+                    }
+                    fn visit_f64<E: de::Error>(self, x: f64) -> Result<$ty, E> {
+                        $number(x).map_err(E::custom)
+                    }
+                    fn visit_i64<E: de::Error>(self, x: i64) -> Result<$ty, E> {
+                        $number(x as f64).map_err(E::custom)
+                    }
+                    fn visit_u64<E: de::Error>(self, x: u64) -> Result<$ty, E> {
+                        $number(x as f64).map_err(E::custom)
+                    }
+                    fn visit_str<E: de::Error>(self, s: &str) -> Result<$ty, E> {
+                        Ok($ty::Param(s.to_string()))
+                    }
+                    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<$ty, A::Error> {
+                        $seq(seq)
+                    }
+                }
+                d.deserialize_any(V)
+            }
+        }
+    };
+}
+
+number_or_name!(
+    Value,
+    "a number or the name of a number parameter",
+    |x| Ok::<_, String>(Value::Number(x)),
+    |_seq| Err(de::Error::custom(
+        "expected a number or a parameter's name, not a list"
+    ))
+);
+
+number_or_name!(
+    Bound,
+    "a range [low, high], a number c for [-c, c], or the name of a range parameter",
+    |c: f64| if c >= 0.0 {
+        Ok(Bound::Range(-c, c))
+    } else {
+        Err(format!("a clip c = {c} means [-c, c] and must be ≥ 0"))
+    },
+    |mut seq: A| {
+        let bad = || de::Error::custom("a range is two numbers, [low, high]");
+        let lo: f64 = seq.next_element()?.ok_or_else(bad)?;
+        let hi: f64 = seq.next_element()?.ok_or_else(bad)?;
+        if seq.next_element::<f64>()?.is_some() {
+            return Err(bad());
+        }
+        Ok(Bound::Range(lo, hi))
+    }
+);
+
+impl<'de> Deserialize<'de> for Switch {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Switch, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum S {
+            B(bool),
+            N(String),
+        }
+        Ok(match S::deserialize(d)? {
+            S::B(b) => Switch::Fixed(b),
+            S::N(n) => Switch::Param(n),
+        })
+    }
+}
+
+impl TaskSpec {
+    /// Reads a task file's text. `origin` says where relative paths start.
+    pub fn parse(text: &str, origin: Origin) -> Result<TaskSpec, EnvError> {
+        let mut spec: TaskSpec = toml::from_str(text).map_err(|e| EnvError::TaskFile {
+            file: origin.label(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        spec.origin = origin;
+        spec.text = text.to_string();
+        spec.check().map_err(|message| EnvError::TaskFile {
+            file: spec.origin.label(),
+            message,
+        })?;
+        Ok(spec)
+    }
+
+    /// Reads the task file at `path`.
+    pub fn load(path: &Path) -> Result<TaskSpec, EnvError> {
+        let text = std::fs::read_to_string(path).map_err(|e| EnvError::TaskFile {
+            file: path.display().to_string(),
+            message: format!("cannot be read ({e})"),
+        })?;
+        TaskSpec::parse(&text, Origin::File(path.to_path_buf()))
+    }
+
+    /// The Gymnasium id for a built-in, else the name.
+    pub fn gym_id(&self) -> String {
+        self.gym_id.clone().unwrap_or_else(|| self.name.clone())
+    }
+
+    /// Gymnasium's `max_episode_steps`.
+    pub fn max_episode_len(&self) -> usize {
+        self.max_episode_steps
+    }
+
+    /// The MJCF file: beside the task file, or in `assets` for a built-in.
+    pub fn model_path(&self, assets: &Path) -> PathBuf {
+        match &self.origin {
+            Origin::Builtin => assets.join(&self.model),
+            Origin::File(file) => file
+                .parent()
+                .unwrap_or_else(|| Path::new("."))
+                .join(&self.model),
+        }
+    }
+
+    pub fn param(&self, name: &str) -> Option<&Param> {
+        self.params.0.iter().find(|p| p.name == name)
+    }
+
+    /// The parameters the task's parts, terms and rules name (each once).
+    pub fn params_read(&self) -> Vec<String> {
+        let mut names: Vec<String> = References::of(self).0.into_iter().map(|r| r.2).collect();
+        names.sort();
+        names.dedup();
+        names
+    }
+
+    /// The names of the parameters this task has.
+    pub fn param_names(&self) -> Vec<&str> {
+        self.params.0.iter().map(|p| p.name.as_str()).collect()
+    }
+
+    /// Every parameter: its default, with `overrides` applied. An override of a parameter the
+    /// task lacks, of the wrong kind or outside its range is an error.
+    pub fn resolve_params(&self, overrides: &TaskParams) -> Result<TaskParams, EnvError> {
+        let unknown: Vec<&str> = overrides
+            .0
+            .keys()
+            .map(String::as_str)
+            .filter(|name| self.param(name).is_none())
+            .collect();
+        if !unknown.is_empty() {
+            let known = match self.param_names() {
+                names if names.is_empty() => "none".to_string(),
+                names => names.join(", "),
+            };
+            return Err(EnvError::Param(format!(
+                "{} has no parameter {}; its parameters are: {known}",
+                self.gym_id(),
+                unknown.join(", "),
+            )));
+        }
+        let mut resolved = TaskParams::default();
+        for p in &self.params.0 {
+            let value = overrides.get(&p.name).unwrap_or(p.default);
+            resolved.set(&p.name, p.check(value).map_err(EnvError::Param)?);
+        }
+        Ok(resolved)
+    }
+
+    /// What can be checked without the model: every parameter a part, term or rule names exists
+    /// and is of the kind it is used as; names are unique; each point names one thing.
+    fn check(&self) -> Result<(), String> {
+        if self.frame_skip == 0 {
+            return Err("frame_skip must be ≥ 1".into());
+        }
+        if self.max_episode_steps == 0 {
+            return Err("max_episode_steps must be ≥ 1".into());
+        }
+        if self.observation.is_empty() {
+            return Err("observation lists no part; a task observes something".into());
+        }
+        let mut seen = std::collections::HashSet::new();
+        for p in &self.params.0 {
+            if !seen.insert(p.name.as_str()) {
+                return Err(format!("parameter {} is declared twice", p.name));
+            }
+        }
+        let mut names = std::collections::HashSet::new();
+        for (i, term) in self.reward.iter().enumerate() {
+            if !names.insert(term.name()) {
+                return Err(format!(
+                    "reward[{i}]: the name {} is used by an earlier term; names must be unique",
+                    term.name()
+                ));
+            }
+        }
+        let refs = References::of(self);
+        if let Some(unread) = self
+            .params
+            .0
+            .iter()
+            .find(|p| !refs.0.iter().any(|(_, _, name)| *name == p.name))
+        {
+            return Err(format!(
+                "parameter {} is declared but no part, term or rule names it",
+                unread.name
+            ));
+        }
+        for (place, kind, name) in refs.0 {
+            let Some(param) = self.param(&name) else {
+                let known = self.param_names().join(", ");
+                return Err(format!(
+                    "{place} names the parameter {name}, which [params] does not declare (it has: {})",
+                    if known.is_empty() { "none" } else { &known }
+                ));
+            };
+            if param.default.kind() != kind.kind() {
+                return Err(format!(
+                    "{place} uses the parameter {name} as {}, but it is {} ({name} = {})",
+                    kind.kind(),
+                    param.default.kind(),
+                    param.default
+                ));
+            }
+        }
+        for (place, point) in points(self) {
+            let given = [
+                point.joint.is_some(),
+                point.body.is_some(),
+                point.site.is_some(),
+                point.com,
+            ];
+            if given.iter().filter(|&&g| g).count() != 1 {
+                return Err(format!(
+                    "{place}: a point names exactly one of joint, body, site or com = true"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Origin {
+    /// How messages name the task's file.
+    pub fn label(&self) -> String {
+        match self {
+            Origin::Builtin => "a built-in task file".to_string(),
+            Origin::File(path) => path.display().to_string(),
+        }
+    }
+}
+
+/// Every parameter reference in a spec: where, as what kind, which name.
+struct References(Vec<(String, ParamValue, String)>);
+
+impl References {
+    fn of(spec: &TaskSpec) -> References {
+        const NUMBER: ParamValue = ParamValue::Number(0.0);
+        const RANGE: ParamValue = ParamValue::Range(0.0, 1.0);
+        const SWITCH: ParamValue = ParamValue::Bool(true);
+        let mut refs = Vec::new();
+        let mut push = |place: String, kind: ParamValue, name: Option<&String>| {
+            if let Some(name) = name {
+                refs.push((place, kind, name.clone()));
+            }
+        };
+        fn value(v: &Value) -> Option<&String> {
+            match v {
+                Value::Param(n) => Some(n),
+                Value::Number(_) => None,
+            }
+        }
+        fn bound(b: Option<&Bound>) -> Option<&String> {
+            match b {
+                Some(Bound::Param(n)) => Some(n),
+                _ => None,
+            }
+        }
+        for (i, part) in spec.observation.iter().enumerate() {
+            let place = format!("observation[{i}] ({})", part.kind());
+            push(
+                place.clone(),
+                SWITCH,
+                part.when().map(str::to_string).as_ref(),
+            );
+            push(place, RANGE, bound(part.clip()));
+        }
+        for (i, term) in spec.reward.iter().enumerate() {
+            let place = format!("reward[{i}] ({})", term.name());
+            match term {
+                RewardTerm::Velocity { weight, .. }
+                | RewardTerm::Healthy { weight, .. }
+                | RewardTerm::CtrlCost { weight, .. }
+                | RewardTerm::ActionRate { weight, .. }
+                | RewardTerm::Distance { weight, .. }
+                | RewardTerm::Height { weight, .. }
+                | RewardTerm::Upright { weight, .. }
+                | RewardTerm::JointLimit { weight, .. }
+                | RewardTerm::Shaped { weight, .. } => push(place, NUMBER, value(weight)),
+                RewardTerm::ContactCost {
+                    weight,
+                    force_clip,
+                    cost_clip,
+                    ..
+                } => {
+                    push(place.clone(), NUMBER, value(weight));
+                    push(place.clone(), RANGE, bound(force_clip.as_ref()));
+                    push(place, RANGE, bound(cost_clip.as_ref()));
+                }
+                RewardTerm::PositionPenalty { .. }
+                | RewardTerm::VelocityPenalty { .. }
+                | RewardTerm::Constant { .. } => {}
+            }
+        }
+        if let Switch::Param(n) = &spec.health.terminate {
+            push("health.terminate".into(), SWITCH, Some(n));
+        }
+        for (i, cond) in spec.health.require.iter().enumerate() {
+            let place = format!("health.require[{i}]");
+            match cond {
+                Condition::Range { range, .. } | Condition::StateRange { range, .. } => {
+                    push(place, RANGE, bound(Some(range)))
+                }
+                Condition::Above { .. } | Condition::Finite | Condition::NoContact { .. } => {}
+            }
+        }
+        for (i, step) in spec.reset.iter().enumerate() {
+            if let ResetStep::Noise { scale, .. } = step {
+                push(format!("reset[{i}] (noise)"), NUMBER, value(scale));
+            }
+        }
+        References(refs)
+    }
+}
+
+/// Every point a spec names, with where.
+fn points(spec: &TaskSpec) -> Vec<(String, &Point)> {
+    let mut out = Vec::new();
+    for (i, part) in spec.observation.iter().enumerate() {
+        if let ObsPart::Position { of, minus, .. } = part {
+            let place = format!("observation[{i}] (position)");
+            out.push((place.clone(), of));
+            out.extend(minus.iter().map(|m| (place.clone(), m)));
+        }
+    }
+    fn measure<'a>(place: &str, m: &'a Measure, out: &mut Vec<(String, &'a Point)>) {
+        match m {
+            Measure::Value(p) | Measure::Velocity(p) => out.push((place.to_string(), p)),
+            Measure::Distance { of, minus } => {
+                out.push((place.to_string(), of));
+                out.push((place.to_string(), minus));
+            }
+            Measure::Upright(_) | Measure::Sensor { .. } | Measure::Action => {}
+        }
+    }
+    for (i, term) in spec.reward.iter().enumerate() {
+        let place = format!("reward[{i}] ({})", term.name());
+        match term {
+            RewardTerm::Velocity { of, .. }
+            | RewardTerm::PositionPenalty { of, .. }
+            | RewardTerm::Height { of, .. } => out.push((place, of)),
+            RewardTerm::Distance { of, minus, .. } => {
+                out.push((place.clone(), of));
+                out.push((place, minus));
+            }
+            RewardTerm::Shaped { factors, .. } => {
+                for shape in factors.iter().flat_map(|f| &f.sum) {
+                    measure(&place, &shape.measure, &mut out);
+                }
+            }
+            _ => {}
+        }
+    }
+    for (i, cond) in spec.health.require.iter().enumerate() {
+        if let Condition::Range { of, .. } | Condition::Above { of, .. } = cond {
+            out.push((format!("health.require[{i}]"), of));
+        }
+    }
+    out
+}
