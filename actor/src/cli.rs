@@ -43,8 +43,9 @@ pub enum Command {
     /// Step a task with actions read from stdin, one JSON array per line; writes JSON lines.
     ///
     /// Output: first {"reset":true,"obs":[...]}, then for each action
-    /// {"obs":[...],"reward":r,"terminated":b,"truncated":b}; after a step that terminated or
-    /// truncated, another {"reset":true,"obs":[...]} line. Floats round-trip exactly.
+    /// {"obs":[...],"reward":r,"terminated":b,"truncated":b,"reward_terms":{name:value,...}};
+    /// after a step that terminated or truncated, another {"reset":true,"obs":[...]} line. Floats
+    /// round-trip exactly.
     Step(StepArgs),
     /// Env-steps/s of a task against a bare loop of frame_skip mj_step calls on the same model.
     Bench(BenchArgs),
@@ -373,11 +374,17 @@ fn step(args: &StepArgs) -> Result<(), Failure> {
         let step = env
             .step(&action)
             .map_err(|e| Failure::usage(anyhow::anyhow!("stdin line {number}: {e}")))?;
+        let terms: serde_json::Map<String, serde_json::Value> = env
+            .reward_info()
+            .iter()
+            .map(|(name, value)| (name.clone(), json!(value)))
+            .collect();
         emit(json!({
             "obs": env.obs(),
             "reward": step.reward,
             "terminated": step.terminated,
             "truncated": step.truncated,
+            "reward_terms": terms,
         }))?;
         if step.terminated || step.truncated {
             emit(json!({"reset": true, "obs": env.reset()}))?;

@@ -18,7 +18,9 @@ use crate::reward_scale::RewardScaler;
 
 /// Version 2 appends the return statistics (normalize_value) after the version-1 body, so a
 /// version-1 checkpoint still loads (with fresh return statistics: its runs could not use them).
-const MAGIC: &[u8; 8] = b"PPOCKPT2";
+/// Version 3 appends the task's hash after those; older checkpoints load without one.
+const MAGIC: &[u8; 8] = b"PPOCKPT3";
+const MAGIC_V2: &[u8; 8] = b"PPOCKPT2";
 const MAGIC_V1: &[u8; 8] = b"PPOCKPT1";
 
 /// The stored form: the configuration as TOML (it has optional keys, which bincode cannot skip).
@@ -68,9 +70,12 @@ pub enum CheckpointError {
 /// The checkpoint file's bytes: magic, body length, body checksum, body.
 fn encode(mut l: Learner) -> Vec<u8> {
     let return_rms = std::mem::replace(&mut l.return_rms, RunningMeanStd::new(1));
+    let task_hash = l.task_hash.take();
     let mut body = version1_body(l);
     bincode::serde::encode_into_std_write(&return_rms, &mut body, bincode::config::standard())
         .expect("return statistics encode");
+    bincode::serde::encode_into_std_write(&task_hash, &mut body, bincode::config::standard())
+        .expect("the task hash encodes");
     framed(MAGIC, &body)
 }
 
@@ -248,7 +253,8 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         path: path.to_path_buf(),
         why: why.to_string(),
     };
-    if bytes.len() < 24 || (&bytes[..8] != MAGIC && &bytes[..8] != MAGIC_V1) {
+    let magic = bytes.get(..8).unwrap_or_default();
+    if bytes.len() < 24 || ![MAGIC, MAGIC_V2, MAGIC_V1].iter().any(|m| magic == *m) {
         return Err(corrupt("no checkpoint header"));
     }
     let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
@@ -266,12 +272,20 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     let (s, used): (Stored, usize) =
         bincode::serde::decode_from_slice(body, bincode::config::standard())
             .map_err(|e| corrupt(&e.to_string()))?;
-    let return_rms = if &bytes[..8] == MAGIC_V1 {
-        RunningMeanStd::new(1)
+    let (return_rms, task_hash) = if &bytes[..8] == MAGIC_V1 {
+        (RunningMeanStd::new(1), None)
     } else {
-        bincode::serde::decode_from_slice(&body[used..], bincode::config::standard())
-            .map_err(|e| corrupt(&e.to_string()))?
-            .0
+        let (rms, more): (RunningMeanStd, usize) =
+            bincode::serde::decode_from_slice(&body[used..], bincode::config::standard())
+                .map_err(|e| corrupt(&e.to_string()))?;
+        let hash = if &bytes[..8] == MAGIC_V2 {
+            None
+        } else {
+            bincode::serde::decode_from_slice(&body[used + more..], bincode::config::standard())
+                .map_err(|e| corrupt(&e.to_string()))?
+                .0
+        };
+        (rms, hash)
     };
     let config = PpoConfig::from_toml(&s.config_toml)
         .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
@@ -297,6 +311,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         iteration: s.iteration,
         global_step: s.global_step,
         threads: 2,
+        task_hash,
     })
 }
 
@@ -342,6 +357,7 @@ pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::
         policy_version: learner.iteration,
         global_step: learner.global_step,
         config_hash: protocol::wire::fnv1a(learner.config.to_toml().as_bytes()),
+        task_hash: learner.task_hash.clone(),
     };
     policy::export::save_model(path, &learner.snapshot(), &learner.obs_rms, &info)
 }

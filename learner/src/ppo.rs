@@ -318,6 +318,9 @@ pub struct Learner {
     /// Threads of the epochs with per-network clipping: 2 trains the value network on a second
     /// thread; 1 computes the same in one (tests compare them). Not part of the state.
     pub threads: usize,
+    /// The hash of the task's bundle (run dir's task/manifest.json), recorded in checkpoints and
+    /// models; not part of the numbers.
+    pub task_hash: Option<String>,
 }
 
 impl Learner {
@@ -340,6 +343,7 @@ impl Learner {
             iteration: 0,
             global_step: 0,
             threads: 2,
+            task_hash: None,
         };
         learner.set_scheduled_std();
         learner

@@ -238,6 +238,22 @@ pub fn trim(mut streams: Vec<StreamChunks>, len: usize) -> Vec<StreamChunks> {
     streams
 }
 
+/// The run's task hash from its task/manifest.json (which `up` writes before the learner starts).
+fn task_hash(run_dir: &Path) -> Option<String> {
+    let path = RunDir::new(run_dir).task_manifest();
+    let text = std::fs::read_to_string(&path).ok()?;
+    match protocol::task_bundle::TaskManifest::from_json(&text) {
+        Ok(m) => Some(m.hash),
+        Err(e) => {
+            tracing::warn!(
+                "{} is damaged ({e}); models will not record the task",
+                path.display()
+            );
+            None
+        }
+    }
+}
+
 fn quota(rollout_len: usize, actors: usize) -> u64 {
     rollout_len.div_ceil(actors.max(1)) as u64
 }
@@ -286,6 +302,8 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
     } else {
         Learner::new(&config, spec.obs_dim as usize, spec.act_dim as usize)
     };
+    let mut learner = learner;
+    learner.task_hash = task_hash(&run_dir);
     // Data ports only once welcomed: a refused learner never touches a topic.
     let ports = LearnerPorts::join(control, instance)?;
     serve(

@@ -34,6 +34,8 @@ pub struct ModelInfo {
     pub policy_version: u64,
     pub global_step: u64,
     pub config_hash: u64,
+    /// The hash of the task's bundle (`protocol::task_bundle`); absent in older models.
+    pub task_hash: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -162,6 +164,7 @@ pub fn save_model(
         ("config_hash", format!("{:016x}", info.config_hash)),
     ]
     .into_iter()
+    .chain(info.task_hash.clone().map(|h| ("task_hash", h)))
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Write {
@@ -324,6 +327,7 @@ pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelI
         global_step: r.num("global_step")?,
         config_hash: u64::from_str_radix(&r.get("config_hash")?, 16)
             .map_err(|_| r.invalid("config_hash".into()))?,
+        task_hash: r.meta.get("task_hash").cloned(),
     };
     let snapshot = PolicySnapshot {
         version: info.policy_version,

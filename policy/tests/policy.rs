@@ -233,6 +233,7 @@ fn model_round_trip(layout: PolicyLayout) {
         policy_version: 7,
         global_step: 1234,
         config_hash: 0xabc,
+        task_hash: Some("00ab".into()),
     };
     let path = std::env::temp_dir().join(format!("ppo-model-{}.safetensors", std::process::id()));
     save_model(&path, &snapshot, &rms, &info).expect("save");

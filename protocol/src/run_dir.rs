@@ -34,6 +34,9 @@ pub const POLICIES: &str = "policies";
 pub const REMOTE: &str = "remote";
 /// The run token every peer presents (owner-only).
 pub const TOKEN: &str = "token";
+/// The task's bundle: a task file's copy with its model's files, and `manifest.json` (a
+/// built-in's manifest alone). The run's config names a task file's copy relative to the run dir.
+pub const TASK: &str = "task";
 
 /// A run directory and the paths in it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -127,6 +130,15 @@ impl RunDir {
     /// Where the run listens for other hosts.
     pub fn listener(&self) -> PathBuf {
         self.remote().join("listener.toml")
+    }
+
+    pub fn task(&self) -> PathBuf {
+        self.join(TASK)
+    }
+
+    /// The task's manifest: its files, their hashes, and the task's hash.
+    pub fn task_manifest(&self) -> PathBuf {
+        self.task().join("manifest.json")
     }
 
     /// The files `up` writes before any process starts; a refused `up` removes them again.

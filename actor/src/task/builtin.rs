@@ -78,3 +78,13 @@ pub fn text(name: &str) -> Result<&'static str, EnvError> {
         .map(|((_, text), _)| *text)
         .unwrap_or_default())
 }
+
+/// The embedded file name of a built-in task, e.g. `hopper.toml`.
+pub fn file_name(name: &str) -> Option<&'static str> {
+    let spec = find(name).ok()?;
+    FILES
+        .iter()
+        .zip(all())
+        .find(|(_, t)| t.name == spec.name)
+        .map(|((file, _), _)| *file)
+}

@@ -198,6 +198,7 @@ pub(super) struct Compiled {
 struct Kind {
     obj: MjtObjBase,
     word: &'static str,
+    plural: &'static str,
     count: usize,
 }
 
@@ -305,18 +306,19 @@ impl Resolver<'_> {
 
     fn kind(&self, obj: MjtObjBase) -> Kind {
         let m = self.model.ffi();
-        let (word, count) = match obj {
-            MjtObjBase::mjOBJ_BODY => ("body", m.nbody),
-            MjtObjBase::mjOBJ_JOINT => ("joint", m.njnt),
-            MjtObjBase::mjOBJ_SITE => ("site", m.nsite),
-            MjtObjBase::mjOBJ_GEOM => ("geom", m.ngeom),
-            MjtObjBase::mjOBJ_SENSOR => ("sensor", m.nsensor),
-            MjtObjBase::mjOBJ_ACTUATOR => ("actuator", m.nu),
-            _ => ("element", 0),
+        let (word, plural, count) = match obj {
+            MjtObjBase::mjOBJ_BODY => ("body", "bodies", m.nbody),
+            MjtObjBase::mjOBJ_JOINT => ("joint", "joints", m.njnt),
+            MjtObjBase::mjOBJ_SITE => ("site", "sites", m.nsite),
+            MjtObjBase::mjOBJ_GEOM => ("geom", "geoms", m.ngeom),
+            MjtObjBase::mjOBJ_SENSOR => ("sensor", "sensors", m.nsensor),
+            MjtObjBase::mjOBJ_ACTUATOR => ("actuator", "actuators", m.nu),
+            _ => ("element", "elements", 0),
         };
         Kind {
             obj,
             word,
+            plural,
             count: count as usize,
         }
     }
@@ -332,9 +334,9 @@ impl Resolver<'_> {
             .filter(|n| !n.is_empty())
             .collect();
         Err(format!(
-            "the model has no {} named '{name}'; its {}s are: {}",
+            "the model has no {} named '{name}'; its {} are: {}",
             kind.word,
-            kind.word,
+            kind.plural,
             if names.is_empty() {
                 "(none named)".to_string()
             } else {

@@ -8,6 +8,7 @@
 //! truncation by the time limit is kept apart from termination.
 
 pub mod builtin;
+pub mod bundle;
 mod compile;
 pub mod spec;
 
@@ -804,8 +805,19 @@ fn load_model(spec: &TaskSpec, assets: Option<&Path>) -> Result<MjModel, EnvErro
             },
         });
     }
-    MjModel::from_xml(&path).map_err(|e| EnvError::Load {
-        path: path.clone(),
-        message: e.to_string(),
+    MjModel::from_xml(&path).map_err(|e| match &spec.origin {
+        Origin::Builtin => EnvError::Load {
+            path: path.clone(),
+            message: e.to_string(),
+        },
+        Origin::File(_) => EnvError::TaskFile {
+            file: spec.origin.label(),
+            message: format!(
+                "model = \"{}\": MuJoCo refuses {}: {}",
+                spec.model,
+                path.display(),
+                e.to_string().trim_end()
+            ),
+        },
     })
 }

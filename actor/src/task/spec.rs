@@ -958,19 +958,8 @@ impl TaskSpec {
             }
         }
         let refs = References::of(self);
-        if let Some(unread) = self
-            .params
-            .0
-            .iter()
-            .find(|p| !refs.0.iter().any(|(_, _, name)| *name == p.name))
-        {
-            return Err(format!(
-                "parameter {} is declared but no part, term or rule names it",
-                unread.name
-            ));
-        }
-        for (place, kind, name) in refs.0 {
-            let Some(param) = self.param(&name) else {
+        for (place, kind, name) in &refs.0 {
+            let Some(param) = self.param(name) else {
                 let known = self.param_names().join(", ");
                 return Err(format!(
                     "{place} names the parameter {name}, which [params] does not declare (it has: {})",
@@ -985,6 +974,17 @@ impl TaskSpec {
                     param.default
                 ));
             }
+        }
+        if let Some(unread) = self
+            .params
+            .0
+            .iter()
+            .find(|p| !refs.0.iter().any(|(_, _, name)| *name == p.name))
+        {
+            return Err(format!(
+                "parameter {} is declared but no part, term or rule names it",
+                unread.name
+            ));
         }
         for (place, point) in points(self) {
             let given = [

@@ -138,12 +138,28 @@ pub fn serial(args: &UpArgs) -> Result<(), Failure> {
     Ok(())
 }
 
+/// `<task>-s<seed>-<unix seconds>`, the task by its name (a task file's `name`).
 fn default_run_id(config: &PpoConfig) -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    format!("{}-s{}-{secs}", config.task, config.seed)
+    let name = actor::task::find_task(&config.task).map_or_else(
+        |_| "run".to_string(),
+        |t| {
+            t.name
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect()
+        },
+    );
+    format!("{name}-s{}-{secs}", config.seed)
 }
 
 fn default_run_dir(config: &PpoConfig) -> PathBuf {
@@ -184,8 +200,13 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
             protocol::run_dir::CHECKPOINT
         )));
     }
-    // Refuse a damaged checkpoint here, before any process starts.
-    learner::checkpoint::load(&ckpt).map_err(usage)?;
+    // Refuse a damaged checkpoint, or a task copy that changed, here, before any process starts.
+    let learner = learner::checkpoint::load(&ckpt).map_err(usage)?;
+    let (spec, hash) = crate::run::task::of_run(&config.task, dir).map_err(usage)?;
+    if let Some(now) = &hash {
+        crate::run::task::check_hash(&ckpt, learner.task_hash.as_deref(), &spec, now)
+            .map_err(usage)?;
+    }
     Ok((config, info))
 }
 
@@ -228,7 +249,9 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         .map(Endpoint::parse)
         .transpose()
         .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
-    let spec = actor::task::find_task(&config.task).map_err(usage)?;
+    // A resumed run's task file is its copy, named relative to the run dir.
+    let base = resume.then_some(run_dir.as_path());
+    let spec = actor::task::find_task_in(&config.task, base).map_err(usage)?;
     let options = actor::task::EnvOptions {
         assets: assets.clone(),
         params: config.task_params.clone(),
@@ -271,7 +294,7 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
             .is_some_and(|t| matches!(t, transport::TransportError::RunExists { .. }));
         if taken { usage(e) } else { error(e) }
     })?;
-    write_run_dir(&plan).map_err(usage)?;
+    write_run_dir(&mut plan).map_err(usage)?;
     let run_dir = std::mem::take(&mut plan.run_dir);
     plan.run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
     let (run, dir) = (plan.run.clone(), plan.run_dir.display().to_string());
@@ -314,15 +337,18 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
     }
 }
 
-/// Writes config.toml, run.json and the run token (a resumed run: config.toml again, with its
-/// new total_timesteps). A new run dir that cannot be written is removed again.
-fn write_run_dir(plan: &RunPlan) -> anyhow::Result<()> {
-    let dir = &plan.run_dir;
+/// Writes the task's bundle (config.task then names its copy), config.toml, run.json and the
+/// run token (a resumed run: config.toml again, with its new total_timesteps). A new run dir that
+/// cannot be written is removed again.
+fn write_run_dir(plan: &mut RunPlan) -> anyhow::Result<()> {
+    let dir = plan.run_dir.clone();
+    let dir = &dir;
     let files = RunDir::new(dir);
     let existed = dir.exists();
-    let write = || -> anyhow::Result<()> {
+    let mut write = || -> anyhow::Result<()> {
         if !plan.resume {
             prepare_run_dir(dir)?;
+            crate::run::task::install(&mut plan.config, dir, plan.assets.as_deref())?;
         }
         std::fs::write(files.config(), plan.config.to_toml())
             .map_err(|e| anyhow::anyhow!("writing {}: {e}", files.config().display()))?;
@@ -348,6 +374,7 @@ fn write_run_dir(plan: &RunPlan) -> anyhow::Result<()> {
             for f in files.launch_files() {
                 let _ = std::fs::remove_file(f);
             }
+            let _ = std::fs::remove_dir_all(files.task());
         } else {
             let _ = std::fs::remove_dir_all(dir);
         }

@@ -106,8 +106,17 @@ impl PolicyRunner {
             .map(str::to_string)
             .or(config_task)
             .context("pass --task with --model (or --run DIR for a run's task)")?;
-        let spec = find_task(&task_name)?;
+        // A run's task is its copy in the run dir (checked against its manifest); --task names
+        // a built-in or a task file as given.
+        let spec = match (run, task) {
+            (Some(dir), None) => crate::run::task::of_run(&task_name, dir)?.0,
+            _ => find_task(&task_name)?,
+        };
         let (snapshot, _, info) = policy::export::load_model(&model)?;
+        if info.task_hash.is_some() {
+            let now = actor::task::bundle::collect(&spec, assets)?;
+            crate::run::task::check_hash(&model, info.task_hash.as_deref(), &spec, now.hash())?;
+        }
         let options = EnvOptions {
             assets: assets.map(Path::to_path_buf),
             seed,
@@ -116,7 +125,7 @@ impl PolicyRunner {
             ..EnvOptions::default()
         };
         let env = Env::new(spec.clone(), &options)?;
-        check_fits(&model, &info.task, &snapshot.layout, &env, spec.gym_id())?;
+        check_fits(&model, &info, &snapshot.layout, &env, &spec)?;
         let (low, high) = env.action_bounds();
         let (low, high) = (low.to_vec(), high.to_vec());
         Ok(PolicyRunner {
@@ -252,17 +261,21 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
     Ok((out, policies.len()))
 }
 
-/// A model trained on another task, or of other dimensions, is refused.
+/// A model trained on another task, or of other dimensions, is refused. A model that records
+/// its task's hash was checked against it already; an older one by the task's name.
 fn check_fits(
     model: &Path,
-    trained_on: &str,
+    info: &policy::export::ModelInfo,
     layout: &policy::PolicyLayout,
     env: &Env,
-    task: String,
+    spec: &actor::task::TaskSpec,
 ) -> anyhow::Result<()> {
-    let same_task = find_task(trained_on)
-        .map(|t| t.gym_id() == task)
-        .unwrap_or(false);
+    let trained_on = &info.task;
+    let same_task = info.task_hash.is_some()
+        || find_task(trained_on)
+            .map(|t| t.gym_id() == spec.gym_id())
+            .unwrap_or(false);
+    let task = spec.gym_id();
     if !same_task || layout.obs_dim != env.obs_dim() || layout.act_dim != env.act_dim() {
         bail!(
             "{} was trained on {trained_on} (obs {}, act {}); {task} has obs {}, act {}",

@@ -91,7 +91,9 @@ fn interpolate(points: &[(f64, f64)], x: f64) -> f64 {
 pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Curve> {
     let config = PpoConfig::load(Some(&RunDir::new(dir).config()), &[])
         .with_context(|| format!("{} is not a run directory", dir.display()))?;
-    let task = actor::task::find_task(&config.task)?.name.to_string();
+    let task = actor::task::find_task_in(&config.task, Some(dir))?
+        .name
+        .to_string();
     let points = read_points(&RunDir::new(dir).metrics(), "global_step", metric)?;
     Ok(Curve {
         task,

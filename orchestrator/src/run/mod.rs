@@ -4,6 +4,7 @@
 //!
 //! - [`membership`]: who is in the run, with leases;
 //! - [`supervise`]: child processes and the restart loop, shared with `join`;
+//! - [`task`]: the task's bundle in the run dir, written at the start and checked on every reuse;
 //! - [`reporter`]: metrics.csv, the progress bar, videos and summary.json of a distributed run
 //!   ([`metrics`], [`progress`], [`video`], [`tensorboard`] are its parts, shared with serial runs).
 //!
@@ -17,6 +18,7 @@ pub mod reporter;
 pub mod runtime;
 pub mod serial;
 pub mod supervise;
+pub mod task;
 pub mod tensorboard;
 pub mod video;
 

@@ -94,7 +94,7 @@ impl Reporter {
             summary: RuntimeSummary {
                 run: plan.run.clone(),
                 base: Summary {
-                    task: config.task.clone(),
+                    task: task_name(config, &plan.run_dir),
                     seed: config.seed,
                     total_steps: last_global_step,
                     iterations: last_iteration,
@@ -234,4 +234,14 @@ fn last_row(path: &Path) -> anyhow::Result<(u64, u64, f64)> {
     let f: Vec<&str> = last.split(',').collect();
     let parse = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
     Ok((parse(0) as u64, parse(1) as u64, parse(2)))
+}
+
+/// The task as summary.json names it: as the config does for a built-in, by its name for a task
+/// file (whose config names its copy in the run dir).
+fn task_name(config: &protocol::config::PpoConfig, run_dir: &std::path::Path) -> String {
+    if !actor::task::is_task_file(&config.task) {
+        return config.task.clone();
+    }
+    actor::task::find_task_in(&config.task, Some(run_dir))
+        .map_or_else(|_| config.task.clone(), |t| t.name.clone())
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use actor::rollout::{Collector, actor_seeds};
-use actor::task::{Env, EnvOptions, find_task};
+use actor::task::{Env, EnvOptions, find_task_in};
 use anyhow::Context;
 use learner::{KlLimit, Learner};
 use protocol::config::PpoConfig;
@@ -29,7 +29,10 @@ pub fn run(
     run_dir: &Path,
     assets: Option<&Path>,
 ) -> anyhow::Result<SerialOutcome> {
-    let spec = find_task(&config.task)?;
+    let mut config = config.clone();
+    let task_hash = crate::run::task::install(&mut config, run_dir, assets)?;
+    let config = &config;
+    let spec = find_task_in(&config.task, Some(run_dir))?;
     let (env_seed, sampling_seed) = actor_seeds(config.seed, 0, (0, 0));
     let options = EnvOptions {
         assets: assets.map(Path::to_path_buf),
@@ -42,6 +45,7 @@ pub fn run(
     let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
     let mut collector = Collector::new(env, 0, sampling_seed);
     let mut learner = Learner::new(config, obs_dim, act_dim);
+    learner.task_hash = Some(task_hash);
 
     let files = RunDir::new(run_dir);
     std::fs::write(files.config(), config.to_toml())
