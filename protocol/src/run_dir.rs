@@ -138,7 +138,7 @@ impl RunDir {
 
     /// The task's manifest: its files, their hashes, and the task's hash.
     pub fn task_manifest(&self) -> PathBuf {
-        self.task().join("manifest.json")
+        self.task().join(crate::task_bundle::MANIFEST)
     }
 
     /// The files `up` writes before any process starts; a refused `up` removes them again.

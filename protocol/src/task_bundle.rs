@@ -50,6 +50,77 @@ pub fn short(hash: &str) -> &str {
     &hash[..hash.len().min(12)]
 }
 
+/// A bundle as it travels to a joining host: the manifest and each file's bytes, in its order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Packed {
+    pub manifest: TaskManifest,
+    pub contents: Vec<Vec<u8>>,
+}
+
+/// Reads a run dir's bundle (`dir` its task/ folder) for sending; a built-in's has no files.
+pub fn pack(dir: &std::path::Path, manifest: TaskManifest) -> Result<Vec<u8>, String> {
+    let mut contents = Vec::new();
+    if !manifest.builtin {
+        for f in &manifest.files {
+            let path = dir.join(&f.path);
+            contents.push(
+                std::fs::read(&path).map_err(|e| format!("reading {}: {e}", path.display()))?,
+            );
+        }
+    }
+    let packed = Packed { manifest, contents };
+    bincode::serde::encode_to_vec(&packed, bincode::config::standard())
+        .map_err(|e| format!("encoding the task bundle: {e}"))
+}
+
+/// Checks a received bundle (each file against its hash, the hashes against the manifest's,
+/// every path inside the bundle) and writes it into `dir` with `manifest.json`.
+pub fn unpack_into(bytes: &[u8], dir: &std::path::Path) -> Result<TaskManifest, String> {
+    let (p, _): (Packed, usize) =
+        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
+            .map_err(|e| format!("an undecodable task bundle ({e})"))?;
+    let m = p.manifest;
+    if bundle_hash(&m.files) != m.hash {
+        return Err("the task bundle's files do not add up to its hash".into());
+    }
+    if !m.builtin && p.contents.len() != m.files.len() {
+        return Err("the task bundle lacks files its manifest lists".into());
+    }
+    for (f, bytes) in m.files.iter().zip(&p.contents) {
+        let inside = std::path::Path::new(&f.path)
+            .components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)));
+        if !inside {
+            return Err(format!(
+                "the task bundle names a path outside itself: {}",
+                f.path
+            ));
+        }
+        if sha256_hex(bytes) != f.sha256 {
+            return Err(format!(
+                "{} of the task bundle does not match its hash",
+                f.path
+            ));
+        }
+    }
+    // Checked whole before anything is written.
+    for (f, bytes) in m.files.iter().zip(&p.contents) {
+        let to = dir.join(&f.path);
+        if let Some(parent) = to.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+        }
+        std::fs::write(&to, bytes).map_err(|e| format!("writing {}: {e}", to.display()))?;
+    }
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let manifest_path = dir.join(MANIFEST);
+    std::fs::write(&manifest_path, m.to_json())
+        .map_err(|e| format!("writing {}: {e}", manifest_path.display()))?;
+    Ok(m)
+}
+
+/// The manifest's name in a bundle's folder.
+pub const MANIFEST: &str = "manifest.json";
+
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -75,6 +146,55 @@ mod tests {
             sha256_hex(b"abc"),
             "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
         );
+    }
+
+    #[test]
+    fn a_packed_bundle_unpacks_checked_and_refuses_tampering() {
+        let dir = std::env::temp_dir().join(format!("ppo-bundle-{}", std::process::id()));
+        let src = dir.join("src");
+        std::fs::create_dir_all(src.join("meshes")).expect("dirs");
+        std::fs::write(src.join("t.toml"), b"name = 'x'").expect("write");
+        std::fs::write(src.join("meshes/m.stl"), b"solid").expect("write");
+        let files: Vec<BundleFile> = [("t.toml", &b"name = 'x'"[..]), ("meshes/m.stl", b"solid")]
+            .iter()
+            .map(|(p, b)| BundleFile {
+                path: p.to_string(),
+                sha256: sha256_hex(b),
+                bytes: b.len() as u64,
+            })
+            .collect();
+        let manifest = TaskManifest {
+            task: "x".into(),
+            builtin: false,
+            task_file: "t.toml".into(),
+            hash: bundle_hash(&files),
+            files,
+        };
+        let bytes = pack(&src, manifest.clone()).expect("packed");
+        let got = unpack_into(&bytes, &dir.join("out")).expect("unpacked");
+        assert_eq!(got, manifest);
+        assert_eq!(
+            std::fs::read(dir.join("out/meshes/m.stl")).expect("read"),
+            b"solid"
+        );
+
+        let tamper = |f: &dyn Fn(&mut Packed)| {
+            let (mut p, _): (Packed, usize) =
+                bincode::serde::decode_from_slice(&bytes, bincode::config::standard())
+                    .expect("decodes");
+            f(&mut p);
+            bincode::serde::encode_to_vec(&p, bincode::config::standard()).expect("encodes")
+        };
+        let changed = tamper(&|p| p.contents[1] = b"SOLID".to_vec());
+        assert!(unpack_into(&changed, &dir.join("bad")).is_err());
+        let escaping = tamper(&|p| {
+            p.manifest.files[1].path = "../escape.stl".into();
+            p.manifest.hash = bundle_hash(&p.manifest.files);
+        });
+        let err = unpack_into(&escaping, &dir.join("bad")).expect_err("outside");
+        assert!(err.contains("outside"), "{err}");
+        assert!(!dir.join("escape.stl").exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -461,18 +461,31 @@ pub const WATCHDOG: std::time::Duration = std::time::Duration::from_secs(120);
 pub struct Run {
     pub id: String,
     pub dir: std::path::PathBuf,
+    /// What `--task` it starts with (Hopper unless [`Run::with_task`]).
+    pub task: String,
     _tmp: TempDir,
 }
 
 impl Run {
     pub fn new(name: &str) -> Run {
+        Run::with_task(name, "Hopper")
+    }
+
+    /// A run of `task`: a built-in's name or a task file's path.
+    pub fn with_task(name: &str, task: &str) -> Run {
         let tmp = TempDir::new(name);
         let dir = tmp.path().join("run");
         Run {
             id: run_id(name),
             dir,
+            task: task.to_string(),
             _tmp: tmp,
         }
+    }
+
+    /// This run's temp folder, beside its run dir.
+    pub fn tmp(&self) -> &Path {
+        self._tmp.path()
     }
 
     pub fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
@@ -480,7 +493,7 @@ impl Run {
         cmd.args([
             "up",
             "--task",
-            "Hopper",
+            &self.task,
             "--actors",
             &actors.to_string(),
             "--total-steps",
@@ -568,4 +581,34 @@ impl Run {
         }
         panic!("metrics.csv never reached {rows} rows:\n{}", self.log());
     }
+}
+
+/// A task of one's own in `dir`: Hopper's built-in task file renamed to `MyHopper`, over a copy
+/// of Gymnasium's hopper.xml in `models/` that includes a second file (`models/visual.xml`),
+/// as a robot's folder would be. Learns exactly as the built-in Hopper does. Returns the file.
+pub fn write_hopper_task_file(dir: &Path) -> PathBuf {
+    let models = dir.join("models");
+    std::fs::create_dir_all(&models).expect("models dir");
+    let xml = std::fs::read_to_string(actor::task::assets_dir(None).join("hopper.xml"))
+        .expect("Gymnasium's hopper.xml (scripts/setup.sh)");
+    let xml = xml.replacen(
+        "<mujoco model=\"hopper\">",
+        "<mujoco model=\"hopper\">\n  <include file=\"visual.xml\"/>",
+        1,
+    );
+    assert!(xml.contains("visual.xml"), "hopper.xml's root changed");
+    std::fs::write(models.join("hopper.xml"), xml).expect("model");
+    std::fs::write(
+        models.join("visual.xml"),
+        "<mujoco>\n  <visual>\n    <quality shadowsize=\"2048\"/>\n  </visual>\n</mujoco>\n",
+    )
+    .expect("included file");
+    let text = actor::task::builtin::text("Hopper")
+        .expect("built-in")
+        .replace("name = \"Hopper\"", "name = \"MyHopper\"")
+        .replace("gym_id = \"Hopper-v5\"\n", "")
+        .replace("model = \"hopper.xml\"", "model = \"models/hopper.xml\"");
+    let file = dir.join("my_hopper.toml");
+    std::fs::write(&file, text).expect("task file");
+    file
 }

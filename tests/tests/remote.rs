@@ -484,3 +484,45 @@ fn a_join_whose_run_vanishes_stops_after_its_patience() {
     assert!(!pgrep(&run.id), "processes left behind");
     let _ = transport::cleanup_stale();
 }
+
+/// A task file's run: the joining host (whose /tmp is its own, so it cannot see the robot's
+/// folder) gets the task bundle over the link, checked by hash; its actor trains on it, and the
+/// run learns exactly as the same task built in does on one host.
+#[test]
+fn a_task_files_bundle_goes_to_the_joining_host_and_learns_as_the_built_in() {
+    let _one = lock();
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let robot = integration_tests::TempDir::new("remote-task-robot");
+    let task = integration_tests::write_hopper_task_file(robot.path());
+    let run = Run::with_task("remote-task", task.to_str().expect("utf8"));
+    // configs/default.toml's [per_task.Hopper] keys by the built-in's name: set by hand here.
+    let hopper = ["--set", "gamma=0.995", "--set", "gae_lambda=0.97"];
+    let mut up = start_listening(&run, 1, 1, 8 * 1024, &endpoint, &hopper);
+    let creds = run.dir.join("remote/credentials.toml");
+    let mut host = Host::start(
+        &run,
+        "remote1",
+        &endpoint,
+        &creds,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    let out = host.output();
+    assert!(
+        out.contains("task MyHopper (3 files, hash"),
+        "join received no bundle:\n{out}"
+    );
+    let s = run.summary();
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(s["task"], "MyHopper", "{s}");
+    assert!(
+        s["chunks_per_actor"]["1"].as_u64().unwrap_or(0) > 0,
+        "the remote actor trained: {s}"
+    );
+    let local = Run::new("remote-task-local");
+    let mut up = local.start(2, 8 * 1024, &["--seed", "3"]);
+    assert!(up.wait_for(WATCHDOG).success(), "{}", local.log());
+    assert_eq!(learning_columns(&run.dir), learning_columns(&local.dir));
+}

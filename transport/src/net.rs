@@ -44,6 +44,9 @@ pub mod keys {
     pub fn control(run: &str) -> String {
         format!("ppo/{run}/net/control")
     }
+    pub fn task(run: &str) -> String {
+        format!("ppo/{run}/net/task")
+    }
 }
 
 fn zerr(what: &str) -> impl Fn(zenoh::Error) -> TransportError + '_ {
@@ -290,6 +293,7 @@ pub struct Listener {
     // Dropped first: the threads stop before the session closes.
     _workers: Workers,
     _session: zenoh::Session,
+    run: String,
 }
 
 impl Listener {
@@ -328,7 +332,56 @@ impl Listener {
         Ok(Listener {
             _workers: workers,
             _session: session,
+            run: run.to_string(),
         })
+    }
+
+    /// Serves the run's task bundle (`protocol::task_bundle::pack`'s bytes) to joining hosts
+    /// that present the run token, so they need no copy of the robot.
+    pub fn serve_task(&mut self, token: String, bundle: Vec<u8>) -> Result<(), TransportError> {
+        let (s, r) = (self._session.clone(), self.run.clone());
+        self._workers.spawn("net-task", move |stop, ready| {
+            task_out(&s, &r, &token, &bundle, &stop, ready)
+        })
+    }
+}
+
+/// Answers queries for the task bundle: its bytes to a query carrying the run token.
+fn task_out(
+    s: &zenoh::Session,
+    run: &str,
+    token: &str,
+    bundle: &[u8],
+    stop: &AtomicBool,
+    ready: Ready,
+) {
+    let setup = s
+        .declare_queryable(keys::task(run))
+        .with(FifoChannel::new(16))
+        .wait()
+        .map_err(zerr("serving the task bundle"));
+    let Some(queryable) = report(ready, setup) else {
+        return;
+    };
+    while !stop.load(Ordering::Relaxed) {
+        let Ok(Some(query)) = queryable.recv_timeout(POLL) else {
+            continue;
+        };
+        let presented = query
+            .payload()
+            .map(|p| String::from_utf8_lossy(&p.to_bytes()).into_owned())
+            .unwrap_or_default();
+        let reply = if protocol::token::matches(&presented, token) {
+            query
+                .reply(query.key_expr().clone(), bundle.to_vec())
+                .wait()
+        } else {
+            tracing::warn!("refused the task bundle to a host with a wrong run token");
+            query.reply_err("a wrong run token").wait()
+        };
+        if let Err(e) = reply {
+            tracing::warn!("sending the task bundle: {e}");
+        }
     }
 }
 
@@ -518,6 +571,30 @@ impl Uplink {
                 run: self.run.clone(),
                 endpoint: self.endpoint.to_string(),
             }),
+        }
+    }
+
+    /// The run's task bundle (see [`Listener::serve_task`]), for a run whose task is a file.
+    pub fn task_bundle(&self, token: &str, timeout: Duration) -> Result<Vec<u8>, TransportError> {
+        let replies = self
+            .session
+            .get(keys::task(&self.run))
+            .payload(token.as_bytes().to_vec())
+            .timeout(timeout)
+            .wait()
+            .map_err(zerr("asking for the task bundle"))?;
+        match replies.recv() {
+            Ok(reply) => match reply.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => Err(TransportError::Unexpected(format!(
+                    "the run refused its task bundle: {}",
+                    String::from_utf8_lossy(&e.payload().to_bytes())
+                ))),
+            },
+            Err(_) => Err(TransportError::Network(format!(
+                "the run at {} did not send its task bundle within {timeout:?}",
+                self.endpoint
+            ))),
         }
     }
 

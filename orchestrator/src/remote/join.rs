@@ -149,6 +149,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
     std::fs::create_dir_all(&logs)
         .with_context(|| format!("creating {}", logs.display()))
         .map_err(usage)?;
+    let task_run_dir = fetch_task(&uplink, &credentials, &config, &logs)?;
     println!(
         "joined run {} at {endpoint} as host {host}: {} actor(s), logs in {}",
         args.run,
@@ -168,6 +169,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
         lost: false,
         stopping: None,
         unanswered_since: None,
+        task_run_dir,
     };
     for k in 0..args.actors {
         let index = args.index_base.map(|b| b + k);
@@ -185,6 +187,35 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
     let outcome = join.serve(&ports);
     drop(relay);
     outcome
+}
+
+/// A run whose task is a file sends its bundle (task file and model files): it is checked
+/// against its hashes and kept under `logs`/run/task, the run dir this host's actors are given.
+fn fetch_task(
+    uplink: &Uplink,
+    c: &Credentials,
+    config: &PpoConfig,
+    logs: &Path,
+) -> Result<Option<PathBuf>, Failure> {
+    if !actor::task::is_task_file(&config.task) {
+        return Ok(None);
+    }
+    let bytes = uplink
+        .task_bundle(&c.token, Duration::from_secs(60))
+        .map_err(failed)?;
+    let run_dir = logs.join("run");
+    let dir = protocol::run_dir::RunDir::new(&run_dir).task();
+    let _ = std::fs::remove_dir_all(&dir);
+    let manifest = protocol::task_bundle::unpack_into(&bytes, &dir)
+        .map_err(|e| failed(anyhow::anyhow!("the run's task bundle: {e}")))?;
+    println!(
+        "task {} ({} files, hash {}) received into {}",
+        manifest.task,
+        manifest.files.len(),
+        protocol::task_bundle::short(&manifest.hash),
+        dir.display()
+    );
+    Ok(Some(run_dir))
 }
 
 /// Join's own Hello: checks the token and run, and fetches the run's spec.
@@ -220,6 +251,8 @@ struct Join<'a> {
     stopping: Option<Instant>,
     /// Since when forwarded requests have gone unanswered (None: the last one was answered).
     unanswered_since: Option<Instant>,
+    /// Where this host keeps the run's task bundle (a task file's run): the actors' run dir.
+    task_run_dir: Option<PathBuf>,
 }
 
 /// A forwarded request's answer, by request id.
@@ -421,6 +454,9 @@ impl Join<'_> {
                     .dir
                     .as_ref()
                     .map(|p| p.display().to_string());
+                if let Some(dir) = &self.task_run_dir {
+                    spec.run_dir = dir.display().to_string();
+                }
             }
             Response::Refused { reason } => {
                 if let Some(k) = k {

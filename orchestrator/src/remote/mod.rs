@@ -105,8 +105,9 @@ pub fn listen(
     actors: u32,
 ) -> anyhow::Result<Listener> {
     let tls = prepare_credentials(run_dir, run, token, endpoint.is_tls())?;
-    let listener = Listener::start(run, endpoint, tls.as_ref())
+    let mut listener = Listener::start(run, endpoint, tls.as_ref())
         .with_context(|| format!("listening on {endpoint}"))?;
+    serve_task(&mut listener, run_dir, token)?;
     println!(
         "listening on {endpoint} ({}); other hosts join with:\n  orchestrator join --connect {} --run {run} --credentials FILE --actors K --index-base {actors}\n  with FILE a copy of {} (owner-only: it holds the run token{})",
         if endpoint.is_tls() {
@@ -123,6 +124,23 @@ pub fn listen(
         }
     );
     Ok(listener)
+}
+
+/// A task file's bundle goes to joining hosts over the link, so they need only the binaries and
+/// the credentials; a built-in task is in every binary already.
+fn serve_task(listener: &mut Listener, run_dir: &Path, token: &str) -> anyhow::Result<()> {
+    let files = RunDir::new(run_dir);
+    let Ok(text) = std::fs::read_to_string(files.task_manifest()) else {
+        return Ok(());
+    };
+    let manifest =
+        protocol::task_bundle::TaskManifest::from_json(&text).map_err(anyhow::Error::msg)?;
+    if manifest.builtin {
+        return Ok(());
+    }
+    let bytes = protocol::task_bundle::pack(&files.task(), manifest).map_err(anyhow::Error::msg)?;
+    listener.serve_task(token.to_string(), bytes)?;
+    Ok(())
 }
 
 /// `tls/0.0.0.0:7447` → `tls/HOST:7447` (the address others connect to).
