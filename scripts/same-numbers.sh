@@ -23,6 +23,8 @@ cases=(
   "hopper-3-sync|Hopper|3|max_policy_lag=0"
   "hopper-2-pipelined|Hopper|2|max_policy_lag=1 pipelined=true"
   "hopper-3-pipelined|Hopper|3|max_policy_lag=1 pipelined=true"
+  "ant-2-sync|Ant|2|max_policy_lag=0"
+  "ant-2-pipelined|Ant|2|max_policy_lag=1 pipelined=true"
   "humanoid-2-sync|Humanoid|2|max_policy_lag=0"
   "humanoid-2-pipelined|Humanoid|2|max_policy_lag=1 pipelined=true"
 )

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Fetches MuJoCo's C library and Gymnasium's v5 model files from pinned PyPI wheels into third_party/.
+# Fetches MuJoCo's C library, Gymnasium's v5 model files and dm_control's suite models (the robots
+# of examples/tasks/) from pinned PyPI wheels into third_party/.
 # Idempotent: when everything is in place and matches scripts/third_party.sha256 it returns at once.
 set -euo pipefail
 
@@ -46,7 +47,7 @@ python3 -m pip --version >/dev/null 2>&1 || die "pip not found for python3; inst
 
 wheels="$tp/wheels"
 mkdir -p "$wheels"
-echo "setup: fetching pinned wheels (mujoco 3.17.0, gymnasium 1.4.0) into $wheels"
+echo "setup: fetching pinned wheels (mujoco 3.17.0, gymnasium 1.4.0, dm-control 1.0.50) into $wheels"
 # The platform flags pick the manylinux cp311 wheel whatever the local Python is; nothing is installed.
 if ! python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.11 \
     --platform manylinux_2_28_x86_64 --require-hashes -r "$reqs" -d "$wheels"; then
@@ -66,10 +67,13 @@ def extract(pattern, prefix, dest):
                 out.write_bytes(z.read(name))
 extract("mujoco-3.17.0-*.whl", "mujoco/libmujoco.so.3.17.0", tp / "mujoco/lib/libmujoco.so.3.17.0")
 extract("gymnasium-1.4.0-*.whl", "gymnasium/envs/mujoco/assets/", tp / "assets")
+# The suite's models with their included common/ files and the dog's meshes; not its Python.
+for part in ("common/", "dog_assets/", "cheetah.xml", "walker.xml", "dog.xml", "quadruped.xml"):
+    extract("dm_control-1.0.50-*.whl", "dm_control/suite/" + part, tp / "dm_control/suite" / part)
 PY
 ln -sfn libmujoco.so.3.17.0 "$tp/mujoco/lib/libmujoco.so"
 
 if ! (cd "$tp" && sha256sum --check --quiet "$sums"); then
   die "extracted files do not match scripts/third_party.sha256; delete third_party/ and rerun"
 fi
-echo "setup: MuJoCo 3.17.0 in third_party/mujoco/lib, Gymnasium 1.4.0 model files in third_party/assets"
+echo "setup: MuJoCo 3.17.0 in third_party/mujoco/lib, Gymnasium 1.4.0 model files in third_party/assets, dm_control 1.0.50's suite in third_party/dm_control"

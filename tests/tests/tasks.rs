@@ -415,3 +415,130 @@ fn docs_list_every_task() {
         );
     }
 }
+
+/// docs/TASKS.md documents every top-level key and every kind of part, term, condition and reset
+/// step of the task file format. The lists come from the parser's own "expected one of" errors,
+/// so a new key or kind fails here until the reference has it.
+#[test]
+fn docs_document_every_task_file_key_and_kind() {
+    let doc = std::fs::read_to_string(integration_tests::repo_root().join("docs/TASKS.md"))
+        .expect("docs/TASKS.md");
+    let base = builtin::text("Hopper").expect("built-in");
+    let cases = [
+        ("top-level keys", format!("bogus_key = 1\n{base}")),
+        (
+            "observation kinds",
+            base.replacen("kind = \"qpos\"", "kind = \"bogus\"", 1),
+        ),
+        (
+            "reward kinds",
+            base.replacen("kind = \"velocity\"", "kind = \"bogus\"", 1),
+        ),
+        (
+            "health conditions",
+            base.replacen("kind = \"state_range\"", "kind = \"bogus\"", 1),
+        ),
+        (
+            "reset steps",
+            base.replacen("kind = \"noise\"", "kind = \"bogus\"", 1),
+        ),
+    ];
+    for (what, text) in cases {
+        let err = actor::task::TaskSpec::parse(&text, actor::task::Origin::Builtin)
+            .expect_err(what)
+            .to_string();
+        let listed = err
+            .split("expected one of")
+            .nth(1)
+            .unwrap_or_else(|| panic!("{what}: {err}"));
+        let names: Vec<&str> = listed.split('`').skip(1).step_by(2).collect();
+        assert!(names.len() >= 5, "{what}: {err}");
+        for name in names {
+            assert!(
+                doc.contains(&format!("`{name}`")),
+                "docs/TASKS.md does not document the {what} entry `{name}`"
+            );
+        }
+    }
+}
+
+/// A task file is checked before anything runs: each mistake is one error naming the file, the
+/// place and what exists instead.
+#[test]
+fn task_file_mistakes_are_errors_that_say_what_exists() {
+    let dir = integration_tests::TempDir::new("task-file-errors");
+    let good = integration_tests::write_hopper_task_file(dir.path());
+    let text = std::fs::read_to_string(&good).expect("task file");
+    let env = |text: &str| {
+        let file = dir.path().join("t.toml");
+        std::fs::write(&file, text).expect("write");
+        actor::task::find_task(file.to_str().expect("utf8"))
+            .and_then(|spec| Env::new(spec, &EnvOptions::default()))
+            .map(|_| ())
+    };
+    env(&text).expect("the unchanged file is a task");
+    let cases = [
+        // (change, words the error must hold)
+        (
+            text.replace("frame_skip = 4", "frame_skip = 4\nframe_skp = 1"),
+            vec!["unknown field `frame_skp`", "max_episode_steps"],
+        ),
+        (
+            text.replace("kind = \"healthy\"", "kind = \"helthy\""),
+            vec!["unknown variant `helthy`", "healthy"],
+        ),
+        (
+            text.replace("of = { joint = \"rootx\" }", "of = { joint = \"root_x\" }"),
+            vec![
+                "reward[0]",
+                "no joint named 'root_x'",
+                "rootx, rootz, rooty",
+            ],
+        ),
+        (
+            text.replace("weight = \"ctrl_cost_weight\"", "weight = \"ctrl_weight\""),
+            vec!["reward[2]", "ctrl_weight", "does not declare"],
+        ),
+        (
+            text.replace(
+                "scale = \"reset_noise_scale\"",
+                "scale = \"healthy_z_range\"",
+            ),
+            vec!["reset[0]", "healthy_z_range", "as a number"],
+        ),
+        (
+            text.replace("models/hopper.xml", "models/hoper.xml"),
+            vec!["model = \"models/hoper.xml\"", "no file"],
+        ),
+        (
+            text.replace("start = 1", "start = 99"),
+            vec!["observation[0]", "99"],
+        ),
+        (text.replace("clip = 10.0", "clip = -1.0"), vec!["-1"]),
+        (
+            text.replace(
+                "ctrl_cost_weight = 1e-3",
+                "ctrl_cost_weight = 1e-3\nunused = 2.0",
+            ),
+            vec!["unused", "no part, term or rule names it"],
+        ),
+    ];
+    for (changed, words) in cases {
+        assert_ne!(changed, text, "the change {words:?} did not apply");
+        let err = env(&changed).expect_err("a mistake").to_string();
+        assert!(err.contains("t.toml"), "names the file: {err}");
+        for w in words {
+            assert!(err.contains(w), "{w:?} missing from: {err}");
+        }
+    }
+    std::fs::write(
+        dir.path().join("models/hopper.xml"),
+        "<mujoco><body></mujoco>",
+    )
+    .expect("write");
+    let err = env(&text).expect_err("a model MuJoCo refuses").to_string();
+    assert!(
+        err.contains("MuJoCo refuses") && err.contains("XML"),
+        "{err}"
+    );
+}

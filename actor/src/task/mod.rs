@@ -346,6 +346,25 @@ impl Env {
         &self.obs
     }
 
+    /// Puts the simulation in the state (qpos, qvel), as a reset would leave it (`mj_forward`),
+    /// within the current episode: for tools and tests that replay states recorded elsewhere.
+    pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], EnvError> {
+        let (nq, nv) = (self.qpos0.len(), self.nv);
+        if qpos.len() != nq || qvel.len() != nv {
+            return Err(EnvError::Param(format!(
+                "a state of {} has {nq} qpos and {nv} qvel numbers, not {} and {}",
+                self.spec.gym_id(),
+                qpos.len(),
+                qvel.len()
+            )));
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward();
+        self.write_obs();
+        Ok(&self.obs)
+    }
+
     fn reset_step(&mut self, step: &Reset, qpos: &mut [f64], qvel: &mut [f64]) {
         // numpy's uniform(low, high) is low + (high - low) · U[0, 1).
         fn uniform(rng: &mut Pcg64, lo: f64, hi: f64) -> f64 {
@@ -460,8 +479,21 @@ impl Env {
         // The observation before this step stays in prev_obs (a swap, not a copy).
         std::mem::swap(&mut self.obs, &mut self.prev_obs);
         self.data.ctrl_mut().copy_from_slice(action);
-        for _ in 0..self.spec.frame_skip {
-            self.data.step();
+        match self.spec.step {
+            spec::Stepping::Gymnasium => {
+                for _ in 0..self.spec.frame_skip {
+                    self.data.step();
+                }
+            }
+            // The reset's mj_forward, or the last step's mj_step1, computed this state's first
+            // half of a step.
+            spec::Stepping::DmControl => {
+                self.data.step2();
+                for _ in 1..self.spec.frame_skip {
+                    self.data.step();
+                }
+                self.data.step1();
+            }
         }
         self.data.rne_post_constraint();
         self.write_obs();

@@ -25,6 +25,9 @@ pub struct TaskSpec {
     /// The MJCF file, relative to the task file (a built-in's: in the assets folder).
     pub model: String,
     pub frame_skip: usize,
+    /// How a step advances the physics and when the state's derived quantities are read.
+    #[serde(default)]
+    pub step: Stepping,
     /// The time limit in steps (Gymnasium's `max_episode_steps`).
     pub max_episode_steps: usize,
     /// Parameters a user may override with `--set task_params.NAME=…`, in file order.
@@ -45,6 +48,20 @@ pub struct TaskSpec {
     /// The file's text, as hashed and copied into a run dir; not a key of the file.
     #[serde(skip)]
     pub text: String,
+}
+
+/// How one step runs `frame_skip` physics steps.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stepping {
+    /// Gymnasium's `MujocoEnv`: `mj_step` × frame_skip, then `mj_rnePostConstraint`. Positions,
+    /// sensors and contacts are as `mj_step` leaves them: computed before its last integration.
+    #[default]
+    Gymnasium,
+    /// dm_control's: `mj_step2`, `mj_step` × (frame_skip − 1), then `mj_step1` (and
+    /// `mj_rnePostConstraint`): positions, sensors and contacts describe the state the step
+    /// ends in, at the same cost.
+    DmControl,
 }
 
 /// Where a task's file and model live.
