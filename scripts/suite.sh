@@ -16,6 +16,8 @@
 #   ACTORS=8 scripts/suite.sh …                     (another actor count; the default is 2)
 #   SET="policy_every=15 task_params.include_cfrc_ext_in_observation=false" scripts/suite.sh …
 #                                                   (config keys overridden, as `up --set`)
+#   scripts/suite.sh configs/default.toml runs/suite/examples examples/tasks/cheetah_run.toml
+#                                                   (a task file: its runs are OUT/<file's stem>-s<seed>)
 set -euo pipefail
 config=${1:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 out=${2:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
@@ -31,11 +33,13 @@ csv=${6:-"$out/results.csv"}
 mkdir -p "$out"
 # Split on whitespace only: an unquoted $SET would also glob-expand a value like policy_hidden=[64,64].
 read -r -a pairs <<<"${SET:-}"
-sets=()
-for kv in "${pairs[@]}"; do sets+=(--set "$kv"); done
+# A task file's runs (and its rows in results) are named by its file's stem.
+label() { case "$1" in *.toml) basename "$1" .toml ;; *) echo "$1" ;; esac; }
+labels=""
+for task in $tasks; do labels="$labels $(label "$task")"; done
 for task in $tasks; do
   for seed in $seeds; do
-    dir="$out/$task-s$seed"
+    dir="$out/$(label "$task")-s$seed"
     if [ -f "$dir/summary.json" ] && grep -q '"completed": true' "$dir/summary.json"; then
       continue
     fi
@@ -43,7 +47,7 @@ for task in $tasks; do
       "$bin" up --resume "$dir" >"$dir.out" 2>&1 || true
     else
       rm -rf "$dir"
-      name="suite-$(basename "$out")-$task-s$seed"
+      name="suite-$(basename "$out")-$(label "$task")-s$seed"
       "$bin" up --actors "${ACTORS:-2}" --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
         --run-dir "$dir" --name "$name" "${sets[@]}" >"$dir.out" 2>&1 || true
     fi
@@ -57,9 +61,9 @@ for task in $tasks; do
     echo "suite: $task seed $seed done ($(grep -o '"final_episode_return_mean": [-0-9.e+]*' "$dir/summary.json" 2>/dev/null || echo 'no summary'))"
   done
 done
-"$bin" results "$out" --tasks "$tasks" --seeds "$seeds" --csv "$csv" --md "$out/results.md"
+"$bin" results "$out" --tasks "${labels# }" --seeds "$seeds" --csv "$csv" --md "$out/results.md"
 dirs=()
 for task in $tasks; do
-  for d in "$out/$task"-s*; do [ -f "$d/metrics.csv" ] && dirs+=("$d"); done
+  for d in "$out/$(label "$task")"-s*; do [ -f "$d/metrics.csv" ] && dirs+=("$d"); done
 done
 if [ "${#dirs[@]}" -gt 0 ]; then "$bin" plot "${dirs[@]}" --band ci --out "$out/returns.png" || true; fi

@@ -192,6 +192,8 @@ pub(super) struct Compiled {
     pub terminate: bool,
     pub reset: Vec<Reset>,
     pub camera: CameraView,
+    /// Whether anything reads `cfrc_ext`, which only `mj_rnePostConstraint` computes.
+    pub reads_contact_forces: bool,
 }
 
 /// The model's names of one kind, for lookups and for messages that list them.
@@ -244,7 +246,18 @@ impl Resolver<'_> {
         let camera = self
             .camera()
             .map_err(|m| self.error("camera.track_body", m))?;
+        let reads_contact_forces =
+            parts.iter().any(|p| {
+                matches!(
+                    p,
+                    Part::Rows {
+                        field: Rows::CfrcExt,
+                        ..
+                    }
+                )
+            }) || terms.iter().any(|t| matches!(t, Term::ContactCost { .. }));
         Ok(Compiled {
+            reads_contact_forces,
             parts,
             part_kinds,
             terms,

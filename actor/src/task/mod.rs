@@ -495,7 +495,11 @@ impl Env {
                 self.data.step1();
             }
         }
-        self.data.rne_post_constraint();
+        // Gymnasium calls it on every step; it only fills cacc, cfrc_int and cfrc_ext, so a
+        // task that reads none of them skips it with the same numbers.
+        if self.task.reads_contact_forces {
+            self.data.rne_post_constraint();
+        }
         self.write_obs();
 
         let healthy = self.is_healthy();
