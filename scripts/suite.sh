@@ -14,6 +14,7 @@
 #   scripts/suite.sh configs/default.toml runs/suite/default    (every task: `actor tasks --names`)
 #   scripts/suite.sh configs/paper.toml runs/suite/paper "Hopper Walker2d" "1 2 3" 1000000
 #   ACTORS=8 scripts/suite.sh …                     (another actor count; the default is 2)
+#   BIN_DIR=/tmp/build scripts/suite.sh …            (binaries from another folder than target/release)
 #   SET="policy_every=15 task_params.include_cfrc_ext_in_observation=false" scripts/suite.sh …
 #                                                   (config keys overridden, as `up --set`)
 #   scripts/suite.sh configs/default.toml runs/suite/examples examples/tasks/cheetah_run.toml
@@ -22,10 +23,11 @@ set -euo pipefail
 config=${1:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 out=${2:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-bin="$root/target/release/orchestrator"
+bins=${BIN_DIR:-"$root/target/release"}
+bin="$bins/orchestrator"
 [ -x "$bin" ] || { echo "suite: build first (make build)" >&2; exit 1; }
 # Default: every task of the task table.
-tasks=${3:-$("$root/target/release/actor" tasks --names | tr '\n' ' ')}
+tasks=${3:-$("$bins/actor" tasks --names | tr '\n' ' ')}
 seeds=${4:-"101 102 103 104 105 106 107 108 109 110"}
 steps=${5:-1000000}
 csv=${6:-"$out/results.csv"}

@@ -246,7 +246,7 @@ fn describe(spec: &TaskSpec, env: &Env) -> serde_json::Value {
         "act_dim": env.act_dim(),
         "action_low": low,
         "action_high": high,
-        "frame_skip": spec.frame_skip,
+        "frame_skip": env.frame_skip(),
         "dt": env.dt(),
         "max_episode_len": spec.max_episode_len(),
         "params": params,
@@ -295,17 +295,17 @@ fn describe_text(spec: &TaskSpec, env: &Env, d: &serde_json::Value) -> String {
         .collect();
     let none = |s: String| if s.is_empty() { "none".to_string() } else { s };
     format!(
-        "{} ({}), model {}\n  observation {}: {}\n  action {}: {}\n  frame_skip {}  dt {}  \
+        "{} ({}), {}\n  observation {}: {}\n  action {}: {}\n  frame_skip {}  dt {}  \
          limit {}\n  reward: {}\n  health: {} (terminates when unhealthy: {})\n  reset: {}\n  \
          task_params: {}\n",
         spec.gym_id(),
         spec.origin.label(),
-        spec.model,
+        spec.model_label(env.params()),
         env.obs_dim(),
         parts.join(", "),
         env.act_dim(),
         bounds.join(" "),
-        spec.frame_skip,
+        env.frame_skip(),
         env.dt(),
         spec.max_episode_len(),
         rewards.join(", "),
@@ -336,7 +336,7 @@ fn summary_line(spec: &TaskSpec, env: &Env) -> String {
         spec.gym_id(),
         env.obs_dim(),
         env.act_dim(),
-        spec.frame_skip,
+        env.frame_skip(),
         env.dt(),
         spec.max_episode_len(),
         params.join(", ")
@@ -414,7 +414,7 @@ fn bench(args: &BenchArgs) -> Result<(), Failure> {
     let mut resets = Vec::new();
     let mut env_best = f64::INFINITY;
     let mut bare_best = f64::INFINITY;
-    let frame_skip = env.spec().frame_skip;
+    let frame_skip = env.frame_skip();
     for _round in 0..3 {
         resets.clear();
         let start = Instant::now();

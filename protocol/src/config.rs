@@ -38,13 +38,15 @@ pub enum RewardNormReset {
     Termination,
 }
 
-/// One task parameter's value: a weight or scale, a switch, or a `[low, high]` range.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// One task parameter's value: a weight or scale, a switch, a `[low, high]` range, or a text
+/// (a model file's path, a body's name).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum ParamValue {
     Bool(bool),
     Number(f64),
     Range(f64, f64),
+    Text(String),
 }
 
 impl ParamValue {
@@ -54,6 +56,7 @@ impl ParamValue {
             ParamValue::Bool(_) => "true or false",
             ParamValue::Number(_) => "a number",
             ParamValue::Range(..) => "a range [low, high]",
+            ParamValue::Text(_) => "a string",
         }
     }
 }
@@ -64,6 +67,7 @@ impl std::fmt::Display for ParamValue {
             ParamValue::Bool(b) => write!(f, "{b}"),
             ParamValue::Number(x) => write!(f, "{x}"),
             ParamValue::Range(lo, hi) => write!(f, "[{lo}, {hi}]"),
+            ParamValue::Text(t) => write!(f, "{t:?}"),
         }
     }
 }
@@ -74,7 +78,10 @@ impl<'de> Deserialize<'de> for ParamValue {
         impl<'de> serde::de::Visitor<'de> for Visitor {
             type Value = ParamValue;
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a number, true/false, or a range [low, high]")
+                f.write_str("a number, true/false, a range [low, high] or a string")
+            }
+            fn visit_str<E>(self, t: &str) -> Result<ParamValue, E> {
+                Ok(ParamValue::Text(t.to_string()))
             }
             fn visit_bool<E>(self, b: bool) -> Result<ParamValue, E> {
                 Ok(ParamValue::Bool(b))
@@ -115,7 +122,7 @@ pub struct TaskParams(pub BTreeMap<String, ParamValue>);
 
 impl TaskParams {
     pub fn get(&self, name: &str) -> Option<ParamValue> {
-        self.0.get(name).copied()
+        self.0.get(name).cloned()
     }
 
     pub fn set(&mut self, name: &str, value: ParamValue) {

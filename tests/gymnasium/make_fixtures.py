@@ -10,6 +10,7 @@ terminated or truncated.
 import json
 import pathlib
 import sys
+import tempfile
 
 import gymnasium as gym
 import mujoco
@@ -47,9 +48,9 @@ def zero_reset(env):
     env.reset_model = reset_model
 
 
-def gymnasium_facts(task_id):
-    """The task as Gymnasium defines it, with its own time limit."""
-    env = gym.make(task_id)
+def gymnasium_facts(task_id, kwargs):
+    """The task as Gymnasium defines it (with `kwargs`), with its own time limit."""
+    env = gym.make(task_id, **kwargs)
     u = env.unwrapped
     facts = {
         "obs_dim": int(env.observation_space.shape[0]),
@@ -65,9 +66,10 @@ def gymnasium_facts(task_id):
     return facts
 
 
-def record(task_id, limit, seed):
+def record(task_id, limit, seed, extra=None):
     kwargs = {} if task_id in NO_NOISE_SCALE else {"reset_noise_scale": 0.0}
-    facts = gymnasium_facts(task_id)
+    kwargs.update(extra or {})
+    facts = gymnasium_facts(task_id, extra or {})
     env = gym.make(task_id, max_episode_steps=limit, **kwargs)
     if task_id in NO_NOISE_SCALE:
         zero_reset(env.unwrapped)
@@ -106,6 +108,51 @@ def record(task_id, limit, seed):
     }, counts
 
 
+# Gymnasium's constructor keywords on models that differ from the default (written beside the
+# fixtures from the wheel's own files): (fixture, task, model file or None, edit, keywords).
+KEYWORDS = [
+    ("Hopper-v5-keywords", "Hopper-v5", "hopper.xml",
+     ('name="torso_geom" size="0.05 ', 'name="torso_geom" size="0.08 '),
+     {"frame_skip": 5, "exclude_current_positions_from_observation": False}),
+    ("Ant-v5-keywords", "Ant-v5", "ant.xml",
+     ('name="torso_geom" pos="0 0 0" size="0.25"', 'name="torso_geom" pos="0 0 0" size="0.32"'),
+     {"frame_skip": 4, "main_body": "front_left_leg",
+      "exclude_current_positions_from_observation": False,
+      "include_cfrc_ext_in_observation": False}),
+    ("Swimmer-v5-keywords", "Swimmer-v5", None, None,
+     {"frame_skip": 3, "exclude_current_positions_from_observation": False}),
+    ("Humanoid-v5-keywords", "Humanoid-v5", None, None,
+     {"frame_skip": 3, "exclude_current_positions_from_observation": False}),
+]
+
+
+def record_keywords(out_dir, first_seed):
+    """Fixtures of gym.make(task, xml_file=..., **keywords). The changed model is made from the
+    wheel's own file by one text edit, which the fixture stores (`model_edit`) so that the
+    replay makes the same file from our copy of the assets; nothing of Gymnasium's is committed."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    assets = pathlib.Path(gym.__file__).parent / "envs" / "mujoco" / "assets"
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (name, task_id, xml, edit, keywords) in enumerate(KEYWORDS):
+            kwargs = dict(keywords)
+            fixture_extra = {"kwargs": dict(keywords)}
+            if xml is not None:
+                text = (assets / xml).read_text()
+                assert edit[0] in text, (xml, edit[0])
+                changed = pathlib.Path(tmp) / xml.replace(".xml", "_changed.xml")
+                changed.write_text(text.replace(edit[0], edit[1], 1))
+                kwargs["xml_file"] = str(changed)
+                fixture_extra["model_edit"] = {"file": xml, "from": edit[0], "to": edit[1]}
+            fixture, counts = record(task_id, LIMITS.get(task_id, DEFAULT_LIMIT),
+                                     seed=first_seed + i, extra=kwargs)
+            fixture.update(fixture_extra)
+            path = out_dir / f"{name}.json"
+            path.write_text(json.dumps(fixture, separators=(",", ":")) + "\n")
+            print(f"{name}: {STEPS} steps, {counts['terminated']} terminations, "
+                  f"{counts['truncated']} truncations -> {path}")
+
+
 def main(out_dir, names):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -116,6 +163,7 @@ def main(out_dir, names):
         path.write_text(json.dumps(fixture, separators=(",", ":")) + "\n")
         print(f"{task_id}: {STEPS} steps, {counts['terminated']} terminations, "
               f"{counts['truncated']} truncations ({counts['both']} both) -> {path}")
+    record_keywords(out_dir / "keywords", 2000)
 
 
 if __name__ == "__main__":

@@ -607,7 +607,14 @@ pub fn write_hopper_task_file(dir: &Path) -> PathBuf {
         .expect("built-in")
         .replace("name = \"Hopper\"", "name = \"MyHopper\"")
         .replace("gym_id = \"Hopper-v5\"\n", "")
-        .replace("model = \"hopper.xml\"", "model = \"models/hopper.xml\"");
+        .replace(
+            "xml_file = \"hopper.xml\"",
+            "xml_file = \"models/hopper.xml\"",
+        );
+    assert!(
+        text.contains("models/hopper.xml"),
+        "Hopper's task file changed"
+    );
     let file = dir.join("my_hopper.toml");
     std::fs::write(&file, text).expect("task file");
     file

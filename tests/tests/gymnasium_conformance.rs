@@ -167,7 +167,7 @@ fn every_task_has_gymnasiums_dimensions_and_time_limit() {
             "{name} dt {}",
             env.dt()
         );
-        assert_eq!(spec.frame_skip, facts.frame_skip, "{name} frame_skip");
+        assert_eq!(env.frame_skip(), facts.frame_skip, "{name} frame_skip");
         assert_eq!(
             env.max_episode_len(),
             facts.max_episode_steps,
@@ -215,5 +215,69 @@ fn actor_step_binary_reproduces_traces() {
             .collect();
         let dev = max_deviation(&fixture.task, &fixture.transcript, &got);
         assert!(dev <= TOLERANCE, "{}: deviation {dev:e}", fixture.task);
+    }
+}
+
+/// Gymnasium's constructor keywords on the built-ins, as `gym.make` takes them: `xml_file` (a
+/// model that differs from the default), `frame_skip`, `main_body`,
+/// `exclude_current_positions_from_observation`, against traces Gymnasium recorded with them.
+#[test]
+fn gymnasium_keywords_work_on_the_built_ins_as_in_gymnasium() {
+    use protocol::config::ParamValue;
+    let dir = integration_tests::repo_root().join("tests/fixtures/gymnasium/keywords");
+    let mut paths: Vec<_> = std::fs::read_dir(&dir)
+        .expect("tests/fixtures/gymnasium/keywords (make fixtures)")
+        .map(|e| e.expect("entry").path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    paths.sort();
+    assert!(paths.len() >= 4, "{paths:?}");
+    let tmp = integration_tests::TempDir::new("gymnasium-keywords");
+    for path in paths {
+        let fixture = load_fixture(&path);
+        let raw: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+        let mut params = TaskParams::default();
+        for (k, v) in raw["kwargs"].as_object().expect("kwargs") {
+            let value = match v {
+                serde_json::Value::Bool(b) => ParamValue::Bool(*b),
+                serde_json::Value::Number(n) => ParamValue::Number(n.as_f64().expect("f64")),
+                serde_json::Value::String(s) => ParamValue::Text(s.clone()),
+                other => panic!("{}: kwarg {k} = {other}", path.display()),
+            };
+            params.set(k, value);
+        }
+        // The changed model, made from our copy of Gymnasium's file by the recorded edit.
+        if let Some(edit) = raw.get("model_edit") {
+            let file = edit["file"].as_str().expect("file");
+            let (from, to) = (
+                edit["from"].as_str().expect("from"),
+                edit["to"].as_str().expect("to"),
+            );
+            let text = std::fs::read_to_string(actor::task::assets_dir(None).join(file))
+                .expect("Gymnasium's model (scripts/setup.sh)");
+            assert!(text.contains(from), "{file} has no {from}");
+            let changed = tmp.path().join(file.replace(".xml", "_changed.xml"));
+            std::fs::write(&changed, text.replacen(from, to, 1)).expect("write");
+            params.set("xml_file", ParamValue::Text(changed.display().to_string()));
+        }
+        let name = path
+            .file_stem()
+            .expect("stem")
+            .to_string_lossy()
+            .into_owned();
+        let got = replay_with(&fixture, params.clone());
+        let deviation = max_deviation(&name, &fixture.transcript, &got);
+        println!("{name}: max deviation {deviation:e}");
+        assert!(deviation <= TOLERANCE, "{name}: deviation {deviation:e}");
+        let options = EnvOptions {
+            params,
+            ..EnvOptions::default()
+        };
+        let env = Env::new(find_task(&fixture.task).expect("task"), &options).expect("env");
+        let facts = &fixture.gymnasium_facts;
+        assert_eq!(env.obs_dim(), facts.obs_dim, "{name} obs");
+        assert_eq!(env.frame_skip(), facts.frame_skip, "{name} frame_skip");
+        assert!((env.dt() - facts.dt).abs() < 1e-12, "{name} dt");
     }
 }

@@ -232,7 +232,9 @@ fn parameters_override_and_unknown_ones_are_refused() {
         ("terminate_when_unhealthy", Number(1.0)),
         ("healthy_reward", Bool(true)),
     ] {
-        let err = spec.resolve_params(&one(name, bad)).expect_err(name);
+        let err = spec
+            .resolve_params(&one(name, bad.clone()))
+            .expect_err(name);
         assert!(matches!(err, EnvError::Param(_)), "{name} = {bad}");
         assert!(err.to_string().contains(name), "{err}");
     }
@@ -480,7 +482,10 @@ fn task_file_mistakes_are_errors_that_say_what_exists() {
     let cases = [
         // (change, words the error must hold)
         (
-            text.replace("frame_skip = 4", "frame_skip = 4\nframe_skp = 1"),
+            text.replace(
+                "max_episode_steps = 1000",
+                "max_episode_steps = 1000\nframe_skp = 1",
+            ),
             vec!["unknown field `frame_skp`", "max_episode_steps"],
         ),
         (
@@ -508,7 +513,7 @@ fn task_file_mistakes_are_errors_that_say_what_exists() {
         ),
         (
             text.replace("models/hopper.xml", "models/hoper.xml"),
-            vec!["model = \"models/hoper.xml\"", "no file"],
+            vec!["xml_file = \"models/hoper.xml\"", "no file"],
         ),
         (
             text.replace("start = 1", "start = 99"),
@@ -541,4 +546,59 @@ fn task_file_mistakes_are_errors_that_say_what_exists() {
         err.contains("MuJoCo refuses") && err.contains("XML"),
         "{err}"
     );
+}
+
+/// Gymnasium's keywords as task parameters are checked as Gymnasium's constructor would fail:
+/// a frame_skip that is no whole number ≥ 1, an xml_file that does not exist, a main_body the
+/// model lacks; each an error naming it.
+#[test]
+fn gymnasium_keywords_are_checked() {
+    let env = |task: &str, name: &str, value: ParamValue| {
+        let options = EnvOptions {
+            params: one(name, value),
+            ..EnvOptions::default()
+        };
+        Env::new(find_task(task).expect("task"), &options).map(|_| ())
+    };
+    for bad in [0.0, 2.5, -1.0] {
+        let err = env("Hopper", "frame_skip", ParamValue::Number(bad)).expect_err("frame_skip");
+        assert!(err.to_string().contains("frame_skip"), "{err}");
+    }
+    let err = env(
+        "Hopper",
+        "xml_file",
+        ParamValue::Text("/no/such/hopper.xml".into()),
+    )
+    .expect_err("xml_file");
+    assert!(err.to_string().contains("/no/such/hopper.xml"), "{err}");
+    let err = env("Ant", "main_body", ParamValue::Text("thorax".into())).expect_err("main_body");
+    assert!(
+        err.to_string().contains("no body named 'thorax'") && err.to_string().contains("torso"),
+        "{err}"
+    );
+    let err = env(
+        "Hopper",
+        "exclude_current_positions_from_observation",
+        ParamValue::Number(1.0),
+    )
+    .expect_err("a switch");
+    assert!(matches!(err, EnvError::Param(_)), "{err}");
+    // Positions back in: Hopper's x, Ant's x and y.
+    for (task, more) in [
+        ("Hopper", 1),
+        ("Ant", 2),
+        ("Swimmer", 2),
+        ("HalfCheetah", 1),
+    ] {
+        let base = Env::new(find_task(task).expect("task"), &EnvOptions::default()).expect("env");
+        let options = EnvOptions {
+            params: one(
+                "exclude_current_positions_from_observation",
+                ParamValue::Bool(false),
+            ),
+            ..EnvOptions::default()
+        };
+        let with = Env::new(find_task(task).expect("task"), &options).expect("env");
+        assert_eq!(with.obs_dim(), base.obs_dim() + more, "{task}");
+    }
 }

@@ -7,7 +7,7 @@ use std::path::{Component, Path, PathBuf};
 
 use protocol::task_bundle::{BundleFile, TaskManifest, bundle_hash, sha256_hex};
 
-use super::{EnvError, Origin, TaskSpec, assets_dir};
+use super::{EnvError, Origin, TaskParams, TaskSpec, assets_dir};
 
 /// A task's files on disk and its manifest.
 #[derive(Debug, Clone)]
@@ -19,8 +19,14 @@ pub struct Bundle {
 
 /// Collects `spec`'s bundle: a task file and its model files under their common folder, or a
 /// built-in's embedded file and its model files in the assets folder.
-pub fn collect(spec: &TaskSpec, assets: Option<&Path>) -> Result<Bundle, EnvError> {
-    let model = spec.model_path(&assets_dir(assets));
+/// `overrides`: the run's task parameters (a built-in's `xml_file` names its model).
+pub fn collect(
+    spec: &TaskSpec,
+    overrides: &TaskParams,
+    assets: Option<&Path>,
+) -> Result<Bundle, EnvError> {
+    let params = spec.resolve_params(overrides)?;
+    let model = spec.model_path(&assets_dir(assets), &params)?;
     let model_files = model_files(&model).map_err(|message| EnvError::TaskFile {
         file: spec.origin.label(),
         message,

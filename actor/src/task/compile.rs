@@ -317,6 +317,14 @@ impl Resolver<'_> {
         }
     }
 
+    /// A switch parameter's value.
+    fn on(&self, name: &str) -> Result<bool, String> {
+        match self.value(name)? {
+            ParamValue::Bool(b) => Ok(b),
+            other => Err(format!("{name} = {other} is not true/false")),
+        }
+    }
+
     fn kind(&self, obj: MjtObjBase) -> Kind {
         let m = self.model.ffi();
         let (word, plural, count) = match obj {
@@ -449,14 +457,21 @@ impl Resolver<'_> {
             ObsPart::Qpos {
                 joints,
                 start,
+                start_when,
                 end,
                 apply,
                 ..
-            } => array(
-                Array::Qpos,
-                self.select(joints.as_deref(), (*start, *end), nq, &qpos_of)?,
-                *apply,
-            ),
+            } => {
+                let start = match start_when {
+                    Some(switch) if !self.on(switch)? => start.map(|_| 0),
+                    _ => *start,
+                };
+                array(
+                    Array::Qpos,
+                    self.select(joints.as_deref(), (start, *end), nq, &qpos_of)?,
+                    *apply,
+                )
+            }
             ObsPart::Qvel {
                 joints, start, end, ..
             }
@@ -558,6 +573,11 @@ impl Resolver<'_> {
             }
         } else if let Some(b) = &p.body {
             Pt::Body(self.id(MjtObjBase::mjOBJ_BODY, b)?)
+        } else if let Some(name) = &p.body_param {
+            match self.value(name)? {
+                ParamValue::Text(b) => Pt::Body(self.id(MjtObjBase::mjOBJ_BODY, &b)?),
+                other => return Err(format!("{name} = {other} must name a body")),
+            }
         } else if let Some(s) = &p.site {
             Pt::Site(self.id(MjtObjBase::mjOBJ_SITE, s)?)
         } else {

@@ -177,6 +177,7 @@ pub struct Env {
     befores: Vec<f64>,
     /// The last action of this episode, for action-rate penalties.
     prev_action: Option<Vec<f64>>,
+    frame_skip: usize,
     dt: f64,
     nv: usize,
     action_low: Vec<f64>,
@@ -201,14 +202,15 @@ impl Env {
         if max_episode_len == 0 {
             return Err(EnvError::EpisodeLen);
         }
-        let model = load_model(&spec, options.assets.as_deref())?;
+        let frame_skip = spec.frame_skip(&params)?;
+        let model = load_model(&spec, &params, options.assets.as_deref())?;
         let task = Resolver {
             spec: &spec,
             model: &model,
             params: &params,
         }
         .compile()?;
-        let dt = model.opt().timestep * spec.frame_skip as f64;
+        let dt = model.opt().timestep * frame_skip as f64;
         let (action_low, action_high) = model
             .actuator_ctrlrange()
             .iter()
@@ -231,6 +233,7 @@ impl Env {
             data,
             task,
             prev_action: None,
+            frame_skip,
             dt,
             nv,
             action_low,
@@ -269,6 +272,11 @@ impl Env {
     /// The action bounds (the actuators' ctrlrange), as Gymnasium's action_space.
     pub fn action_bounds(&self) -> (&[f64], &[f64]) {
         (&self.action_low, &self.action_high)
+    }
+
+    /// Physics steps per step (the task's, or its frame_skip parameter's).
+    pub fn frame_skip(&self) -> usize {
+        self.frame_skip
     }
 
     /// Seconds of simulated time per step: timestep × frame_skip.
@@ -481,7 +489,7 @@ impl Env {
         self.data.ctrl_mut().copy_from_slice(action);
         match self.spec.step {
             spec::Stepping::Gymnasium => {
-                for _ in 0..self.spec.frame_skip {
+                for _ in 0..self.frame_skip {
                     self.data.step();
                 }
             }
@@ -489,7 +497,7 @@ impl Env {
             // half of a step.
             spec::Stepping::DmControl => {
                 self.data.step2();
-                for _ in 1..self.spec.frame_skip {
+                for _ in 1..self.frame_skip {
                     self.data.step();
                 }
                 self.data.step1();
@@ -826,16 +834,24 @@ impl Env {
 }
 
 /// MuJoCo's model of `spec`: a built-in's from the assets folder, a task file's beside it.
-fn load_model(spec: &TaskSpec, assets: Option<&Path>) -> Result<MjModel, EnvError> {
-    let path = spec.model_path(&assets_dir(assets));
+fn load_model(
+    spec: &TaskSpec,
+    params: &TaskParams,
+    assets: Option<&Path>,
+) -> Result<MjModel, EnvError> {
+    let path = spec.model_path(&assets_dir(assets), params)?;
+    let named = spec.model_label(params);
     if !path.is_file() {
         return Err(match &spec.origin {
+            // A model of one's own given to a built-in (Gymnasium's xml_file): the user's path.
+            Origin::Builtin if !model_is_default(spec, params) => {
+                EnvError::Param(format!("{named}: no file {}", path.display()))
+            }
             Origin::Builtin => EnvError::MissingModel { path },
             Origin::File(_) => EnvError::TaskFile {
                 file: spec.origin.label(),
                 message: format!(
-                    "model = \"{}\": no file {} (a model path is relative to the task file)",
-                    spec.model,
+                    "{named}: no file {} (a model path is relative to the task file)",
                     path.display()
                 ),
             },
@@ -849,11 +865,20 @@ fn load_model(spec: &TaskSpec, assets: Option<&Path>) -> Result<MjModel, EnvErro
         Origin::File(_) => EnvError::TaskFile {
             file: spec.origin.label(),
             message: format!(
-                "model = \"{}\": MuJoCo refuses {}: {}",
-                spec.model,
+                "{named}: MuJoCo refuses {}: {}",
                 path.display(),
                 e.to_string().trim_end()
             ),
         },
     })
+}
+
+/// Whether the model file is the task's own (not one a parameter override names).
+fn model_is_default(spec: &TaskSpec, params: &TaskParams) -> bool {
+    match &spec.model {
+        spec::ModelRef::Path(_) => true,
+        spec::ModelRef::Param { param } => {
+            spec.param(param).map(|p| p.default.clone()) == params.get(param)
+        }
+    }
 }

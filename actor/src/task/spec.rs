@@ -22,9 +22,11 @@ pub struct TaskSpec {
     /// The Gymnasium id this task equals, e.g. `Hopper-v5`; absent for a task of one's own.
     #[serde(default)]
     pub gym_id: Option<String>,
-    /// The MJCF file, relative to the task file (a built-in's: in the assets folder).
-    pub model: String,
-    pub frame_skip: usize,
+    /// The MJCF file, relative to the task file (a built-in's: in the assets folder), or
+    /// `{ param = "xml_file" }`: a text parameter holding it (Gymnasium's `xml_file`).
+    pub model: ModelRef,
+    /// Physics steps per step: a count, or a number parameter's name (Gymnasium's `frame_skip`).
+    pub frame_skip: Value,
     /// How a step advances the physics and when the state's derived quantities are read.
     #[serde(default)]
     pub step: Stepping,
@@ -48,6 +50,14 @@ pub struct TaskSpec {
     /// The file's text, as hashed and copied into a run dir; not a key of the file.
     #[serde(skip)]
     pub text: String,
+}
+
+/// The model file: a path, or the text parameter that holds one.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum ModelRef {
+    Path(String),
+    Param { param: String },
 }
 
 /// How one step runs `frame_skip` physics steps.
@@ -124,6 +134,8 @@ pub struct Point {
     pub joint: Option<String>,
     pub body: Option<String>,
     pub site: Option<String>,
+    /// A text parameter naming the body (Gymnasium's `main_body`).
+    pub body_param: Option<String>,
     #[serde(default)]
     pub com: bool,
     pub axis: Option<Axis>,
@@ -141,10 +153,13 @@ pub enum Apply {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ObsPart {
-    /// `qpos`, of the named joints or `start..end`, optionally through `apply` and `clip`.
+    /// `qpos`, of the named joints or `start..end`, optionally through `apply` and `clip`;
+    /// with `start_when`, `start` applies only while that switch is on (else 0: Gymnasium's
+    /// `exclude_current_positions_from_observation`).
     Qpos {
         joints: Option<Vec<String>>,
         start: Option<usize>,
+        start_when: Option<String>,
         end: Option<usize>,
         apply: Option<Apply>,
         clip: Option<Bound>,
@@ -669,6 +684,8 @@ pub enum Rule {
     Ordered,
     /// true or false.
     Switch,
+    /// A non-empty string (a model file, a body's name).
+    Text,
 }
 
 /// A parameter a task exposes, with its default.
@@ -683,14 +700,15 @@ impl Param {
     /// `value` if this parameter accepts it, else why not.
     pub fn check(&self, value: ParamValue) -> Result<ParamValue, String> {
         let name = &self.name;
-        let ok = match (self.rule, value) {
-            (Rule::Number { min, max }, ParamValue::Number(x)) => {
+        let ok = match (self.rule, &value) {
+            (Rule::Number { min, max }, &ParamValue::Number(x)) => {
                 x.is_finite() && min.is_none_or(|m| x >= m) && max.is_none_or(|m| x <= m)
             }
-            (Rule::Ordered, ParamValue::Range(lo, hi)) => {
+            (Rule::Ordered, &ParamValue::Range(lo, hi)) => {
                 lo.partial_cmp(&hi) == Some(std::cmp::Ordering::Less)
             }
             (Rule::Switch, ParamValue::Bool(_)) => true,
+            (Rule::Text, ParamValue::Text(t)) => !t.trim().is_empty(),
             _ => {
                 return Err(format!(
                     "{name} = {value} must be {}, e.g. {}",
@@ -713,6 +731,7 @@ impl Param {
                 format!("{name} = {value} must have low < high (±inf allowed, NaN not)")
             }
             Rule::Switch => unreachable!("a bool is always a valid switch"),
+            Rule::Text => format!("{name} = {value} must not be empty"),
         })
     }
 }
@@ -756,6 +775,7 @@ impl<'de> Deserialize<'de> for Params {
                         ),
                         Decl::Plain(v @ ParamValue::Range(..)) => (v, Rule::Ordered),
                         Decl::Plain(v @ ParamValue::Bool(_)) => (v, Rule::Switch),
+                        Decl::Plain(v @ ParamValue::Text(_)) => (v, Rule::Text),
                         Decl::Bounded(b) => (
                             ParamValue::Number(b.default),
                             Rule::Number {
@@ -769,7 +789,7 @@ impl<'de> Deserialize<'de> for Params {
                         default,
                         rule,
                     };
-                    param.check(default).map_err(|why| {
+                    param.check(param.default.clone()).map_err(|why| {
                         de::Error::custom(format!("the default of parameter {why}"))
                     })?;
                     params.push(param);
@@ -891,14 +911,56 @@ impl TaskSpec {
         self.max_episode_steps
     }
 
-    /// The MJCF file: beside the task file, or in `assets` for a built-in.
-    pub fn model_path(&self, assets: &Path) -> PathBuf {
-        match &self.origin {
-            Origin::Builtin => assets.join(&self.model),
+    /// The MJCF file as `params` (resolved, [`TaskSpec::resolve_params`]) name it: beside the
+    /// task file, or in `assets` for a built-in; an absolute path as it is.
+    pub fn model_path(&self, assets: &Path, params: &TaskParams) -> Result<PathBuf, EnvError> {
+        let model = match &self.model {
+            ModelRef::Path(p) => p.clone(),
+            ModelRef::Param { param } => match params.get(param) {
+                Some(ParamValue::Text(t)) => t,
+                _ => {
+                    return Err(EnvError::Param(format!(
+                        "{param} (the model file) must be a string"
+                    )));
+                }
+            },
+        };
+        let base = match &self.origin {
+            Origin::Builtin => assets.to_path_buf(),
             Origin::File(file) => file
                 .parent()
                 .unwrap_or_else(|| Path::new("."))
-                .join(&self.model),
+                .to_path_buf(),
+        };
+        Ok(base.join(model))
+    }
+
+    /// The model file as the task file writes it, for messages.
+    pub fn model_label(&self, params: &TaskParams) -> String {
+        match &self.model {
+            ModelRef::Path(p) => format!("model = \"{p}\""),
+            ModelRef::Param { param } => format!(
+                "{param} = {}",
+                params.get(param).map_or("?".into(), |v| v.to_string())
+            ),
+        }
+    }
+
+    /// Physics steps per step, as `params` set it.
+    pub fn frame_skip(&self, params: &TaskParams) -> Result<usize, EnvError> {
+        let n = match &self.frame_skip {
+            Value::Number(x) => *x,
+            Value::Param(name) => match params.get(name) {
+                Some(ParamValue::Number(x)) => x,
+                _ => return Err(EnvError::Param(format!("{name} must be a number"))),
+            },
+        };
+        if n >= 1.0 && n.fract() == 0.0 && n <= 1e6 {
+            Ok(n as usize)
+        } else {
+            Err(EnvError::Param(format!(
+                "frame_skip = {n} must be a whole number ≥ 1"
+            )))
         }
     }
 
@@ -941,7 +1003,7 @@ impl TaskSpec {
         }
         let mut resolved = TaskParams::default();
         for p in &self.params.0 {
-            let value = overrides.get(&p.name).unwrap_or(p.default);
+            let value = overrides.get(&p.name).unwrap_or_else(|| p.default.clone());
             resolved.set(&p.name, p.check(value).map_err(EnvError::Param)?);
         }
         Ok(resolved)
@@ -950,8 +1012,10 @@ impl TaskSpec {
     /// What can be checked without the model: every parameter a part, term or rule names exists
     /// and is of the kind it is used as; names are unique; each point names one thing.
     fn check(&self) -> Result<(), String> {
-        if self.frame_skip == 0 {
-            return Err("frame_skip must be ≥ 1".into());
+        if let Value::Number(n) = self.frame_skip
+            && !(n >= 1.0 && n.fract() == 0.0)
+        {
+            return Err(format!("frame_skip = {n} must be a whole number ≥ 1"));
         }
         if self.max_episode_steps == 0 {
             return Err("max_episode_steps must be ≥ 1".into());
@@ -1007,12 +1071,14 @@ impl TaskSpec {
             let given = [
                 point.joint.is_some(),
                 point.body.is_some(),
+                point.body_param.is_some(),
                 point.site.is_some(),
                 point.com,
             ];
             if given.iter().filter(|&&g| g).count() != 1 {
                 return Err(format!(
-                    "{place}: a point names exactly one of joint, body, site or com = true"
+                    "{place}: a point names exactly one of joint, body, body_param, site or \
+                     com = true"
                 ));
             }
         }
@@ -1038,6 +1104,7 @@ impl References {
         const NUMBER: ParamValue = ParamValue::Number(0.0);
         const RANGE: ParamValue = ParamValue::Range(0.0, 1.0);
         const SWITCH: ParamValue = ParamValue::Bool(true);
+        let text = || ParamValue::Text(String::new());
         let mut refs = Vec::new();
         let mut push = |place: String, kind: ParamValue, name: Option<&String>| {
             if let Some(name) = name {
@@ -1056,14 +1123,21 @@ impl References {
                 _ => None,
             }
         }
+        if let ModelRef::Param { param } = &spec.model {
+            push("model".into(), text(), Some(param));
+        }
+        push("frame_skip".into(), NUMBER, value(&spec.frame_skip));
         for (i, part) in spec.observation.iter().enumerate() {
             let place = format!("observation[{i}] ({})", part.kind());
-            push(
-                place.clone(),
-                SWITCH,
-                part.when().map(str::to_string).as_ref(),
-            );
+            let when = part.when().map(str::to_string);
+            push(place.clone(), SWITCH, when.as_ref());
+            if let ObsPart::Qpos { start_when, .. } = part {
+                push(place.clone(), SWITCH, start_when.as_ref());
+            }
             push(place, RANGE, bound(part.clip()));
+        }
+        for (place, point) in points(spec) {
+            push(place, text(), point.body_param.as_ref());
         }
         for (i, term) in spec.reward.iter().enumerate() {
             let place = format!("reward[{i}] ({})", term.name());

@@ -114,9 +114,27 @@ fn check_video(config: &PpoConfig) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The run's task built once, as its actors will: the model loads, every name resolves and the
+/// parameters fit, or the error, before anything is written.
+fn probe(
+    config: &PpoConfig,
+    base: Option<&Path>,
+    assets: Option<PathBuf>,
+) -> anyhow::Result<actor::task::Env> {
+    let spec = actor::task::find_task_in(&config.task, base)?;
+    let options = actor::task::EnvOptions {
+        assets,
+        params: config.task_params.clone(),
+        ..Default::default()
+    };
+    Ok(actor::task::Env::new(spec, &options)?)
+}
+
 /// `up --serial`: the whole run in this process.
 pub fn serial(args: &UpArgs) -> Result<(), Failure> {
     let config = resolve_config(args).map_err(usage)?;
+    // The model loads and every name resolves before the run dir is made.
+    probe(&config, None, args.assets.dir.clone()).map_err(usage)?;
     let run_dir = args
         .run_dir
         .clone()
@@ -251,13 +269,7 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
     // A resumed run's task file is its copy, named relative to the run dir.
     let base = resume.then_some(run_dir.as_path());
-    let spec = actor::task::find_task_in(&config.task, base).map_err(usage)?;
-    let options = actor::task::EnvOptions {
-        assets: assets.clone(),
-        params: config.task_params.clone(),
-        ..Default::default()
-    };
-    let probe = actor::task::Env::new(spec, &options).map_err(usage)?;
+    let probe = probe(&config, base, assets.clone()).map_err(usage)?;
     if !resume {
         check_run_dir_free(&run_dir).map_err(usage)?;
     }

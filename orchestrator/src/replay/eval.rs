@@ -114,7 +114,7 @@ impl PolicyRunner {
         };
         let (snapshot, _, info) = policy::export::load_model(&model)?;
         if info.task_hash.is_some() {
-            let now = actor::task::bundle::collect(&spec, assets)?;
+            let now = actor::task::bundle::collect(&spec, &params, assets)?;
             crate::run::task::check_hash(&model, info.task_hash.as_deref(), &spec, now.hash())?;
         }
         let options = EnvOptions {

@@ -19,7 +19,7 @@ pub fn install(
     assets: Option<&Path>,
 ) -> anyhow::Result<String> {
     let spec = actor::task::find_task(&config.task)?;
-    let bundle = bundle::collect(&spec, assets)?;
+    let bundle = bundle::collect(&spec, &config.task_params, assets)?;
     let files = RunDir::new(run_dir);
     bundle
         .write(&files.task(), &files.task_manifest())
