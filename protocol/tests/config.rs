@@ -90,10 +90,18 @@ fn unknown_keys_wrong_types_and_unknown_advantage_calc_are_rejected() {
         ok.reward_norm_reset,
         protocol::config::RewardNormReset::Termination
     );
-    // Task parameter names are the task table's to check (tests/tests/tasks.rs); their values'
-    // kinds are checked here.
-    let msg = invalid(&["task_params.healthy_z_range=\"high\""]);
-    assert!(msg.contains("a number, true/false, or a range"), "{msg}");
+    // Task parameter names, and which kind each takes, are the task's to check
+    // (tests/tests/tasks.rs); a value that is none of the kinds is refused here.
+    let msg = invalid(&["task_params.healthy_z_range={ low = 1 }"]);
+    assert!(
+        msg.contains("a number, true/false, a range [low, high] or a string"),
+        "{msg}"
+    );
+    let text = PpoConfig::load(None, &["task_params.xml_file=\"my.xml\"".into()]).expect("valid");
+    assert_eq!(
+        text.task_params.get("xml_file"),
+        Some(protocol::config::ParamValue::Text("my.xml".into()))
+    );
     let msg = invalid(&["task_params.healthy_z_range=[1, 2, 3]"]);
     assert!(msg.contains("two numbers"), "{msg}");
     assert!(matches!(

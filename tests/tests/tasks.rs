@@ -231,6 +231,9 @@ fn parameters_override_and_unknown_ones_are_refused() {
         ("healthy_z_range", Number(1.0)),
         ("terminate_when_unhealthy", Number(1.0)),
         ("healthy_reward", Bool(true)),
+        ("healthy_z_range", ParamValue::Text("high".into())),
+        ("xml_file", Number(1.0)),
+        ("xml_file", ParamValue::Text(" ".into())),
     ] {
         let err = spec
             .resolve_params(&one(name, bad.clone()))
