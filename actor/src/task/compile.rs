@@ -524,19 +524,18 @@ impl Resolver<'_> {
                 }
             }
             ObsPart::Sensor { sensors, .. } => {
-                let ranges = sensors
-                    .iter()
-                    .map(|n| self.sensor(n))
-                    .collect::<Result<Vec<_>, _>>()?;
-                array(Array::Sensordata, ranges, None)
+                array(Array::Sensordata, self.sensors(sensors)?, None)
             }
             ObsPart::ActuatorForce { actuators, .. } => {
-                let nu = m.nu as usize;
                 let one = |n: &str| self.id(MjtObjBase::mjOBJ_ACTUATOR, n).map(|a| a..a + 1);
-                let r = self.select(actuators.as_deref(), (None, None), nu, &one)?;
+                let r = self.select(actuators.as_deref(), (None, None), m.nu as usize, &one)?;
                 array(Array::ActuatorForce, r, None)
             }
         })
+    }
+
+    fn sensors(&self, names: &[String]) -> Result<Vec<Range<usize>>, String> {
+        names.iter().map(|n| self.sensor(n)).collect()
     }
 
     fn sensor(&self, name: &str) -> Result<Range<usize>, String> {
@@ -666,43 +665,54 @@ impl Resolver<'_> {
                 Term::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?, self.number(weight)?)
             }
             RewardTerm::JointLimit { weight, .. } => {
-                let limited = (0..self.model.ffi().njnt as usize)
-                    .filter(|&j| self.model.jnt_limited()[j])
-                    .filter(|&j| {
-                        matches!(
-                            self.model.jnt_type()[j],
-                            MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE
-                        )
-                    })
-                    .map(|j| {
-                        let [lo, hi] = self.model.jnt_range()[j];
-                        (self.model.jnt_qposadr()[j] as usize, lo, hi)
-                    })
-                    .collect();
-                Term::JointLimit(limited, self.number(weight)?)
+                Term::JointLimit(self.limited_joints(), self.number(weight)?)
             }
             RewardTerm::Shaped {
                 factors, weight, ..
-            } => {
-                let mut out = Vec::new();
-                for f in factors {
-                    let mut sum = Vec::new();
-                    for s in &f.sum {
-                        if let Some(t) = &s.tolerance {
-                            check_tolerance(t)?;
-                        }
-                        sum.push(CShape {
-                            measure: self.measure(&s.measure, &mut before)?,
-                            tolerance: s.tolerance,
-                            scale: s.scale,
-                        });
-                    }
-                    out.push((f.offset, sum));
-                }
-                Term::Shaped(out, self.number(weight)?)
-            }
+            } => Term::Shaped(self.factors(factors, &mut before)?, self.number(weight)?),
             RewardTerm::Constant { value, .. } => Term::Constant(*value),
         })
+    }
+
+    /// (qpos address, low, high) of every limited hinge or slide joint.
+    fn limited_joints(&self) -> Vec<(usize, f64, f64)> {
+        (0..self.model.ffi().njnt as usize)
+            .filter(|&j| self.model.jnt_limited()[j])
+            .filter(|&j| {
+                matches!(
+                    self.model.jnt_type()[j],
+                    MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE
+                )
+            })
+            .map(|j| {
+                let [lo, hi] = self.model.jnt_range()[j];
+                (self.model.jnt_qposadr()[j] as usize, lo, hi)
+            })
+            .collect()
+    }
+
+    /// A shaped term's factors: each (offset, its summands).
+    fn factors(
+        &self,
+        factors: &[Factor],
+        before: &mut dyn FnMut(Scalar) -> usize,
+    ) -> Result<Vec<(f64, Vec<CShape>)>, String> {
+        let mut out = Vec::new();
+        for f in factors {
+            let mut sum = Vec::new();
+            for s in &f.sum {
+                if let Some(t) = &s.tolerance {
+                    check_tolerance(t)?;
+                }
+                sum.push(CShape {
+                    measure: self.measure(&s.measure, before)?,
+                    tolerance: s.tolerance,
+                    scale: s.scale,
+                });
+            }
+            out.push((f.offset, sum));
+        }
+        Ok(out)
     }
 
     fn measure(
