@@ -26,13 +26,15 @@ lint: setup
 bench: build
 	target/release/learner bench
 	target/release/orchestrator bench --config configs/default.toml
-	for t in $$(target/release/actor tasks --names); do \
+	for t in $$(target/release/actor tasks --names) examples/tasks/*.toml; do \
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 
-# Re-records tests/fixtures/gymnasium/ with the real Gymnasium, and tests/fixtures/ppo/ with the
-# numpy reference of one PPO update, each in a throwaway venv.
+# Re-records tests/fixtures/gymnasium/ with the real Gymnasium, tests/fixtures/dm_control/ with
+# dm_control's own suite tasks, and tests/fixtures/ppo/ with the numpy reference of one PPO
+# update, each in a throwaway venv.
 fixtures:
 	tests/gymnasium/make_fixtures.sh
+	tests/dm_control/make_fixtures.sh
 	tests/reference/make_fixture.sh
 
 clean:

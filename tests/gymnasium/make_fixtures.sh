@@ -3,7 +3,7 @@
 # installed into a throwaway venv (deleted afterwards).
 set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-# Every task of the task table (actor/src/task/specs.rs), as the actor lists them.
+# Every built-in task (actor/tasks/*.toml), as the actor lists them.
 mapfile -t tasks < <(cd "$here/../.." && cargo run --quiet -p actor -- tasks --names)
 [ "${#tasks[@]}" -gt 0 ] || { echo "make_fixtures: actor tasks --names listed no task" >&2; exit 1; }
 venv=$(mktemp -d)
