@@ -13,12 +13,16 @@ import sys
 import numpy as np
 from dm_control import suite
 
-# (file, domain, task, observation keys in our order, how far to kick the root's x velocity)
+# (file, domain, task, observation keys in our order or None when ours differs, how far to kick
+# the root's x velocity)
 TASKS = [
     ("cheetah_run.json", "cheetah", "run", ["position", "velocity"], 25.0),
+    ("walker_walk.json", "walker", "walk", None, 4.0),
 ]
 STEPS = 400
 KICK_EVERY = 40
+# The root's x velocity in qvel (walker's first root joint is rootz).
+ROOT_X = {"cheetah": 0, "walker": 1}
 
 
 def record(domain, task, keys, kick, seed):
@@ -34,12 +38,12 @@ def record(domain, task, keys, kick, seed):
     steps = []
     for t in range(STEPS):
         if t > 0 and t % KICK_EVERY == 0:
-            physics.data.qvel[0] = rng.uniform(-kick, kick)
+            physics.data.qvel[ROOT_X[domain]] = rng.uniform(-kick, kick)
             physics.forward()
         qpos, qvel = physics.data.qpos.copy(), physics.data.qvel.copy()
         action = rng.uniform(spec.minimum, spec.maximum)
         ts = env.step(action)
-        obs = np.concatenate([np.ravel(ts.observation[k]) for k in keys])
+        obs = np.concatenate([np.ravel(ts.observation[k]) for k in keys]) if keys else np.zeros(0)
         steps.append({
             "qpos": qpos.tolist(),
             "qvel": qvel.tolist(),

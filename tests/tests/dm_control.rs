@@ -38,13 +38,16 @@ fn replay(task_file: &str, fixture: &str) -> (f64, f64, (f64, f64)) {
         reward_dev = reward_dev.max((step.reward - s.reward).abs());
         let (_, term) = &env.reward_info()[0];
         assert_eq!(*term, step.reward, "one term: the reward is it");
-        assert_eq!(
-            env.obs().len(),
-            s.obs.len(),
-            "{task_file}: observation size"
-        );
-        for (a, b) in env.obs().iter().zip(&s.obs) {
-            obs_dev = obs_dev.max((a - b).abs());
+        // A fixture without observations: the task file observes otherwise than dm_control.
+        if !s.obs.is_empty() {
+            assert_eq!(
+                env.obs().len(),
+                s.obs.len(),
+                "{task_file}: observation size"
+            );
+            for (a, b) in env.obs().iter().zip(&s.obs) {
+                obs_dev = obs_dev.max((a - b).abs());
+            }
         }
         seen = (seen.0.min(s.reward), seen.1.max(s.reward));
     }
@@ -60,4 +63,14 @@ fn cheetah_run_rewards_as_dm_control_does() {
     assert!(obs <= 1e-9, "observation deviates by {obs:e}");
     // The trace crosses the shaped region and both of its flat ends.
     assert!(seen.0 == 0.0 && seen.1 == 1.0, "rewards seen {seen:?}");
+}
+
+/// walker-walk's product of shaped factors (standing height, uprightness, forward speed), over
+/// ten physics steps a step.
+#[test]
+fn walker_walk_rewards_as_dm_control_does() {
+    let (reward, _, seen) = replay("examples/tasks/walker_walk.toml", "walker_walk.json");
+    println!("walker_walk: max reward deviation {reward:e}");
+    assert!(reward <= 1e-9, "reward deviates by {reward:e}");
+    assert!(seen.0 < 0.05 && seen.1 > 0.5, "rewards seen {seen:?}");
 }
