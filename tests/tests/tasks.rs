@@ -605,3 +605,61 @@ fn gymnasium_keywords_are_checked() {
         assert_eq!(with.obs_dim(), base.obs_dim() + more, "{task}");
     }
 }
+
+/// A per-episode command: drawn at each reset in its range from the task's seeded RNG, observed,
+/// and tracked as weight × exp(−(v − command)² / σ).
+#[test]
+fn a_commanded_velocity_is_drawn_observed_and_tracked() {
+    let dir = integration_tests::TempDir::new("task-command");
+    let file = integration_tests::write_hopper_task_file(dir.path());
+    let mut text = std::fs::read_to_string(&file).expect("task");
+    text.push_str(
+        "\n[[command]]\nname = \"vx\"\nrange = [0.5, 1.5]\n\
+         \n[[observation]]\nkind = \"command\"\n\
+         \n[[reward]]\nkind = \"tracking\"\nname = \"track\"\nof = { joint = \"rootx\" }\n\
+         command = \"vx\"\nsigma = 0.25\nweight = 2.0\n",
+    );
+    std::fs::write(&file, &text).expect("write");
+    let spec = find_task(file.to_str().expect("utf8")).expect("a task");
+    let options = |seed| EnvOptions {
+        seed,
+        ..EnvOptions::default()
+    };
+    let mut env = Env::new(spec.clone(), &options(3)).expect("env");
+    let mut commands = Vec::new();
+    for _ in 0..5 {
+        let obs = env.reset().to_vec();
+        let c = env.command()[0];
+        assert!((0.5..1.5).contains(&c), "{c}");
+        assert_eq!(*obs.last().expect("obs"), c, "the command is observed last");
+        commands.push(c);
+        let before = env.mujoco().qpos()[0];
+        env.step(&[0.3, -0.2, 0.1]).expect("step");
+        let v = (env.mujoco().qpos()[0] - before) / env.dt();
+        let (_, track) = env
+            .reward_info()
+            .iter()
+            .find(|(n, _)| n == "track")
+            .expect("the term")
+            .clone();
+        let want = 2.0 * (-((v - c) * (v - c)) / 0.25).exp();
+        assert!((track - want).abs() < 1e-12, "{track} vs {want}");
+    }
+    assert!(commands.windows(2).all(|w| w[0] != w[1]), "{commands:?}");
+    let mut again = Env::new(spec, &options(3)).expect("env");
+    again.reset();
+    assert_eq!(
+        again.command()[0],
+        commands[0],
+        "the seed repeats the command"
+    );
+    // A tracking term of a command that does not exist is refused, naming the commands.
+    std::fs::write(&file, text.replace("command = \"vx\"", "command = \"vy\"")).expect("write");
+    let err = find_task(file.to_str().expect("utf8"))
+        .expect_err("no vy")
+        .to_string();
+    assert!(
+        err.contains("no [[command]] named vy") && err.contains("vx"),
+        "{err}"
+    );
+}

@@ -61,6 +61,7 @@ pub(super) enum Part {
         clip: (f64, f64),
     },
     Quat(usize),
+    Command,
     Position {
         of: Pt,
         minus: Option<Pt>,
@@ -119,6 +120,8 @@ pub(super) enum Term {
     /// (qpos address, low, high) of each limited one-dof joint.
     JointLimit(Vec<(usize, f64, f64)>, f64),
     Shaped(Vec<(f64, Vec<CShape>)>, f64),
+    /// (the velocity's point, its slot, the command's index, sigma, weight)
+    Tracking(Scalar, usize, usize, f64, f64),
     Constant(f64),
 }
 
@@ -135,6 +138,8 @@ pub(super) enum Cond {
         range: (f64, f64),
     },
     Finite,
+    /// A body's `xmat` zz at least this.
+    Upright(usize, f64),
     /// Geom ids that must not touch, and (when given) what they must not touch.
     NoContact(Vec<usize>, Option<Vec<usize>>),
 }
@@ -509,6 +514,7 @@ impl Resolver<'_> {
                 )
             }
             ObsPart::BodyQuat { body, .. } => Part::Quat(self.id(MjtObjBase::mjOBJ_BODY, body)?),
+            ObsPart::Command { .. } => Part::Command,
             ObsPart::Position {
                 of, minus, dims, ..
             } => {
@@ -670,6 +676,22 @@ impl Resolver<'_> {
             RewardTerm::Shaped {
                 factors, weight, ..
             } => Term::Shaped(self.factors(factors, &mut before)?, self.number(weight)?),
+            RewardTerm::Tracking {
+                of,
+                command,
+                sigma,
+                weight,
+                ..
+            } => {
+                let s = self.scalar(of)?;
+                let c = self
+                    .spec
+                    .command
+                    .iter()
+                    .position(|c| c.name == *command)
+                    .ok_or_else(|| format!("no [[command]] named {command}"))?;
+                Term::Tracking(s, before(s), c, *sigma, self.number(weight)?)
+            }
             RewardTerm::Constant { value, .. } => Term::Constant(*value),
         })
     }
@@ -757,6 +779,9 @@ impl Resolver<'_> {
                 range: self.bound(range)?,
             },
             Condition::Finite => Cond::Finite,
+            Condition::Upright { body, min } => {
+                Cond::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?, *min)
+            }
             Condition::NoContact { geoms, with } => Cond::NoContact(
                 self.ids(MjtObjBase::mjOBJ_GEOM, geoms)?,
                 with.as_ref()

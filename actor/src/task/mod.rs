@@ -175,6 +175,8 @@ pub struct Env {
     reward_info: Vec<(String, f64)>,
     /// Values before the step of the points velocities differentiate.
     befores: Vec<f64>,
+    /// The episode's command (`[[command]]`), drawn at each reset.
+    command: Vec<f64>,
     /// The last action of this episode, for action-rate penalties.
     prev_action: Option<Vec<f64>>,
     frame_skip: usize,
@@ -221,6 +223,7 @@ impl Env {
         let total_mass = body_mass.iter().sum();
         let nv = model.ffi().nv as usize;
         let data = MjData::new(Box::new(model));
+        let spec_commands = spec.command.len();
         let mut env = Env {
             reward_info: spec
                 .reward
@@ -232,6 +235,7 @@ impl Env {
             params,
             data,
             task,
+            command: vec![0.0; spec_commands],
             prev_action: None,
             frame_skip,
             dt,
@@ -344,6 +348,7 @@ impl Env {
                 self.reset_step(step, &mut qpos, &mut qvel);
             }
             self.task.reset = steps;
+            self.draw_command();
         }
         self.data.qpos_mut().copy_from_slice(&qpos);
         self.data.qvel_mut().copy_from_slice(&qvel);
@@ -352,6 +357,19 @@ impl Env {
         self.prev_action = None;
         self.write_obs();
         &self.obs
+    }
+
+    /// Draws the episode's command, each number uniform in its range (after the reset steps).
+    fn draw_command(&mut self) {
+        for (c, part) in self.command.iter_mut().zip(&self.spec.command) {
+            let [lo, hi] = part.range;
+            *c = lo + (hi - lo) * self.rng.random::<f64>();
+        }
+    }
+
+    /// The episode's command (`[[command]]` order).
+    pub fn command(&self) -> &[f64] {
+        &self.command
     }
 
     /// Puts the simulation in the state (qpos, qvel), as a reset would leave it (`mj_forward`),
@@ -686,6 +704,11 @@ impl Env {
                 });
                 w * product
             }
+            Term::Tracking(s, slot, c, sigma, w) => {
+                let v = (self.scalar(*s) - self.befores[*slot]) / self.dt;
+                let err = v - self.command[*c];
+                w * (-(err * err) / sigma).exp()
+            }
             Term::Constant(c) => *c,
         }
     }
@@ -741,6 +764,7 @@ impl Env {
                 .skip(*skip)
                 .all(|&x| strictly_inside(x, *range)),
             Cond::Finite => qpos.iter().chain(qvel.iter()).all(|x| x.is_finite()),
+            Cond::Upright(body, min) => self.data.xmat()[*body][8] >= *min,
             Cond::NoContact(geoms, with) => !self.data.contact().iter().any(|c| {
                 let (a, b) = (c.geom[0] as usize, c.geom[1] as usize);
                 let touches = |g: usize, other: usize| {
@@ -814,6 +838,7 @@ impl Env {
                 }
             }
             Part::Quat(b) => obs.extend_from_slice(&data.xquat()[*b]),
+            Part::Command => obs.extend_from_slice(&self.command),
             Part::Position {
                 of,
                 minus,

@@ -42,6 +42,10 @@ pub struct TaskSpec {
     /// What a reset does after `mj_resetData`, in order (the order the RNG is drawn in).
     #[serde(default)]
     pub reset: Vec<ResetStep>,
+    /// The episode's command (a commanded velocity, say): each number drawn at every reset,
+    /// after the reset steps, uniform in its range.
+    #[serde(default)]
+    pub command: Vec<CommandPart>,
     #[serde(default)]
     pub camera: Camera,
     /// Where the file came from; not a key of the file.
@@ -141,6 +145,14 @@ pub struct Point {
     pub axis: Option<Axis>,
 }
 
+/// One number of the episode's command.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandPart {
+    pub name: String,
+    pub range: [f64; 2],
+}
+
 /// `cos` or `sin`, applied to each number of a part (before its clip).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -229,6 +241,8 @@ pub enum ObsPart {
         clip: Option<Bound>,
         when: Option<String>,
     },
+    /// The episode's command, every number in `[[command]]` order.
+    Command { when: Option<String> },
     /// `actuator_force` of the named actuators, or all.
     ActuatorForce {
         actuators: Option<Vec<String>>,
@@ -252,6 +266,7 @@ impl ObsPart {
             ObsPart::Position { .. } => "position",
             ObsPart::Sensor { .. } => "sensor",
             ObsPart::ActuatorForce { .. } => "actuator_force",
+            ObsPart::Command { .. } => "command",
         }
     }
 
@@ -269,6 +284,7 @@ impl ObsPart {
             | ObsPart::BodyQuat { when, .. }
             | ObsPart::Position { when, .. }
             | ObsPart::Sensor { when, .. }
+            | ObsPart::Command { when }
             | ObsPart::ActuatorForce { when, .. } => when.as_deref(),
         }
     }
@@ -285,7 +301,7 @@ impl ObsPart {
             | ObsPart::Position { clip, .. }
             | ObsPart::Sensor { clip, .. }
             | ObsPart::ActuatorForce { clip, .. } => clip.as_ref(),
-            ObsPart::BodyQuat { .. } => None,
+            ObsPart::BodyQuat { .. } | ObsPart::Command { .. } => None,
         }
     }
 }
@@ -439,6 +455,15 @@ pub enum RewardTerm {
         #[serde(default = "one")]
         weight: Value,
     },
+    /// weight × exp(−(v − command)² / sigma), v the velocity of `of` over the step and
+    /// command the episode's command number named `command` (legged robots' velocity tracking).
+    Tracking {
+        name: String,
+        of: Point,
+        command: String,
+        sigma: f64,
+        weight: Value,
+    },
     /// A constant per step.
     Constant { name: String, value: f64 },
 }
@@ -463,6 +488,7 @@ impl RewardTerm {
             RewardTerm::Upright { .. } => "upright",
             RewardTerm::JointLimit { .. } => "joint_limit",
             RewardTerm::Shaped { .. } => "shaped",
+            RewardTerm::Tracking { .. } => "tracking",
             RewardTerm::Constant { .. } => "constant",
         }
     }
@@ -481,6 +507,7 @@ impl RewardTerm {
             | RewardTerm::Upright { name, .. }
             | RewardTerm::JointLimit { name, .. }
             | RewardTerm::Shaped { name, .. }
+            | RewardTerm::Tracking { name, .. }
             | RewardTerm::Constant { name, .. } => name,
         }
     }
@@ -542,6 +569,8 @@ pub enum Condition {
     },
     /// Every number of qpos and qvel finite.
     Finite,
+    /// The body's z axis · world z (`xmat` zz) at least `min`: cos of the tilt it may have.
+    Upright { body: String, min: f64 },
     /// None of the named geoms touches any of `with` (all other geoms when absent).
     NoContact {
         geoms: Vec<String>,
@@ -557,6 +586,7 @@ impl Condition {
             Condition::Above { .. } => "above",
             Condition::StateRange { .. } => "state_range",
             Condition::Finite => "finite",
+            Condition::Upright { .. } => "upright",
             Condition::NoContact { .. } => "no_contact",
         }
     }
@@ -1038,6 +1068,43 @@ impl TaskSpec {
                 ));
             }
         }
+        let mut commands = std::collections::HashSet::new();
+        for (i, c) in self.command.iter().enumerate() {
+            if !commands.insert(c.name.as_str()) {
+                return Err(format!("command[{i}]: the name {} is used twice", c.name));
+            }
+            if c.range[0]
+                .partial_cmp(&c.range[1])
+                .is_none_or(|o| o.is_gt())
+            {
+                return Err(format!(
+                    "command[{i}] ({}): range {:?} has low > high",
+                    c.name, c.range
+                ));
+            }
+        }
+        for (i, term) in self.reward.iter().enumerate() {
+            if let RewardTerm::Tracking { command, sigma, .. } = term {
+                if !commands.contains(command.as_str()) {
+                    let known: Vec<&str> = self.command.iter().map(|c| c.name.as_str()).collect();
+                    return Err(format!(
+                        "reward[{i}] ({}): no [[command]] named {command}; the commands are: {}",
+                        term.name(),
+                        if known.is_empty() {
+                            "none".into()
+                        } else {
+                            known.join(", ")
+                        }
+                    ));
+                }
+                if !(sigma.is_finite() && *sigma > 0.0) {
+                    return Err(format!(
+                        "reward[{i}] ({}): sigma = {sigma} must be > 0",
+                        term.name()
+                    ));
+                }
+            }
+        }
         let refs = References::of(self);
         for (place, kind, name) in &refs.0 {
             let Some(param) = self.param(name) else {
@@ -1150,7 +1217,8 @@ impl References {
                 | RewardTerm::Height { weight, .. }
                 | RewardTerm::Upright { weight, .. }
                 | RewardTerm::JointLimit { weight, .. }
-                | RewardTerm::Shaped { weight, .. } => push(place, NUMBER, value(weight)),
+                | RewardTerm::Shaped { weight, .. }
+                | RewardTerm::Tracking { weight, .. } => push(place, NUMBER, value(weight)),
                 RewardTerm::ContactCost {
                     weight,
                     force_clip,
@@ -1175,7 +1243,10 @@ impl References {
                 Condition::Range { range, .. } | Condition::StateRange { range, .. } => {
                     push(place, RANGE, bound(Some(range)))
                 }
-                Condition::Above { .. } | Condition::Finite | Condition::NoContact { .. } => {}
+                Condition::Above { .. }
+                | Condition::Finite
+                | Condition::NoContact { .. }
+                | Condition::Upright { .. } => {}
             }
         }
         for (i, step) in spec.reset.iter().enumerate() {
@@ -1212,7 +1283,8 @@ fn points(spec: &TaskSpec) -> Vec<(String, &Point)> {
         match term {
             RewardTerm::Velocity { of, .. }
             | RewardTerm::PositionPenalty { of, .. }
-            | RewardTerm::Height { of, .. } => out.push((place, of)),
+            | RewardTerm::Height { of, .. }
+            | RewardTerm::Tracking { of, .. } => out.push((place, of)),
             RewardTerm::Distance { of, minus, .. } => {
                 out.push((place.clone(), of));
                 out.push((place, minus));
