@@ -75,7 +75,10 @@ fn a_task_file_run_is_self_contained_and_checked_by_hash() {
     let model = model.to_str().expect("utf8");
     let (code, out) = orchestrator(&["eval", "--model", model, "--task", "Hopper"]);
     assert_eq!(code, 2, "{out}");
-    assert!(out.contains("trained on a task with hash"), "{out}");
+    assert!(
+        out.contains("was trained on task/my_hopper.toml (task hash"),
+        "{out}"
+    );
 
     // A file of the copy changed: eval and resume refuse, and the run dir is left as it was.
     let metrics = std::fs::read(run.dir.join("metrics.csv")).expect("metrics");

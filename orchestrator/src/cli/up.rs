@@ -222,8 +222,8 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
     let learner = learner::checkpoint::load(&ckpt).map_err(usage)?;
     let (spec, hash) = crate::run::task::of_run(&config.task, dir).map_err(usage)?;
     if let Some(now) = &hash {
-        crate::run::task::check_hash(&ckpt, learner.task_hash.as_deref(), &spec, now)
-            .map_err(usage)?;
+        let hash = learner.task_hash.as_deref();
+        crate::run::task::check_hash(&ckpt, &config.task, hash, &spec, now).map_err(usage)?;
     }
     Ok((config, info))
 }

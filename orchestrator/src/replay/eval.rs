@@ -115,7 +115,8 @@ impl PolicyRunner {
         let (snapshot, _, info) = policy::export::load_model(&model)?;
         if info.task_hash.is_some() {
             let now = actor::task::bundle::collect(&spec, &params, assets)?;
-            crate::run::task::check_hash(&model, info.task_hash.as_deref(), &spec, now.hash())?;
+            let hash = info.task_hash.as_deref();
+            crate::run::task::check_hash(&model, &info.task, hash, &spec, now.hash())?;
         }
         let options = EnvOptions {
             assets: assets.map(Path::to_path_buf),

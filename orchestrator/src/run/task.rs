@@ -49,17 +49,20 @@ pub fn of_run(task: &str, run_dir: &Path) -> anyhow::Result<(Arc<TaskSpec>, Opti
 }
 
 /// A model or checkpoint that records a task hash must be run on that task: the same task file
-/// and model files (a changed reward, mesh or parameter default is another task).
+/// and model files (a changed reward, mesh or parameter default is another task). `trained_on`
+/// is the task as its run's config named it.
 pub fn check_hash(
     what: &Path,
+    trained_on: &str,
     recorded: Option<&str>,
     spec: &TaskSpec,
     now: &str,
 ) -> anyhow::Result<()> {
     match recorded {
         Some(h) if h != now => bail!(
-            "{} was trained on a task with hash {}, but {} now resolves to hash {}: its task file \
-             or model files differ; use the task it was trained on (its run dir's task/ holds a copy)",
+            "{} was trained on {trained_on} (task hash {}), but {} resolves to task hash {}: its \
+             task file or model files differ; use the task it was trained on (its run dir's task/ \
+             holds a copy)",
             what.display(),
             short(h),
             spec.name,
