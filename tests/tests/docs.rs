@@ -1,4 +1,4 @@
-//! The docs say what the code does: every relative link in README.md, CONTRIBUTING.md and docs/
+//! The docs say what the code does: every relative link in README.md, CONTRIBUTING.md, docs/ and examples/
 //! resolves (to a file, and to a heading when it names one), every `orchestrator`, `actor` and
 //! `learner` subcommand and flag the docs show exists in that command's `--help`, and every
 //! configuration key has its row in docs/CONFIG.md.
@@ -9,11 +9,11 @@ use std::process::Command;
 
 use integration_tests::{bin, repo_root};
 
-/// README.md, CONTRIBUTING.md and every Markdown file under docs/.
+/// README.md, CONTRIBUTING.md and every Markdown file under docs/ and examples/.
 fn documents() -> Vec<PathBuf> {
     let root = repo_root();
     let mut docs = vec![root.join("README.md"), root.join("CONTRIBUTING.md")];
-    let mut dirs = vec![root.join("docs")];
+    let mut dirs = vec![root.join("docs"), root.join("examples")];
     while let Some(dir) = dirs.pop() {
         for entry in std::fs::read_dir(&dir).expect("docs/").flatten() {
             let path = entry.path();
