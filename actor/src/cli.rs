@@ -227,7 +227,14 @@ fn describe(spec: &TaskSpec, env: &Env) -> serde_json::Value {
         .params
         .0
         .iter()
-        .map(|p| (p.name.clone(), json!(p.default.to_string())))
+        .map(|p| {
+            // Every value as the text `--set task_params.NAME=` takes; a string unquoted.
+            let text = match &p.default {
+                crate::task::ParamValue::Text(t) => t.clone(),
+                other => other.to_string(),
+            };
+            (p.name.clone(), json!(text))
+        })
         .collect();
     let parts: Vec<serde_json::Value> = env
         .obs_parts()
