@@ -135,7 +135,7 @@ impl TaskParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
-    /// Task name, as `actor tasks` lists them ("-v5" accepted).
+    /// Task name, as `actor tasks` lists them ("-v5" accepted), or a task file's path (.toml).
     pub task: String,
     /// Seed of every RNG of the run (environments, initialization, sampling, minibatches).
     pub seed: u64,

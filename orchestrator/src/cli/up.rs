@@ -29,8 +29,8 @@ pub struct UpArgs {
     /// a larger --total-steps the lr and std schedules are re-planned over the new total.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "task", "seed", "run_dir", "name"])]
     pub resume: Option<PathBuf>,
-    /// Task, as `actor tasks` lists them (e.g. Hopper, Humanoid; "-v5" accepted); overrides the
-    /// config's `task`.
+    /// Task, as `actor tasks` lists them (e.g. Hopper, Humanoid; "-v5" accepted), or a task
+    /// file's path ending in .toml (docs/TASKS.md); overrides the config's `task`.
     #[arg(long)]
     pub task: Option<String>,
     /// TOML config file (configs/default.toml, configs/paper.toml, configs/optimized.toml);

@@ -23,7 +23,8 @@ pub struct EvalArgs {
     /// A model file (with --task).
     #[arg(long, value_name = "FILE", requires = "task")]
     pub model: Option<PathBuf>,
-    /// The task to evaluate on [with --run: the run's].
+    /// The task to evaluate on: a built-in's name or a task file's path [with --run: the run's,
+    /// its copy in the run dir].
     #[arg(long)]
     pub task: Option<String>,
     /// Episodes to run.

@@ -61,7 +61,8 @@ pub struct RenderArgs {
     /// its videos/).
     #[arg(long, value_name = "FILE", required_unless_present = "run")]
     pub model: Option<PathBuf>,
-    /// The task [with --run: the run's].
+    /// The task: a built-in's name or a task file's path [with --run: the run's, its copy in the
+    /// run dir].
     #[arg(long)]
     pub task: Option<String>,
     /// Episodes to record, one after the other.
