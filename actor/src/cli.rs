@@ -207,11 +207,10 @@ fn tasks(args: &TasksArgs) -> Result<(), Failure> {
             ..EnvOptions::default()
         };
         let env = Env::new(spec.clone(), &options).map_err(env_failure)?;
-        let described = describe(&spec, &env);
         out += &if args.json {
-            format!("{described}\n")
+            format!("{}\n", describe(&spec, &env))
         } else if args.file.is_some() {
-            describe_text(&spec, &env, &described)
+            describe_text(&spec, &env)
         } else {
             summary_line(&spec, &env)
         };
@@ -266,19 +265,9 @@ fn describe(spec: &TaskSpec, env: &Env) -> serde_json::Value {
 }
 
 /// `actor tasks --file`: the task part by part.
-fn describe_text(spec: &TaskSpec, env: &Env, d: &serde_json::Value) -> String {
+fn describe_text(spec: &TaskSpec, env: &Env) -> String {
     let (low, high) = env.action_bounds();
-    let list = |key: &str| -> String {
-        d[key]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|v| v.as_str().unwrap_or_default().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            })
-            .unwrap_or_default()
-    };
+    let kinds = |kinds: Vec<&str>| kinds.join(", ");
     let parts: Vec<String> = env
         .obs_parts()
         .into_iter()
@@ -316,9 +305,11 @@ fn describe_text(spec: &TaskSpec, env: &Env, d: &serde_json::Value) -> String {
         env.dt(),
         spec.max_episode_len(),
         rewards.join(", "),
-        none(list("health")),
+        none(kinds(
+            spec.health.require.iter().map(|c| c.kind()).collect()
+        )),
         env.terminates_when_unhealthy(),
-        none(list("reset")),
+        none(kinds(spec.reset.iter().map(|r| r.kind()).collect())),
         none(params.join(", ")),
     )
 }

@@ -70,21 +70,20 @@ pub fn find(name: &str) -> Result<Arc<TaskSpec>, EnvError> {
 
 /// The text of a built-in's task file, to start a task of one's own from (`actor tasks --show`).
 pub fn text(name: &str) -> Result<&'static str, EnvError> {
-    let spec = find(name)?;
-    Ok(FILES
-        .iter()
-        .zip(all())
-        .find(|(_, t)| t.name == spec.name)
-        .map(|((_, text), _)| *text)
-        .unwrap_or_default())
+    file(name).map(|(_, text)| text)
 }
 
 /// The embedded file name of a built-in task, e.g. `hopper.toml`.
 pub fn file_name(name: &str) -> Option<&'static str> {
-    let spec = find(name).ok()?;
-    FILES
+    file(name).ok().map(|(file, _)| file)
+}
+
+/// A built-in's (file name, text): FILES and [`all`] are in the same order.
+fn file(name: &str) -> Result<(&'static str, &'static str), EnvError> {
+    let spec = find(name)?;
+    let i = all()
         .iter()
-        .zip(all())
-        .find(|(_, t)| t.name == spec.name)
-        .map(|((file, _), _)| *file)
+        .position(|t| t.name == spec.name)
+        .expect("find returns one of all()");
+    Ok(FILES[i])
 }

@@ -223,7 +223,7 @@ impl Resolver<'_> {
         for (i, part) in self.spec.observation.iter().enumerate() {
             let place = format!("observation[{i}] ({})", part.kind());
             if let Some(when) = part.when()
-                && !self.switch(&Switch::Param(when.to_string()))?
+                && !self.on(when).map_err(EnvError::Param)?
             {
                 continue;
             }
@@ -312,13 +312,7 @@ impl Resolver<'_> {
     fn switch(&self, s: &Switch) -> Result<bool, EnvError> {
         match s {
             Switch::Fixed(b) => Ok(*b),
-            Switch::Param(name) => match self.value(name) {
-                Ok(ParamValue::Bool(b)) => Ok(b),
-                Ok(other) => Err(EnvError::Param(format!(
-                    "{name} = {other} is not true/false"
-                ))),
-                Err(m) => Err(EnvError::Param(m)),
-            },
+            Switch::Param(name) => self.on(name).map_err(EnvError::Param),
         }
     }
 

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
+use serde::de::{self, Deserializer, MapAccess, Visitor};
 
 pub use protocol::config::{ParamValue, TaskParams};
 
@@ -108,7 +108,8 @@ impl Axis {
 }
 
 /// A number given in the file, or the name of a number parameter.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(try_from = "ParamValue")]
 pub enum Value {
     Number(f64),
     Param(String),
@@ -116,14 +117,16 @@ pub enum Value {
 
 /// A range given in the file (`[low, high]`, or `c` for `[-c, c]`), or the name of a range
 /// parameter.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(try_from = "ParamValue")]
 pub enum Bound {
     Range(f64, f64),
     Param(String),
 }
 
 /// A switch given in the file, or the name of a switch parameter.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(try_from = "ParamValue")]
 pub enum Switch {
     Fixed(bool),
     Param(String),
@@ -831,78 +834,49 @@ impl<'de> Deserialize<'de> for Params {
     }
 }
 
-macro_rules! number_or_name {
-    ($ty:ident, $expecting:literal, $number:expr, $seq:expr) => {
-        impl<'de> Deserialize<'de> for $ty {
-            fn deserialize<D: Deserializer<'de>>(d: D) -> Result<$ty, D::Error> {
-                struct V;
-                impl<'de> Visitor<'de> for V {
-                    type Value = $ty;
-                    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                        f.write_str($expecting)
-                    }
-                    fn visit_f64<E: de::Error>(self, x: f64) -> Result<$ty, E> {
-                        $number(x).map_err(E::custom)
-                    }
-                    fn visit_i64<E: de::Error>(self, x: i64) -> Result<$ty, E> {
-                        $number(x as f64).map_err(E::custom)
-                    }
-                    fn visit_u64<E: de::Error>(self, x: u64) -> Result<$ty, E> {
-                        $number(x as f64).map_err(E::custom)
-                    }
-                    fn visit_str<E: de::Error>(self, s: &str) -> Result<$ty, E> {
-                        Ok($ty::Param(s.to_string()))
-                    }
-                    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<$ty, A::Error> {
-                        $seq(seq)
-                    }
-                }
-                d.deserialize_any(V)
-            }
+// Numbers, ranges and switches given in the file are read as a parameter's value is (one
+// reader, protocol::config::ParamValue's), then narrowed to what the place takes: a string is
+// a parameter's name there.
+
+impl TryFrom<ParamValue> for Value {
+    type Error = String;
+    fn try_from(v: ParamValue) -> Result<Value, String> {
+        match v {
+            ParamValue::Number(x) => Ok(Value::Number(x)),
+            ParamValue::Text(name) => Ok(Value::Param(name)),
+            other => Err(format!(
+                "expected a number or the name of a number parameter, not {other}"
+            )),
         }
-    };
+    }
 }
 
-number_or_name!(
-    Value,
-    "a number or the name of a number parameter",
-    |x| Ok::<_, String>(Value::Number(x)),
-    |_seq| Err(de::Error::custom(
-        "expected a number or a parameter's name, not a list"
-    ))
-);
-
-number_or_name!(
-    Bound,
-    "a range [low, high], a number c for [-c, c], or the name of a range parameter",
-    |c: f64| if c >= 0.0 {
-        Ok(Bound::Range(-c, c))
-    } else {
-        Err(format!("a clip c = {c} means [-c, c] and must be ≥ 0"))
-    },
-    |mut seq: A| {
-        let bad = || de::Error::custom("a range is two numbers, [low, high]");
-        let lo: f64 = seq.next_element()?.ok_or_else(bad)?;
-        let hi: f64 = seq.next_element()?.ok_or_else(bad)?;
-        if seq.next_element::<f64>()?.is_some() {
-            return Err(bad());
+impl TryFrom<ParamValue> for Bound {
+    type Error = String;
+    fn try_from(v: ParamValue) -> Result<Bound, String> {
+        match v {
+            ParamValue::Range(lo, hi) => Ok(Bound::Range(lo, hi)),
+            ParamValue::Number(c) if c >= 0.0 => Ok(Bound::Range(-c, c)),
+            ParamValue::Number(c) => Err(format!("a clip c = {c} means [-c, c] and must be ≥ 0")),
+            ParamValue::Text(name) => Ok(Bound::Param(name)),
+            other => Err(format!(
+                "expected a range [low, high], a number c for [-c, c], or the name of a range \
+                 parameter, not {other}"
+            )),
         }
-        Ok(Bound::Range(lo, hi))
     }
-);
+}
 
-impl<'de> Deserialize<'de> for Switch {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Switch, D::Error> {
-        #[derive(Deserialize)]
-        #[serde(untagged)]
-        enum S {
-            B(bool),
-            N(String),
+impl TryFrom<ParamValue> for Switch {
+    type Error = String;
+    fn try_from(v: ParamValue) -> Result<Switch, String> {
+        match v {
+            ParamValue::Bool(b) => Ok(Switch::Fixed(b)),
+            ParamValue::Text(name) => Ok(Switch::Param(name)),
+            other => Err(format!(
+                "expected true, false or the name of a switch parameter, not {other}"
+            )),
         }
-        Ok(match S::deserialize(d)? {
-            S::B(b) => Switch::Fixed(b),
-            S::N(n) => Switch::Param(n),
-        })
     }
 }
 
