@@ -30,6 +30,10 @@ pub struct Cli {
     /// Actor index within the run [default: assigned by the orchestrator].
     #[arg(long, requires = "run")]
     pub index: Option<u32>,
+    /// Join as the run's evaluator instead (the orchestrator starts it when eval_every > 0):
+    /// score the learner's policies in deterministic episodes; never collect training data.
+    #[arg(long, requires = "run", conflicts_with = "index")]
+    pub evaluate: bool,
     /// The run token [default: $PPO_RUN_TOKEN, else runs/<ID>/token]; `up` writes it into the
     /// run dir (owner-only).
     #[arg(long, value_name = "FILE", requires = "run")]
@@ -150,6 +154,9 @@ pub fn main_with(cli: Cli) -> ExitCode {
         (Some(Command::Step(args)), _) => step(&args),
         (Some(Command::Bench(args)), _) => bench(&args),
         (Some(Command::Tasks(args)), _) => tasks(&args),
+        (None, Some(run)) if cli.evaluate => {
+            crate::evaluate::run(&run, cli.token_file.as_deref()).map_err(Failure::from)
+        }
         (None, Some(run)) => {
             crate::process::run(&run, cli.index, cli.token_file.as_deref()).map_err(Failure::from)
         }

@@ -315,8 +315,8 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     })
 }
 
-/// Writes the current policy where `video_every` and `policy_every` want it after this
-/// iteration. A failure is logged, not raised: neither is worth a run.
+/// Writes the current policy where `video_every`, `policy_every` and `eval_every` (for the
+/// evaluator) want it after this iteration. A failure is logged, not raised: neither is worth a run.
 pub fn save_policies_if_due(learner: &Learner, run_dir: &Path) {
     let run_dir = RunDir::new(run_dir);
     let due = [
@@ -329,6 +329,11 @@ pub fn save_policies_if_due(learner: &Learner, run_dir: &Path) {
             learner.config.policy_every,
             "kept policy",
             run_dir.policy(learner.iteration),
+        ),
+        (
+            learner.config.eval_every,
+            "policy to evaluate",
+            run_dir.eval_candidate(learner.iteration),
         ),
     ];
     for (every, what, path) in due {
@@ -350,16 +355,37 @@ pub fn save_policies_if_due(learner: &Learner, run_dir: &Path) {
     }
 }
 
-/// Writes the learner's current policy as `model.safetensors` (see [`policy::export`]).
-pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::ModelError> {
-    let info = policy::export::ModelInfo {
+fn model_info(learner: &Learner) -> policy::export::ModelInfo {
+    policy::export::ModelInfo {
         task: learner.config.task.clone(),
         policy_version: learner.iteration,
         global_step: learner.global_step,
         config_hash: protocol::wire::fnv1a(learner.config.to_toml().as_bytes()),
         task_hash: learner.task_hash.clone(),
-    };
-    policy::export::save_model(path, &learner.snapshot(), &learner.obs_rms, &info)
+        evaluation: None,
+    }
+}
+
+/// Writes the learner's current policy as a model file (see [`policy::export`]).
+pub fn save_model(learner: &Learner, path: &Path) -> Result<(), policy::export::ModelError> {
+    policy::export::save_model(
+        path,
+        &learner.snapshot(),
+        &learner.obs_rms,
+        &model_info(learner),
+    )
+}
+
+/// The run's trained policy: `model.safetensors` and its ONNX twin `model.onnx`, in `run_dir`.
+pub fn save_run_model(learner: &Learner, run_dir: &Path) -> Result<(), policy::export::ModelError> {
+    let dir = RunDir::new(run_dir);
+    save_model(learner, &dir.model())?;
+    policy::onnx::save_onnx(
+        &dir.model_onnx(),
+        &learner.snapshot(),
+        &model_info(learner),
+        false,
+    )
 }
 
 #[cfg(test)]

@@ -792,9 +792,9 @@ fn run_dir_of(ckpt: &checkpoint::Writer) -> &Path {
     ckpt.path().parent().unwrap_or(Path::new("."))
 }
 
-/// model.safetensors beside the checkpoint.
+/// model.safetensors and model.onnx beside the checkpoint.
 fn save_model(learner: &Learner, ckpt: &checkpoint::Writer) -> anyhow::Result<()> {
-    checkpoint::save_model(learner, &RunDir::new(run_dir_of(ckpt)).model())?;
+    checkpoint::save_run_model(learner, run_dir_of(ckpt))?;
     Ok(())
 }
 

@@ -13,7 +13,9 @@
 //!
 //! Metadata (strings): `format` ("ppo-iox/1"), `task`, `obs_dim`, `act_dim`, `activation`
 //! ("tanh" | "relu"), `policy_hidden`, `value_hidden` (widths, comma-separated), `normalize_obs`,
-//! `policy_version`, `global_step`, `config_hash`. A file without the widths is 64,64 (older runs).
+//! `policy_version`, `global_step`, `config_hash`, `task_hash`. A file without the widths is 64,64
+//! (older runs). A policy the evaluator scored (best.safetensors) also has `eval_return_mean`,
+//! `eval_return_std`, `eval_length_mean` and `eval_episodes`.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -36,6 +38,29 @@ pub struct ModelInfo {
     pub config_hash: u64,
     /// The hash of the task's bundle (`protocol::task_bundle`); absent in older models.
     pub task_hash: Option<String>,
+    /// How the evaluator scored this policy, when it did (best.safetensors).
+    pub evaluation: Option<Evaluation>,
+}
+
+/// A policy's score over deterministic evaluation episodes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evaluation {
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub episodes: u32,
+}
+
+impl Evaluation {
+    /// Its metadata entries (f64 written shortest-exact, so they read back equal).
+    pub fn metadata(&self) -> [(&'static str, String); 4] {
+        [
+            ("eval_return_mean", self.return_mean.to_string()),
+            ("eval_return_std", self.return_std.to_string()),
+            ("eval_length_mean", self.length_mean.to_string()),
+            ("eval_episodes", self.episodes.to_string()),
+        ]
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -59,7 +84,10 @@ fn le_bytes_f32(values: &[f32]) -> Vec<u8> {
 }
 
 /// The MLP's layers as PyTorch `[out, in]` row-major weights and biases.
-fn torch_layers(shape: &MlpShape, params: &[f32]) -> Vec<(Vec<f32>, Vec<f32>, usize, usize)> {
+pub(crate) fn torch_layers(
+    shape: &MlpShape,
+    params: &[f32],
+) -> Vec<(Vec<f32>, Vec<f32>, usize, usize)> {
     shape
         .layers()
         .iter()
@@ -165,6 +193,7 @@ pub fn save_model(
     ]
     .into_iter()
     .chain(info.task_hash.clone().map(|h| ("task_hash", h)))
+    .chain(info.evaluation.iter().flat_map(Evaluation::metadata))
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Write {
@@ -197,6 +226,23 @@ impl ModelReader<'_> {
 
     fn get(&self, k: &str) -> Result<String, ModelError> {
         (self.meta.get(k).cloned()).ok_or_else(|| self.invalid(format!("no metadata key {k}")))
+    }
+
+    /// The evaluation figures, when the file has them.
+    fn evaluation(&self) -> Result<Option<Evaluation>, ModelError> {
+        if !self.meta.contains_key("eval_return_mean") {
+            return Ok(None);
+        }
+        let real = |k: &str| {
+            (self.get(k)?.parse::<f64>())
+                .map_err(|_| self.invalid(format!("metadata {k} is not a number")))
+        };
+        Ok(Some(Evaluation {
+            return_mean: real("eval_return_mean")?,
+            return_std: real("eval_return_std")?,
+            length_mean: real("eval_length_mean")?,
+            episodes: self.num("eval_episodes")? as u32,
+        }))
     }
 
     fn num(&self, k: &str) -> Result<u64, ModelError> {
@@ -328,6 +374,7 @@ pub fn load_model(path: &Path) -> Result<(PolicySnapshot, RunningMeanStd, ModelI
         config_hash: u64::from_str_radix(&r.get("config_hash")?, 16)
             .map_err(|_| r.invalid("config_hash".into()))?,
         task_hash: r.meta.get("task_hash").cloned(),
+        evaluation: r.evaluation()?,
     };
     let snapshot = PolicySnapshot {
         version: info.policy_version,

@@ -10,6 +10,7 @@ pub mod layout;
 pub mod linalg;
 pub mod mlp;
 pub mod normalizer;
+pub mod onnx;
 pub mod rollout;
 pub mod snapshot;
 

@@ -234,6 +234,12 @@ fn model_round_trip(layout: PolicyLayout) {
         global_step: 1234,
         config_hash: 0xabc,
         task_hash: Some("00ab".into()),
+        evaluation: Some(policy::export::Evaluation {
+            return_mean: 3_123.456_789_012_3,
+            return_std: 0.1 + 0.2,
+            length_mean: 1000.0,
+            episodes: 10,
+        }),
     };
     let path = std::env::temp_dir().join(format!("ppo-model-{}.safetensors", std::process::id()));
     save_model(&path, &snapshot, &rms, &info).expect("save");

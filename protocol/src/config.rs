@@ -246,6 +246,13 @@ pub struct PpoConfig {
     /// for `orchestrator eval --run D --curve` (a deterministic evaluation curve); 0 = never.
     /// Learning is unchanged.
     pub policy_every: u64,
+    /// Score the policy every this many iterations: `eval_episodes` deterministic episodes on
+    /// seeds of their own, in a separate evaluation process (metrics.csv's eval_* columns,
+    /// TensorBoard, and the best so far as best.safetensors and best.onnx); 0 = never. Learning
+    /// is unchanged.
+    pub eval_every: u64,
+    /// Episodes of each evaluation (eval_every), ≥ 1.
+    pub eval_episodes: usize,
     /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight; `actor tasks`
     /// lists each task's.
     pub task_params: TaskParams,
@@ -296,6 +303,8 @@ impl Default for PpoConfig {
             lease_s: 5.0,
             video_every: 0,
             policy_every: 0,
+            eval_every: 0,
+            eval_episodes: 10,
             task_params: TaskParams::default(),
         }
     }
@@ -642,6 +651,12 @@ impl PpoConfig {
                 (0.5..=3600.0).contains(&c.lease_s),
                 c.lease_s,
                 "must be in [0.5, 3600] seconds",
+            ),
+            Rule::new(
+                "eval_episodes",
+                (1..=10_000).contains(&c.eval_episodes),
+                c.eval_episodes,
+                "must be in [1, 10000]",
             ),
         ]
     }

@@ -10,4 +10,4 @@ pub mod wire;
 
 /// Bumped on any change to a wire type or service name; processes of different versions refuse
 /// to talk.
-pub const PROTOCOL_VERSION: u32 = 6;
+pub const PROTOCOL_VERSION: u32 = 7;

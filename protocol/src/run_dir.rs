@@ -18,6 +18,13 @@ pub const SUMMARY: &str = "summary.json";
 pub const CHECKPOINT: &str = "checkpoint.bin";
 /// The trained policy (safetensors), written whenever the learner stops in order.
 pub const MODEL: &str = "model.safetensors";
+/// The trained policy as ONNX, normalization inside (`policy::onnx`), written with MODEL.
+pub const MODEL_ONNX: &str = "model.onnx";
+/// `eval_every`: the policy with the best evaluation so far, and its ONNX twin.
+pub const BEST: &str = "best.safetensors";
+pub const BEST_ONNX: &str = "best.onnx";
+/// `eval_every`: the policies the learner hands the evaluator, until it has scored them.
+pub const EVAL_CANDIDATES: &str = "eval";
 /// `orchestrator eval`'s last line, as `scripts/suite.sh` keeps it.
 pub const EVAL: &str = "eval.json";
 /// `orchestrator eval --curve`: the kept policies' deterministic returns.
@@ -47,6 +54,11 @@ impl RunDir {
         RunDir(path.into())
     }
 
+    /// The run directory itself.
+    pub fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+
     fn join(&self, name: &str) -> PathBuf {
         self.0.join(name)
     }
@@ -73,6 +85,36 @@ impl RunDir {
 
     pub fn model(&self) -> PathBuf {
         self.join(MODEL)
+    }
+
+    pub fn model_onnx(&self) -> PathBuf {
+        self.join(MODEL_ONNX)
+    }
+
+    pub fn best(&self) -> PathBuf {
+        self.join(BEST)
+    }
+
+    pub fn best_onnx(&self) -> PathBuf {
+        self.join(BEST_ONNX)
+    }
+
+    pub fn eval_candidates(&self) -> PathBuf {
+        self.join(EVAL_CANDIDATES)
+    }
+
+    /// The policy of an iteration waiting for its evaluation (`eval_every`).
+    pub fn eval_candidate(&self, iteration: u64) -> PathBuf {
+        self.eval_candidates().join(iteration_file(iteration))
+    }
+
+    /// The iteration of a policy file named by [`RunDir::policy`] and its kin.
+    pub fn iteration_of(path: &std::path::Path) -> Option<u64> {
+        let name = path.file_name()?.to_str()?;
+        name.strip_prefix("iter-")?
+            .strip_suffix(".safetensors")?
+            .parse()
+            .ok()
     }
 
     pub fn eval(&self) -> PathBuf {
@@ -166,5 +208,10 @@ mod tests {
         );
         assert!(dir.policy(9) < dir.policy(10) && dir.video_model(99) < dir.video_model(100));
         assert_eq!(dir.log("actor-3"), Path::new("/r/logs/actor-3.log"));
+        assert_eq!(RunDir::iteration_of(&dir.eval_candidate(40)), Some(40));
+        assert_eq!(
+            RunDir::iteration_of(Path::new("/r/eval/x.safetensors")),
+            None
+        );
     }
 }

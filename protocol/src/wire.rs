@@ -224,6 +224,8 @@ pub enum Role {
     },
     /// `orchestrator attach`.
     Attacher,
+    /// The evaluation process (`eval_every`): scores the learner's policies, never trains.
+    Evaluator,
 }
 
 /// The figures of one PPO update that are metrics.csv columns, in their column order. Losses are
@@ -274,6 +276,17 @@ pub struct IterationReport {
     pub iteration_s: f64,
     /// Actor seconds behind the chunks used, summed over actors (see [`ChunkHeader`]).
     pub actor_time: ActorTime,
+}
+
+/// One evaluation of the policy of an iteration: deterministic episodes on the evaluator's seeds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub iteration: u64,
+    pub global_step: u64,
+    pub episodes: u32,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
 }
 
 /// Seconds of actor time, by what it was spent on.
@@ -333,6 +346,8 @@ pub enum Request {
     Finished { instance: u64, global_step: u64 },
     /// Add actors to the run, supervised by the running orchestrator.
     Attach { token: String, actors: u32 },
+    /// The evaluator scored the policy of an iteration.
+    Evaluation { instance: u64, report: EvalReport },
     /// Member `instance` stopped in order (an actor on another host, whose exit the orchestrator
     /// cannot see): its seat is free at once instead of at its lease's end.
     Leave { instance: u64 },

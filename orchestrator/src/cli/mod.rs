@@ -34,6 +34,9 @@ pub enum Command {
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::replay::eval::EvalArgs),
+    /// Write a trained policy as ONNX, observation normalization inside: input `obs` (raw
+    /// observations), output `action` (the mean); the last line is JSON.
+    Export(crate::replay::export::ExportArgs),
     /// Render a trained policy's deterministic episodes headless (MuJoCo's renderer, EGL) to an
     /// MP4 or animated GIF, with the task's Gymnasium camera at its frame rate; the last line is
     /// JSON with the frame counts and returns.
@@ -78,6 +81,9 @@ fn dispatch(command: Command) -> Result<(), Failure> {
             })
             .map_err(usage),
         Command::Eval(args) => eval::run(&args).map(|r| eval::print(&r)).map_err(usage),
+        Command::Export(args) => crate::replay::export::run(&args)
+            .map(|j| transport::print_stdout(&format!("{j}\n")))
+            .map_err(usage),
         Command::Render(args) => {
             let runner = render::prepare(&args).map_err(usage)?;
             let result = render::run(&args, runner).map_err(error)?;

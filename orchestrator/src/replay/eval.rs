@@ -2,12 +2,10 @@
 
 use std::path::{Path, PathBuf};
 
+use actor::evaluate::{PolicyDriver, Score};
 use actor::task::{Env, EnvOptions, find_task};
 use anyhow::{Context, bail};
-use policy::snapshot::Sampler;
 use protocol::run_dir::RunDir;
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
 use serde_json::json;
 
 #[derive(Debug, Clone, clap::Args)]
@@ -59,17 +57,9 @@ pub struct EvalResult {
 
 /// A saved policy driving one task's environment: what `eval` and `render` share.
 pub struct PolicyRunner {
-    pub env: Env,
+    pub driver: PolicyDriver,
     /// What the model file says of its training (task, policy version, global step).
     pub info: policy::export::ModelInfo,
-    snapshot: policy::snapshot::PolicySnapshot,
-    sampler: Sampler,
-    rng: Pcg64,
-    stochastic: bool,
-    low: Vec<f64>,
-    high: Vec<f64>,
-    action: Vec<f32>,
-    clipped: Vec<f64>,
 }
 
 impl PolicyRunner {
@@ -128,18 +118,8 @@ impl PolicyRunner {
         };
         let env = Env::new(spec.clone(), &options)?;
         check_fits(&model, &info, &snapshot.layout, &env, &spec)?;
-        let (low, high) = env.action_bounds();
-        let (low, high) = (low.to_vec(), high.to_vec());
         Ok(PolicyRunner {
-            sampler: Sampler::new(&snapshot.layout),
-            rng: Pcg64::seed_from_u64(seed ^ 0x5eed),
-            stochastic,
-            action: vec![0.0; env.act_dim()],
-            clipped: vec![0.0; env.act_dim()],
-            low,
-            high,
-            snapshot,
-            env,
+            driver: PolicyDriver::new(env, snapshot, seed ^ 0x5eed, stochastic),
             info,
         })
     }
@@ -148,31 +128,13 @@ impl PolicyRunner {
     /// Returns the episode's return and length.
     pub fn episode(
         &mut self,
-        mut after: impl FnMut(&mut Env) -> anyhow::Result<()>,
+        after: impl FnMut(&mut Env) -> anyhow::Result<()>,
     ) -> anyhow::Result<(f64, usize)> {
-        let mut obs = self.env.reset().to_vec();
-        after(&mut self.env)?;
-        let (mut ret, mut len) = (0.0, 0usize);
-        loop {
-            if self.stochastic {
-                self.sampler
-                    .sample(&self.snapshot, &obs, &mut self.rng, &mut self.action);
-            } else {
-                self.action
-                    .copy_from_slice(self.sampler.mean(&self.snapshot, &obs));
-            }
-            for k in 0..self.action.len() {
-                self.clipped[k] = (self.action[k] as f64).clamp(self.low[k], self.high[k]);
-            }
-            let step = self.env.step(&self.clipped)?;
-            after(&mut self.env)?;
-            ret += step.reward;
-            len += 1;
-            if step.terminated || step.truncated {
-                return Ok((ret, len));
-            }
-            obs.copy_from_slice(self.env.obs());
-        }
+        self.driver.episode(after)
+    }
+
+    pub fn env(&self) -> &Env {
+        &self.driver.env
     }
 }
 
@@ -199,21 +161,16 @@ fn evaluate(
         args.assets.dir.as_deref(),
         None,
     )?;
-    let (mut returns, mut lengths) = (Vec::new(), Vec::new());
-    for _ in 0..args.episodes {
-        let (ret, len) = runner.episode(|_| Ok(()))?;
-        returns.push(ret);
-        lengths.push(len as f64);
-    }
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let episodes = (0..args.episodes)
+        .map(|_| runner.episode(|_| Ok(())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let score = Score::of(&episodes);
     let result = EvalResult {
-        task: runner.env.spec().gym_id(),
-        episodes: returns.len(),
-        return_mean: mean,
-        return_std: std,
-        length_mean: lengths.iter().sum::<f64>() / n,
+        task: runner.env().spec().gym_id(),
+        episodes: score.episodes,
+        return_mean: score.return_mean,
+        return_std: score.return_std,
+        length_mean: score.length_mean,
         deterministic: !args.stochastic,
     };
     Ok((result, runner.info))

@@ -157,7 +157,7 @@ pub fn prepare(args: &RenderArgs) -> anyhow::Result<(PolicyRunner, Format)> {
         args.assets.dir.as_deref(),
         args.max_episode_len,
     )?;
-    let global = &runner.env.mujoco().model().vis().global;
+    let global = &runner.driver.env.mujoco().model().vis().global;
     let (max_w, max_h) = (global.offwidth as u32, global.offheight as u32);
     if args.width > max_w || args.height > max_h {
         bail!(
@@ -175,8 +175,8 @@ pub fn run(
     args: &RenderArgs,
     (mut runner, format): (PolicyRunner, Format),
 ) -> anyhow::Result<RenderResult> {
-    let spec = runner.env.spec();
-    let fps = (1.0 / runner.env.dt()).round().max(1.0) as u32;
+    let spec = runner.env().spec();
+    let fps = (1.0 / runner.env().dt()).round().max(1.0) as u32;
     let mut renderer: Option<MjRenderer> = None;
     let mut sink = VideoSink::create(&args.out, format, args.width, args.height, fps)?;
     let (mut returns, mut lengths, mut frames) = (Vec::new(), Vec::new(), 0usize);

@@ -1,6 +1,6 @@
-//! The run's control service: the orchestrator's answer to each request of its learner, actors
-//! and clients (Hello with the run token, heartbeats, the KL early-stop decision after each
-//! epoch, iteration reports, attach and leave).
+//! The run's control service: the orchestrator's answer to each request of its learner, actors,
+//! evaluator and clients (Hello with the run token, heartbeats, the KL early-stop decision after
+//! each epoch, iteration and evaluation reports, attach and leave).
 //!
 //! Decides membership and the KL rule; spawning is the [`super::supervise::Supervisor`]'s and
 //! reporting the [`super::reporter::Reporter`]'s, which it calls.
@@ -100,6 +100,20 @@ impl<P: ControlServer> Runtime<P> {
             Request::Iteration { instance, report } => {
                 self.learner_only(instance, now, |rt| rt.iteration(&report))
             }
+            Request::Evaluation { instance, report } => match self.members.touch(instance, now) {
+                Some(h) if h.seat == Seat::Evaluator => {
+                    self.report.evaluation(&report);
+                    let stop = self.life.ending();
+                    (
+                        Response::Lease {
+                            members: Vec::new(),
+                            stop,
+                        },
+                        Notify::Actors,
+                    )
+                }
+                _ => (self.not_a_member(instance), Notify::Both),
+            },
             Request::Finished {
                 instance,
                 global_step,
@@ -172,6 +186,7 @@ impl<P: ControlServer> Runtime<P> {
         match h.role {
             Role::Learner => self.welcome_learner(h.instance, h.pid, now),
             Role::Actor { index } => self.welcome_actor(index, h, now),
+            Role::Evaluator => self.welcome_evaluator(h, now),
             Role::Attacher => Response::Welcome {
                 spec: self.spec.clone(),
                 actor_index: None,
@@ -238,6 +253,12 @@ impl<P: ControlServer> Runtime<P> {
                     self.children.retry_later(Seat::Actor(index));
                 }
             }
+            if self.plan.config.eval_every > 0
+                && let Err(e) = self.start(Seat::Evaluator, false)
+            {
+                self.report.error(format!("starting the evaluator: {e:#}"));
+                self.children.retry_later(Seat::Evaluator);
+            }
             self.plan.actors + remote
         } else {
             self.members.actor_count().max(1)
@@ -247,6 +268,31 @@ impl<P: ControlServer> Runtime<P> {
             actor_index: None,
             actors,
             generation: self.members.next_generation(Seat::Learner),
+            iteration: self.report.last_iteration(),
+        }
+    }
+
+    /// The evaluator is the orchestrator's own child, on its host.
+    fn welcome_evaluator(&mut self, h: Hello, now: Instant) -> Response {
+        let ours = self.children.get(Seat::Evaluator);
+        if h.host.is_some() || !ours.is_some_and(|s| s.runs(h.pid)) {
+            return self.refuse(format!(
+                "an evaluator (pid {}) the orchestrator did not start: it starts the run's own \
+                 when eval_every > 0",
+                h.pid
+            ));
+        }
+        if let Err(why) = self.members.join(Seat::Evaluator, h.instance, h.pid, now) {
+            return self.refuse(why);
+        }
+        if let Some(slot) = self.children.get_mut(Seat::Evaluator) {
+            slot.joined = true;
+        }
+        Response::Welcome {
+            spec: self.spec.clone(),
+            actor_index: None,
+            actors: 0,
+            generation: self.members.next_generation(Seat::Evaluator),
             iteration: self.report.last_iteration(),
         }
     }
@@ -343,6 +389,6 @@ impl<P: ControlServer> Runtime<P> {
 fn notify_of(seat: Seat) -> Notify {
     match seat {
         Seat::Learner => Notify::Learner,
-        Seat::Actor(_) => Notify::Actors,
+        Seat::Actor(_) | Seat::Evaluator => Notify::Actors,
     }
 }

@@ -1,5 +1,5 @@
-//! Who is in the run: one learner instance and at most one live actor per index, each holding a
-//! lease that any sign of life (a heartbeat, an epoch or iteration report) renews. A member whose
+//! Who is in the run: one learner instance, at most one live actor per index and at most one
+//! evaluator (`eval_every`), each holding a lease that any sign of life (a heartbeat, an epoch or iteration report) renews. A member whose
 //! lease runs out is evicted; a Hello for a role someone live holds is refused, naming the holder.
 //! Liveness comes from leases alone, never from process ids.
 
@@ -13,6 +13,8 @@ use protocol::wire::Member;
 pub enum Seat {
     Learner,
     Actor(u32),
+    /// The evaluation process: it scores the learner's policies and never collects training data.
+    Evaluator,
 }
 
 impl std::fmt::Display for Seat {
@@ -20,6 +22,7 @@ impl std::fmt::Display for Seat {
         match self {
             Seat::Learner => write!(f, "the learner"),
             Seat::Actor(i) => write!(f, "actor {i}"),
+            Seat::Evaluator => write!(f, "the evaluator"),
         }
     }
 }
@@ -38,6 +41,7 @@ pub struct Membership {
     lease: Duration,
     learner: Option<Holder>,
     actors: BTreeMap<u32, Holder>,
+    evaluator: Option<Holder>,
     /// The host of each actor seat last taken from another host.
     hosts: BTreeMap<u32, String>,
     /// Welcomes per seat, for the generation a restarted process seeds with.
@@ -50,6 +54,7 @@ impl Membership {
             lease,
             learner: None,
             actors: BTreeMap::new(),
+            evaluator: None,
             hosts: BTreeMap::new(),
             welcomes: BTreeMap::new(),
         }
@@ -74,10 +79,7 @@ impl Membership {
             pid,
             last_seen: now,
         };
-        let current = match seat {
-            Seat::Learner => self.learner,
-            Seat::Actor(i) => self.actors.get(&i).copied(),
-        };
+        let current = self.holder(seat);
         if let Some(h) = current
             && h.instance != instance
         {
@@ -87,8 +89,9 @@ impl Membership {
                 h.pid,
                 now.saturating_duration_since(h.last_seen).as_secs_f64(),
                 match seat {
-                    Seat::Learner => "learner".to_string(),
-                    Seat::Actor(_) => "live actor per index".to_string(),
+                    Seat::Learner => "learner",
+                    Seat::Actor(_) => "live actor per index",
+                    Seat::Evaluator => "evaluator",
                 }
             ));
         }
@@ -97,6 +100,7 @@ impl Membership {
             Seat::Actor(i) => {
                 self.actors.insert(i, holder);
             }
+            Seat::Evaluator => self.evaluator = Some(holder),
         }
         Ok(())
     }
@@ -104,11 +108,7 @@ impl Membership {
     /// Renews `instance`'s lease; the member, or `None` when it is not one (evicted, or never
     /// joined).
     pub fn touch(&mut self, instance: u64, now: Instant) -> Option<Holder> {
-        let h = self
-            .learner
-            .iter_mut()
-            .chain(self.actors.values_mut())
-            .find(|h| h.instance == instance)?;
+        let h = self.all_mut().find(|h| h.instance == instance)?;
         h.last_seen = now;
         Some(*h)
     }
@@ -116,9 +116,15 @@ impl Membership {
     /// Renews every lease: the silence was the orchestrator's own (it was stopped or starved),
     /// not the members'.
     pub fn renew_all(&mut self, now: Instant) {
-        for h in self.learner.iter_mut().chain(self.actors.values_mut()) {
+        for h in self.all_mut() {
             h.last_seen = now;
         }
+    }
+
+    fn all_mut(&mut self) -> impl Iterator<Item = &mut Holder> {
+        (self.learner.iter_mut())
+            .chain(self.actors.values_mut())
+            .chain(self.evaluator.iter_mut())
     }
 
     /// Removes and returns every member whose lease ran out.
@@ -139,6 +145,10 @@ impl Membership {
         for i in gone {
             out.extend(self.actors.remove(&i));
         }
+        if let Some(h) = self.evaluator.filter(expired) {
+            out.push(h);
+            self.evaluator = None;
+        }
         out
     }
 
@@ -155,6 +165,11 @@ impl Membership {
                     self.actors.remove(&i);
                 }
             }
+            Seat::Evaluator => {
+                if self.evaluator.is_some_and(|h| h.pid == pid) {
+                    self.evaluator = None;
+                }
+            }
         }
     }
 
@@ -162,6 +177,7 @@ impl Membership {
         match seat {
             Seat::Learner => self.learner,
             Seat::Actor(i) => self.actors.get(&i).copied(),
+            Seat::Evaluator => self.evaluator,
         }
     }
 
@@ -172,7 +188,7 @@ impl Membership {
             .map(|h| Member {
                 index: match h.seat {
                     Seat::Actor(i) => i,
-                    Seat::Learner => unreachable!("actors hold actor seats"),
+                    Seat::Learner | Seat::Evaluator => unreachable!("actors hold actor seats"),
                 },
                 instance: h.instance,
             })
@@ -303,5 +319,28 @@ mod tests {
         assert!(m.holder(Seat::Actor(3)).is_some(), "another pid's exit");
         m.leave(Seat::Actor(3), 300);
         assert!(m.holder(Seat::Actor(3)).is_none());
+    }
+
+    #[test]
+    fn the_evaluator_holds_a_lease_of_its_own_and_is_no_actor() {
+        let t0 = Instant::now();
+        let mut m = Membership::new(LEASE);
+        m.join(Seat::Actor(0), 20, 200, t0).expect("actor 0");
+        m.join(Seat::Evaluator, 40, 400, t0).expect("evaluator");
+        assert!(
+            m.join(Seat::Evaluator, 41, 401, t0).is_err(),
+            "one evaluator"
+        );
+        assert_eq!(m.actor_count(), 1);
+        let t1 = t0 + Duration::from_millis(1500);
+        m.touch(20, t1).expect("actor 0 renews");
+        let gone: Vec<Seat> = m
+            .expire(t0 + Duration::from_millis(2500))
+            .iter()
+            .map(|h| h.seat)
+            .collect();
+        assert_eq!(gone, vec![Seat::Evaluator]);
+        m.join(Seat::Evaluator, 41, 401, t1)
+            .expect("a new evaluator takes the freed seat");
     }
 }

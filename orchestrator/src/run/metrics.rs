@@ -8,7 +8,7 @@ use std::path::Path;
 use anyhow::Context;
 
 use protocol::run_dir::RunDir;
-use protocol::wire::UpdateFigures;
+use protocol::wire::{EvalReport, UpdateFigures};
 
 use crate::run::tensorboard::EventWriter;
 
@@ -73,6 +73,10 @@ pub struct MetricsRow {
     /// Columns of the distributed runtime (absent in serial runs).
     #[serde(flatten)]
     pub runtime: Option<RuntimeColumns>,
+    /// The evaluation that arrived since the previous row, if any (the eval_* columns of a run
+    /// with eval_every; TensorBoard has it at its own global_step, not the row's).
+    #[serde(skip)]
+    pub eval: Option<EvalReport>,
 }
 
 /// metrics.csv columns only the distributed runtime has.
@@ -104,6 +108,20 @@ impl MetricsRow {
         entropy,lr,std,steps_per_s";
     pub const RUNTIME_HEADER: &'static str = ",actors_alive,chunks_received,chunks_stale,chunks_invalid,policy_lag,update_s,\
          actor_physics_s,actor_inference_s,actor_publish_s,actor_wait_s,actors_per_host";
+    /// Columns of a run with eval_every > 0: the policy of eval_global_step scored over
+    /// eval_episodes deterministic episodes (nan in rows no evaluation arrived before).
+    pub const EVAL_HEADER: &'static str =
+        ",eval_return_mean,eval_return_std,eval_length_mean,eval_global_step";
+
+    fn eval_csv(&self) -> String {
+        match &self.eval {
+            Some(e) => format!(
+                ",{},{},{},{}",
+                e.return_mean, e.return_std, e.length_mean, e.global_step
+            ),
+            None => ",nan,nan,nan,nan".into(),
+        }
+    }
 
     fn csv(&self) -> String {
         let (r, u) = (self, &self.update);
@@ -147,46 +165,62 @@ impl MetricsRow {
     }
 }
 
+/// Which column groups a metrics.csv has besides [`MetricsRow::HEADER`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Columns {
+    /// The distributed runtime's ([`MetricsRow::RUNTIME_HEADER`]).
+    pub runtime: bool,
+    /// A run with eval_every > 0 ([`MetricsRow::EVAL_HEADER`]).
+    pub eval: bool,
+}
+
+impl Columns {
+    pub fn header(self) -> String {
+        let pick = |on: bool, h: &'static str| if on { h } else { "" };
+        format!(
+            "{}{}{}",
+            MetricsRow::HEADER,
+            pick(self.runtime, MetricsRow::RUNTIME_HEADER),
+            pick(self.eval, MetricsRow::EVAL_HEADER)
+        )
+    }
+}
+
 /// Appends rows to the run dir's metrics.csv and to TensorBoard event files in its `tb/`, each
 /// flushed after every row so a crash loses nothing written.
 pub struct MetricsWriter {
     out: BufWriter<File>,
     events: EventWriter,
+    eval: bool,
 }
 
 impl MetricsWriter {
-    /// A new metrics.csv in `run_dir`; `runtime`: with the distributed runtime's columns.
-    pub fn create(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
+    /// A new metrics.csv in `run_dir` with `columns`.
+    pub fn create(run_dir: &Path, columns: Columns) -> anyhow::Result<MetricsWriter> {
         let path = RunDir::new(run_dir).metrics();
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
-        let extra = if runtime {
-            MetricsRow::RUNTIME_HEADER
-        } else {
-            ""
-        };
-        writeln!(out, "{}{extra}", MetricsRow::HEADER).context("writing metrics.csv")?;
+        writeln!(out, "{}", columns.header()).context("writing metrics.csv")?;
         out.flush().context("writing metrics.csv")?;
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
-        Ok(MetricsWriter { out, events })
+        Ok(MetricsWriter {
+            out,
+            events,
+            eval: columns.eval,
+        })
     }
 
     /// Continues the metrics.csv of a resumed run (and starts a new event file beside the old).
-    /// A file an older build wrote with other columns is first rewritten under this build's.
-    pub fn append(run_dir: &Path, runtime: bool) -> anyhow::Result<MetricsWriter> {
+    /// A file an older build wrote with other columns is first rewritten under this build's; a
+    /// file with eval columns keeps them, whether or not the resumed run evaluates.
+    pub fn append(run_dir: &Path, mut columns: Columns) -> anyhow::Result<MetricsWriter> {
         let path = RunDir::new(run_dir).metrics();
-        let header = format!(
-            "{}{}",
-            MetricsRow::HEADER,
-            if runtime {
-                MetricsRow::RUNTIME_HEADER
-            } else {
-                ""
-            }
-        );
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
-        if text.lines().next().is_some_and(|h| h != header) {
+        let first = text.lines().next();
+        columns.eval |= first.is_some_and(|h| h.ends_with(MetricsRow::EVAL_HEADER));
+        let header = columns.header();
+        if first.is_some_and(|h| h != header) {
             migrate(&path, &text, &header)?;
         }
         let file = std::fs::OpenOptions::new()
@@ -197,13 +231,31 @@ impl MetricsWriter {
         Ok(MetricsWriter {
             out: BufWriter::new(file),
             events,
+            eval: columns.eval,
         })
     }
 
     pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
-        writeln!(self.out, "{}", row.csv())
+        let eval = if self.eval {
+            row.eval_csv()
+        } else {
+            String::new()
+        };
+        writeln!(self.out, "{}{eval}", row.csv())
             .and_then(|_| self.out.flush())
             .context("writing metrics.csv")?;
+        if let Some(e) = row.eval.as_ref().filter(|_| self.eval) {
+            let scalars = [
+                ("eval/return_mean", e.return_mean),
+                ("eval/return_std", e.return_std),
+                ("eval/length_mean", e.length_mean),
+            ];
+            let scalars: Vec<(String, f32)> = scalars
+                .iter()
+                .map(|(t, v)| (t.to_string(), *v as f32))
+                .collect();
+            self.events.scalars(e.global_step, &scalars)?;
+        }
         let columns = serde_json::to_value(row).context("metrics row")?;
         let columns = columns.as_object().context("metrics row is a record")?;
         // NaN (no episode finished yet) serializes as null and is left out.
@@ -313,11 +365,20 @@ pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> anyhow::
 #[cfg(test)]
 mod tests {
 
-    use super::{MetricsRow, MetricsWriter};
+    use super::{Columns, MetricsRow, MetricsWriter};
+
+    const RUNTIME: Columns = Columns {
+        runtime: true,
+        eval: false,
+    };
 
     #[test]
     fn the_wall_clock_columns_are_the_ones_named_in_seconds() {
-        let header = format!("{}{}", MetricsRow::HEADER, MetricsRow::RUNTIME_HEADER);
+        let header = Columns {
+            runtime: true,
+            eval: true,
+        }
+        .header();
         let seconds: Vec<&str> = header.split(',').filter(|c| c.ends_with("_s")).collect();
         assert_eq!(seconds, super::WALL_CLOCK_COLUMNS);
     }
@@ -336,7 +397,7 @@ mod tests {
             .collect();
         let row: Vec<String> = (0..old.len()).map(|i| i.to_string()).collect();
         std::fs::write(&path, format!("{}\n{}\n", old.join(","), row.join(","))).expect("write");
-        drop(MetricsWriter::append(&dir, true).expect("append"));
+        drop(MetricsWriter::append(&dir, RUNTIME).expect("append"));
         let text = std::fs::read_to_string(&path).expect("read");
         let mut lines = text.lines();
         assert_eq!(lines.next(), Some(header.as_str()));
@@ -350,7 +411,7 @@ mod tests {
         assert_eq!(fields[at("iteration")], "0");
         // A column this build does not write is refused, and the file kept.
         std::fs::write(&path, "iteration,mystery\n1,2\n").expect("write");
-        assert!(MetricsWriter::append(&dir, true).is_err());
+        assert!(MetricsWriter::append(&dir, RUNTIME).is_err());
         assert_eq!(
             std::fs::read_to_string(&path).expect("kept"),
             "iteration,mystery\n1,2\n"

@@ -10,6 +10,7 @@
 //!
 //! Must not touch: argument parsing (the cli's), other hosts' links (remote's).
 
+pub mod best;
 pub mod control;
 pub mod membership;
 pub mod metrics;

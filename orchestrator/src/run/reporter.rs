@@ -1,6 +1,7 @@
 //! What a distributed run reports: one metrics.csv row (and TensorBoard event) per iteration,
-//! the progress bar, the videos `--video-every` asks for, and summary.json with the run's
-//! totals, including the counts of what the runtime survived.
+//! the progress bar, the videos `--video-every` asks for, the evaluations and best policy
+//! `eval_every` asks for ([`BestKeeper`]), and summary.json with the run's totals, including the
+//! counts of what the runtime survived.
 //!
 //! Owns those files of the run dir and the counters behind them. It never spawns, answers or
 //! evicts anyone: the runtime tells it what happened.
@@ -11,10 +12,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use protocol::run_dir::RunDir;
-use protocol::wire::IterationReport;
+use protocol::wire::{EvalReport, IterationReport};
 
+use super::best::BestKeeper;
 use super::metrics::{
-    EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, RuntimeColumns, Summary,
+    Columns, EpisodeWindow, MetricsRow, MetricsWriter, RECENT_WINDOW, RuntimeColumns, Summary,
     write_json_atomic,
 };
 use super::progress::Progress;
@@ -45,6 +47,14 @@ pub struct RuntimeSummary {
     pub errors: u64,
     /// Iterations whose report arrived twice (redone after a learner restart) and were skipped.
     pub iterations_redone: u64,
+    /// eval_every: evaluations received, evaluator restarts, the last evaluation, and the best
+    /// (best.safetensors and best.onnx; kept across resumes).
+    pub evaluations: u64,
+    pub evaluator_restarts: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_evaluation: Option<EvalReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub best: Option<EvalReport>,
     pub completed: bool,
     pub stopped: Option<StopReason>,
 }
@@ -67,6 +77,9 @@ pub struct Reporter {
     kl_stopped: BTreeSet<u64>,
     progress: Progress,
     video: VideoRecorder,
+    /// The evaluation received since the last metrics row.
+    unreported_eval: Option<EvalReport>,
+    pub best: BestKeeper,
     pub summary: RuntimeSummary,
 }
 
@@ -74,13 +87,23 @@ impl Reporter {
     /// Opens metrics.csv (continued on a resume) and the logs folder.
     pub fn new(plan: &RunPlan) -> anyhow::Result<Reporter> {
         let run_dir = RunDir::new(&plan.run_dir);
+        let columns = Columns {
+            runtime: true,
+            eval: plan.config.eval_every > 0,
+        };
         let (metrics, last_iteration, last_global_step, wall_offset) =
             if plan.resume && run_dir.metrics().exists() {
                 let (it, step, wall) = last_row(&run_dir.metrics())?;
-                (MetricsWriter::append(&plan.run_dir, true)?, it, step, wall)
+                (
+                    MetricsWriter::append(&plan.run_dir, columns)?,
+                    it,
+                    step,
+                    wall,
+                )
             } else {
-                (MetricsWriter::create(&plan.run_dir, true)?, 0, 0, 0.0)
+                (MetricsWriter::create(&plan.run_dir, columns)?, 0, 0, 0.0)
             };
+        let best = BestKeeper::open(&plan.run_dir);
         std::fs::create_dir_all(run_dir.logs()).context("creating the logs dir")?;
         let config = &plan.config;
         Ok(Reporter {
@@ -91,6 +114,7 @@ impl Reporter {
             kl_stopped: BTreeSet::new(),
             progress: Progress::new(config.iterations(), last_iteration),
             video: VideoRecorder::new(config.video_every, &plan.run_dir, config.seed),
+            unreported_eval: None,
             summary: RuntimeSummary {
                 run: plan.run.clone(),
                 base: Summary {
@@ -116,9 +140,14 @@ impl Reporter {
                 hellos_refused: 0,
                 errors: 0,
                 iterations_redone: 0,
+                evaluations: 0,
+                evaluator_restarts: 0,
+                last_evaluation: None,
+                best: best.best,
                 completed: false,
                 stopped: None,
             },
+            best,
             run_dir,
         })
     }
@@ -187,11 +216,32 @@ impl Reporter {
                 actor_wait_s: r.actor_time.wait_s,
                 actors_per_host: actors.per_host,
             }),
+            eval: self.unreported_eval.take(),
         };
         if let Err(e) = self.metrics.write(&row) {
             self.error(format!("iteration {}: {e:#}", r.iteration));
         }
         self.progress.update(&row, Some(actors.alive));
+    }
+
+    /// The evaluator scored a policy: its figures go into the next metrics row (and TensorBoard at
+    /// its own step), and it may become the best.
+    pub fn evaluation(&mut self, r: &EvalReport) {
+        self.summary.evaluations += 1;
+        self.summary.last_evaluation = Some(*r);
+        self.unreported_eval = Some(*r);
+        tracing::info!(
+            "evaluation of iteration {} (step {}): return {:.1} ± {:.1} over {} episodes",
+            r.iteration,
+            r.global_step,
+            r.return_mean,
+            r.return_std,
+            r.episodes
+        );
+        match self.best.record(r) {
+            Ok(_) => self.summary.best = self.best.best,
+            Err(e) => self.error(format!("keeping the best policy: {e:#}")),
+        }
     }
 
     /// The learner finished: the progress bar ends.
@@ -210,6 +260,7 @@ impl Reporter {
         stopped: Option<StopReason>,
     ) -> anyhow::Result<RuntimeSummary> {
         self.video.finish();
+        self.best.finish();
         let wall_s = self.wall_s();
         let (ret, len) = self.episodes.means();
         let s = &mut self.summary;

@@ -35,7 +35,12 @@ pub(super) struct Lifecycle {
     pub stop: Option<StopReason>,
     stop_deadline: Option<Instant>,
     term_sent: bool,
+    /// Since when the end of the run waits for the evaluator's last score.
+    evaluator_wait: Option<Instant>,
 }
+
+/// How long the end of a run waits for the evaluation of the last policy.
+const EVAL_FINISH_WAIT: Duration = Duration::from_secs(60);
 
 impl Lifecycle {
     pub fn ending(&self) -> bool {
@@ -76,6 +81,11 @@ fn launch(run_dir: &RunDir, seat: Seat, resume: bool) -> Launch {
             bin: "actor",
             args: vec!["--index".into(), i.to_string()],
             log: run_dir.log(&format!("actor-{i}")),
+        },
+        Seat::Evaluator => Launch {
+            bin: "actor",
+            args: vec!["--evaluate".into()],
+            log: run_dir.log("evaluator"),
         },
     }
 }
@@ -162,7 +172,7 @@ impl<P: ControlServer> Runtime<P> {
                 .children
                 .get(Seat::Learner)
                 .is_none_or(|s| !s.alive() && s.restart_at.is_none());
-            if self.life.ending() && learner_gone {
+            if self.life.ending() && learner_gone && self.evaluator_done() {
                 break;
             }
             self.enforce_stop_deadline();
@@ -178,6 +188,26 @@ impl<P: ControlServer> Runtime<P> {
         let summary = self.report.finish(completed, self.life.stop.clone())?;
         self.ports.cleanup_dead_peers();
         Ok(summary)
+    }
+
+    /// At the run's end, the evaluator scores the last policy the learner left (when it is alive
+    /// and the run was not interrupted), for at most [`EVAL_FINISH_WAIT`].
+    fn evaluator_done(&mut self) -> bool {
+        let alive = self
+            .children
+            .get(Seat::Evaluator)
+            .is_some_and(|s| s.alive());
+        if !alive || self.life.stop == Some(StopReason::Signal) || !self.report.best.pending() {
+            return true;
+        }
+        let since = *self.life.evaluator_wait.get_or_insert_with(Instant::now);
+        if since.elapsed() > EVAL_FINISH_WAIT {
+            tracing::warn!(
+                "the evaluator did not score the last policy within {EVAL_FINISH_WAIT:?}; stopping it"
+            );
+            return true;
+        }
+        false
     }
 
     /// Starts the learner once the remote actors the run waits for are members.
@@ -245,8 +275,8 @@ impl<P: ControlServer> Runtime<P> {
         }
     }
 
-    /// The learner writes model.safetensors whenever it stops in order; when it could not (it
-    /// was killed, or crash-looped), the model comes from the last checkpoint.
+    /// The learner writes model.safetensors (and model.onnx) whenever it stops in order; when it
+    /// could not (it was killed, or crash-looped), the model comes from the last checkpoint.
     fn write_model_if_missing(&mut self) {
         let (ckpt, model) = (self.run_dir.checkpoint(), self.run_dir.model());
         let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
@@ -258,7 +288,12 @@ impl<P: ControlServer> Runtime<P> {
         }
         let written = learner::checkpoint::load(&ckpt)
             .map_err(anyhow::Error::from)
-            .and_then(|l| Ok(learner::checkpoint::save_model(&l, &model)?));
+            .and_then(|l| {
+                Ok(learner::checkpoint::save_run_model(
+                    &l,
+                    self.run_dir.path(),
+                )?)
+            });
         match written {
             Ok(()) => tracing::info!("wrote {} from the last checkpoint", model.display()),
             Err(e) => self.report.error(format!(
@@ -329,6 +364,13 @@ impl<P: ControlServer> Runtime<P> {
                 tracing::warn!("learner {why}; restarting from the last checkpoint");
                 self.ports.cleanup_dead_peers();
             }
+            Event::Restarting {
+                key: Seat::Evaluator,
+                why,
+            } => {
+                self.report.summary.evaluator_restarts += 1;
+                tracing::warn!("the evaluator {why}; restarting it");
+            }
             Event::Restarting { key, why } => {
                 self.report.summary.actor_restarts += 1;
                 tracing::warn!("{key} {why}; restarting it");
@@ -344,6 +386,16 @@ impl<P: ControlServer> Runtime<P> {
                     "the learner {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {})",
                     self.run_dir.log("learner").display()
                 )));
+            }
+            Event::GaveUp {
+                key: Seat::Evaluator,
+                why,
+            } => {
+                self.report.error(format!(
+                    "the evaluator {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; \
+                     the run goes on without evaluations (see {})",
+                    self.run_dir.log("evaluator").display()
+                ));
             }
             Event::GaveUp {
                 key: Seat::Actor(i),
@@ -366,7 +418,7 @@ impl<P: ControlServer> Runtime<P> {
     /// (checkpoint and model written) instead of waiting forever.
     fn check_actors_left(&mut self) {
         let actors: Vec<bool> = (self.children.slots())
-            .filter(|(seat, _)| *seat != Seat::Learner)
+            .filter(|(seat, _)| matches!(seat, Seat::Actor(_)))
             .map(|(_, s)| s.given_up)
             .collect();
         let any = !actors.is_empty();

@@ -12,7 +12,9 @@ use learner::{KlLimit, Learner};
 use protocol::config::PpoConfig;
 use protocol::run_dir::RunDir;
 
-use crate::run::metrics::{EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic};
+use crate::run::metrics::{
+    Columns, EpisodeWindow, MetricsRow, MetricsWriter, Summary, write_json_atomic,
+};
 use crate::run::progress::Progress;
 
 /// What a finished serial run reports.
@@ -22,6 +24,18 @@ pub struct SerialOutcome {
     pub summary: Summary,
 }
 
+/// What the serial runner cannot do: a run that asks for it is refused before anything is made.
+pub fn check(config: &PpoConfig) -> anyhow::Result<()> {
+    if config.eval_every > 0 {
+        anyhow::bail!(
+            "eval_every = {} needs the evaluation process of the distributed runtime: drop \
+             --serial, or set eval_every = 0 and score kept policies with `eval --curve`",
+            config.eval_every
+        );
+    }
+    Ok(())
+}
+
 /// Trains `config` in one process, writing config.toml, metrics.csv and summary.json to `run_dir`
 /// (which must not hold a run already).
 pub fn run(
@@ -29,6 +43,7 @@ pub fn run(
     run_dir: &Path,
     assets: Option<&Path>,
 ) -> anyhow::Result<SerialOutcome> {
+    check(config)?;
     let mut config = config.clone();
     let task_hash = crate::run::task::install(&mut config, run_dir, assets)?;
     let config = &config;
@@ -50,7 +65,11 @@ pub fn run(
     let files = RunDir::new(run_dir);
     std::fs::write(files.config(), config.to_toml())
         .with_context(|| format!("writing {}", files.config().display()))?;
-    let mut metrics = MetricsWriter::create(run_dir, false)?;
+    let columns = Columns {
+        runtime: false,
+        eval: false,
+    };
+    let mut metrics = MetricsWriter::create(run_dir, columns)?;
 
     let iterations = config.iterations();
     let progress = Progress::new(iterations, 0);
@@ -100,6 +119,7 @@ pub fn run(
             update: stats.figures,
             steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
             runtime: None,
+            eval: None,
         };
         metrics.write(&row)?;
         progress.update(&row, None);
@@ -121,7 +141,7 @@ pub fn run(
         kl_early_stops,
         skipped_updates,
     };
-    learner::checkpoint::save_model(&learner, &files.model())?;
+    learner::checkpoint::save_run_model(&learner, run_dir)?;
     write_json_atomic(&files.summary(), &summary)?;
     Ok(SerialOutcome {
         run_dir: run_dir.to_path_buf(),

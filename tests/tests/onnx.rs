@@ -1,0 +1,224 @@
+//! The ONNX export, checked by runtimes nobody here wrote: tract (in Rust) and onnxruntime (a
+//! throwaway venv, tests/onnx/) load what a run and `orchestrator export` write, and their actions
+//! equal the policy's forward pass (`orchestrator eval`'s) on observations recorded from the run's
+//! own policy; onnxruntime driving Gymnasium's Hopper-v5 scores what `orchestrator eval` scores.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use integration_tests::{TempDir, bin, repo_root};
+use orchestrator::replay::eval::PolicyRunner;
+use policy::snapshot::Sampler;
+use tract_onnx::prelude::*;
+
+/// A short serial run of `task` with `sets`; its run dir.
+fn train(tmp: &TempDir, task: &str, sets: &[&str]) -> PathBuf {
+    let run = tmp.path().join("run");
+    let mut cmd = Command::new(bin("orchestrator"));
+    cmd.args(["up", "--serial", "--task", task, "--total-steps", "4096"])
+        .args(["--run-dir", run.to_str().expect("utf8")])
+        .args(["--set", "rollout_len=1024", "--set", "batch_size=256"]);
+    for s in sets {
+        cmd.args(["--set", s]);
+    }
+    let out = cmd.output().expect("run orchestrator");
+    assert!(
+        out.status.success(),
+        "training {task}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    run
+}
+
+/// `n` observations the run's own policy visits (deterministic episodes from seed 7), as f32 rows.
+fn record_observations(run: &Path, n: usize) -> Vec<Vec<f32>> {
+    let mut runner =
+        PolicyRunner::load(Some(run), None, None, 7, false, None, None).expect("load the run");
+    let mut rows = Vec::new();
+    while rows.len() < n {
+        runner
+            .episode(|env| {
+                if rows.len() < n {
+                    rows.push(env.obs().iter().map(|&x| x as f32).collect());
+                }
+                Ok(())
+            })
+            .expect("episode");
+    }
+    rows
+}
+
+/// The policy's mean action for each row, one at a time, as `orchestrator eval` computes it.
+fn policy_actions(model: &Path, rows: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let (snapshot, _, _) = policy::export::load_model(model).expect("model file");
+    let mut sampler = Sampler::new(&snapshot.layout);
+    rows.iter()
+        .map(|r| {
+            let obs: Vec<f64> = r.iter().map(|&x| x as f64).collect();
+            sampler.mean(&snapshot, &obs).to_vec()
+        })
+        .collect()
+}
+
+/// tract's outputs for the whole batch at once: the action, and log_std when the file has it.
+fn tract_outputs(onnx: &Path, rows: &[Vec<f32>]) -> (Vec<Vec<f32>>, Option<Vec<f32>>) {
+    let (n, d) = (rows.len(), rows[0].len());
+    let model = tract_onnx::onnx()
+        .model_for_path(onnx)
+        .expect("tract loads the file")
+        .with_input_fact(0, f32::fact([n, d]).into())
+        .expect("input fact")
+        .into_optimized()
+        .expect("optimize")
+        .into_runnable()
+        .expect("runnable");
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    let input = tract_ndarray::Array2::from_shape_vec((n, d), flat).expect("shape");
+    let outputs = model
+        .run(tvec!(Tensor::from(input).into()))
+        .expect("tract runs the policy");
+    let action = outputs[0].to_plain_array_view::<f32>().expect("f32 action");
+    let act: Vec<Vec<f32>> = action.outer_iter().map(|r| r.iter().copied().collect()).collect();
+    let log_std = outputs.get(1).map(|t| {
+        t.to_plain_array_view::<f32>()
+            .expect("f32")
+            .iter()
+            .copied()
+            .collect()
+    });
+    (act, log_std)
+}
+
+fn max_deviation(a: &[Vec<f32>], b: &[Vec<f32>]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| {
+            assert_eq!(x.len(), y.len());
+            x.iter().zip(y).map(|(p, q)| (p - q).abs() as f64)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The file's metadata as tract reads it (its own decoding of onnx.proto).
+fn metadata(onnx: &Path) -> std::collections::BTreeMap<String, String> {
+    let proto = tract_onnx::onnx()
+        .proto_model_for_path(onnx)
+        .expect("tract decodes the file");
+    assert_eq!(
+        proto
+            .opset_import
+            .iter()
+            .map(|o| o.version)
+            .collect::<Vec<_>>(),
+        [policy::onnx::OPSET]
+    );
+    let graph = proto.graph.expect("a graph");
+    let inputs: Vec<_> = graph.input.iter().map(|i| i.name.as_str()).collect();
+    assert_eq!(inputs, [policy::onnx::INPUT]);
+    proto
+        .metadata_props
+        .into_iter()
+        .map(|e| (e.key, e.value))
+        .collect()
+}
+
+/// The run's model.onnx and `export --stochastic-head` of its model file, against the policy.
+fn check_run(name: &str, task: &str, sets: &[&str]) -> f64 {
+    let tmp = TempDir::new(name);
+    let run = train(&tmp, task, sets);
+    let model = run.join(protocol::run_dir::MODEL);
+    let rows = record_observations(&run, 1000);
+    let want = policy_actions(&model, &rows);
+
+    let (got, log_std) = tract_outputs(&run.join(protocol::run_dir::MODEL_ONNX), &rows);
+    assert!(log_std.is_none(), "model.onnx has the action output only");
+    let deviation = max_deviation(&want, &got);
+    assert!(deviation <= 1e-5, "{task}: tract deviates by {deviation:e}");
+
+    let exported = tmp.path().join("policy.onnx");
+    let out = Command::new(bin("orchestrator"))
+        .args(["export", "--model", model.to_str().expect("utf8"), "--onnx"])
+        .arg(&exported)
+        .arg("--stochastic-head")
+        .output()
+        .expect("run export");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line: serde_json::Value = serde_json::from_slice(
+        out.stdout
+            .split(|&b| b == b'\n')
+            .rfind(|l| !l.is_empty())
+            .expect("json"),
+    )
+    .expect("json line");
+    let (snapshot, _, info) = policy::export::load_model(&model).expect("model");
+    assert_eq!(line["obs_dim"], snapshot.layout.obs_dim);
+    let (got, log_std) = tract_outputs(&exported, &rows);
+    assert!(max_deviation(&want, &got) <= 1e-5);
+    assert_eq!(log_std.as_deref(), Some(snapshot.log_std()));
+
+    let meta = metadata(&exported);
+    for key in policy::onnx::METADATA_KEYS {
+        assert!(
+            meta.contains_key(key),
+            "{task}: metadata {key} missing: {meta:?}"
+        );
+    }
+    assert_eq!(
+        meta["task_hash"],
+        info.task_hash.clone().expect("a task hash")
+    );
+    assert_eq!(meta["obs_dim"], snapshot.layout.obs_dim.to_string());
+    assert_eq!(meta["act_dim"], snapshot.layout.act_dim.to_string());
+    assert_eq!(meta["global_step"], info.global_step.to_string());
+    assert_eq!(
+        meta["policy_hidden"],
+        snapshot.layout.policy_hidden.to_string()
+    );
+    assert_eq!(meta["stochastic_head"], "true");
+    deviation
+}
+
+#[test]
+fn tract_runs_a_built_in_tasks_policy_as_the_policy_does() {
+    let d = check_run("onnx-hopper", "Hopper", &[]);
+    eprintln!("Hopper (tanh 64,64): tract max |Δaction| {d:e}");
+}
+
+#[test]
+fn tract_runs_any_depth_width_and_activation_on_a_task_file() {
+    let task = repo_root().join("examples/tasks/cheetah_run.toml");
+    let sets = [
+        "tanh_acts=false",
+        "policy_hidden=[32, 48, 16]",
+        "value_hidden=[16]",
+    ];
+    let d = check_run("onnx-taskfile", task.to_str().expect("utf8"), &sets);
+    eprintln!("cheetah_run.toml (relu 32,48,16): tract max |Δaction| {d:e}");
+}
+
+#[test]
+fn without_observation_normalization_the_graph_is_the_mlp_alone() {
+    let d = check_run("onnx-raw", "InvertedPendulum", &["normalize_obs=false"]);
+    eprintln!("InvertedPendulum (raw observations): tract max |Δaction| {d:e}");
+}
+
+#[test]
+fn export_refuses_what_is_not_a_model() {
+    let tmp = TempDir::new("onnx-bad");
+    let bogus = tmp.path().join("model.safetensors");
+    std::fs::write(&bogus, b"not a model").expect("write");
+    let out = Command::new(bin("orchestrator"))
+        .args(["export", "--model", bogus.to_str().expect("utf8"), "--onnx"])
+        .arg(tmp.path().join("x.onnx"))
+        .output()
+        .expect("run export");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not a model file"), "{err}");
+    assert!(!tmp.path().join("x.onnx").exists());
+}
