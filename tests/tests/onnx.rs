@@ -78,7 +78,10 @@ fn tract_outputs(onnx: &Path, rows: &[Vec<f32>]) -> (Vec<Vec<f32>>, Option<Vec<f
         .run(tvec!(Tensor::from(input).into()))
         .expect("tract runs the policy");
     let action = outputs[0].to_plain_array_view::<f32>().expect("f32 action");
-    let act: Vec<Vec<f32>> = action.outer_iter().map(|r| r.iter().copied().collect()).collect();
+    let act: Vec<Vec<f32>> = action
+        .outer_iter()
+        .map(|r| r.iter().copied().collect())
+        .collect();
     let log_std = outputs.get(1).map(|t| {
         t.to_plain_array_view::<f32>()
             .expect("f32")

@@ -73,8 +73,8 @@ pub struct MetricsRow {
     /// Columns of the distributed runtime (absent in serial runs).
     #[serde(flatten)]
     pub runtime: Option<RuntimeColumns>,
-    /// The evaluation that arrived since the previous row, if any (the eval_* columns of a run
-    /// with eval_every; TensorBoard has it at its own global_step, not the row's).
+    /// The evaluation that arrived since the previous row, if any: the eval_* columns of a run
+    /// with eval_every (TensorBoard has it from [`MetricsWriter::evaluation`]).
     #[serde(skip)]
     pub eval: Option<EvalReport>,
 }
@@ -244,18 +244,6 @@ impl MetricsWriter {
         writeln!(self.out, "{}{eval}", row.csv())
             .and_then(|_| self.out.flush())
             .context("writing metrics.csv")?;
-        if let Some(e) = row.eval.as_ref().filter(|_| self.eval) {
-            let scalars = [
-                ("eval/return_mean", e.return_mean),
-                ("eval/return_std", e.return_std),
-                ("eval/length_mean", e.length_mean),
-            ];
-            let scalars: Vec<(String, f32)> = scalars
-                .iter()
-                .map(|(t, v)| (t.to_string(), *v as f32))
-                .collect();
-            self.events.scalars(e.global_step, &scalars)?;
-        }
         let columns = serde_json::to_value(row).context("metrics row")?;
         let columns = columns.as_object().context("metrics row is a record")?;
         // NaN (no episode finished yet) serializes as null and is left out.
@@ -266,6 +254,22 @@ impl MetricsWriter {
             .filter(|(_, v)| v.is_finite())
             .collect();
         self.events.scalars(row.global_step, &scalars)
+    }
+}
+
+impl MetricsWriter {
+    /// An evaluation's TensorBoard scalars (`eval/…`), at the scored policy's global_step, as
+    /// soon as it arrives (its metrics.csv columns go into the next row).
+    pub fn evaluation(&mut self, e: &EvalReport) -> anyhow::Result<()> {
+        let scalars = [
+            ("eval/return_mean", e.return_mean),
+            ("eval/return_std", e.return_std),
+            ("eval/length_mean", e.length_mean),
+        ];
+        let scalars: Vec<(String, f32)> = (scalars.iter())
+            .map(|(t, v)| (t.to_string(), *v as f32))
+            .collect();
+        self.events.scalars(e.global_step, &scalars)
     }
 }
 

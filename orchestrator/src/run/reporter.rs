@@ -230,6 +230,9 @@ impl Reporter {
         self.summary.evaluations += 1;
         self.summary.last_evaluation = Some(*r);
         self.unreported_eval = Some(*r);
+        if let Err(e) = self.metrics.evaluation(r) {
+            self.error(format!("evaluation of iteration {}: {e:#}", r.iteration));
+        }
         tracing::info!(
             "evaluation of iteration {} (step {}): return {:.1} ± {:.1} over {} episodes",
             r.iteration,
