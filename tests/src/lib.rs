@@ -619,3 +619,41 @@ pub fn write_hopper_task_file(dir: &Path) -> PathBuf {
     std::fs::write(&file, text).expect("task file");
     file
 }
+
+/// A throwaway Python venv with `requirements` (a file under the repo, pinned versions) from
+/// PyPI, made once under target/test-venvs/<name> and remade when the file changes; its python.
+/// Panics naming what failed (PyPI must be reachable, as for scripts/setup.sh).
+pub fn python_venv(name: &str, requirements: &Path) -> PathBuf {
+    static MAKING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = MAKING.lock().unwrap_or_else(|e| e.into_inner());
+    let want = std::fs::read_to_string(requirements)
+        .unwrap_or_else(|e| panic!("{}: {e}", requirements.display()));
+    let dir = repo_root().join("target/test-venvs").join(name);
+    let (python, stamp) = (dir.join("bin/python"), dir.join("requirements.txt"));
+    if python.is_file() && std::fs::read_to_string(&stamp).ok().as_deref() == Some(&want) {
+        return python;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let run = |cmd: &mut std::process::Command, what: &str| {
+        let out = cmd.output().unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(
+            out.status.success(),
+            "{what} failed (is PyPI reachable?): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run(
+        std::process::Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&dir),
+        "python3 -m venv",
+    );
+    run(
+        std::process::Command::new(dir.join("bin/pip"))
+            .args(["install", "--quiet", "--disable-pip-version-check", "-r"])
+            .arg(requirements),
+        &format!("pip install -r {}", requirements.display()),
+    );
+    std::fs::write(&stamp, want).expect("venv stamp");
+    python
+}

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use integration_tests::{TempDir, bin, repo_root};
+use integration_tests::{TempDir, bin, python_venv, repo_root};
 use orchestrator::replay::eval::PolicyRunner;
 use policy::snapshot::Sampler;
 use tract_onnx::prelude::*;
@@ -103,6 +103,47 @@ fn max_deviation(a: &[Vec<f32>], b: &[Vec<f32>]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// The venv with onnxruntime and Gymnasium (tests/onnx/requirements.txt).
+fn venv() -> PathBuf {
+    python_venv("onnx", &repo_root().join("tests/onnx/requirements.txt"))
+}
+
+/// onnxruntime's outputs for the batch: the action, and log_std when the file has it.
+fn onnxruntime_outputs(onnx: &Path, rows: &[Vec<f32>]) -> (Vec<Vec<f32>>, Option<Vec<f32>>) {
+    use std::io::Write;
+    let mut child = Command::new(venv())
+        .arg(repo_root().join("tests/onnx/ort_actions.py"))
+        .arg(onnx)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run onnxruntime");
+    let input = serde_json::to_vec(rows).expect("json");
+    child
+        .stdin
+        .take()
+        .expect("stdin")
+        .write_all(&input)
+        .expect("feed");
+    let out = child.wait_with_output().expect("onnxruntime");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let rows_of = |v: &serde_json::Value| -> Vec<f32> {
+        (v.as_array().expect("row").iter())
+            .map(|x| x.as_f64().expect("number") as f32)
+            .collect()
+    };
+    let action = (v["action"].as_array().expect("action rows").iter())
+        .map(rows_of)
+        .collect();
+    (action, v.get("log_std").map(rows_of))
+}
+
 /// The file's metadata as tract reads it (its own decoding of onnx.proto).
 fn metadata(onnx: &Path) -> std::collections::BTreeMap<String, String> {
     let proto = tract_onnx::onnx()
@@ -126,18 +167,27 @@ fn metadata(onnx: &Path) -> std::collections::BTreeMap<String, String> {
         .collect()
 }
 
-/// The run's model.onnx and `export --stochastic-head` of its model file, against the policy.
-fn check_run(name: &str, task: &str, sets: &[&str]) -> f64 {
+/// The run's model.onnx and `export --stochastic-head` of its model file, against the policy, in
+/// tract and in onnxruntime; the largest deviations of each.
+fn check_run(name: &str, task: &str, sets: &[&str]) -> (f64, f64) {
     let tmp = TempDir::new(name);
     let run = train(&tmp, task, sets);
     let model = run.join(protocol::run_dir::MODEL);
     let rows = record_observations(&run, 1000);
     let want = policy_actions(&model, &rows);
 
-    let (got, log_std) = tract_outputs(&run.join(protocol::run_dir::MODEL_ONNX), &rows);
+    let onnx = run.join(protocol::run_dir::MODEL_ONNX);
+    let (got, log_std) = tract_outputs(&onnx, &rows);
     assert!(log_std.is_none(), "model.onnx has the action output only");
     let deviation = max_deviation(&want, &got);
     assert!(deviation <= 1e-5, "{task}: tract deviates by {deviation:e}");
+    let (got, log_std) = onnxruntime_outputs(&onnx, &rows);
+    assert!(log_std.is_none());
+    let ort_deviation = max_deviation(&want, &got);
+    assert!(
+        ort_deviation <= 1e-5,
+        "{task}: onnxruntime deviates by {ort_deviation:e}"
+    );
 
     let exported = tmp.path().join("policy.onnx");
     let out = Command::new(bin("orchestrator"))
@@ -163,6 +213,9 @@ fn check_run(name: &str, task: &str, sets: &[&str]) -> f64 {
     let (got, log_std) = tract_outputs(&exported, &rows);
     assert!(max_deviation(&want, &got) <= 1e-5);
     assert_eq!(log_std.as_deref(), Some(snapshot.log_std()));
+    let (got, log_std) = onnxruntime_outputs(&exported, &rows);
+    assert!(max_deviation(&want, &got) <= 1e-5);
+    assert_eq!(log_std.as_deref(), Some(snapshot.log_std()));
 
     let meta = metadata(&exported);
     for key in policy::onnx::METADATA_KEYS {
@@ -183,31 +236,31 @@ fn check_run(name: &str, task: &str, sets: &[&str]) -> f64 {
         snapshot.layout.policy_hidden.to_string()
     );
     assert_eq!(meta["stochastic_head"], "true");
-    deviation
+    (deviation, ort_deviation)
 }
 
 #[test]
-fn tract_runs_a_built_in_tasks_policy_as_the_policy_does() {
-    let d = check_run("onnx-hopper", "Hopper", &[]);
-    eprintln!("Hopper (tanh 64,64): tract max |Δaction| {d:e}");
+fn tract_and_onnxruntime_run_a_built_in_tasks_policy_as_the_policy_does() {
+    let (t, o) = check_run("onnx-hopper", "Hopper", &[]);
+    eprintln!("Hopper (tanh 64,64): max |Δaction| tract {t:e}, onnxruntime {o:e}");
 }
 
 #[test]
-fn tract_runs_any_depth_width_and_activation_on_a_task_file() {
+fn tract_and_onnxruntime_run_any_depth_width_and_activation_on_a_task_file() {
     let task = repo_root().join("examples/tasks/cheetah_run.toml");
     let sets = [
         "tanh_acts=false",
         "policy_hidden=[32, 48, 16]",
         "value_hidden=[16]",
     ];
-    let d = check_run("onnx-taskfile", task.to_str().expect("utf8"), &sets);
-    eprintln!("cheetah_run.toml (relu 32,48,16): tract max |Δaction| {d:e}");
+    let (t, o) = check_run("onnx-taskfile", task.to_str().expect("utf8"), &sets);
+    eprintln!("cheetah_run.toml (relu 32,48,16): max |Δaction| tract {t:e}, onnxruntime {o:e}");
 }
 
 #[test]
 fn without_observation_normalization_the_graph_is_the_mlp_alone() {
-    let d = check_run("onnx-raw", "InvertedPendulum", &["normalize_obs=false"]);
-    eprintln!("InvertedPendulum (raw observations): tract max |Δaction| {d:e}");
+    let (t, o) = check_run("onnx-raw", "InvertedPendulum", &["normalize_obs=false"]);
+    eprintln!("InvertedPendulum (raw observations): max |Δaction| tract {t:e}, onnxruntime {o:e}");
 }
 
 #[test]
