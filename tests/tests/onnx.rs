@@ -278,3 +278,79 @@ fn export_refuses_what_is_not_a_model() {
     assert!(err.contains("not a model file"), "{err}");
     assert!(!tmp.path().join("x.onnx").exists());
 }
+
+/// docs/USAGE.md's deployment snippet, as written: the first Python block of "Deploying a policy".
+fn deployment_snippet() -> String {
+    let text = std::fs::read_to_string(repo_root().join("docs/USAGE.md")).expect("USAGE.md");
+    let section = &text[text.find("## Deploying a policy").expect("the section")..];
+    let start = section.find("```python\n").expect("a python block") + "```python\n".len();
+    let len = section[start..].find("```").expect("its end");
+    section[start..start + len].to_string()
+}
+
+#[test]
+fn the_deployment_snippet_on_gymnasiums_hopper_scores_what_eval_scores() {
+    let tmp = TempDir::new("onnx-snippet");
+    let run = tmp.path().join("run");
+    let out = Command::new(bin("orchestrator"))
+        .args([
+            "up",
+            "--serial",
+            "--task",
+            "Hopper",
+            "--total-steps",
+            "61440",
+            "--run-dir",
+        ])
+        .arg(&run)
+        .output()
+        .expect("train");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let script = tmp.path().join("deploy.py");
+    std::fs::write(&script, deployment_snippet()).expect("write the snippet");
+    let last_json = |out: &std::process::Output| -> serde_json::Value {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        serde_json::from_str(text.lines().last().expect("a line")).expect("json")
+    };
+    let gym = last_json(
+        &Command::new(venv())
+            .arg(&script)
+            .arg(run.join(protocol::run_dir::MODEL_ONNX))
+            .arg("10")
+            .output()
+            .expect("the snippet"),
+    );
+    let ours = last_json(
+        &Command::new(bin("orchestrator"))
+            .args(["eval", "--run"])
+            .arg(&run)
+            .args(["--episodes", "10"])
+            .output()
+            .expect("eval"),
+    );
+    assert_eq!(gym["task"], "Hopper-v5");
+    assert_eq!(gym["global_step"], 61440);
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().expect(k);
+    let (a, b) = (f(&gym, "return_mean"), f(&ours, "return_mean"));
+    let (sa, sb) = (f(&gym, "return_std"), f(&ours, "return_std"));
+    // Other initial states (NumPy's generator and ours), so the means agree within their spread.
+    let tolerance = 3.0 * ((sa * sa + sb * sb) / 10.0).sqrt() + 0.01 * b.abs();
+    eprintln!(
+        "Hopper-v5, 10 episodes: onnxruntime on Gymnasium {a:.2} ± {sa:.2}, eval {b:.2} ± {sb:.2}"
+    );
+    assert!(
+        (a - b).abs() <= tolerance,
+        "Gymnasium {a} vs eval {b} (tolerance {tolerance})"
+    );
+    let (la, lb) = (f(&gym, "length_mean"), f(&ours, "length_mean"));
+    assert!((la - lb).abs() <= 0.05 * lb + 2.0, "lengths {la} vs {lb}");
+}
