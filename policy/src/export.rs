@@ -109,6 +109,43 @@ pub(crate) fn torch_layers(
         .collect()
 }
 
+/// The metadata a model file and its ONNX twin share: what the policy is and where it came from.
+pub(crate) fn described(
+    snapshot: &PolicySnapshot,
+    info: &ModelInfo,
+) -> impl Iterator<Item = (&'static str, String)> {
+    let layout = &snapshot.layout;
+    let activation = match layout.activation {
+        Activation::Tanh => "tanh",
+        Activation::Relu => "relu",
+    };
+    [
+        ("task", info.task.clone()),
+        ("obs_dim", layout.obs_dim.to_string()),
+        ("act_dim", layout.act_dim.to_string()),
+        ("activation", activation.to_string()),
+        ("policy_hidden", layout.policy_hidden.to_string()),
+        ("normalize_obs", snapshot.obs.enabled.to_string()),
+        ("policy_version", info.policy_version.to_string()),
+        ("global_step", info.global_step.to_string()),
+    ]
+    .into_iter()
+    .chain(info.task_hash.clone().map(|h| ("task_hash", h)))
+    .chain(info.evaluation.iter().flat_map(Evaluation::metadata))
+}
+
+/// Writes `bytes` to `path` through a temporary file renamed into place.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|source| ModelError::Write {
+            path: path.display().to_string(),
+            source,
+        })
+}
+
 /// Writes `snapshot` (its parameters) and the observation statistics to `path`, atomically.
 pub fn save_model(
     path: &Path,
@@ -174,39 +211,20 @@ pub fn save_model(
             )
         })
         .collect();
-    let activation = match layout.activation {
-        Activation::Tanh => "tanh",
-        Activation::Relu => "relu",
-    };
     let metadata: HashMap<String, String> = [
         ("format", FORMAT.to_string()),
-        ("task", info.task.clone()),
-        ("obs_dim", layout.obs_dim.to_string()),
-        ("act_dim", layout.act_dim.to_string()),
-        ("activation", activation.to_string()),
-        ("policy_hidden", layout.policy_hidden.to_string()),
         ("value_hidden", layout.value_hidden.to_string()),
-        ("normalize_obs", snapshot.obs.enabled.to_string()),
-        ("policy_version", info.policy_version.to_string()),
-        ("global_step", info.global_step.to_string()),
         ("config_hash", format!("{:016x}", info.config_hash)),
     ]
     .into_iter()
-    .chain(info.task_hash.clone().map(|h| ("task_hash", h)))
-    .chain(info.evaluation.iter().flat_map(Evaluation::metadata))
+    .chain(described(snapshot, info))
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Write {
         path: path.display().to_string(),
         source: std::io::Error::other(e.to_string()),
     })?;
-    let tmp = path.with_extension("safetensors.tmp");
-    std::fs::write(&tmp, &bytes)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|source| ModelError::Write {
-            path: path.display().to_string(),
-            source,
-        })
+    write_atomic(path, &bytes)
 }
 
 /// A model file being read: its metadata and tensors, each check's error naming the file.

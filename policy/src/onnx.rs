@@ -23,7 +23,7 @@ use std::path::Path;
 
 use prost::Message;
 
-use crate::export::{Evaluation, ModelError, ModelInfo, torch_layers};
+use crate::export::{ModelError, ModelInfo, described, torch_layers, write_atomic};
 use crate::mlp::Activation;
 use crate::normalizer::OBS_CLIP;
 use crate::snapshot::PolicySnapshot;
@@ -320,25 +320,12 @@ fn policy_graph(snapshot: &PolicySnapshot, stochastic_head: bool) -> GraphProto 
 /// The ONNX model of `snapshot`'s policy, as bytes.
 pub fn to_onnx(snapshot: &PolicySnapshot, info: &ModelInfo, stochastic_head: bool) -> Vec<u8> {
     let layout = &snapshot.layout;
-    let activation = match layout.activation {
-        Activation::Tanh => "tanh",
-        Activation::Relu => "relu",
-    };
     let metadata = [
         ("format", FORMAT.to_string()),
-        ("task", info.task.clone()),
-        ("obs_dim", layout.obs_dim.to_string()),
-        ("act_dim", layout.act_dim.to_string()),
-        ("activation", activation.to_string()),
-        ("policy_hidden", layout.policy_hidden.to_string()),
-        ("normalize_obs", snapshot.obs.enabled.to_string()),
-        ("policy_version", info.policy_version.to_string()),
-        ("global_step", info.global_step.to_string()),
         ("stochastic_head", stochastic_head.to_string()),
     ]
     .into_iter()
-    .chain(info.task_hash.clone().map(|h| ("task_hash", h)))
-    .chain(info.evaluation.iter().flat_map(Evaluation::metadata))
+    .chain(described(snapshot, info))
     .map(|(k, v)| StringStringEntryProto {
         key: k.to_string(),
         value: v,
@@ -369,14 +356,7 @@ pub fn save_onnx(
     info: &ModelInfo,
     stochastic_head: bool,
 ) -> Result<(), ModelError> {
-    let bytes = to_onnx(snapshot, info, stochastic_head);
-    let tmp = path.with_extension("onnx.tmp");
-    std::fs::write(&tmp, &bytes)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|source| ModelError::Write {
-            path: path.display().to_string(),
-            source,
-        })
+    write_atomic(path, &to_onnx(snapshot, info, stochastic_head))
 }
 
 /// Reads an exported file back (its messages, for checks and `export`'s summary line).

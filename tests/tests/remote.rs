@@ -134,13 +134,15 @@ fn start_listening(
     child
 }
 
-/// metrics.csv without the wall-clock and placement columns.
+/// metrics.csv without the wall-clock, placement and evaluation columns.
 fn learning_columns(dir: &Path) -> Vec<Vec<String>> {
     let (header, rows) = read_metrics(&dir.join(protocol::run_dir::METRICS));
     let keep: Vec<usize> = (0..header.len())
         .filter(|&i| {
             let c = header[i].as_str();
-            !WALL_CLOCK_COLUMNS.contains(&c) && !PLACEMENT_COLUMNS.contains(&c)
+            !WALL_CLOCK_COLUMNS.contains(&c)
+                && !PLACEMENT_COLUMNS.contains(&c)
+                && !c.starts_with("eval_")
         })
         .collect();
     std::iter::once(header)
@@ -219,7 +221,9 @@ fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
     let port = free_port();
     let endpoint = format!("tls/127.0.0.1:{port}");
     let run = Run::new("remote-one");
-    let mut up = start_listening(&run, 1, 1, 12 * 1024, &endpoint, &[]);
+    // With evaluation on: the evaluator runs on the learner's host, and learning is unchanged.
+    let eval = ["--set", "eval_every=4", "--set", "eval_episodes=2"];
+    let mut up = start_listening(&run, 1, 1, 12 * 1024, &endpoint, &eval);
     let creds = run.dir.join("remote/credentials.toml");
     let mode = std::fs::metadata(&creds)
         .expect("credentials")
@@ -252,6 +256,8 @@ fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
         serde_json::json!([1]),
         "{s}"
     );
+    assert_eq!(s["last_evaluation"]["iteration"], 12, "{s}");
+    assert!(run.dir.join(protocol::run_dir::BEST_ONNX).is_file(), "{s}");
     let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
     let col = header
         .iter()
