@@ -119,6 +119,9 @@ pub fn eval_seed(run_seed: u64) -> u64 {
     protocol::wire::fnv1a(format!("evaluation/{run_seed}").as_bytes())
 }
 
+/// The evaluator's nice value: below the actors and the learner.
+pub const NICE: i32 = 10;
+
 /// Why an evaluation stopped before its last episode.
 #[derive(Debug, thiserror::Error)]
 enum Interrupted {
@@ -144,6 +147,12 @@ pub fn run(run: &str, token_file: Option<&Path>) -> anyhow::Result<()> {
     };
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
     let task = find_task_in(&config.task, Some(Path::new(&spec.run_dir)))?;
+    // Training keeps its pace: on a busy host the evaluator gets the cores' spare time, and
+    // scores the newest policy when it gets to it.
+    // SAFETY: setpriority on this process only; no memory is involved.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, NICE) } != 0 {
+        tracing::warn!("could not lower the evaluator's priority; it competes with training");
+    }
     tracing::info!(run, episodes = config.eval_episodes, "evaluator joined");
     let mut evaluator = Evaluator {
         link: &control,
@@ -187,9 +196,13 @@ impl<L: Control> Evaluator<'_, L> {
             self.beat_if_due()?;
             match newest_candidate(&self.spec, last) {
                 Some((iteration, path)) => {
-                    let report = self.evaluate(iteration, &path)?;
-                    self.send(report)?;
                     last = Some(iteration);
+                    match self.evaluate(iteration, &path) {
+                        Ok(report) => self.send(report)?,
+                        Err(e) if e.downcast_ref::<Interrupted>().is_some() => return Err(e),
+                        // A policy that cannot be scored is skipped, not retried forever.
+                        Err(e) => tracing::warn!("not scoring iteration {iteration}: {e:#}"),
+                    }
                 }
                 None if self.stopping => return Ok(()),
                 None => {
