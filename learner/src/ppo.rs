@@ -26,7 +26,7 @@ use std::sync::Arc;
 
 use nalgebra::DMatrix;
 use policy::gaussian;
-use policy::layout::PolicyLayout;
+use policy::layout::{PolicyLayout, WeightInit};
 use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::{AsStream, Stream};
@@ -330,7 +330,12 @@ impl Learner {
             .unwrap_or_else(|e| panic!("an unchecked configuration: {e}"));
         // A stream of its own, apart from the environments' and actors' seeds.
         let mut rng = Pcg64::seed_from_u64(config.seed ^ 0x006c_6561_726e_6572);
-        let params = layout.init(config.std_start, &mut rng);
+        let scheme = if config.ortho_init {
+            WeightInit::Orthogonal
+        } else {
+            WeightInit::Torch
+        };
+        let params = layout.init_with(scheme, config.std_start, &mut rng);
         let mut learner = Learner {
             config: config.clone(),
             layout,

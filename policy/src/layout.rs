@@ -8,7 +8,8 @@
 //! - value MLP: obs_dim → value_hidden… → 1.
 //!
 //! Initialization: orthogonal, gain √2 on hidden layers, 0.01 on the policy head, 1.0 on the value
-//! head, zero biases; log_std = ln std_start.
+//! head, zero biases; or PyTorch's nn.Linear default ([`WeightInit::Torch`]); log_std = ln
+//! std_start.
 
 use std::ops::Range;
 
@@ -23,6 +24,16 @@ pub const HIDDEN: usize = 64;
 pub const MAX_DEPTH: usize = 8;
 /// Widest hidden layer.
 pub const MAX_WIDTH: usize = 4096;
+
+/// How fresh weights are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightInit {
+    /// Orthogonal, gains √2 / 0.01 / 1, zero biases (Baselines, CleanRL, SB3's ortho_init).
+    Orthogonal,
+    /// PyTorch's nn.Linear default (SB3 with ortho_init = False).
+    Torch,
+}
 
 /// The hidden-layer widths of one network (1 to [`MAX_DEPTH`] layers), as a plain value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -134,11 +145,20 @@ impl PolicyLayout {
         self.value_range().end
     }
 
-    /// Fresh parameters (see the module doc for the scheme).
+    /// Fresh parameters, orthogonal (see the module doc for the scheme).
     pub fn init(&self, std_start: f64, rng: &mut impl Rng) -> Vec<f32> {
-        let mut params = self.policy_shape().init(0.01, rng);
+        self.init_with(WeightInit::Orthogonal, std_start, rng)
+    }
+
+    /// Fresh parameters by `scheme`; log_std = ln std_start either way.
+    pub fn init_with(&self, scheme: WeightInit, std_start: f64, rng: &mut impl Rng) -> Vec<f32> {
+        let init = |shape: MlpShape, output_gain: f64, rng: &mut dyn rand::Rng| match scheme {
+            WeightInit::Orthogonal => shape.init(output_gain, rng),
+            WeightInit::Torch => shape.init_torch(rng),
+        };
+        let mut params = init(self.policy_shape(), 0.01, rng);
         params.extend(std::iter::repeat_n(std_start.ln() as f32, self.act_dim));
-        params.extend(self.value_shape().init(1.0, rng));
+        params.extend(init(self.value_shape(), 1.0, rng));
         params
     }
 

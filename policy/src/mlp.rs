@@ -162,6 +162,21 @@ impl MlpShape {
         params
     }
 
+    /// PyTorch's default for `nn.Linear` (SB3 with `ortho_init = False`): weights by
+    /// kaiming_uniform_(a = √5) and biases alike, both U(−1/√fan_in, 1/√fan_in); weights, then
+    /// the bias, layer by layer.
+    pub fn init_torch(&self, rng: &mut (impl Rng + ?Sized)) -> Vec<f32> {
+        let mut params = vec![0.0; self.param_count()];
+        for layer in self.layers() {
+            let bound = 1.0 / (layer.inputs as f64).sqrt();
+            let count = layer.inputs * layer.outputs + layer.outputs;
+            for p in &mut params[layer.weight..layer.weight + count] {
+                *p = rng.random_range(-bound..bound) as f32;
+            }
+        }
+        params
+    }
+
     /// Runs the MLP on `cache.acts[0]` (inputs × batch), leaving every layer's output in the cache.
     pub fn forward(&self, params: &[f32], cache: &mut ForwardCache) {
         let layers = self.layers();

@@ -318,3 +318,43 @@ fn model_round_trip(layout: PolicyLayout) {
     assert!(load_model(&path).is_err(), "a damaged file is refused");
     let _ = std::fs::remove_file(&path);
 }
+
+#[test]
+fn torch_default_init_draws_weights_and_biases_as_nn_linear() {
+    use policy::layout::WeightInit;
+    // torch.nn.Linear.reset_parameters: kaiming_uniform_(a=√5) gives bound
+    // gain·√(3/fan_in) with gain = √(2/(1+a²)) = √(1/3), i.e. 1/√fan_in; the bias U(±1/√fan_in).
+    let mut layout = PolicyLayout::new(17, 6, Activation::Relu);
+    layout.policy_hidden = policy::layout::Widths::new(&[256, 256]).unwrap();
+    let params = layout.init_with(WeightInit::Torch, 0.5, &mut Pcg64::seed_from_u64(9));
+    let shape = layout.policy_shape();
+    for l in shape.layers() {
+        let bound = 1.0 / (l.inputs as f32).sqrt();
+        let range = &params[layout.policy_range()];
+        let w = &range[l.weight..l.weight + l.inputs * l.outputs];
+        let b = &range[l.bias..l.bias + l.outputs];
+        assert!(w.iter().chain(b).all(|x| x.abs() <= bound));
+        // U(−c, c) has variance c²/3.
+        let var = w.iter().map(|x| (x * x) as f64).sum::<f64>() / w.len() as f64;
+        let want = (bound * bound) as f64 / 3.0;
+        assert!(
+            (var / want - 1.0).abs() < 0.1,
+            "{} → {}: var {var}, want {want}",
+            l.inputs,
+            l.outputs
+        );
+        assert!(b.iter().any(|&x| x != 0.0), "biases are drawn, not zero");
+    }
+    assert!(
+        params[layout.log_std_range()]
+            .iter()
+            .all(|&x| x == 0.5f64.ln() as f32)
+    );
+    // The orthogonal default draws as before: each network's MlpShape::init in turn.
+    let mut rng = Pcg64::seed_from_u64(9);
+    let mut before = layout.policy_shape().init(0.01, &mut rng);
+    before.extend(std::iter::repeat_n(0.5f64.ln() as f32, layout.act_dim));
+    before.extend(layout.value_shape().init(1.0, &mut rng));
+    let now = layout.init_with(WeightInit::Orthogonal, 0.5, &mut Pcg64::seed_from_u64(9));
+    assert_eq!(now, before);
+}

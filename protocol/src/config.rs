@@ -207,6 +207,10 @@ pub struct PpoConfig {
     pub std_end: f64,
     /// tanh activations in both networks; false = ReLU.
     pub tanh_acts: bool,
+    /// Orthogonal weights (gains √2 / 0.01 / 1, zero biases; SB3's ortho_init); false =
+    /// PyTorch's nn.Linear default, U(±1/√fan_in) for weights and biases (SB3's
+    /// ortho_init = False, as rl-zoo's tuned recipes use).
+    pub ortho_init: bool,
     /// Normalize observations by running mean/variance (clipped to ±10).
     pub normalize_obs: bool,
     /// Divide rewards by the running std of the discounted return (clipped to ±10).
@@ -291,6 +295,7 @@ impl Default for PpoConfig {
             std_start: 1.0,
             std_end: 1.0,
             tanh_acts: true,
+            ortho_init: true,
             normalize_obs: true,
             normalize_reward: true,
             normalize_value: false,
