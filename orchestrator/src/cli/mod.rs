@@ -4,6 +4,7 @@
 
 pub mod attach;
 pub mod up;
+pub mod zoo;
 
 use std::process::ExitCode;
 
@@ -70,6 +71,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
 fn dispatch(command: Command) -> Result<(), Failure> {
     use crate::replay::{eval, render};
     match command {
+        Command::Up(args) if args.dry_run => up::dry_run(&args),
         Command::Up(args) if args.serial => up::serial(&args),
         Command::Up(args) => up::launch(up::resolve(&args)?),
         Command::Attach(args) => attach::attach(&args),

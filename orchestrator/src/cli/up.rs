@@ -41,6 +41,20 @@ pub struct UpArgs {
     /// Override any config key, e.g. --set lr=1e-3 --set task_params.ctrl_cost_weight=0.01.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// An rl-baselines3-zoo PPO hyperparameter file (hyperparams/ppo.yml): the --task's entry
+    /// (T-v5, T-v4, … or T) mapped onto our keys over the config, SB3's defaults for what it
+    /// leaves out; --set still applies after it, and its n_envs is the actor count unless
+    /// --actors says otherwise.
+    #[arg(
+        long,
+        value_name = "FILE.yml",
+        requires = "task",
+        conflicts_with = "resume"
+    )]
+    pub zoo: Option<PathBuf>,
+    /// Print the resolved config.toml (and with --zoo the mapping table), start nothing.
+    #[arg(long)]
+    pub dry_run: bool,
     /// Overrides the config's `seed`.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -85,7 +99,17 @@ fn check_task(name: &str, config: &PpoConfig) -> Result<(), String> {
 
 /// The resolved configuration of `up`: file, then --set, then the flag shorthands.
 fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
-    let mut sets = args.sets.clone();
+    resolve_with_zoo(args).map(|(config, _)| config)
+}
+
+/// [`resolve_config`], with the zoo entry's mapping when `--zoo` gives one.
+fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<super::zoo::ZooMapping>)> {
+    let zoo = match (&args.zoo, &args.task) {
+        (Some(file), Some(task)) => Some(super::zoo::read(file, task)?),
+        _ => None,
+    };
+    let mut sets = zoo.as_ref().map(|z| z.sets.clone()).unwrap_or_default();
+    sets.extend(args.sets.iter().cloned());
     if let Some(task) = &args.task {
         sets.push(format!("task=\"{task}\""));
     }
@@ -102,7 +126,24 @@ fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
     let spec = actor::task::find_task(&config.task)?;
     spec.resolve_params(&config.task_params)?;
     check_video(&config)?;
-    Ok(config)
+    Ok((config, zoo))
+}
+
+/// `up --dry-run`: the resolved configuration (and the zoo mapping) on stdout; nothing started.
+pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
+    let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
+    let actors = args.actors.or(zoo.as_ref().map(|z| z.actors)).unwrap_or(2);
+    let mut out = String::new();
+    if let Some(z) = &zoo {
+        out.push_str(&super::zoo::describe(z));
+    }
+    out.push_str(&format!(
+        "# actors = {actors}
+{}",
+        config.to_toml()
+    ));
+    transport::print_stdout(&out);
+    Ok(())
 }
 
 /// A run that records videos (`video_every`) needs rendering's system packages: checked before
@@ -240,13 +281,13 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
             (config, info.run, dir.clone(), actors, assets)
         }
         None => {
-            let config = resolve_config(args).map_err(usage)?;
+            let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
             let run = args.name.clone().unwrap_or_else(|| default_run_id(&config));
             let run_dir = args
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs").join(&run));
-            let actors = args.actors.unwrap_or(2);
+            let actors = args.actors.or(zoo.map(|z| z.actors)).unwrap_or(2);
             (config, run, run_dir, actors, args.assets.dir.clone())
         }
     };

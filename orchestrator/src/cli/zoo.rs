@@ -1,0 +1,606 @@
+//! `up --zoo FILE.yml`: an rl-baselines3-zoo PPO hyperparameter file (its `hyperparams/ppo.yml`
+//! format) read for one task and mapped, key by key, onto ours as `--set` overrides that come
+//! before the command line's own. Every key SB3's PPO would use is set (SB3's default when the
+//! entry leaves it out), so none of our defaults leaks in; a key we cannot honour is an error
+//! naming it, never dropped.
+//!
+//! The subset of YAML and Python its MuJoCo entries use: merge keys (`<<: *anchor`), `!!float`
+//! tags, `lin_` schedules, and `policy_kwargs` / `normalize` as a Python expression string
+//! (`dict(…)`, lists, numbers, True/False, `nn.ReLU`/`nn.Tanh`).
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+
+/// What the mapping resolved: the overrides (TOML `key=value`, in order), the actors (SB3's
+/// n_envs) and one line per zoo key of what it became.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ZooMapping {
+    pub entry: String,
+    pub sets: Vec<String>,
+    pub actors: u32,
+    pub table: Vec<(String, String, String)>,
+}
+
+/// The zoo entry of `task` in `file`: `T-v5`, `T-v4`, `T-v3`, `T-v2`, then `T` (our tasks are
+/// Gymnasium's v5; older entries tune the same robots).
+pub fn read(file: &Path, task: &str) -> anyhow::Result<ZooMapping> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let mut doc: serde_yaml::Value =
+        serde_yaml::from_str(&text).with_context(|| format!("{} is not YAML", file.display()))?;
+    doc.apply_merge()
+        .with_context(|| format!("{}: merge keys", file.display()))?;
+    let map = doc
+        .as_mapping()
+        .with_context(|| format!("{} is not a mapping of entries", file.display()))?;
+    let base = task.strip_suffix("-v5").unwrap_or(task);
+    let names = ["-v5", "-v4", "-v3", "-v2", ""].map(|v| format!("{base}{v}"));
+    let Some((entry, value)) = names
+        .iter()
+        .find_map(|n| map.get(n.as_str()).map(|v| (n.clone(), v)))
+    else {
+        let entries: Vec<&str> = map.keys().filter_map(|k| k.as_str()).collect();
+        bail!(
+            "{} has no entry for {task} (looked for {}); its entries: {}",
+            file.display(),
+            names.join(", "),
+            entries.join(", ")
+        );
+    };
+    let keys = value
+        .as_mapping()
+        .with_context(|| format!("{entry} is not a mapping of hyperparameters"))?;
+    map_entry(&entry, keys).with_context(|| format!("{}: entry {entry}", file.display()))
+}
+
+/// SB3 2.x PPO's defaults for what an entry leaves out.
+struct Sb3 {
+    n_envs: u64,
+    n_steps: u64,
+    batch_size: u64,
+    n_epochs: u64,
+    gamma: f64,
+    gae_lambda: f64,
+    learning_rate: Schedule,
+    clip_range: Schedule,
+    ent_coef: f64,
+    vf_coef: f64,
+    max_grad_norm: f64,
+    norm_obs: bool,
+    norm_reward: bool,
+    n_timesteps: Option<f64>,
+    pi: Vec<u64>,
+    vf: Vec<u64>,
+    tanh: bool,
+    log_std_init: f64,
+    ortho_init: bool,
+}
+
+#[derive(Clone, Copy)]
+enum Schedule {
+    Constant(f64),
+    /// `lin_x`: x at the start, linearly to 0 at the end.
+    Linear(f64),
+}
+
+fn defaults() -> Sb3 {
+    Sb3 {
+        n_envs: 1,
+        n_steps: 2048,
+        batch_size: 64,
+        n_epochs: 10,
+        gamma: 0.99,
+        gae_lambda: 0.95,
+        learning_rate: Schedule::Constant(3e-4),
+        clip_range: Schedule::Constant(0.2),
+        ent_coef: 0.0,
+        vf_coef: 0.5,
+        max_grad_norm: 0.5,
+        norm_obs: false,
+        norm_reward: false,
+        n_timesteps: None,
+        pi: vec![64, 64],
+        vf: vec![64, 64],
+        tanh: true,
+        log_std_init: 0.0,
+        ortho_init: true,
+    }
+}
+
+fn number(key: &str, v: &serde_yaml::Value) -> anyhow::Result<f64> {
+    v.as_f64()
+        .or_else(|| v.as_str().and_then(|s| s.trim().parse().ok()))
+        .with_context(|| format!("{key}: {v:?} is not a number"))
+}
+
+fn count(key: &str, v: &serde_yaml::Value) -> anyhow::Result<u64> {
+    let x = number(key, v)?;
+    if x < 1.0 || x.fract() != 0.0 {
+        bail!("{key}: {x} is not a positive whole number");
+    }
+    Ok(x as u64)
+}
+
+fn schedule(key: &str, v: &serde_yaml::Value) -> anyhow::Result<Schedule> {
+    match v.as_str().and_then(|s| s.strip_prefix("lin_")) {
+        Some(x) => x
+            .parse()
+            .map(Schedule::Linear)
+            .map_err(|_| anyhow::anyhow!("{key}: {v:?} is not lin_<number>")),
+        None => number(key, v).map(Schedule::Constant),
+    }
+}
+
+/// Reads an entry's keys over SB3's defaults, refusing what we cannot honour.
+fn read_entry(keys: &serde_yaml::Mapping) -> anyhow::Result<Sb3> {
+    let mut s = defaults();
+    for (k, v) in keys {
+        let key = k.as_str().context("a key that is not a string")?;
+        match key {
+            "n_envs" => s.n_envs = count(key, v)?,
+            "n_steps" => s.n_steps = count(key, v)?,
+            "batch_size" => s.batch_size = count(key, v)?,
+            "n_epochs" => s.n_epochs = count(key, v)?,
+            "gamma" => s.gamma = number(key, v)?,
+            "gae_lambda" => s.gae_lambda = number(key, v)?,
+            "learning_rate" => s.learning_rate = schedule(key, v)?,
+            "clip_range" => s.clip_range = schedule(key, v)?,
+            "ent_coef" => s.ent_coef = number(key, v)?,
+            "vf_coef" => s.vf_coef = number(key, v)?,
+            "max_grad_norm" => s.max_grad_norm = number(key, v)?,
+            "n_timesteps" => s.n_timesteps = Some(number(key, v)?),
+            "policy" if v.as_str() == Some("MlpPolicy") => {}
+            "policy" => bail!("policy: {v:?}; only MlpPolicy maps onto our networks"),
+            "normalize" => normalize(&mut s, v)?,
+            "policy_kwargs" => {
+                let text = v.as_str().context("policy_kwargs is not a string")?;
+                policy_kwargs(&mut s, &python::parse(text)?)?;
+            }
+            "clip_range_vf" => bail!(
+                "clip_range_vf: SB3 clips the value prediction itself, where our clip_vloss \
+                 takes the larger of the clipped and unclipped losses (CleanRL's); remove the key \
+                 or translate it by hand"
+            ),
+            other => bail!(
+                "{other}: a key this mapping does not know; the keys it maps are n_envs, \
+                 n_steps, batch_size, n_epochs, gamma, gae_lambda, learning_rate, clip_range, \
+                 ent_coef, vf_coef, max_grad_norm, normalize, n_timesteps, policy, policy_kwargs"
+            ),
+        }
+    }
+    if let Schedule::Linear(_) = s.clip_range {
+        bail!("clip_range: a lin_ schedule of the clip range is not supported yet; use a number");
+    }
+    Ok(s)
+}
+
+fn normalize(s: &mut Sb3, v: &serde_yaml::Value) -> anyhow::Result<()> {
+    if let Some(on) = v.as_bool() {
+        (s.norm_obs, s.norm_reward) = (on, on);
+        return Ok(());
+    }
+    let text = v
+        .as_str()
+        .context("normalize is neither a bool nor a dict(...) string")?;
+    let python::Value::Call(name, args) = python::parse(text)? else {
+        bail!("normalize: {text:?} is not dict(...)");
+    };
+    if name != "dict" {
+        bail!("normalize: {name}(...) is not dict(...)");
+    }
+    (s.norm_obs, s.norm_reward) = (true, true);
+    for (k, v) in args {
+        let on = v
+            .as_bool()
+            .with_context(|| format!("normalize: {k} is not True/False"))?;
+        match k.as_str() {
+            "norm_obs" => s.norm_obs = on,
+            "norm_reward" => s.norm_reward = on,
+            other => bail!("normalize: {other} is not one of norm_obs, norm_reward"),
+        }
+    }
+    Ok(())
+}
+
+fn widths(key: &str, v: &python::Value) -> anyhow::Result<Vec<u64>> {
+    let python::Value::List(items) = v else {
+        bail!("{key} is not a list of widths");
+    };
+    items
+        .iter()
+        .map(|w| match w {
+            python::Value::Number(x) if *x >= 1.0 && x.fract() == 0.0 => Ok(*x as u64),
+            other => bail!("{key}: {other:?} is not a width"),
+        })
+        .collect()
+}
+
+fn policy_kwargs(s: &mut Sb3, v: &python::Value) -> anyhow::Result<()> {
+    let python::Value::Call(name, args) = v else {
+        bail!("policy_kwargs is not dict(...)");
+    };
+    if name != "dict" {
+        bail!("policy_kwargs: {name}(...) is not dict(...)");
+    }
+    for (k, v) in args {
+        match (k.as_str(), v) {
+            ("log_std_init", python::Value::Number(x)) => s.log_std_init = *x,
+            ("ortho_init", python::Value::Bool(b)) => s.ortho_init = *b,
+            ("activation_fn", python::Value::Name(n)) => {
+                s.tanh = match n.rsplit('.').next() {
+                    Some("Tanh") => true,
+                    Some("ReLU") => false,
+                    _ => bail!("activation_fn = {n}: our networks use tanh or ReLU"),
+                }
+            }
+            ("net_arch", python::Value::List(_)) => {
+                s.pi = widths("net_arch", v)?;
+                s.vf = s.pi.clone();
+            }
+            ("net_arch", python::Value::Call(d, parts)) if d == "dict" => {
+                for (part, w) in parts {
+                    match part.as_str() {
+                        "pi" => s.pi = widths("net_arch.pi", w)?,
+                        "vf" => s.vf = widths("net_arch.vf", w)?,
+                        other => bail!("net_arch: {other} is not pi or vf"),
+                    }
+                }
+            }
+            ("squash_output" | "use_sde", python::Value::Bool(false)) => {}
+            ("squash_output" | "use_sde", _) => bail!(
+                "policy_kwargs {k}: our policy is an unsquashed diagonal Gaussian without \
+                 state-dependent exploration"
+            ),
+            (other, v) => bail!("policy_kwargs {other} = {v:?}: not a setting this mapping knows"),
+        }
+    }
+    Ok(())
+}
+
+/// The entry as our keys, with the table of what each zoo setting became.
+fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMapping> {
+    let s = read_entry(keys)?;
+    let rollout = s.n_steps * s.n_envs;
+    // SB3 takes minibatches of batch_size from the rollout; a larger batch is the rollout.
+    let batch = s.batch_size.min(rollout);
+    let list = |w: &[u64]| {
+        let items: Vec<String> = w.iter().map(u64::to_string).collect();
+        format!("[{}]", items.join(", "))
+    };
+    let (lr, min_lr) = match s.learning_rate {
+        Schedule::Constant(x) => (x, x),
+        Schedule::Linear(x) => (x, 0.0),
+    };
+    let Schedule::Constant(clip) = s.clip_range else {
+        unreachable!("read_entry refuses a clip schedule");
+    };
+    let mut rows: Vec<(&str, String, String)> = vec![
+        (
+            "n_envs",
+            s.n_envs.to_string(),
+            format!("actors = {}", s.n_envs),
+        ),
+        (
+            "n_steps",
+            s.n_steps.to_string(),
+            format!("rollout_len = {rollout} (n_steps × n_envs)"),
+        ),
+        (
+            "batch_size",
+            s.batch_size.to_string(),
+            format!("batch_size = {batch}"),
+        ),
+        (
+            "n_epochs",
+            s.n_epochs.to_string(),
+            format!("n_updates_per_iteration = {}", s.n_epochs),
+        ),
+        ("gamma", s.gamma.to_string(), format!("gamma = {}", s.gamma)),
+        (
+            "gae_lambda",
+            s.gae_lambda.to_string(),
+            format!("gae_lambda = {}", s.gae_lambda),
+        ),
+        (
+            "learning_rate",
+            match s.learning_rate {
+                Schedule::Constant(x) => x.to_string(),
+                Schedule::Linear(x) => format!("lin_{x}"),
+            },
+            format!("lr = {lr}, min_lr = {min_lr}"),
+        ),
+        ("clip_range", clip.to_string(), format!("clip = {clip}")),
+        (
+            "ent_coef",
+            s.ent_coef.to_string(),
+            format!("ent_coeff = {}", s.ent_coef),
+        ),
+        (
+            "vf_coef",
+            s.vf_coef.to_string(),
+            format!("vf_coef = {} (ours weighs ½·MSE, SB3 MSE)", 2.0 * s.vf_coef),
+        ),
+        (
+            "max_grad_norm",
+            s.max_grad_norm.to_string(),
+            format!("max_grad = {}, grad_clip = \"joint\"", s.max_grad_norm),
+        ),
+        (
+            "normalize",
+            format!("norm_obs {}, norm_reward {}", s.norm_obs, s.norm_reward),
+            format!(
+                "normalize_obs = {}, normalize_reward = {}, reward_norm_reset = \"episode\"",
+                s.norm_obs, s.norm_reward
+            ),
+        ),
+        (
+            "net_arch",
+            format!("pi {}, vf {}", list(&s.pi), list(&s.vf)),
+            format!(
+                "policy_hidden = {}, value_hidden = {}",
+                list(&s.pi),
+                list(&s.vf)
+            ),
+        ),
+        (
+            "activation_fn",
+            if s.tanh { "Tanh" } else { "ReLU" }.into(),
+            format!("tanh_acts = {}", s.tanh),
+        ),
+        (
+            "log_std_init",
+            s.log_std_init.to_string(),
+            format!(
+                "std_start = {} (exp), learn_std = true",
+                s.log_std_init.exp()
+            ),
+        ),
+        (
+            "ortho_init",
+            s.ortho_init.to_string(),
+            format!("ortho_init = {}", s.ortho_init),
+        ),
+    ];
+    if let Some(n) = s.n_timesteps {
+        rows.push((
+            "n_timesteps",
+            n.to_string(),
+            format!("total_timesteps = {}", n as u64),
+        ));
+    }
+    let mut sets: Vec<String> = vec![
+        format!("rollout_len={rollout}"),
+        format!("batch_size={batch}"),
+        "batchify=true".into(),
+        format!("n_updates_per_iteration={}", s.n_epochs),
+        format!("gamma={}", toml_f64(s.gamma)),
+        format!("gae_lambda={}", toml_f64(s.gae_lambda)),
+        "advantage_calc=\"gae\"".into(),
+        format!("lr={}", toml_f64(lr)),
+        format!("min_lr={}", toml_f64(min_lr)),
+        format!("clip={}", toml_f64(clip)),
+        format!("ent_coeff={}", toml_f64(s.ent_coef)),
+        format!("vf_coef={}", toml_f64(2.0 * s.vf_coef)),
+        "clip_grad=true".into(),
+        format!("max_grad={}", toml_f64(s.max_grad_norm)),
+        "grad_clip=\"joint\"".into(),
+        "clip_vloss=false".into(),
+        "max_kl_divergence=inf".into(),
+        "normalize_advantages=true".into(),
+        "recompute_advantages=false".into(),
+        format!("normalize_obs={}", s.norm_obs),
+        format!("normalize_reward={}", s.norm_reward),
+        "normalize_value=false".into(),
+        "reward_norm_reset=\"episode\"".into(),
+        format!("policy_hidden={}", list(&s.pi)),
+        format!("value_hidden={}", list(&s.vf)),
+        format!("tanh_acts={}", s.tanh),
+        "learn_std=true".into(),
+        format!("std_start={}", toml_f64(s.log_std_init.exp())),
+        format!("ortho_init={}", s.ortho_init),
+    ];
+    if let Some(n) = s.n_timesteps {
+        sets.push(format!("total_timesteps={}", n as u64));
+    }
+    let table = rows
+        .into_iter()
+        .map(|(k, zoo, ours)| (k.to_string(), zoo, ours))
+        .collect();
+    Ok(ZooMapping {
+        entry: entry.to_string(),
+        sets,
+        actors: u32::try_from(s.n_envs).context("n_envs is too large")?,
+        table,
+    })
+}
+
+/// A float as TOML writes it (always with a point or an exponent).
+fn toml_f64(x: f64) -> String {
+    toml::Value::Float(x).to_string()
+}
+
+/// The mapping table `up --dry-run` prints.
+pub fn describe(m: &ZooMapping) -> String {
+    let mut out = format!("# rl-zoo entry {} → ours\n", m.entry);
+    for (k, zoo, ours) in &m.table {
+        out.push_str(&format!("# {k:<14} {zoo:<28} → {ours}\n"));
+    }
+    out
+}
+
+/// The Python expressions rl-zoo writes in its YAML strings, as far as its entries use them.
+pub mod python {
+    use anyhow::bail;
+
+    #[derive(Debug, Clone, PartialEq)]
+    pub enum Value {
+        Number(f64),
+        Bool(bool),
+        /// A dotted name such as `nn.ReLU`.
+        Name(String),
+        List(Vec<Value>),
+        /// `name(key=value, …)`, e.g. `dict(...)`.
+        Call(String, Vec<(String, Value)>),
+    }
+
+    impl Value {
+        pub fn as_bool(&self) -> Option<bool> {
+            match self {
+                Value::Bool(b) => Some(*b),
+                _ => None,
+            }
+        }
+    }
+
+    pub fn parse(text: &str) -> anyhow::Result<Value> {
+        let mut p = Parser {
+            s: text.as_bytes(),
+            at: 0,
+            text,
+        };
+        let v = p.value()?;
+        p.blank();
+        if p.at != p.s.len() {
+            bail!("{text:?}: unexpected {:?} at {}", &text[p.at..], p.at);
+        }
+        Ok(v)
+    }
+
+    struct Parser<'a> {
+        s: &'a [u8],
+        at: usize,
+        text: &'a str,
+    }
+
+    impl Parser<'_> {
+        fn blank(&mut self) {
+            while self.at < self.s.len() && self.s[self.at].is_ascii_whitespace() {
+                self.at += 1;
+            }
+        }
+
+        fn eat(&mut self, c: u8) -> bool {
+            self.blank();
+            if self.s.get(self.at) == Some(&c) {
+                self.at += 1;
+                true
+            } else {
+                false
+            }
+        }
+
+        fn fail<T>(&self, what: &str) -> anyhow::Result<T> {
+            bail!("{:?}: expected {what} at {}", self.text, self.at)
+        }
+
+        fn word(&mut self) -> String {
+            self.blank();
+            let start = self.at;
+            while self.at < self.s.len()
+                && (self.s[self.at].is_ascii_alphanumeric() || b"_.".contains(&self.s[self.at]))
+            {
+                self.at += 1;
+            }
+            self.text[start..self.at].to_string()
+        }
+
+        fn value(&mut self) -> anyhow::Result<Value> {
+            self.blank();
+            match self.s.get(self.at) {
+                Some(b'[') => {
+                    self.at += 1;
+                    let mut items = Vec::new();
+                    while !self.eat(b']') {
+                        items.push(self.value()?);
+                        if !self.eat(b',') && !self.eat(b']') {
+                            return self.fail("',' or ']'");
+                        } else if self.s[self.at - 1] == b']' {
+                            break;
+                        }
+                    }
+                    Ok(Value::List(items))
+                }
+                Some(c) if c.is_ascii_digit() || *c == b'-' || *c == b'+' || *c == b'.' => {
+                    let start = self.at;
+                    self.at += 1;
+                    while self.at < self.s.len()
+                        && (self.s[self.at].is_ascii_alphanumeric()
+                            || b".+-".contains(&self.s[self.at]))
+                    {
+                        self.at += 1;
+                    }
+                    match self.text[start..self.at].parse() {
+                        Ok(x) => Ok(Value::Number(x)),
+                        Err(_) => self.fail("a number"),
+                    }
+                }
+                Some(c) if c.is_ascii_alphabetic() || *c == b'_' => {
+                    let name = self.word();
+                    match name.as_str() {
+                        "True" => return Ok(Value::Bool(true)),
+                        "False" => return Ok(Value::Bool(false)),
+                        _ => {}
+                    }
+                    if !self.eat(b'(') {
+                        return Ok(Value::Name(name));
+                    }
+                    let mut args = Vec::new();
+                    while !self.eat(b')') {
+                        let key = self.word();
+                        if key.is_empty() || !self.eat(b'=') {
+                            return self.fail("key=value");
+                        }
+                        args.push((key, self.value()?));
+                        if !self.eat(b',') && !self.eat(b')') {
+                            return self.fail("',' or ')'");
+                        } else if self.s[self.at - 1] == b')' {
+                            break;
+                        }
+                    }
+                    Ok(Value::Call(name, args))
+                }
+                _ => self.fail("a value"),
+            }
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn the_zoo_policy_kwargs_parse() {
+            let v = parse(
+                "dict(\n  log_std_init=-2,\n  ortho_init=False,\n  activation_fn=nn.ReLU,\n  \
+                 net_arch=dict(pi=[256, 256], vf=[256, 256])\n )",
+            )
+            .unwrap();
+            let Value::Call(name, args) = v else {
+                panic!("{v:?}")
+            };
+            assert_eq!(name, "dict");
+            assert_eq!(args[0], ("log_std_init".into(), Value::Number(-2.0)));
+            assert_eq!(args[1], ("ortho_init".into(), Value::Bool(false)));
+            assert_eq!(
+                args[2],
+                ("activation_fn".into(), Value::Name("nn.ReLU".into()))
+            );
+            let pi = Value::List(vec![Value::Number(256.0), Value::Number(256.0)]);
+            assert_eq!(
+                args[3],
+                (
+                    "net_arch".into(),
+                    Value::Call(
+                        "dict".into(),
+                        vec![("pi".into(), pi.clone()), ("vf".into(), pi)]
+                    )
+                )
+            );
+            // Trailing commas, as some entries write them.
+            assert!(parse("dict(a=[1, 2,], b=1e-3,)").is_ok());
+            assert!(parse("dict(a=[1, 2)").is_err());
+            assert!(parse("dict(a=1) extra").is_err());
+        }
+    }
+}
