@@ -578,7 +578,7 @@ impl Learner {
             orders,
             batch_size,
             settings: LossSettings {
-                clip: cfg.clip,
+                clip: cfg.clip_at(self.iteration),
                 ent_coeff: cfg.ent_coeff,
                 learn_std: cfg.learn_std,
                 vf_coef: cfg.vf_coef,

@@ -154,6 +154,9 @@ pub struct PpoConfig {
     pub n_updates_per_iteration: usize,
     /// Clip range ε of the surrogate objective, > 0.
     pub clip: f64,
+    /// Anneal the clip range linearly from `clip` toward 0 over the run, as the lr is annealed
+    /// (SB3's `clip_range: lin_x`); false = constant.
+    pub anneal_clip: bool,
     /// Initial learning rate of Adam, > 0.
     pub lr: f64,
     /// Final learning rate: decays linearly from lr toward min_lr over the run (min_lr = lr:
@@ -274,6 +277,7 @@ impl Default for PpoConfig {
             gae_lambda: 0.95,
             n_updates_per_iteration: 10,
             clip: 0.2,
+            anneal_clip: false,
             lr: 3e-4,
             min_lr: 0.0,
             batchify: true,
@@ -442,6 +446,15 @@ impl PpoConfig {
     /// Adam's learning rate at an iteration (0-based).
     pub fn lr_at(&self, iteration: u64) -> f64 {
         self.anneal(self.lr, self.min_lr, iteration)
+    }
+
+    /// The surrogate's clip range at an iteration (0-based).
+    pub fn clip_at(&self, iteration: u64) -> f64 {
+        if self.anneal_clip {
+            self.anneal(self.clip, 0.0, iteration)
+        } else {
+            self.clip
+        }
     }
 
     /// The fixed policy std at an iteration when learn_std = false.

@@ -310,6 +310,7 @@ fn every_mujoco_entry_of_the_zoo_file_resolves_to_what_sb3_runs() {
             "{t}: a constant learning_rate"
         );
         assert_eq!(f("clip"), e.clip, "{t}: clip_range");
+        assert!(!b("anneal_clip"), "{t}: a constant clip_range");
         assert_eq!(f("ent_coeff"), e.ent, "{t}: ent_coef");
         // SB3's loss has vf_coef · MSE, ours vf_coef · ½·MSE.
         assert_eq!(f("vf_coef"), 2.0 * e.vf, "{t}: vf_coef");
@@ -371,6 +372,28 @@ fn set_and_actors_apply_after_the_zoo_entry() {
 }
 
 #[test]
+fn lin_schedules_anneal_to_zero_as_sb3s() {
+    let tmp = TempDir::new("zoo-lin");
+    let file = tmp.path().join("lin.yml");
+    let entry = "Hopper-v4:\n  learning_rate: lin_3e-4\n  clip_range: lin_0.2\n";
+    std::fs::write(&file, entry).expect("write");
+    let (c, _) = resolved(&file, "Hopper", &[]);
+    assert_eq!(
+        (c["lr"].as_float(), c["min_lr"].as_float()),
+        (Some(3e-4), Some(0.0))
+    );
+    assert_eq!(
+        (c["clip"].as_float(), c["anneal_clip"].as_bool()),
+        (Some(0.2), Some(true))
+    );
+    let config = protocol::config::PpoConfig::from_toml(&toml::to_string(&c).expect("toml"))
+        .expect("a valid config");
+    let n = config.iterations();
+    assert_eq!(config.clip_at(0), 0.2);
+    assert!((config.clip_at(n / 2) - 0.1).abs() < 0.2 / n as f64 + 1e-12);
+}
+
+#[test]
 fn what_the_mapping_cannot_honour_is_refused_by_name() {
     let zoo = zoo_file();
     let tmp = TempDir::new("zoo-bad");
@@ -381,7 +404,6 @@ fn what_the_mapping_cannot_honour_is_refused_by_name() {
         ),
         ("policy_kwargs: \"dict(use_sde=True)\"", "use_sde"),
         ("clip_range_vf: 0.2", "clip_range_vf"),
-        ("clip_range: lin_0.2", "clip_range"),
         ("frame_stack: 4", "frame_stack"),
         ("policy: 'CnnPolicy'", "MlpPolicy"),
     ];

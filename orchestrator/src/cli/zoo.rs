@@ -169,9 +169,6 @@ fn read_entry(keys: &serde_yaml::Mapping) -> anyhow::Result<Sb3> {
             ),
         }
     }
-    if let Schedule::Linear(_) = s.clip_range {
-        bail!("clip_range: a lin_ schedule of the clip range is not supported yet; use a number");
-    }
     Ok(s)
 }
 
@@ -272,8 +269,9 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
         Schedule::Constant(x) => (x, x),
         Schedule::Linear(x) => (x, 0.0),
     };
-    let Schedule::Constant(clip) = s.clip_range else {
-        unreachable!("read_entry refuses a clip schedule");
+    let (clip, anneal_clip) = match s.clip_range {
+        Schedule::Constant(x) => (x, false),
+        Schedule::Linear(x) => (x, true),
     };
     let mut rows: Vec<(&str, String, String)> = vec![
         (
@@ -310,7 +308,14 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
             },
             format!("lr = {lr}, min_lr = {min_lr}"),
         ),
-        ("clip_range", clip.to_string(), format!("clip = {clip}")),
+        (
+            "clip_range",
+            match s.clip_range {
+                Schedule::Constant(x) => x.to_string(),
+                Schedule::Linear(x) => format!("lin_{x}"),
+            },
+            format!("clip = {clip}, anneal_clip = {anneal_clip}"),
+        ),
         (
             "ent_coef",
             s.ent_coef.to_string(),
@@ -380,6 +385,7 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
         format!("lr={}", toml_f64(lr)),
         format!("min_lr={}", toml_f64(min_lr)),
         format!("clip={}", toml_f64(clip)),
+        format!("anneal_clip={anneal_clip}"),
         format!("ent_coeff={}", toml_f64(s.ent_coef)),
         format!("vf_coef={}", toml_f64(2.0 * s.vf_coef)),
         "clip_grad=true".into(),
