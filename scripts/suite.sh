@@ -19,6 +19,9 @@
 #                                                   (config keys overridden, as `up --set`)
 #   scripts/suite.sh configs/default.toml runs/suite/examples examples/tasks/cheetah_run.toml
 #                                                   (a task file: its runs are OUT/<file's stem>-s<seed>)
+#   ZOO=ppo.yml scripts/suite.sh configs/default.toml runs/suite/zoo "HalfCheetah Swimmer"
+#                                                   (rl-zoo's recipe per task, `up --zoo`; its n_envs
+#                                                   is the actor count unless ACTORS is set)
 set -euo pipefail
 config=${1:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
 out=${2:?usage: suite.sh CONFIG OUT [TASKS] [SEEDS] [TOTAL_STEPS] [CSV]}
@@ -35,6 +38,13 @@ csv=${6:-"$out/results.csv"}
 mkdir -p "$out"
 # Split on whitespace only: an unquoted $SET would also glob-expand a value like policy_hidden=[64,64].
 read -r -a pairs <<<"${SET:-}"
+sets=()
+for kv in "${pairs[@]}"; do sets+=(--set "$kv"); done
+# --zoo FILE, and the actor count: the zoo entry's n_envs unless ACTORS says otherwise.
+zoo=()
+[ -n "${ZOO:-}" ] && zoo=(--zoo "$ZOO")
+actors=(--actors "${ACTORS:-2}")
+[ -n "${ZOO:-}" ] && [ -z "${ACTORS:-}" ] && actors=()
 # A task file's runs (and its rows in results) are named by its file's stem.
 label() { case "$1" in *.toml) basename "$1" .toml ;; *) echo "$1" ;; esac; }
 labels=""
@@ -50,7 +60,7 @@ for task in $tasks; do
     else
       rm -rf "$dir"
       name="suite-$(basename "$out")-$(label "$task")-s$seed"
-      "$bin" up --actors "${ACTORS:-2}" --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
+      "$bin" up "${actors[@]}" "${zoo[@]}" --config "$config" --task "$task" --seed "$seed" --total-steps "$steps" \
         --run-dir "$dir" --name "$name" "${sets[@]}" >"$dir.out" 2>&1 || true
     fi
     if [ -f "$dir/model.safetensors" ]; then
