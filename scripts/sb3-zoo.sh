@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Stable-Baselines3 2.9.2 itself with rl-baselines3-zoo 2.9.2's PPO entry on Gymnasium 1.4.0's v5
+# task, seed by seed (scripts/sb3_zoo.py), the peer `up --zoo` is measured against: each seed's
+# OUT/sb3-<task>-s<seed>.json has the last 100 training episodes' mean return, 10 deterministic
+# evaluation episodes and the wall time. The peer installs from PyPI into a throwaway venv
+# (SB3_VENV=DIR keeps and reuses one); the zoo file comes from its wheel, pinned by hash
+# (tests/zoo/requirements.txt). One run at a time; torch on one thread, as rl-zoo's CPU runs.
+#
+#   scripts/sb3-zoo.sh TASK OUT [SEEDS] [STEPS]
+#   scripts/sb3-zoo.sh HalfCheetah runs/sb3 "1 2 3 4 5" 1000000
+set -euo pipefail
+task=${1:?usage: sb3-zoo.sh TASK OUT [SEEDS] [STEPS]}
+out=${2:?usage: sb3-zoo.sh TASK OUT [SEEDS] [STEPS]}
+seeds=${3:-"1 2 3 4 5"}
+steps=${4:-1000000}
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+venv=${SB3_VENV:-"$work/venv"}
+mkdir -p "$out"
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet "stable-baselines3==2.9.2" "gymnasium[mujoco]==1.4.0" "mujoco==3.17.0" pyyaml
+fi
+python3 -m pip download --quiet --no-deps --require-hashes -r "$root/tests/zoo/requirements.txt" -d "$work"
+python3 -c 'import sys, zipfile, glob; z = zipfile.ZipFile(glob.glob(sys.argv[1] + "/rl_zoo3-2.9.2-*.whl")[0]); open(sys.argv[1] + "/ppo.yml", "wb").write(z.read("rl_zoo3/hyperparams/ppo.yml"))' "$work"
+for seed in $seeds; do
+  result="$out/sb3-$task-s$seed.json"
+  [ -f "$result" ] && continue
+  "$venv/bin/python" "$root/scripts/sb3_zoo.py" "$work/ppo.yml" "$task" "$seed" "$steps" "$result.tmp"
+  mv "$result.tmp" "$result"
+done

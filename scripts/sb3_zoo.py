@@ -1,0 +1,79 @@
+"""Stable-Baselines3's PPO with an rl-baselines3-zoo entry, on Gymnasium's v5 task: the peer that
+`up --zoo` is measured against (scripts/sb3-zoo.sh runs it; see that file).
+
+    python sb3_zoo.py PPO_YML TASK SEED STEPS OUT_JSON
+
+The entry is read as rl-zoo reads it (YAML merge keys, policy_kwargs evaluated with torch.nn as
+`nn`, lin_ schedules, normalize → VecNormalize with the entry's gamma), trained for STEPS on
+n_envs copies of `<TASK>-v5`, then scored over 10 deterministic episodes with the statistics
+frozen. OUT_JSON gets the last 100 training episodes' mean return (as our summary.json's
+final_episode_return_mean), the evaluation, and the wall time.
+"""
+import json
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+from torch import nn  # noqa: F401 (policy_kwargs names nn.ReLU)
+
+path, task, seed, steps, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+torch.set_num_threads(1)
+with open(path) as f:
+    zoo = yaml.safe_load(f)
+entry_name = next(n for n in (f"{task}-v5", f"{task}-v4", f"{task}-v3", f"{task}-v2", task) if n in zoo)
+entry = dict(zoo[entry_name])
+
+
+def schedule(v):
+    if isinstance(v, str) and v.startswith("lin_"):
+        x = float(v[4:])
+        return lambda progress_remaining: progress_remaining * x
+    return float(v)
+
+
+n_envs = int(entry.pop("n_envs", 1))
+entry.pop("n_timesteps", None)
+policy = entry.pop("policy", "MlpPolicy")
+normalize = entry.pop("normalize", False)
+kwargs = {k: v for k, v in entry.items()}
+if "policy_kwargs" in kwargs:
+    kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"])
+for k in ("learning_rate", "clip_range"):
+    if k in kwargs:
+        kwargs[k] = schedule(kwargs[k])
+env_id = f"{task}-v5"
+env = make_vec_env(env_id, n_envs=n_envs, seed=seed)
+if normalize:
+    norm = normalize if isinstance(normalize, dict) else {}
+    if isinstance(normalize, str):
+        norm = eval(normalize)
+    env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99), **norm)
+model = PPO(policy, env, seed=seed, device="cpu", verbose=0, **kwargs)
+start = time.time()
+model.learn(steps)
+wall = time.time() - start
+recent = [e["r"] for e in list(model.ep_info_buffer)]
+
+eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 10_000)
+if normalize:
+    eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=kwargs.get("gamma", 0.99))
+    eval_env.obs_rms = env.obs_rms
+returns = []
+obs = eval_env.reset()
+while len(returns) < 10:
+    action, _ = model.predict(obs, deterministic=True)
+    obs, _, done, info = eval_env.step(action)
+    if done[0]:  # the Monitor inside reports the raw episode return
+        returns.append(float(info[0]["episode"]["r"]))
+json.dump({
+    "task": env_id, "entry": entry_name, "seed": seed, "steps": steps, "wall_s": wall,
+    "final_episode_return_mean": float(np.mean(recent)) if recent else float("nan"),
+    "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
+}, open(out, "w"), indent=2)
+print(json.dumps({"task": env_id, "seed": seed, "wall_s": wall, "eval_return_mean": float(np.mean(returns))}))
