@@ -255,6 +255,9 @@ fn policy_kwargs(s: &mut Sb3, v: &python::Value) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// One zoo setting: its key, its value as the file has it, our keys (TOML values) and a note.
+type Row<'a> = (&'a str, String, Vec<(&'a str, String)>, &'a str);
+
 /// The entry as our keys, with the table of what each zoo setting became.
 fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMapping> {
     let s = read_entry(keys)?;
@@ -265,153 +268,160 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
         let items: Vec<String> = w.iter().map(u64::to_string).collect();
         format!("[{}]", items.join(", "))
     };
-    let (lr, min_lr) = match s.learning_rate {
-        Schedule::Constant(x) => (x, x),
-        Schedule::Linear(x) => (x, 0.0),
+    let schedule = |v: Schedule| match v {
+        Schedule::Constant(x) => (x.to_string(), x, false),
+        Schedule::Linear(x) => (format!("lin_{x}"), x, true),
     };
-    let (clip, anneal_clip) = match s.clip_range {
-        Schedule::Constant(x) => (x, false),
-        Schedule::Linear(x) => (x, true),
-    };
-    let mut rows: Vec<(&str, String, String)> = vec![
-        (
-            "n_envs",
-            s.n_envs.to_string(),
-            format!("actors = {}", s.n_envs),
-        ),
+    let (lr_text, lr, lr_linear) = schedule(s.learning_rate);
+    let (clip_text, clip, anneal_clip) = schedule(s.clip_range);
+    let min_lr = if lr_linear { 0.0 } else { lr };
+    let f = toml_f64;
+    let int = |x: u64| x.to_string();
+    let actors = format!("actors = {} (--actors wins)", s.n_envs);
+    let mut rows: Vec<Row> = vec![
+        ("n_envs", int(s.n_envs), vec![], &actors),
         (
             "n_steps",
-            s.n_steps.to_string(),
-            format!("rollout_len = {rollout} (n_steps × n_envs)"),
+            int(s.n_steps),
+            vec![("rollout_len", int(rollout))],
+            "n_steps × n_envs",
         ),
         (
             "batch_size",
-            s.batch_size.to_string(),
-            format!("batch_size = {batch}"),
+            int(s.batch_size),
+            vec![("batch_size", int(batch)), ("batchify", "true".into())],
+            "",
         ),
         (
             "n_epochs",
-            s.n_epochs.to_string(),
-            format!("n_updates_per_iteration = {}", s.n_epochs),
+            int(s.n_epochs),
+            vec![("n_updates_per_iteration", int(s.n_epochs))],
+            "",
         ),
-        ("gamma", s.gamma.to_string(), format!("gamma = {}", s.gamma)),
+        (
+            "gamma",
+            s.gamma.to_string(),
+            vec![("gamma", f(s.gamma))],
+            "",
+        ),
         (
             "gae_lambda",
             s.gae_lambda.to_string(),
-            format!("gae_lambda = {}", s.gae_lambda),
+            vec![
+                ("gae_lambda", f(s.gae_lambda)),
+                ("advantage_calc", "\"gae\"".into()),
+            ],
+            "",
         ),
         (
             "learning_rate",
-            match s.learning_rate {
-                Schedule::Constant(x) => x.to_string(),
-                Schedule::Linear(x) => format!("lin_{x}"),
-            },
-            format!("lr = {lr}, min_lr = {min_lr}"),
+            lr_text,
+            vec![("lr", f(lr)), ("min_lr", f(min_lr))],
+            "",
         ),
         (
             "clip_range",
-            match s.clip_range {
-                Schedule::Constant(x) => x.to_string(),
-                Schedule::Linear(x) => format!("lin_{x}"),
-            },
-            format!("clip = {clip}, anneal_clip = {anneal_clip}"),
+            clip_text,
+            vec![("clip", f(clip)), ("anneal_clip", anneal_clip.to_string())],
+            "",
         ),
         (
             "ent_coef",
             s.ent_coef.to_string(),
-            format!("ent_coeff = {}", s.ent_coef),
+            vec![("ent_coeff", f(s.ent_coef))],
+            "",
         ),
         (
             "vf_coef",
             s.vf_coef.to_string(),
-            format!("vf_coef = {} (ours weighs ½·MSE, SB3 MSE)", 2.0 * s.vf_coef),
+            vec![("vf_coef", f(2.0 * s.vf_coef))],
+            "ours weighs ½·MSE, SB3 MSE",
         ),
         (
             "max_grad_norm",
             s.max_grad_norm.to_string(),
-            format!("max_grad = {}, grad_clip = \"joint\"", s.max_grad_norm),
+            vec![
+                ("clip_grad", "true".into()),
+                ("max_grad", f(s.max_grad_norm)),
+                ("grad_clip", "\"joint\"".into()),
+            ],
+            "",
         ),
         (
             "normalize",
             format!("norm_obs {}, norm_reward {}", s.norm_obs, s.norm_reward),
-            format!(
-                "normalize_obs = {}, normalize_reward = {}, reward_norm_reset = \"episode\"",
-                s.norm_obs, s.norm_reward
-            ),
+            vec![
+                ("normalize_obs", s.norm_obs.to_string()),
+                ("normalize_reward", s.norm_reward.to_string()),
+                ("reward_norm_reset", "\"episode\"".into()),
+            ],
+            "",
         ),
         (
             "net_arch",
             format!("pi {}, vf {}", list(&s.pi), list(&s.vf)),
-            format!(
-                "policy_hidden = {}, value_hidden = {}",
-                list(&s.pi),
-                list(&s.vf)
-            ),
+            vec![
+                ("policy_hidden", list(&s.pi)),
+                ("value_hidden", list(&s.vf)),
+            ],
+            "",
         ),
         (
             "activation_fn",
             if s.tanh { "Tanh" } else { "ReLU" }.into(),
-            format!("tanh_acts = {}", s.tanh),
+            vec![("tanh_acts", s.tanh.to_string())],
+            "",
         ),
         (
             "log_std_init",
             s.log_std_init.to_string(),
-            format!(
-                "std_start = {} (exp), learn_std = true",
-                s.log_std_init.exp()
-            ),
+            vec![
+                ("std_start", f(s.log_std_init.exp())),
+                ("learn_std", "true".into()),
+            ],
+            "std_start = exp(log_std_init)",
         ),
         (
             "ortho_init",
             s.ortho_init.to_string(),
-            format!("ortho_init = {}", s.ortho_init),
+            vec![("ortho_init", s.ortho_init.to_string())],
+            "",
+        ),
+        (
+            "(SB3's PPO)",
+            String::new(),
+            vec![
+                ("clip_vloss", "false".into()),
+                ("max_kl_divergence", "inf".into()),
+                ("normalize_advantages", "true".into()),
+                ("recompute_advantages", "false".into()),
+                ("normalize_value", "false".into()),
+            ],
+            "always",
         ),
     ];
     if let Some(n) = s.n_timesteps {
         rows.push((
             "n_timesteps",
             n.to_string(),
-            format!("total_timesteps = {}", n as u64),
+            vec![("total_timesteps", int(n as u64))],
+            "",
         ));
     }
-    let mut sets: Vec<String> = vec![
-        format!("rollout_len={rollout}"),
-        format!("batch_size={batch}"),
-        "batchify=true".into(),
-        format!("n_updates_per_iteration={}", s.n_epochs),
-        format!("gamma={}", toml_f64(s.gamma)),
-        format!("gae_lambda={}", toml_f64(s.gae_lambda)),
-        "advantage_calc=\"gae\"".into(),
-        format!("lr={}", toml_f64(lr)),
-        format!("min_lr={}", toml_f64(min_lr)),
-        format!("clip={}", toml_f64(clip)),
-        format!("anneal_clip={anneal_clip}"),
-        format!("ent_coeff={}", toml_f64(s.ent_coef)),
-        format!("vf_coef={}", toml_f64(2.0 * s.vf_coef)),
-        "clip_grad=true".into(),
-        format!("max_grad={}", toml_f64(s.max_grad_norm)),
-        "grad_clip=\"joint\"".into(),
-        "clip_vloss=false".into(),
-        "max_kl_divergence=inf".into(),
-        "normalize_advantages=true".into(),
-        "recompute_advantages=false".into(),
-        format!("normalize_obs={}", s.norm_obs),
-        format!("normalize_reward={}", s.norm_reward),
-        "normalize_value=false".into(),
-        "reward_norm_reset=\"episode\"".into(),
-        format!("policy_hidden={}", list(&s.pi)),
-        format!("value_hidden={}", list(&s.vf)),
-        format!("tanh_acts={}", s.tanh),
-        "learn_std=true".into(),
-        format!("std_start={}", toml_f64(s.log_std_init.exp())),
-        format!("ortho_init={}", s.ortho_init),
-    ];
-    if let Some(n) = s.n_timesteps {
-        sets.push(format!("total_timesteps={}", n as u64));
-    }
+    let sets = (rows.iter())
+        .flat_map(|(_, _, ours, _)| ours.iter().map(|(k, v)| format!("{k}={v}")))
+        .collect();
     let table = rows
         .into_iter()
-        .map(|(k, zoo, ours)| (k.to_string(), zoo, ours))
+        .map(|(key, zoo, ours, note)| {
+            let text: Vec<String> = ours.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+            let ours = match (text.join(", "), note) {
+                (text, "") => text,
+                (text, note) if text.is_empty() => note.to_string(),
+                (text, note) => format!("{text} ({note})"),
+            };
+            (key.to_string(), zoo, ours)
+        })
         .collect();
     Ok(ZooMapping {
         entry: entry.to_string(),
@@ -511,21 +521,34 @@ pub mod python {
             self.text[start..self.at].to_string()
         }
 
+        /// `item`s separated by commas (a trailing one allowed) up to and including `close`.
+        fn items<T>(
+            &mut self,
+            close: u8,
+            mut item: impl FnMut(&mut Self) -> anyhow::Result<T>,
+        ) -> anyhow::Result<Vec<T>> {
+            let mut out = Vec::new();
+            loop {
+                if self.eat(close) {
+                    return Ok(out);
+                }
+                out.push(item(self)?);
+                if self.eat(b',') {
+                    continue;
+                }
+                if self.eat(close) {
+                    return Ok(out);
+                }
+                return self.fail(&format!("',' or '{}'", close as char));
+            }
+        }
+
         fn value(&mut self) -> anyhow::Result<Value> {
             self.blank();
             match self.s.get(self.at) {
                 Some(b'[') => {
                     self.at += 1;
-                    let mut items = Vec::new();
-                    while !self.eat(b']') {
-                        items.push(self.value()?);
-                        if !self.eat(b',') && !self.eat(b']') {
-                            return self.fail("',' or ']'");
-                        } else if self.s[self.at - 1] == b']' {
-                            break;
-                        }
-                    }
-                    Ok(Value::List(items))
+                    Ok(Value::List(self.items(b']', Self::value)?))
                 }
                 Some(c) if c.is_ascii_digit() || *c == b'-' || *c == b'+' || *c == b'.' => {
                     let start = self.at;
@@ -551,19 +574,13 @@ pub mod python {
                     if !self.eat(b'(') {
                         return Ok(Value::Name(name));
                     }
-                    let mut args = Vec::new();
-                    while !self.eat(b')') {
-                        let key = self.word();
-                        if key.is_empty() || !self.eat(b'=') {
-                            return self.fail("key=value");
+                    let args = self.items(b')', |p| {
+                        let key = p.word();
+                        if key.is_empty() || !p.eat(b'=') {
+                            return p.fail("key=value");
                         }
-                        args.push((key, self.value()?));
-                        if !self.eat(b',') && !self.eat(b')') {
-                            return self.fail("',' or ')'");
-                        } else if self.s[self.at - 1] == b')' {
-                            break;
-                        }
-                    }
+                        Ok((key, p.value()?))
+                    })?;
                     Ok(Value::Call(name, args))
                 }
                 _ => self.fail("a value"),
