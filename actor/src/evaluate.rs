@@ -311,11 +311,7 @@ impl<L: Control> Evaluator<'_, L> {
 /// The newest policy waiting in the run's eval/ folder, newer than `after`.
 fn newest_candidate(spec: &RunSpec, after: Option<u64>) -> Option<(u64, PathBuf)> {
     let dir = RunDir::new(&spec.run_dir).eval_candidates();
-    std::fs::read_dir(dir)
-        .ok()?
-        .flatten()
-        .map(|e| e.path())
-        .filter_map(|p| RunDir::iteration_of(&p).map(|i| (i, p)))
+    RunDir::iteration_files(&dir)
+        .pop()
         .filter(|(i, _)| after.is_none_or(|a| *i > a))
-        .max_by_key(|(i, _)| *i)
 }

@@ -25,9 +25,8 @@ pub const MAX_DEPTH: usize = 8;
 /// Widest hidden layer.
 pub const MAX_WIDTH: usize = 4096;
 
-/// How fresh weights are drawn.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+/// How fresh weights are drawn (config: `ortho_init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WeightInit {
     /// Orthogonal, gains √2 / 0.01 / 1, zero biases (Baselines, CleanRL, SB3's ortho_init).
     Orthogonal,

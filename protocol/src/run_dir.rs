@@ -1,8 +1,9 @@
 //! The run directory's layout: every file and folder name a run writes, in one place. The
 //! orchestrator, learner, replay and report code ask [`RunDir`] for a path; none spells a name.
 //!
-//! Owns names only: it creates and writes nothing (the file's owner does), so any process may
-//! use it on any run directory, live or finished.
+//! Owns names only: it creates and writes nothing (the file's owner does; it only lists a folder
+//! of kept policies by their names), so any process may use it on any run directory, live or
+//! finished.
 
 use std::path::PathBuf;
 
@@ -117,6 +118,21 @@ impl RunDir {
             .ok()
     }
 
+    /// The policy files in `dir` named as [`RunDir::policy`] names them, with their iterations,
+    /// in iteration order; none when `dir` cannot be read (not made yet). Other files, such as
+    /// one being written, are left out.
+    pub fn iteration_files(dir: &std::path::Path) -> Vec<(u64, PathBuf)> {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return Vec::new();
+        };
+        let mut files: Vec<(u64, PathBuf)> = (entries.flatten())
+            .map(|e| e.path())
+            .filter_map(|p| RunDir::iteration_of(&p).map(|i| (i, p)))
+            .collect();
+        files.sort();
+        files
+    }
+
     pub fn eval(&self) -> PathBuf {
         self.join(EVAL)
     }
@@ -209,6 +225,8 @@ mod tests {
         assert!(dir.policy(9) < dir.policy(10) && dir.video_model(99) < dir.video_model(100));
         assert_eq!(dir.log("actor-3"), Path::new("/r/logs/actor-3.log"));
         assert_eq!(RunDir::iteration_of(&dir.eval_candidate(40)), Some(40));
+        let empty = RunDir::iteration_files(Path::new("/nonexistent-run-dir/eval"));
+        assert!(empty.is_empty(), "a folder not made yet holds no policy");
         assert_eq!(
             RunDir::iteration_of(Path::new("/r/eval/x.safetensors")),
             None

@@ -86,13 +86,12 @@ impl BestKeeper {
     }
 
     fn remove_candidates_through(&self, iteration: u64) {
-        let Ok(entries) = std::fs::read_dir(self.run_dir.eval_candidates()) else {
-            return;
-        };
-        for path in entries.flatten().map(|e| e.path()) {
-            if RunDir::iteration_of(&path).is_some_and(|i| i <= iteration) {
-                let _ = std::fs::remove_file(&path);
-            }
+        let dir = self.run_dir.eval_candidates();
+        for (_, path) in RunDir::iteration_files(&dir)
+            .into_iter()
+            .take_while(|(i, _)| *i <= iteration)
+        {
+            let _ = std::fs::remove_file(&path);
         }
     }
 
@@ -108,8 +107,6 @@ impl BestKeeper {
 
     /// A policy is waiting in eval/ that was not scored yet.
     pub fn pending(&self) -> bool {
-        std::fs::read_dir(self.run_dir.eval_candidates())
-            .map(|mut d| d.any(|e| e.is_ok_and(|e| RunDir::iteration_of(&e.path()).is_some())))
-            .unwrap_or(false)
+        !RunDir::iteration_files(&self.run_dir.eval_candidates()).is_empty()
     }
 }

@@ -1,7 +1,8 @@
 //! Who is in the run: one learner instance, at most one live actor per index and at most one
-//! evaluator (`eval_every`), each holding a lease that any sign of life (a heartbeat, an epoch or iteration report) renews. A member whose
-//! lease runs out is evicted; a Hello for a role someone live holds is refused, naming the holder.
-//! Liveness comes from leases alone, never from process ids.
+//! evaluator (`eval_every`), each holding a lease that any sign of life (a heartbeat, an epoch,
+//! iteration or evaluation report) renews. A member whose lease runs out is evicted; a Hello for
+//! a role someone live holds is refused, naming the holder. Liveness comes from leases alone,
+//! never from process ids.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};

@@ -255,9 +255,7 @@ impl MetricsWriter {
             .collect();
         self.events.scalars(row.global_step, &scalars)
     }
-}
 
-impl MetricsWriter {
     /// An evaluation's TensorBoard scalars (`eval/…`), at the scored policy's global_step, as
     /// soon as it arrives (its metrics.csv columns go into the next row).
     pub fn evaluation(&mut self, e: &EvalReport) -> anyhow::Result<()> {

@@ -143,7 +143,7 @@ impl Reporter {
                 evaluations: 0,
                 evaluator_restarts: 0,
                 last_evaluation: None,
-                best: best.best,
+                best: None,
                 completed: false,
                 stopped: None,
             },
@@ -241,9 +241,8 @@ impl Reporter {
             r.return_std,
             r.episodes
         );
-        match self.best.record(r) {
-            Ok(_) => self.summary.best = self.best.best,
-            Err(e) => self.error(format!("keeping the best policy: {e:#}")),
+        if let Err(e) = self.best.record(r) {
+            self.error(format!("keeping the best policy: {e:#}"));
         }
     }
 
@@ -264,6 +263,7 @@ impl Reporter {
     ) -> anyhow::Result<RuntimeSummary> {
         self.video.finish();
         self.best.finish();
+        self.summary.best = self.best.best;
         let wall_s = self.wall_s();
         let (ret, len) = self.episodes.means();
         let s = &mut self.summary;
