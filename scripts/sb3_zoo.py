@@ -19,6 +19,7 @@ import torch
 import yaml
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn  # noqa: F401 (policy_kwargs names nn.ReLU)
 
@@ -55,6 +56,8 @@ if normalize:
         norm = eval(normalize)
     env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99), **norm)
 model = PPO(policy, env, seed=seed, device="cpu", verbose=0, **kwargs)
+# No output formats: SB3's default logger would leave a folder in the temp dir behind.
+model.set_logger(Logger(folder=None, output_formats=[]))
 start = time.time()
 model.learn(steps)
 wall = time.time() - start
