@@ -11,4 +11,4 @@ pub mod ppo;
 pub mod process;
 pub mod reward_scale;
 
-pub use ppo::{EpochGate, EpochReport, KlLimit, Learner, UpdateStats};
+pub use ppo::{Behaviour, EpochGate, EpochReport, KlLimit, Learner, UpdateStats};

@@ -31,7 +31,7 @@ use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::{AsStream, Stream};
 use policy::snapshot::PolicySnapshot;
-use protocol::config::{AdvantageCalc, GradClip, PpoConfig, RewardNormReset};
+use protocol::config::{AdvantageCalc, GradClip, LagObjective, PpoConfig, RewardNormReset};
 /// One update's figures; a wire type, as the learner process reports it.
 pub use protocol::wire::UpdateStats;
 use rand::{RngExt, SeedableRng};
@@ -76,12 +76,25 @@ impl EpochGate for KlLimit {
     }
 }
 
+/// What a rollout was collected with: the policy version and that snapshot's observation
+/// statistics. With max_policy_lag > 0 a stale rollout is normalized as its actor normalized it,
+/// and with lag_objective = "decoupled" its ratios are taken against the current policy.
+#[derive(Debug, Clone)]
+pub struct Behaviour {
+    pub version: u64,
+    pub obs: ObsStats,
+}
+
 /// A minibatch, ready for [`loss_and_grad`]: normalized observations and actions as columns.
 #[derive(Debug, Clone)]
 pub struct Minibatch {
     pub obs: DMatrix<f32>,
     pub actions: DMatrix<f32>,
+    /// What the ratio is taken against: the behaviour policy's log-probs, or with the decoupled
+    /// objective a stale sample's log-prob under the policy at the start of the update.
     pub old_log_probs: Vec<f32>,
+    /// Each sample's weight in the surrogate: π_old / π_behaviour (1 where they are one policy).
+    pub weights: Vec<f32>,
     pub advantages: Vec<f32>,
     pub returns: Vec<f32>,
     /// V of each sample when the rollout was valued (for value clipping).
@@ -176,7 +189,8 @@ pub fn loss_and_grad(
     }
 }
 
-/// Clipped surrogate on r = π(a|s) / π_old(a|s); returns (loss, entropy). `params` and `grad`
+/// Clipped surrogate on r = π(a|s) / π_old(a|s), each sample's term times its weight; returns
+/// (loss, entropy). `params` and `grad`
 /// are the `[policy MLP | log_std]` prefix of the flat vector.
 fn policy_loss_and_grad(
     layout: &PolicyLayout,
@@ -208,13 +222,13 @@ fn policy_loss_and_grad(
         let (mu, a) = (mean.column(i), mb.actions.column(i));
         let log_prob = gaussian::log_prob(mu.as_slice(), log_std, a.as_slice());
         let ratio = (log_prob - mb.old_log_probs[i]).exp();
-        let adv = mb.advantages[i];
+        let (adv, w) = (mb.advantages[i], mb.weights[i]);
         let unclipped = -adv * ratio;
         let clipped = -adv * ratio.clamp(1.0 - clip, 1.0 + clip);
-        loss += unclipped.max(clipped) as f64;
+        loss += (w * unclipped.max(clipped)) as f64;
         // d loss_i / d log_prob_i: the clipped branch is flat in r.
         let d_log_prob = if unclipped >= clipped {
-            -adv * ratio / n
+            w * (-adv * ratio) / n
         } else {
             0.0
         };
@@ -387,23 +401,25 @@ impl Learner {
     /// One PPO update from rollouts collected with the current snapshot (one per environment
     /// stream, in a fixed order), then the statistics update; returns the update's figures.
     pub fn update(&mut self, rollouts: &[impl AsStream], gate: &mut dyn EpochGate) -> UpdateStats {
-        let current = vec![self.obs_stats(); rollouts.len()];
-        self.update_with(rollouts, &current, gate)
+        let current = Behaviour {
+            version: self.iteration,
+            obs: self.obs_stats(),
+        };
+        self.update_with(rollouts, &vec![current; rollouts.len()], gate)
     }
 
-    /// [`Learner::update`] of rollouts each collected with its own snapshot's observation
-    /// statistics (`obs_stats[i]` for `rollouts[i]`): with max_policy_lag > 0 a stale rollout is
-    /// normalized as its actor normalized it.
+    /// [`Learner::update`] of rollouts each collected with its own snapshot (`behaviour[i]` for
+    /// `rollouts[i]`): with max_policy_lag > 0 some are stale.
     pub fn update_with(
         &mut self,
         rollouts: &[impl AsStream],
-        obs_stats: &[ObsStats],
+        behaviour: &[Behaviour],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
         let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
         let total = streams.iter().map(Stream::len).sum();
         let orders = self.minibatch_orders(total);
-        self.update_streams(&streams, obs_stats, &orders, gate)
+        self.update_streams(&streams, behaviour, &orders, gate)
     }
 
     /// [`Learner::update_with`] with the minibatch order of each epoch given (a permutation of
@@ -412,27 +428,23 @@ impl Learner {
     pub fn update_in_order(
         &mut self,
         rollouts: &[impl AsStream],
-        obs_stats: &[ObsStats],
+        behaviour: &[Behaviour],
         orders: &[Vec<usize>],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
         let streams: Vec<Stream> = rollouts.iter().map(AsStream::stream).collect();
-        self.update_streams(&streams, obs_stats, orders, gate)
+        self.update_streams(&streams, behaviour, orders, gate)
     }
 
     fn update_streams(
         &mut self,
         streams: &[Stream],
-        obs_stats: &[ObsStats],
+        behaviour: &[Behaviour],
         orders: &[Vec<usize>],
         gate: &mut dyn EpochGate,
     ) -> UpdateStats {
-        assert_eq!(
-            streams.len(),
-            obs_stats.len(),
-            "one set of statistics per rollout"
-        );
-        let batch = self.prepare(streams, obs_stats);
+        assert_eq!(streams.len(), behaviour.len(), "one behaviour per rollout");
+        let batch = self.prepare(streams, behaviour);
         let total = batch.len();
         assert!(
             orders.len() == self.config.n_updates_per_iteration
@@ -458,9 +470,10 @@ impl Learner {
             .collect()
     }
 
-    /// Steps 1–3: the rollouts as one batch of normalized observations, actions, behaviour
-    /// log-probs, advantages, returns and the values they were estimated with.
-    fn prepare(&mut self, rollouts: &[Stream], obs_stats: &[ObsStats]) -> Batch {
+    /// Steps 1–3: the rollouts as one batch of normalized observations, actions, the log-probs
+    /// ratios refer to and the samples' weights, advantages, returns and the values they were
+    /// estimated with.
+    fn prepare(&mut self, rollouts: &[Stream], behaviour: &[Behaviour]) -> Batch {
         let cfg = self.config.clone();
         let layout = self.layout;
         let (obs_dim, act_dim) = (layout.obs_dim, layout.act_dim);
@@ -476,7 +489,8 @@ impl Learner {
         let mut obs_cols = obs.as_mut_slice().chunks_exact_mut(obs_dim);
         let mut action_cols = actions.as_mut_slice().chunks_exact_mut(act_dim);
         let mut boot_cols = boot.as_mut_slice().chunks_exact_mut(obs_dim);
-        for (r, stats) in rollouts.iter().zip(obs_stats) {
+        for (r, b) in rollouts.iter().zip(behaviour) {
+            let stats = &b.obs;
             for part in &r.parts {
                 // The part's iterator first: zip would drop a column of the shared one.
                 for (raw, out) in part.obs.chunks_exact(obs_dim).zip(obs_cols.by_ref()) {
@@ -491,6 +505,9 @@ impl Learner {
                 stats.normalize(raw, out);
             }
         }
+
+        let (old_log_probs, weights) =
+            self.proximal(rollouts, behaviour, (&obs, &actions), old_log_probs);
 
         // 2. Rewards scaled per stream (once: the scaler's state moves).
         let streams: Vec<ScaledStream> = rollouts
@@ -537,10 +554,49 @@ impl Learner {
             obs,
             actions,
             old_log_probs,
+            weights,
             boot,
             streams,
             targets: Arc::new(targets),
         }
+    }
+
+    /// Step 1b, the decoupled objective: a stale rollout's samples take their ratios against the
+    /// policy as it is now (its log-probs replace the behaviour's) and are weighted by
+    /// π_now / π_behaviour. Samples of the current version keep the behaviour's log-probs and
+    /// weight 1, so a run without lag is the same to the bit.
+    fn proximal(
+        &self,
+        rollouts: &[Stream],
+        behaviour: &[Behaviour],
+        (obs, actions): (&DMatrix<f32>, &DMatrix<f32>),
+        mut log_probs: Vec<f32>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let mut weights = vec![1.0f32; log_probs.len()];
+        if self.config.lag_objective != LagObjective::Decoupled {
+            return (log_probs, weights);
+        }
+        let mut cache = ForwardCache::new(self.layout.obs_dim, 0);
+        let mut start = 0;
+        for (r, b) in rollouts.iter().zip(behaviour) {
+            let cols = start..start + r.len();
+            start = cols.end;
+            if b.version == self.iteration || cols.is_empty() {
+                continue;
+            }
+            let now = log_probs_of(
+                &self.layout,
+                &self.params,
+                (obs, actions),
+                cols.clone(),
+                &mut cache,
+            );
+            for (i, lp) in cols.zip(now) {
+                weights[i] = (lp - log_probs[i]).exp();
+                log_probs[i] = lp;
+            }
+        }
+        (log_probs, weights)
     }
 
     /// What the value network's outputs are multiplied by to be in the rewards' units: the std
@@ -636,17 +692,15 @@ fn values_of(layout: &PolicyLayout, params: &[f32], obs: &DMatrix<f32>) -> Vec<f
 /// log π(a|s) under `params` (the `[policy MLP | log_std]` prefix) of the batch's columns
 /// `cols`. Each column's value does not depend on which others share the pass (the gemm sums each
 /// entry over k in one order), so two threads may each take part of the batch.
-fn new_log_probs(
+fn log_probs_of(
     layout: &PolicyLayout,
     params: &[f32],
-    batch: &Batch,
+    (obs, actions): (&DMatrix<f32>, &DMatrix<f32>),
     cols: std::ops::Range<usize>,
     cache: &mut ForwardCache,
 ) -> Vec<f32> {
     let n = cols.len();
-    cache
-        .input_mut(n)
-        .copy_from(&batch.obs.columns(cols.start, n));
+    cache.input_mut(n).copy_from(&obs.columns(cols.start, n));
     layout
         .policy_shape()
         .forward(&params[layout.policy_range()], cache);
@@ -657,7 +711,7 @@ fn new_log_probs(
             gaussian::log_prob(
                 mean.column(i).as_slice(),
                 log_std,
-                batch.actions.column(cols.start + i).as_slice(),
+                actions.column(cols.start + i).as_slice(),
             )
         })
         .collect()
@@ -756,6 +810,7 @@ fn gather(idx: &[usize], batch: &Batch, targets: &Targets, normalize: bool) -> M
         obs: mb_obs,
         actions: mb_act,
         old_log_probs: idx.iter().map(|&i| batch.old_log_probs[i]).collect(),
+        weights: idx.iter().map(|&i| batch.weights[i]).collect(),
         advantages: adv,
         returns: Vec::new(),
         old_values: Vec::new(),
@@ -784,6 +839,7 @@ struct Batch {
     obs: DMatrix<f32>,
     actions: DMatrix<f32>,
     old_log_probs: Vec<f32>,
+    weights: Vec<f32>,
     /// The bootstrap states of every stream: its truncated steps' final observations, then the
     /// observation after its last step.
     boot: DMatrix<f32>,
@@ -1047,7 +1103,8 @@ impl EpochPlan<'_> {
         cols: std::ops::Range<usize>,
         cache: &mut ForwardCache,
     ) -> Vec<f32> {
-        new_log_probs(&self.layout, params, self.batch, cols, cache)
+        let batch = (&self.batch.obs, &self.batch.actions);
+        log_probs_of(&self.layout, params, batch, cols, cache)
     }
 
     /// Both networks in one thread, minibatch by minibatch; with `joint` their gradients are

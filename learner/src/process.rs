@@ -30,7 +30,7 @@ use transport::{
 };
 
 use crate::checkpoint;
-use crate::ppo::{EpochGate, EpochReport, Learner};
+use crate::ppo::{Behaviour, EpochGate, EpochReport, Learner};
 
 /// Why the epochs stopped other than by the orchestrator's decision.
 enum GateFailure {
@@ -369,9 +369,12 @@ fn serve(
         let mut chunks = chunks;
         let replaced = keys.assign(&mut chunks);
         let streams = trim(assemble(chunks), config.rollout_len);
-        let stats: Vec<ObsStats> = streams
+        let behaviour: Vec<Behaviour> = streams
             .iter()
-            .map(|s| published.stats(s.policy_version(), &learner))
+            .map(|s| Behaviour {
+                version: s.policy_version(),
+                obs: published.stats(s.policy_version(), &learner),
+            })
             .collect();
         // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
         let (returns, lengths): (Vec<f64>, Vec<u32>) =
@@ -390,7 +393,7 @@ fn serve(
             last_sign: Instant::now(),
             failure: None,
         };
-        let stats = learner.update_with(&streams, &stats, &mut gate);
+        let stats = learner.update_with(&streams, &behaviour, &mut gate);
         match gate.failure {
             None => {}
             Some(GateFailure::Terminated) => return shutdown(&before, ckpt),

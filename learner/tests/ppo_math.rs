@@ -43,10 +43,13 @@ fn minibatch(
             ) + shifts[i]
         })
         .collect();
+    // Weights as the decoupled objective's π_old / π_behaviour: around 1, some far from it.
+    let weights = normal(batch, 0.5).iter().map(|x| x.exp()).collect();
     Minibatch {
         obs,
         actions,
         old_log_probs,
+        weights,
         advantages: normal(batch, 2.0),
         returns: normal(batch, 3.0),
         // Around V's outputs at these parameters (small): some samples inside the value clip
@@ -370,8 +373,12 @@ fn a_rollout_is_normalized_with_the_statistics_it_was_collected_with() {
     };
     let learner = Learner::new(&config, 3, 2);
     let r = stream();
-    let current = learner.snapshot().obs;
-    assert!(current.inv_std.iter().all(|&s| s == 1.0) && current.mean.iter().all(|&m| m == 0.0));
+    let current = learner::Behaviour {
+        version: learner.iteration,
+        obs: learner.snapshot().obs,
+    };
+    let identity = &current.obs;
+    assert!(identity.inv_std.iter().all(|&s| s == 1.0) && identity.mean.iter().all(|&m| m == 0.0));
     let mut a = learner.clone();
     a.update(std::slice::from_ref(&r), &mut KlLimit(f64::INFINITY));
     let mut b = learner.clone();
@@ -392,9 +399,13 @@ fn a_rollout_is_normalized_with_the_statistics_it_was_collected_with() {
         inv_std: vec![0.5, 1.0, 2.0],
     };
     let mut c = learner.clone();
+    let collected_with = learner::Behaviour {
+        version: learner.iteration,
+        obs: old.clone(),
+    };
     c.update_with(
         std::slice::from_ref(&r),
-        std::slice::from_ref(&old),
+        std::slice::from_ref(&collected_with),
         &mut KlLimit(f64::INFINITY),
     );
     let pre = |v: &[f32]| {
@@ -676,4 +687,145 @@ fn value_normalization_keeps_statistics_of_the_returns_in_reward_units() {
         (got.var[0] - want_var).abs() < 1e-5 * want_var,
         "{got:?} {want_var}"
     );
+}
+
+/// `r`'s log-probs set to what `l`'s policy gives its actions, with `l`'s statistics.
+fn collected_by(l: &learner::Learner, mut r: policy::rollout::Rollout) -> policy::rollout::Rollout {
+    let (layout, stats) = (l.layout, l.snapshot().obs);
+    let n = r.log_probs.len();
+    let mut obs = DMatrix::<f32>::zeros(layout.obs_dim, n);
+    for (raw, mut col) in r
+        .obs
+        .chunks_exact(layout.obs_dim)
+        .zip(obs.column_iter_mut())
+    {
+        stats.normalize(raw, col.as_mut_slice());
+    }
+    let mut cache = policy::mlp::ForwardCache::new(layout.obs_dim, n);
+    cache.input_mut(n).copy_from(&obs);
+    layout
+        .policy_shape()
+        .forward(&l.params[layout.policy_range()], &mut cache);
+    for (i, lp) in r.log_probs.iter_mut().enumerate() {
+        *lp = gaussian::log_prob(
+            cache.output().column(i).as_slice(),
+            &l.params[layout.log_std_range()],
+            &r.actions[i * layout.act_dim..(i + 1) * layout.act_dim],
+        );
+    }
+    r
+}
+
+#[test]
+fn the_decoupled_objective_changes_only_stale_samples() {
+    use learner::{Behaviour, KlLimit, Learner};
+    use protocol::config::{LagObjective, PpoConfig};
+    let config = |lag_objective| PpoConfig {
+        rollout_len: 40,
+        batch_size: 20,
+        lag_objective,
+        ..Default::default()
+    };
+    let trained = |objective, r: &policy::rollout::Rollout, version_behind: u64| {
+        let mut l = Learner::new(&config(objective), 3, 2);
+        l.update(&[stream()], &mut KlLimit(f64::INFINITY));
+        let behaviour = Behaviour {
+            version: l.iteration - version_behind,
+            obs: l.snapshot().obs,
+        };
+        let r = r.clone();
+        let stats = l.update_with(&[r], &[behaviour], &mut KlLimit(f64::INFINITY));
+        (l.params, stats.figures.approx_kl)
+    };
+    let r = stream();
+    // Samples of the current version: the decoupled objective is PPO's, to the bit.
+    let (behaviour_now, _) = trained(LagObjective::Behaviour, &r, 0);
+    assert_eq!(trained(LagObjective::Decoupled, &r, 0).0, behaviour_now);
+    // "behaviour" ignores how old a sample is.
+    assert_eq!(trained(LagObjective::Behaviour, &r, 1).0, behaviour_now);
+    // Stale samples whose recorded log-probs are far from the current policy's: "decoupled"
+    // takes ratios against the current policy instead, so it updates otherwise.
+    let (decoupled_stale, _) = trained(LagObjective::Decoupled, &r, 1);
+    assert_ne!(decoupled_stale, behaviour_now);
+    // A stale rollout the current policy itself would have collected (its log-probs are the
+    // current policy's): weights 1 and ratios from 1, the same update as an on-policy one, up
+    // to the rounding of recomputing the log-probs.
+    let mut l = Learner::new(&config(LagObjective::Decoupled), 3, 2);
+    l.update(&[stream()], &mut KlLimit(f64::INFINITY));
+    let own = collected_by(&l, stream());
+    let (on_policy, kl_on) = trained(LagObjective::Behaviour, &own, 0);
+    let (stale, kl_stale) = trained(LagObjective::Decoupled, &own, 1);
+    let worst = on_policy
+        .iter()
+        .zip(&stale)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "largest parameter difference {worst}");
+    assert!(
+        (kl_on - kl_stale).abs() < 1e-6,
+        "approx_kl {kl_on} vs {kl_stale}"
+    );
+}
+
+/// Why pipelined Walker2d learned slowly: stale samples drawn with a wider std than the current
+/// policy's, advantages that carry no signal at all. Clipped around the behaviour policy, the
+/// tails (ratio < 1 − ε) pass gradient only where A > 0 and the centre (ratio > 1 + ε) only where
+/// A < 0, and both push log_std back up towards the behaviour's; the decoupled objective (ratio
+/// to the current policy, weighted by π_current / π_behaviour) has no such pull.
+#[test]
+fn clipping_around_a_stale_behaviour_policy_pulls_the_std_back_and_the_decoupled_objective_does_not()
+ {
+    let layout = PolicyLayout::new(1, 1, Activation::Tanh);
+    let mut rng = Pcg64::seed_from_u64(3);
+    let mut params = layout.init(1.0, &mut rng);
+    let std_now = 0.9f32; // one update shrank it from the behaviour's 1
+    params[layout.log_std_range()].fill(std_now.ln());
+    let n = 20_000;
+    let mut normal = |n: usize| -> Vec<f32> {
+        (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    };
+    let obs = DMatrix::from_vec(1, n, normal(n));
+    let mut cache = policy::mlp::ForwardCache::new(1, n);
+    cache.input_mut(n).copy_from(&obs);
+    layout
+        .policy_shape()
+        .forward(&params[layout.policy_range()], &mut cache);
+    let mean: Vec<f32> = cache.output().as_slice().to_vec();
+    let actions: Vec<f32> = mean.iter().zip(normal(n)).map(|(m, e)| m + e).collect();
+    let lp = |log_std: f32, i: usize| gaussian::log_prob(&[mean[i]], &[log_std], &[actions[i]]);
+    let behaviour: Vec<f32> = (0..n).map(|i| lp(0.0, i)).collect();
+    let current: Vec<f32> = (0..n).map(|i| lp(std_now.ln(), i)).collect();
+    let advantages = normal(n);
+    let settings = LossSettings {
+        clip: 0.2,
+        ent_coeff: 0.0,
+        learn_std: true,
+        vf_coef: 1.0,
+        vf_clip: None,
+    };
+    let log_std_grad = |old_log_probs: Vec<f32>, weights: Vec<f32>| {
+        let mb = Minibatch {
+            obs: obs.clone(),
+            actions: DMatrix::from_vec(1, n, actions.clone()),
+            old_log_probs,
+            weights,
+            advantages: advantages.clone(),
+            returns: vec![0.0; n],
+            old_values: vec![0.0; n],
+        };
+        let mut grad = vec![0.0f32; params.len()];
+        let mut scratch = Scratch::new(&layout);
+        loss_and_grad(&layout, &params, &mb, settings, &mut scratch, Some(&mut grad));
+        grad[layout.log_std_range()][0]
+    };
+    let around_behaviour = log_std_grad(behaviour.clone(), vec![1.0; n]);
+    let weights = current
+        .iter()
+        .zip(&behaviour)
+        .map(|(c, b)| (c - b).exp())
+        .collect();
+    let decoupled = log_std_grad(current, weights);
+    // A descent step moves log_std by −lr · gradient: negative means wider.
+    assert!(around_behaviour < -0.05, "behaviour-clipped: {around_behaviour}");
+    assert!(decoupled.abs() < 0.02, "decoupled: {decoupled}");
 }

@@ -28,6 +28,20 @@ pub enum GradClip {
     Joint,
 }
 
+/// What the clipped surrogate of a sample collected with an older policy version (max_policy_lag
+/// > 0) is taken against; samples of the current version are the same under both.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LagObjective {
+    /// The ratio to the behaviour policy, clipped around it (APPO's PPO without V-trace, Sample
+    /// Factory's default).
+    Behaviour,
+    /// The decoupled objective (Hilton et al. 2021, "Batch size-invariance for policy
+    /// optimization"): the ratio to the policy at the start of the update, clipped around it, each
+    /// sample weighted by π_that / π_behaviour.
+    Decoupled,
+}
+
 /// When the discounted-return accumulator of reward scaling starts over.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -237,6 +251,10 @@ pub struct PpoConfig {
     /// stays deterministic given seed and actor count. false: with max_policy_lag > 0 actors take
     /// newer weights mid-round, which depends on timing.
     pub pipelined: bool,
+    /// With max_policy_lag > 0, what a stale sample's ratio is taken against: "behaviour" (the
+    /// policy that collected it) or "decoupled" (the policy at the start of the update, weighted
+    /// by π_that / π_behaviour). No effect with max_policy_lag = 0.
+    pub lag_objective: LagObjective,
     /// Write a checkpoint every this many iterations (distributed runtime; the final one always).
     pub checkpoint_every: u64,
     /// Most actors a run can hold at once (sizes the shared-memory services).
@@ -307,6 +325,7 @@ impl Default for PpoConfig {
             chunk_len: 512,
             max_policy_lag: 0,
             pipelined: false,
+            lag_objective: LagObjective::Behaviour,
             checkpoint_every: 1,
             max_actors: 64,
             lease_s: 5.0,

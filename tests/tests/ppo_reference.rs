@@ -186,20 +186,21 @@ fn check(case: &Case, threads: usize) {
         .iter()
         .map(|s| rollout(s, case.obs_dim, case.act_dim))
         .collect();
-    let obs_stats: Vec<_> = case
+    let behaviour: Vec<_> = case
         .obs_stats
         .iter()
-        .map(|s| {
-            RunningMeanStd {
+        .map(|s| learner::Behaviour {
+            version: l.iteration,
+            obs: RunningMeanStd {
                 mean: s.mean.clone(),
                 var: s.var.clone(),
                 count: 1.0,
             }
-            .obs_stats(true)
+            .obs_stats(true),
         })
         .collect();
     let mut gate = KlLimit(l.config.max_kl_divergence);
-    let stats = l.update_in_order(&rollouts, &obs_stats, &case.orders, &mut gate);
+    let stats = l.update_in_order(&rollouts, &behaviour, &case.orders, &mut gate);
     let (e, saved) = (&case.expected, &case.expected.saved);
     let name = format!("{} ({threads} thread(s))", case.name);
 

@@ -8,7 +8,7 @@ use std::time::Instant;
 use actor::rollout::{Collector, actor_seeds};
 use actor::task::{Env, EnvOptions, find_task_in};
 use anyhow::Context;
-use learner::{KlLimit, Learner};
+use learner::{Behaviour, KlLimit, Learner};
 use protocol::config::PpoConfig;
 use protocol::run_dir::RunDir;
 
@@ -92,9 +92,13 @@ pub fn run(
         for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
             episodes.push(ret, len);
         }
+        let collected_with = Behaviour {
+            version: behaviour.version,
+            obs: behaviour.obs.clone(),
+        };
         let stats = learner.update_with(
             std::slice::from_ref(&rollout),
-            std::slice::from_ref(&behaviour.obs),
+            std::slice::from_ref(&collected_with),
             &mut gate,
         );
         kl_early_stops += stats.kl_early_stop as u64;
