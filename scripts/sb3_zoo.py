@@ -6,8 +6,9 @@
 The entry is read as rl-zoo reads it (YAML merge keys, policy_kwargs evaluated with torch.nn as
 `nn`, lin_ schedules, normalize → VecNormalize with the entry's gamma), trained for STEPS on
 n_envs copies of `<TASK>-v5`, then scored over 10 deterministic episodes with the statistics
-frozen. OUT_JSON gets the last 100 training episodes' mean return (as our summary.json's
-final_episode_return_mean), the evaluation, and the wall time.
+frozen. OUT_JSON gets the steps taken (SB3 runs whole rollouts past STEPS), the last 100
+training episodes' mean return (as our summary.json's final_episode_return_mean), the
+evaluation, and the wall time.
 """
 import json
 import sys
@@ -75,7 +76,7 @@ while len(returns) < 10:
     if done[0]:  # the Monitor inside reports the raw episode return
         returns.append(float(info[0]["episode"]["r"]))
 json.dump({
-    "task": env_id, "entry": entry_name, "seed": seed, "steps": steps, "wall_s": wall,
+    "task": env_id, "entry": entry_name, "seed": seed, "steps": model.num_timesteps, "wall_s": wall,
     "final_episode_return_mean": float(np.mean(recent)) if recent else float("nan"),
     "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
 }, open(out, "w"), indent=2)
