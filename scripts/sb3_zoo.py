@@ -8,7 +8,7 @@ The entry is read as rl-zoo reads it (YAML merge keys, policy_kwargs evaluated w
 n_envs copies of `<TASK>-v5`, then scored over 10 deterministic episodes with the statistics
 frozen. OUT_JSON gets the steps taken (SB3 runs whole rollouts past STEPS), the last 100
 training episodes' mean return (as our summary.json's final_episode_return_mean), the
-evaluation, and the wall time.
+evaluation, the wall time, and the learning curve (that mean after every rollout).
 """
 import json
 import sys
@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
@@ -59,8 +60,28 @@ if normalize:
 model = PPO(policy, env, seed=seed, device="cpu", verbose=0, **kwargs)
 # No output formats: SB3's default logger would leave a folder in the temp dir behind.
 model.set_logger(Logger(folder=None, output_formats=[]))
+
+
+class Curve(BaseCallback):
+    """(steps, mean of the last 100 training episodes) after every rollout: our metrics.csv's
+    global_step and episode_return_mean."""
+
+    def __init__(self):
+        super().__init__()
+        self.points = []
+
+    def _on_step(self):
+        return True
+
+    def _on_rollout_end(self):
+        recent = [e["r"] for e in self.model.ep_info_buffer]
+        if recent:
+            self.points.append([self.num_timesteps, float(np.mean(recent))])
+
+
+curve = Curve()
 start = time.time()
-model.learn(steps)
+model.learn(steps, callback=curve)
 wall = time.time() - start
 recent = [e["r"] for e in list(model.ep_info_buffer)]
 
@@ -79,5 +100,6 @@ json.dump({
     "task": env_id, "entry": entry_name, "seed": seed, "steps": model.num_timesteps, "wall_s": wall,
     "final_episode_return_mean": float(np.mean(recent)) if recent else float("nan"),
     "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
+    "curve": curve.points,
 }, open(out, "w"), indent=2)
 print(json.dumps({"task": env_id, "seed": seed, "wall_s": wall, "eval_return_mean": float(np.mean(returns))}))
