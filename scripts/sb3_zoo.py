@@ -8,7 +8,8 @@ The entry is read as rl-zoo reads it (YAML merge keys, policy_kwargs evaluated w
 n_envs copies of `<TASK>-v5`, then scored over 10 deterministic episodes with the statistics
 frozen. OUT_JSON gets the steps taken (SB3 runs whole rollouts past STEPS), the last 100
 training episodes' mean return (as our summary.json's final_episode_return_mean), the
-evaluation, the wall time, and the learning curve (that mean after every rollout).
+evaluation, the wall time, and the learning curve (that mean after every rollout, with the
+update's approx_kl, clip fraction and std).
 """
 import json
 import sys
@@ -63,8 +64,9 @@ model.set_logger(Logger(folder=None, output_formats=[]))
 
 
 class Curve(BaseCallback):
-    """(steps, mean of the last 100 training episodes) after every rollout: our metrics.csv's
-    global_step and episode_return_mean."""
+    """After every rollout: steps, the mean of the last 100 training episodes, and the previous
+    update's approx_kl, clip_fraction and std (our metrics.csv's global_step,
+    episode_return_mean, approx_kl, clip_frac, std; nan before the first update)."""
 
     def __init__(self):
         super().__init__()
@@ -75,8 +77,11 @@ class Curve(BaseCallback):
 
     def _on_rollout_end(self):
         recent = [e["r"] for e in self.model.ep_info_buffer]
-        if recent:
-            self.points.append([self.num_timesteps, float(np.mean(recent))])
+        # The last update's figures: logged by train(), not yet dumped when the next rollout ends.
+        logged = self.model.logger.name_to_value
+        update = [float(logged.get(k, float("nan"))) for k in ("train/approx_kl", "train/clip_fraction", "train/std")]
+        mean = float(np.mean(recent)) if recent else float("nan")
+        self.points.append([self.num_timesteps, mean] + update)
 
 
 curve = Curve()

@@ -20,7 +20,11 @@
 //!   the (r − 1) − ln r estimator;
 //! - a rollout is normalized with the statistics its actor used ([`Learner::update_with`] takes
 //!   them per rollout; the distributed learner keeps those of each version it published), and the
-//!   statistics are updated with the raw observations after the update.
+//!   statistics are updated with the raw observations after the update;
+//! - a stale rollout (max_policy_lag > 0) takes its ratios against the behaviour policy, or with
+//!   lag_objective = "decoupled" against the policy at the start of the update, each sample
+//!   weighted by π_that / π_behaviour (Hilton et al. 2021): clipped around a behaviour policy
+//!   one update behind, PPO pulls the std back towards the behaviour's.
 
 use std::sync::Arc;
 
