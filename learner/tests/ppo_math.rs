@@ -782,7 +782,9 @@ fn clipping_around_a_stale_behaviour_policy_pulls_the_std_back_and_the_decoupled
     params[layout.log_std_range()].fill(std_now.ln());
     let n = 20_000;
     let mut normal = |n: usize| -> Vec<f32> {
-        (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+        (0..n)
+            .map(|_| rng.sample::<f32, _>(StandardNormal))
+            .collect()
     };
     let obs = DMatrix::from_vec(1, n, normal(n));
     let mut cache = policy::mlp::ForwardCache::new(1, n);
@@ -815,7 +817,14 @@ fn clipping_around_a_stale_behaviour_policy_pulls_the_std_back_and_the_decoupled
         };
         let mut grad = vec![0.0f32; params.len()];
         let mut scratch = Scratch::new(&layout);
-        loss_and_grad(&layout, &params, &mb, settings, &mut scratch, Some(&mut grad));
+        loss_and_grad(
+            &layout,
+            &params,
+            &mb,
+            settings,
+            &mut scratch,
+            Some(&mut grad),
+        );
         grad[layout.log_std_range()][0]
     };
     let around_behaviour = log_std_grad(behaviour.clone(), vec![1.0; n]);
@@ -826,6 +835,9 @@ fn clipping_around_a_stale_behaviour_policy_pulls_the_std_back_and_the_decoupled
         .collect();
     let decoupled = log_std_grad(current, weights);
     // A descent step moves log_std by −lr · gradient: negative means wider.
-    assert!(around_behaviour < -0.05, "behaviour-clipped: {around_behaviour}");
+    assert!(
+        around_behaviour < -0.05,
+        "behaviour-clipped: {around_behaviour}"
+    );
     assert!(decoupled.abs() < 0.02, "decoupled: {decoupled}");
 }

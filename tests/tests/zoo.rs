@@ -333,6 +333,10 @@ fn every_mujoco_entry_of_the_zoo_file_resolves_to_what_sb3_runs() {
             "{t}"
         );
         assert_eq!(s("reward_norm_reset"), "episode", "{t}");
+        assert!(
+            i("max_policy_lag") == 0 && !b("pipelined"),
+            "{t}: SB3 collects and updates in turn"
+        );
         for net in ["policy_hidden", "value_hidden"] {
             let w: Vec<i64> = c[net]
                 .as_array()

@@ -396,6 +396,9 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
                 ("normalize_advantages", "true".into()),
                 ("recompute_advantages", "false".into()),
                 ("normalize_value", "false".into()),
+                // SB3 collects and updates in turn; --set max_policy_lag=1 pipelined=true after.
+                ("max_policy_lag", "0".into()),
+                ("pipelined", "false".into()),
             ],
             "always",
         ),
