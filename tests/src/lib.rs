@@ -489,6 +489,22 @@ impl Run {
     }
 
     pub fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
+        Guarded(
+            self.command(actors, total, extra)
+                .spawn()
+                .expect("spawn orchestrator"),
+        )
+    }
+
+    /// [`Run::start`] as a shell starts a job: the orchestrator leads a process group of its own,
+    /// the terminal's foreground group (signal it with `kill -INT -PID`).
+    pub fn start_as_a_job(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
+        use std::os::unix::process::CommandExt;
+        let mut cmd = self.command(actors, total, extra);
+        Guarded(cmd.process_group(0).spawn().expect("spawn orchestrator"))
+    }
+
+    fn command(&self, actors: u32, total: u64, extra: &[&str]) -> std::process::Command {
         let mut cmd = std::process::Command::new(bin("orchestrator"));
         cmd.args([
             "up",
@@ -516,7 +532,7 @@ impl Run {
         .args(extra)
         .stdout(std::process::Stdio::null())
         .stderr(std::fs::File::create(self.dir.with_extension("log")).expect("log file"));
-        Guarded(cmd.spawn().expect("spawn orchestrator"))
+        cmd
     }
 
     /// `orchestrator up --resume D --total-steps total` to its end; panics with its stderr when

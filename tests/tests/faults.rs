@@ -456,3 +456,61 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
     }
     run.assert_steps_rise_to(20 * 1024);
 }
+
+/// The pids of processes whose command line contains `pattern` (pgrep -f).
+fn pids(pattern: &str) -> Vec<u32> {
+    let out = Command::new("pgrep")
+        .args(["-f", "--", pattern])
+        .output()
+        .expect("pgrep");
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .filter_map(|p| p.parse().ok())
+        .collect()
+}
+
+/// A process's group, from /proc/PID/stat (the field after state; the name may hold spaces).
+fn process_group(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after_name = &stat[stat.rfind(')')? + 1..];
+    after_name.split_whitespace().nth(2)?.parse().ok()
+}
+
+#[test]
+fn ctrl_c_at_a_terminal_stops_the_run_in_order_and_restarts_nothing() {
+    let _one = lock();
+    let run = Run::new("ctrl-c");
+    // As a shell runs a job: the orchestrator leads the terminal's foreground process group.
+    let mut child = run.start_as_a_job(2, 200 * 1024, &[]);
+    run.wait_rows(2);
+    let leader = child.0.id();
+    let children = pids(&format!("--run {}", run.id));
+    assert!(children.len() >= 3, "learner and two actors: {children:?}");
+    for pid in &children {
+        if let Some(group) = process_group(*pid) {
+            assert_ne!(group, leader, "child {pid} is in the terminal's group");
+        }
+    }
+    // Ctrl-C: SIGINT to the whole foreground group.
+    let sent = Command::new("kill")
+        .args(["-INT", "--", &format!("-{leader}")])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(sent, "kill -INT -{leader}");
+    let status = child.wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(1), "stopped by a signal: exit 1");
+    let s = run.summary();
+    assert_eq!(s["completed"], false);
+    assert_eq!(s["stopped"], "signal", "{s}");
+    assert_eq!(
+        (&s["actor_restarts"], &s["learner_restarts"]),
+        (&serde_json::json!(0), &serde_json::json!(0)),
+        "nothing restarted during the stop: {s}"
+    );
+    assert!(run.dir.join(protocol::run_dir::CHECKPOINT).is_file());
+    assert!(run.dir.join(protocol::run_dir::MODEL).is_file());
+    assert!(
+        pids(&format!("--run {}", run.id)).is_empty(),
+        "children left running"
+    );
+}

@@ -41,7 +41,9 @@ pub fn bins() -> anyhow::Result<PathBuf> {
 }
 
 /// `bin --run RUN ARGS…`, its output appended to `log`, the run token in its environment (not on
-/// its command line), and SIGTERM when this process dies.
+/// its command line), SIGTERM when this process dies, and a process group of its own: a
+/// terminal's Ctrl-C (SIGINT to the foreground group) reaches this process alone, which then stops
+/// the children in order instead of finding them dead and restarting them.
 pub fn spawn_child(
     bin: &Path,
     run: &str,
@@ -61,7 +63,8 @@ pub fn spawn_child(
         .env(protocol::token::TOKEN_ENV, token)
         .stdin(Stdio::null())
         .stdout(file.try_clone()?)
-        .stderr(file);
+        .stderr(file)
+        .process_group(0);
     // SAFETY: prctl, getppid and raise are async-signal-safe system calls; nothing is
     // allocated between fork and exec.
     unsafe {
