@@ -11,6 +11,7 @@
 #
 #   scripts/sb3-zoo.sh TASK OUT [SEEDS] [STEPS]
 #   scripts/sb3-zoo.sh HalfCheetah runs/sb3 "1 2 3 4 5" 1000000
+#   SB3_OBS_STATS=rollout scripts/sb3-zoo.sh …   (VecNormalize with our actors' timing: a diagnosis)
 set -euo pipefail
 task=${1:?usage: sb3-zoo.sh TASK OUT [SEEDS] [STEPS]}
 out=${2:?usage: sb3-zoo.sh TASK OUT [SEEDS] [STEPS]}

@@ -9,9 +9,12 @@ n_envs copies of `<TASK>-v5`, then scored over 10 deterministic episodes with th
 frozen. OUT_JSON gets the steps taken (SB3 runs whole rollouts past STEPS), the last 100
 training episodes' mean return (as our summary.json's final_episode_return_mean), the
 evaluation, the wall time, and the learning curve (that mean after every rollout, with the
-update's approx_kl, clip fraction and std).
+update's approx_kl, clip fraction and std). SB3_OBS_STATS=rollout runs VecNormalize with our
+actors' timing (statistics fixed through a rollout, updated at its end) to tell whether that
+difference matters.
 """
 import json
+import os
 import sys
 import time
 
@@ -23,10 +26,15 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn  # noqa: F401 (policy_kwargs names nn.ReLU)
 
 path, task, seed, steps, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+# SB3_OBS_STATS=rollout: VecNormalize with our actors' timing instead of its own (a diagnosis).
+obs_stats = os.environ.get("SB3_OBS_STATS", "step")
+if obs_stats not in ("step", "rollout"):
+    sys.exit(f"SB3_OBS_STATS={obs_stats}: step (VecNormalize's own) or rollout (ours)")
 torch.set_num_threads(1)
 with open(path) as f:
     zoo = yaml.safe_load(f)
@@ -58,6 +66,28 @@ if normalize:
     if isinstance(normalize, str):
         norm = eval(normalize)
     env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99), **norm)
+
+
+class RolloutStats(RunningMeanStd):
+    """Our actors' timing: the observation statistics stay fixed through a rollout (the first
+    one is collected with the identity), and its observations join them when it ends. SB3's
+    VecNormalize updates them at every step instead."""
+
+    def __init__(self, shape):
+        super().__init__(shape=shape)
+        self.pending = []
+
+    def update(self, x):
+        self.pending.append(np.array(x, dtype=np.float64))
+
+    def flush(self):
+        if self.pending:
+            super().update(np.concatenate(self.pending))
+            self.pending = []
+
+
+if normalize and obs_stats == "rollout":
+    env.obs_rms = RolloutStats(env.observation_space.shape)
 model = PPO(policy, env, seed=seed, device="cpu", verbose=0, **kwargs)
 # No output formats: SB3's default logger would leave a folder in the temp dir behind.
 model.set_logger(Logger(folder=None, output_formats=[]))
@@ -76,6 +106,8 @@ class Curve(BaseCallback):
         return True
 
     def _on_rollout_end(self):
+        if isinstance(getattr(self.training_env, "obs_rms", None), RolloutStats):
+            self.training_env.obs_rms.flush()
         recent = [e["r"] for e in self.model.ep_info_buffer]
         # The last update's figures: logged by train(), not yet dumped when the next rollout ends.
         logged = self.model.logger.name_to_value
@@ -102,7 +134,7 @@ while len(returns) < 10:
     if done[0]:  # the Monitor inside reports the raw episode return
         returns.append(float(info[0]["episode"]["r"]))
 json.dump({
-    "task": env_id, "entry": entry_name, "seed": seed, "steps": model.num_timesteps, "wall_s": wall,
+    "task": env_id, "entry": entry_name, "seed": seed, "obs_stats": obs_stats, "steps": model.num_timesteps, "wall_s": wall,
     "final_episode_return_mean": float(np.mean(recent)) if recent else float("nan"),
     "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
     "curve": curve.points,
