@@ -194,8 +194,8 @@ pub fn loss_and_grad(
 }
 
 /// Clipped surrogate on r = π(a|s) / π_old(a|s), each sample's term times its weight; returns
-/// (loss, entropy). `params` and `grad`
-/// are the `[policy MLP | log_std]` prefix of the flat vector.
+/// (loss, entropy). `params` and `grad` are the `[policy MLP | log_std]` prefix of the flat
+/// vector.
 fn policy_loss_and_grad(
     layout: &PolicyLayout,
     params: &[f32],

@@ -371,9 +371,12 @@ fn serve(
         let streams = trim(assemble(chunks), config.rollout_len);
         let behaviour: Vec<Behaviour> = streams
             .iter()
-            .map(|s| Behaviour {
-                version: s.policy_version(),
-                obs: published.stats(s.policy_version(), &learner),
+            .map(|s| {
+                let version = s.policy_version();
+                Behaviour {
+                    version,
+                    obs: published.stats(version, &learner),
+                }
             })
             .collect();
         // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.

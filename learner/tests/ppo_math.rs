@@ -12,6 +12,30 @@ use rand::{RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
+/// log π(a|s) of each column under `params`, by the policy crate's forward pass and Gaussian.
+fn log_probs_under(
+    layout: &PolicyLayout,
+    params: &[f32],
+    obs: &DMatrix<f32>,
+    actions: &DMatrix<f32>,
+) -> Vec<f32> {
+    let n = obs.ncols();
+    let mut cache = policy::mlp::ForwardCache::new(layout.obs_dim, n);
+    cache.input_mut(n).copy_from(obs);
+    layout
+        .policy_shape()
+        .forward(&params[layout.policy_range()], &mut cache);
+    (0..n)
+        .map(|i| {
+            gaussian::log_prob(
+                cache.output().column(i).as_slice(),
+                &params[layout.log_std_range()],
+                actions.column(i).as_slice(),
+            )
+        })
+        .collect()
+}
+
 fn minibatch(
     layout: &PolicyLayout,
     params: &[f32],
@@ -27,21 +51,11 @@ fn minibatch(
     let obs = DMatrix::from_vec(layout.obs_dim, batch, normal(layout.obs_dim * batch, 1.0));
     let actions = DMatrix::from_vec(layout.act_dim, batch, normal(layout.act_dim * batch, 1.0));
     // Old log-probs: the current policy's, shifted so some ratios sit outside the clip range.
-    let mut cache = policy::mlp::ForwardCache::new(layout.obs_dim, batch);
-    cache.input_mut(batch).copy_from(&obs);
-    layout
-        .policy_shape()
-        .forward(&params[layout.policy_range()], &mut cache);
-    let log_std = &params[layout.log_std_range()];
     let shifts = normal(batch, ratio_shift);
-    let old_log_probs: Vec<f32> = (0..batch)
-        .map(|i| {
-            gaussian::log_prob(
-                cache.output().column(i).as_slice(),
-                log_std,
-                actions.column(i).as_slice(),
-            ) + shifts[i]
-        })
+    let old_log_probs: Vec<f32> = log_probs_under(layout, params, &obs, &actions)
+        .iter()
+        .zip(&shifts)
+        .map(|(lp, shift)| lp + shift)
         .collect();
     // Weights as the decoupled objective's π_old / π_behaviour: around 1, some far from it.
     let weights = normal(batch, 0.5).iter().map(|x| x.exp()).collect();
@@ -701,18 +715,8 @@ fn collected_by(l: &learner::Learner, mut r: policy::rollout::Rollout) -> policy
     {
         stats.normalize(raw, col.as_mut_slice());
     }
-    let mut cache = policy::mlp::ForwardCache::new(layout.obs_dim, n);
-    cache.input_mut(n).copy_from(&obs);
-    layout
-        .policy_shape()
-        .forward(&l.params[layout.policy_range()], &mut cache);
-    for (i, lp) in r.log_probs.iter_mut().enumerate() {
-        *lp = gaussian::log_prob(
-            cache.output().column(i).as_slice(),
-            &l.params[layout.log_std_range()],
-            &r.actions[i * layout.act_dim..(i + 1) * layout.act_dim],
-        );
-    }
+    let actions = DMatrix::from_column_slice(layout.act_dim, n, &r.actions);
+    r.log_probs = log_probs_under(&layout, &l.params, &obs, &actions);
     r
 }
 

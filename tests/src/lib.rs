@@ -254,14 +254,23 @@ impl Drop for Guarded {
     }
 }
 
-/// Whether a process whose command line contains `pattern` runs (pgrep -f).
-pub fn pgrep(pattern: &str) -> bool {
+/// The pids of the processes whose command line contains `pattern` (pgrep -f).
+pub fn pids(pattern: &str) -> Vec<u32> {
     std::process::Command::new("pgrep")
         .args(["-f", "--", pattern])
-        .stdout(std::process::Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false)
+        .output()
+        .map(|out| {
+            String::from_utf8_lossy(&out.stdout)
+                .split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Whether a process whose command line contains `pattern` runs.
+pub fn pgrep(pattern: &str) -> bool {
+    !pids(pattern).is_empty()
 }
 
 /// Kills every process whose command line contains `pattern` (pkill -f), with `signal`.

@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Guarded, Run, TempDir, WATCHDOG, bin, field, pkill, read_metrics};
+use integration_tests::{Guarded, Run, TempDir, WATCHDOG, bin, field, pids, pkill, read_metrics};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
@@ -455,18 +455,6 @@ fn a_buggy_peers_chunks_are_refused_and_counted_and_the_run_stays_finite() {
         );
     }
     run.assert_steps_rise_to(20 * 1024);
-}
-
-/// The pids of processes whose command line contains `pattern` (pgrep -f).
-fn pids(pattern: &str) -> Vec<u32> {
-    let out = Command::new("pgrep")
-        .args(["-f", "--", pattern])
-        .output()
-        .expect("pgrep");
-    String::from_utf8_lossy(&out.stdout)
-        .split_whitespace()
-        .filter_map(|p| p.parse().ok())
-        .collect()
 }
 
 /// A process's group, from /proc/PID/stat (the field after state; the name may hold spaces).
