@@ -499,7 +499,17 @@ impl Run {
 
     pub fn start(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
         Guarded(
-            self.command(actors, total, extra)
+            self.command(&[], actors, total, extra)
+                .spawn()
+                .expect("spawn orchestrator"),
+        )
+    }
+
+    /// [`Run::start`] under `wrapper` (a command that runs the rest of its arguments, such as
+    /// [`Hosts::on_learner_host`]).
+    pub fn start_in(&self, wrapper: &[String], actors: u32, total: u64, extra: &[&str]) -> Guarded {
+        Guarded(
+            self.command(wrapper, actors, total, extra)
                 .spawn()
                 .expect("spawn orchestrator"),
         )
@@ -509,12 +519,26 @@ impl Run {
     /// the terminal's foreground group (signal it with `kill -INT -PID`).
     pub fn start_as_a_job(&self, actors: u32, total: u64, extra: &[&str]) -> Guarded {
         use std::os::unix::process::CommandExt;
-        let mut cmd = self.command(actors, total, extra);
+        let mut cmd = self.command(&[], actors, total, extra);
         Guarded(cmd.process_group(0).spawn().expect("spawn orchestrator"))
     }
 
-    fn command(&self, actors: u32, total: u64, extra: &[&str]) -> std::process::Command {
-        let mut cmd = std::process::Command::new(bin("orchestrator"));
+    fn command(
+        &self,
+        wrapper: &[String],
+        actors: u32,
+        total: u64,
+        extra: &[&str],
+    ) -> std::process::Command {
+        let orchestrator = bin("orchestrator");
+        let mut cmd = match wrapper.split_first() {
+            Some((program, args)) => {
+                let mut c = std::process::Command::new(program);
+                c.args(args).arg(orchestrator);
+                c
+            }
+            None => std::process::Command::new(orchestrator),
+        };
         cmd.args([
             "up",
             "--task",
@@ -681,4 +705,119 @@ pub fn python_venv(name: &str, requirements: &Path) -> PathBuf {
     );
     std::fs::write(&stamp, want).expect("venv stamp");
     python
+}
+
+/// Two hosts of one machine with a real network between them that a test can cut while both
+/// stay up: network namespaces for the learner's host and the joining host, each with one veth
+/// port into a third, the switch, whose bridge joins them. Addresses stay in the loopback range
+/// (127.1.0.1 and 127.1.0.2, routed over the veth ports with `route_localnet`), and exist only
+/// inside these namespaces. A cut takes the switch's bridge down: both hosts' ports stay up and
+/// packets vanish, as when a switch reboots or a cable is pulled between them; nothing is
+/// refused or reset. Needs root; everything is removed on drop.
+pub struct Hosts {
+    names: [String; 3],
+}
+
+impl Hosts {
+    pub const LEARNER_ADDR: &str = "127.1.0.1";
+    pub const JOIN_ADDR: &str = "127.1.0.2";
+
+    pub fn new(tag: &str) -> Hosts {
+        let base = format!("ppo-{}-{tag}", std::process::id());
+        let names = ["l", "j", "s"].map(|side| format!("{base}-{side}"));
+        let hosts = Hosts { names };
+        let [l, j, s] = &hosts.names;
+        let ip = |args: &str| {
+            let args: Vec<&str> = args.split_whitespace().collect();
+            let ok = std::process::Command::new("ip")
+                .args(&args)
+                .status()
+                .is_ok_and(|st| st.success());
+            assert!(
+                ok,
+                "ip {} failed (the network tests need root and iproute2)",
+                args.join(" ")
+            );
+        };
+        for ns in &hosts.names {
+            ip(&format!("netns add {ns}"));
+            ip(&format!("-n {ns} link set lo up"));
+        }
+        ip(&format!("-n {s} link add br0 type bridge"));
+        for (ns, port, addr, peer) in [
+            (l, "vl", Self::LEARNER_ADDR, Self::JOIN_ADDR),
+            (j, "vj", Self::JOIN_ADDR, Self::LEARNER_ADDR),
+        ] {
+            ip(&format!(
+                "link add {port} netns {ns} type veth peer name s{port} netns {s}"
+            ));
+            ip(&format!("-n {s} link set s{port} master br0"));
+            ip(&format!("-n {s} link set s{port} up"));
+            for key in ["all", port] {
+                let ok = std::process::Command::new("ip")
+                    .args(["netns", "exec", ns, "sysctl", "-qw"])
+                    .arg(format!("net.ipv4.conf.{key}.route_localnet=1"))
+                    .status()
+                    .is_ok_and(|st| st.success());
+                assert!(ok, "sysctl route_localnet in {ns}");
+            }
+            ip(&format!("-n {ns} addr add {addr}/32 dev {port}"));
+            ip(&format!("-n {ns} link set {port} up"));
+            ip(&format!("-n {ns} route add {peer}/32 dev {port}"));
+        }
+        ip(&format!("-n {s} link set br0 up"));
+        hosts
+    }
+
+    fn exec_in(ns: &str) -> Vec<String> {
+        ["ip", "netns", "exec", ns].map(String::from).to_vec()
+    }
+
+    /// A command prefix that runs its command on the learner's host.
+    pub fn on_learner_host(&self) -> Vec<String> {
+        Self::exec_in(&self.names[0])
+    }
+
+    /// `cmd` moved onto the joining host's network.
+    pub fn on_join_host(&self, cmd: &std::process::Command) -> std::process::Command {
+        let mut wrapped = std::process::Command::new("ip");
+        wrapped
+            .args(&Self::exec_in(&self.names[1])[1..])
+            .arg(cmd.get_program())
+            .args(cmd.get_args());
+        for (k, v) in cmd.get_envs() {
+            match v {
+                Some(v) => wrapped.env(k, v),
+                None => wrapped.env_remove(k),
+            };
+        }
+        wrapped
+    }
+
+    fn switch(&self, state: &str) {
+        let ok = std::process::Command::new("ip")
+            .args(["-n", &self.names[2], "link", "set", "br0", state])
+            .status()
+            .is_ok_and(|st| st.success());
+        assert!(ok, "setting the switch {state}");
+    }
+
+    /// Cuts the link: packets between the hosts vanish from now on.
+    pub fn cut(&self) {
+        self.switch("down");
+    }
+
+    pub fn heal(&self) {
+        self.switch("up");
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        for ns in &self.names {
+            let _ = std::process::Command::new("ip")
+                .args(["netns", "del", ns])
+                .status();
+        }
+    }
 }

@@ -8,8 +8,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, iceoryx_files, pgrep,
-    read_metrics,
+    Guarded, Hosts, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field,
+    iceoryx_files, pgrep, read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -34,7 +34,13 @@ struct Host {
 
 impl Host {
     fn start(run: &Run, name: &str, endpoint: &str, credentials: &Path, extra: &[&str]) -> Host {
-        Host::start_for(run, &run.id, name, endpoint, credentials, extra)
+        Host::start_for(run, &run.id, name, endpoint, credentials, extra, None)
+    }
+
+    /// A join on the joining host of `hosts`, linked to the learner's host by their network.
+    fn start_on(hosts: &Hosts, run: &Run, name: &str, endpoint: &str, extra: &[&str]) -> Host {
+        let creds = run.dir.join("remote/credentials.toml");
+        Host::start_for(run, &run.id, name, endpoint, &creds, extra, Some(hosts))
     }
 
     /// A join for run `id` (another run's id, to test refusals).
@@ -45,6 +51,7 @@ impl Host {
         endpoint: &str,
         credentials: &Path,
         extra: &[&str],
+        network: Option<&Hosts>,
     ) -> Host {
         let creds = std::fs::read_to_string(credentials).expect("credentials file");
         let join = bin("orchestrator");
@@ -62,13 +69,17 @@ impl Host {
         );
         let out = run.dir.with_extension(format!("{name}.out"));
         let err = run.dir.with_extension(format!("{name}.err"));
-        let child =
-            orchestrator::remote::other_host(join.parent().expect("bin dir"), &creds, &script)
-                .stdin(Stdio::null())
-                .stdout(std::fs::File::create(&out).expect("out file"))
-                .stderr(std::fs::File::create(&err).expect("err file"))
-                .spawn()
-                .expect("unshare (the remote tests need root)");
+        let cmd =
+            orchestrator::remote::other_host(join.parent().expect("bin dir"), &creds, &script);
+        let child = match network {
+            Some(hosts) => hosts.on_join_host(&cmd),
+            None => cmd,
+        }
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(&out).expect("out file"))
+        .stderr(std::fs::File::create(&err).expect("err file"))
+        .spawn()
+        .expect("unshare (the remote tests need root)");
         Host {
             child: Guarded(child),
             out,
@@ -112,13 +123,29 @@ fn start_listening(
     endpoint: &str,
     extra: &[&str],
 ) -> Guarded {
+    start_listening_on(None, run, local, remote, total, endpoint, extra)
+}
+
+/// [`start_listening`] on the learner's host of `network`.
+fn start_listening_on(
+    network: Option<&Hosts>,
+    run: &Run,
+    local: u32,
+    remote: u32,
+    total: u64,
+    endpoint: &str,
+    extra: &[&str],
+) -> Guarded {
     let mut args = vec!["--listen", endpoint, "--seed", "3"];
     let remote = remote.to_string();
     if remote != "0" {
         args.extend(["--remote-actors", &remote]);
     }
     args.extend(extra);
-    let child = run.start(local, total, &args);
+    let child = match network {
+        Some(hosts) => run.start_in(&hosts.on_learner_host(), local, total, &args),
+        None => run.start(local, total, &args),
+    };
     let creds = run.dir.join("remote/credentials.toml");
     let start = Instant::now();
     while !creds.exists() {
@@ -431,7 +458,7 @@ fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on()
         .1
         .len();
     for (name, id, file, ep, why) in cases {
-        let mut host = Host::start_for(&run, id, name, &ep, &file, &["--actors", "1"]);
+        let mut host = Host::start_for(&run, id, name, &ep, &file, &["--actors", "1"], None);
         assert_eq!(host.finish(), 2, "{name}: {}", host.output());
         assert!(host.output().contains(why), "{name}: {}", host.output());
     }
@@ -531,4 +558,168 @@ fn a_task_files_bundle_goes_to_the_joining_host_and_learns_as_the_built_in() {
     let mut up = local.start(2, 8 * 1024, &["--seed", "3"]);
     assert!(up.wait_for(WATCHDOG).success(), "{}", local.log());
     assert_eq!(learning_columns(&run.dir), learning_columns(&local.dir));
+}
+
+/// Each metrics row adds one rollout (1024 steps, as [`Run`] sets it): no chunk counted twice,
+/// none missing; and every chunk the learner refused came from an evicted actor (`evicted`:
+/// whether the run evicted any), none failed a check.
+fn assert_each_row_is_one_rollout(run: &Run, evicted: bool) {
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
+    let steps: Vec<f64> = rows
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert!(
+        steps.windows(2).all(|w| w[1] - w[0] == 1024.0),
+        "global_step must rise by rollout_len each row: {steps:?}"
+    );
+    let invalid: f64 = rows
+        .iter()
+        .map(|r| field(&header, r, "chunks_invalid"))
+        .sum();
+    let log = std::fs::read_to_string(run.dir.join("logs/learner.log")).unwrap_or_default();
+    let refused: Vec<&str> = log.lines().filter(|l| l.contains("refused")).collect();
+    assert_eq!(invalid as usize, refused.len(), "{log}");
+    assert!(
+        refused
+            .iter()
+            .all(|l| evicted && l.contains("which is no live member")),
+        "chunks refused:\n{}",
+        refused.join("\n")
+    );
+}
+
+/// Rows of metrics.csv so far.
+fn rows(run: &Run) -> usize {
+    read_metrics(&run.dir.join(protocol::run_dir::METRICS))
+        .1
+        .len()
+}
+
+/// Join's log says none of its actors was killed for silence or given up: they only waited.
+fn assert_join_killed_nothing(host: &Host) {
+    let out = host.output();
+    for sign in ["showed no sign of life", "giving up", "killing them"] {
+        assert!(!out.contains(sign), "join: {sign}:\n{out}");
+    }
+}
+
+/// A cut shorter than a lease (2 s of lease_s = 6, at the moment a row appears: weights are
+/// going out) changes nothing: no eviction, and the run learns bit for bit as on one host, so no
+/// chunk was lost or counted twice.
+#[test]
+fn a_link_cut_shorter_than_a_lease_changes_nothing() {
+    let _one = lock();
+    let hosts = Hosts::new("short");
+    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    let run = Run::new("cut-short");
+    let lease = ["--set", "lease_s=6"];
+    let total = 60 * 1024;
+    let mut up = start_listening_on(Some(&hosts), &run, 1, 1, total, &endpoint, &lease);
+    let mut host = Host::start_on(
+        &hosts,
+        &run,
+        "hostb",
+        &endpoint,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    run.wait_rows(15);
+    hosts.cut();
+    std::thread::sleep(Duration::from_secs(2));
+    hosts.heal();
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    assert_join_killed_nothing(&host);
+    let s = run.summary();
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(s["evictions"], 0, "{s}");
+    assert_each_row_is_one_rollout(&run, false);
+
+    let local = Run::new("cut-short-local");
+    let mut up = local.start(2, total, &["--seed", "3", "--set", "lease_s=6"]);
+    assert!(up.wait_for(WATCHDOG).success(), "{}", local.log());
+    assert_eq!(learning_columns(&run.dir), learning_columns(&local.dir));
+}
+
+/// A cut of four leases (lease_s = 2): the remote actor is evicted within a lease and a little,
+/// the learner goes on with its local actor, and once the link heals the same join brings its
+/// actor back within two leases, without killing it while it waited and without a restart of
+/// anything on the learner's host.
+#[test]
+fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_brings_it_back() {
+    let _one = lock();
+    let hosts = Hosts::new("long");
+    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    let run = Run::new("cut-long");
+    let lease = Duration::from_secs(2);
+    let mut up = start_listening_on(
+        Some(&hosts),
+        &run,
+        1,
+        1,
+        4000 * 1024,
+        &endpoint,
+        &["--set", "lease_s=2"],
+    );
+    let mut host = Host::start_on(
+        &hosts,
+        &run,
+        "hostb",
+        &endpoint,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    let has = |p: &str| p.contains("hostb=1");
+    let lacks = |p: &str| !p.is_empty() && !p.contains("hostb");
+    wait_placement(&run, "hostb's actor", has);
+    run.wait_rows(rows(&run) + 5);
+
+    let cut = Instant::now();
+    hosts.cut();
+    wait_placement(&run, "hostb's actor evicted", lacks);
+    let evicted = cut.elapsed();
+    let during = rows(&run);
+    std::thread::sleep((4 * lease).saturating_sub(cut.elapsed()));
+    let went_on = rows(&run) - during;
+    let healed = Instant::now();
+    hosts.heal();
+    wait_placement(&run, "hostb's actor back", has);
+    let back = healed.elapsed();
+    run.wait_rows(rows(&run) + 5);
+    eprintln!(
+        "evicted {evicted:?} after the cut, {went_on} rows during it, back {back:?} after the heal"
+    );
+    assert!(
+        evicted < lease + Duration::from_millis(1500),
+        "evicted {evicted:?} after the cut (lease {lease:?})"
+    );
+    assert!(
+        went_on >= 5,
+        "the learner went on alone: {went_on} rows in the cut's last {:?}",
+        4 * lease - evicted
+    );
+    assert!(
+        back < 2 * lease,
+        "back {back:?} after the heal (lease {lease:?}):\n{}",
+        host.output()
+    );
+
+    Command::new("kill")
+        .args(["-TERM", &up.0.id().to_string()])
+        .status()
+        .expect("kill");
+    up.wait_for(WATCHDOG);
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    assert!(host.output().contains("the run ended"), "{}", host.output());
+    assert!(
+        host.output().contains("the run answers again"),
+        "{}",
+        host.output()
+    );
+    assert_join_killed_nothing(&host);
+    let s = run.summary();
+    assert_eq!(s["evictions"], 1, "{s}");
+    assert_eq!(s["actor_restarts"], 0, "{s}");
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    assert_each_row_is_one_rollout(&run, true);
+    assert!(!pgrep(&run.id), "processes left behind");
 }

@@ -8,11 +8,14 @@
 //!   ([`Uplink::request`]) and, with [`Uplink::relay`], the local chunk and weights topics.
 //!
 //! Keys (`ppo/<run>/net/…`): `chunks` (put, reliable, blocking congestion control: never
-//! dropped), `weights` (put; the far side keeps only the newest), `weights/latest` (a queryable
-//! with the newest snapshot, for a join that starts mid-run) and `control` (a queryable: one
-//! bincode [`Request`] per query, one bincode [`Response`] per reply). Payloads are
-//! [`crate::frame`]s. A link is `tls/…` (mutual TLS with certificates [`generate_tls`] made for
-//! the run) or, on a trusted network, `tcp/…`; the run token in every Hello is checked either way.
+//! dropped), `weights` (put, dropped rather than queued behind a congested link: the far side
+//! keeps only the newest, and asks `weights/latest` when none came for a while), `weights/latest`
+//! (a queryable with the newest snapshot, for a join that starts mid-run or missed one) and
+//! `control` (a queryable: one bincode [`Request`] per query, one bincode [`Response`] per reply,
+//! at a priority of its own and never blocking the listener on one host's congested link).
+//! Payloads are [`crate::frame`]s. A link is `tls/…` (mutual TLS with certificates
+//! [`generate_tls`] made for the run) or, on a trusted network, `tcp/…`; the run token in every
+//! Hello is checked either way. How the link keeps time through a cut: [`link_lease`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -157,13 +160,30 @@ pub fn generate_tls(run: &str) -> Result<(Tls, Tls), String> {
     ))
 }
 
-/// A Zenoh configuration: no multicast scouting, nothing listening but `listen`, and
-/// for TLS the run's CA as the only trust root, mutual authentication, and no host-name check
-/// (the CA is the run's own and signs nothing else).
+/// Zenoh's lease on a link for a run whose lease is `lease_s`: a side that hears nothing from
+/// the other for this long closes the link (both sides send keep-alives four times a lease). A
+/// little longer than the run's lease, so a link cut for less than a lease keeps its TCP
+/// connection and loses nothing, while one cut for longer ends in a fresh connection once it
+/// heals, instead of waiting out TCP's doubling retransmission timer. A message that cannot be
+/// queued for this long closes the link too, never sooner.
+pub fn link_lease(lease_s: f64) -> Duration {
+    Duration::from_secs_f64(lease_s + (lease_s / 4.0).max(1.0))
+}
+
+/// The priority of control queries, sent with congestion control Drop: replies use the query's, so a
+/// reply to a host whose link is cut is dropped, not queued while the listener's control thread
+/// (which answers every host) waits; above the data priority, so weights never crowd it out.
+const CONTROL_PRIORITY: zenoh::qos::Priority = zenoh::qos::Priority::InteractiveHigh;
+
+/// A Zenoh configuration: no multicast scouting, nothing listening but `listen`, the link's
+/// lease ([`link_lease`]), a joiner that reconnects within a second once a link heals, and for
+/// TLS the run's CA as the only trust root, mutual authentication, and no host-name check (the
+/// CA is the run's own and signs nothing else).
 fn config(
     listen: Option<&Endpoint>,
     connect: Option<&Endpoint>,
     tls: Option<&Tls>,
+    lease: Duration,
 ) -> Result<zenoh::Config, TransportError> {
     let mut c = zenoh::Config::default();
     let mut set = |key: &str, value: serde_json::Value| {
@@ -187,6 +207,21 @@ fn config(
     )?;
     // Shared memory would need both hosts' /dev/shm: never between hosts.
     set("transport/shared_memory/enabled", false.into())?;
+    set(
+        "transport/link/tx/lease",
+        (lease.as_millis().max(1) as u64).into(),
+    )?;
+    set(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        (lease.as_micros().max(1) as u64).into(),
+    )?;
+    // A joiner tries again every second at most, each try given 1.5 s: a try begun while the
+    // link was cut would otherwise wait out TCP's SYN retransmissions (1, 3, 7 s …) after it heals.
+    set(
+        "connect/retry",
+        serde_json::json!({"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0}),
+    )?;
+    set("transport/unicast/open_timeout", 1500.into())?;
     if let Some(tls) = tls {
         set(
             "transport/link/tls/root_ca_certificate_base64",
@@ -271,6 +306,64 @@ impl Drop for Workers {
 /// How often a bridge thread looks at its stop flag.
 const POLL: Duration = Duration::from_millis(100);
 
+/// Zenoh 1.10 sets SO_LINGER (10 s) on every TCP and TLS link, and drops a closed transport's
+/// socket while holding its transport manager's lock: after a cut, the close of a link with
+/// unacknowledged data blocks that lock until the data is acknowledged or reset — whenever TCP
+/// next retransmits, up to 10 s — and no host can connect meanwhile
+/// (eclipse-zenoh/zenoh#1101). This thread returns this process's sockets to the kernel's
+/// default (no linger: close returns at once, the kernel still delivers what it can), every
+/// quarter second, so a socket lingers only if it dies within that quarter second.
+fn unlinger(stop: &AtomicBool, ready: Ready) {
+    let _ = ready.send(Ok(()));
+    while !stop.load(Ordering::Relaxed) {
+        let fds = std::fs::read_dir("/proc/self/fd")
+            .into_iter()
+            .flatten()
+            .flatten();
+        for fd in fds.filter_map(|e| e.file_name().to_str()?.parse::<i32>().ok()) {
+            unlinger_fd(fd);
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+/// Clears SO_LINGER on `fd` if it is a socket with it set (anything else: an error, ignored).
+fn unlinger_fd(fd: i32) {
+    let mut linger = libc::linger {
+        l_onoff: 0,
+        l_linger: 0,
+    };
+    let mut len = std::mem::size_of::<libc::linger>() as libc::socklen_t;
+    // SAFETY: `linger` and `len` are valid for the call; an fd that is not a socket (or was
+    // closed meanwhile) only makes the call fail.
+    let got = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_LINGER,
+            (&raw mut linger).cast(),
+            &mut len,
+        )
+    };
+    if got == 0 && linger.l_onoff != 0 {
+        let off = libc::linger {
+            l_onoff: 0,
+            l_linger: 0,
+        };
+        // SAFETY: as above; turning linger off is the kernel's default for any socket, so an
+        // fd reused by another socket since the check is left as it would be anyway.
+        unsafe {
+            libc::setsockopt(
+                fd,
+                libc::SOL_SOCKET,
+                libc::SO_LINGER,
+                (&raw const off).cast(),
+                std::mem::size_of::<libc::linger>() as libc::socklen_t,
+            );
+        }
+    }
+}
+
 /// Sends `ready` once the thread's first step is done (or failed: the error).
 type Ready = std::sync::mpsc::SyncSender<Result<(), TransportError>>;
 
@@ -297,24 +390,26 @@ pub struct Listener {
 }
 
 impl Listener {
-    /// Listens on `endpoint` for run `run`, whose services this process created. `tls` is the
-    /// listener's material (required for `tls/` endpoints).
+    /// Listens on `endpoint` for run `run`, whose services this process created and whose
+    /// lease is `lease_s`. `tls` is the listener's material (required for `tls/` endpoints).
     pub fn start(
         run: &str,
         endpoint: &Endpoint,
         tls: Option<&Tls>,
+        lease_s: f64,
     ) -> Result<Listener, TransportError> {
         if endpoint.is_tls() != tls.is_some() {
             return Err(TransportError::Network(format!(
                 "{endpoint}: TLS material is needed for tls/ endpoints and only for them"
             )));
         }
-        let session = zenoh::open(config(Some(endpoint), None, tls)?)
+        let session = zenoh::open(config(Some(endpoint), None, tls, link_lease(lease_s))?)
             .wait()
             .map_err(zerr(&format!(
                 "listening on {endpoint} (is the port free?)"
             )))?;
         let mut workers = Workers::new();
+        workers.spawn("net-unlinger", |stop, ready| unlinger(&stop, ready))?;
         // Chunks first: its publisher exists before any weights leave, so the learner's chunk
         // subscriber knows it before a remote actor holds weights (the iceoryx2 handshake).
         let (s, r) = (session.clone(), run.to_string());
@@ -385,6 +480,45 @@ fn task_out(
     }
 }
 
+/// Which snapshot a weights frame holds: its learner, round and policy version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct WeightsId {
+    learner: u64,
+    round: u64,
+    version: u64,
+}
+
+impl WeightsId {
+    fn of(frame: &[u8]) -> Option<WeightsId> {
+        let h = crate::frame::read_weights(frame).ok()?.header;
+        Some(WeightsId {
+            learner: h.learner_instance,
+            round: h.round,
+            version: h.policy_version,
+        })
+    }
+
+    fn to_bytes(self) -> Vec<u8> {
+        [self.learner, self.round, self.version]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect()
+    }
+
+    fn from_bytes(bytes: &[u8]) -> Option<WeightsId> {
+        let field = |i: usize| {
+            let b = bytes.get(8 * i..8 * i + 8)?;
+            Some(u64::from_le_bytes(b.try_into().ok()?))
+        };
+        (bytes.len() == 24).then_some(())?;
+        Some(WeightsId {
+            learner: field(0)?,
+            round: field(1)?,
+            version: field(2)?,
+        })
+    }
+}
+
 /// Remote chunks → the local chunk topic, in arrival order; blocks (and so holds back the
 /// network) while the learner's buffer is full.
 fn chunks_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
@@ -416,39 +550,46 @@ fn chunks_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     }
 }
 
-/// Local weights → the network, and the newest kept for joins that start mid-run.
+/// Local weights → the network, and the newest kept for joins that start mid-run or missed
+/// one. Dropped, not queued, behind a congested link: a put that waited on one host's cut link
+/// would hold every other host's weights.
 fn weights_out(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
-    let latest: Arc<Mutex<Option<ZBytes>>> = Arc::default();
     let setup = || -> Result<_, TransportError> {
         let tap = WeightsTap::open(run)?;
         let publisher = s
             .declare_publisher(keys::weights(run))
-            .congestion_control(CongestionControl::Block)
+            .congestion_control(CongestionControl::Drop)
             .wait()
             .map_err(zerr("publishing weights"))?;
-        let newest = latest.clone();
+        // Answered on this thread, never in Zenoh's own: a reply that waits on a cut link must
+        // not hold a thread of the runtime that accepts the other hosts' links.
         let queryable = s
             .declare_queryable(keys::weights_latest(run))
-            .callback(move |q| {
-                let held = newest.lock().ok().and_then(|l| l.clone());
-                if let Some(bytes) = held {
-                    let _ = q.reply(q.key_expr().clone(), bytes).wait();
-                }
-            })
+            .with(FifoChannel::new(64))
             .wait()
             .map_err(zerr("answering for the newest weights"))?;
         Ok((tap, publisher, queryable))
     };
-    let Some((tap, publisher, _queryable)) = report(ready, setup()) else {
+    let Some((tap, publisher, queryable)) = report(ready, setup()) else {
         return;
     };
+    let mut latest: Option<(WeightsId, ZBytes)> = None;
     while !stop.load(Ordering::Relaxed) {
+        while let Ok(Some(q)) = queryable.try_recv() {
+            let has = q
+                .payload()
+                .and_then(|p| WeightsId::from_bytes(&p.to_bytes()));
+            // No reply when the asker holds these already.
+            if let Some((id, bytes)) = latest.as_ref().filter(|(id, _)| has != Some(*id)) {
+                let _ = q.reply(q.key_expr().clone(), bytes.clone()).wait();
+                tracing::debug!(version = id.version, "newest weights sent on request");
+            }
+        }
         match tap.newest(POLL) {
             Ok(Some(frame)) => {
+                let id = WeightsId::of(&frame);
                 let bytes = ZBytes::from(frame);
-                if let Ok(mut l) = latest.lock() {
-                    *l = Some(bytes.clone());
-                }
+                latest = id.map(|id| (id, bytes.clone()));
                 if let Err(e) = publisher.put(bytes).wait() {
                     tracing::error!("sending weights to other hosts: {e}");
                 }
@@ -514,10 +655,12 @@ pub struct Uplink {
 
 impl Uplink {
     /// Connects to `endpoint` with `credentials`' TLS material (needed for `tls/`, refused for
-    /// `tcp/`: a plain link never carries a run's credentials by accident).
+    /// `tcp/`: a plain link never carries a run's credentials by accident), for a run whose
+    /// lease is `lease_s` (the link's own lease follows it: [`link_lease`]).
     pub fn connect(
         endpoint: &Endpoint,
         credentials: &Credentials,
+        lease_s: f64,
     ) -> Result<Uplink, TransportError> {
         let tls = match (endpoint.is_tls(), &credentials.tls) {
             (true, Some(t)) => Some(t),
@@ -534,7 +677,7 @@ impl Uplink {
             }
             (false, None) => None,
         };
-        let mut c = config(None, Some(endpoint), tls)?;
+        let mut c = config(None, Some(endpoint), tls, link_lease(lease_s))?;
         c.insert_json5("connect/timeout_ms", "10000")
             .map_err(|e| TransportError::Network(format!("zenoh config: {e}")))?;
         let session = zenoh::open(c).wait().map_err(|e| {
@@ -555,6 +698,8 @@ impl Uplink {
             .session
             .get(keys::control(&self.run))
             .payload(encode(req))
+            .priority(CONTROL_PRIORITY)
+            .congestion_control(CongestionControl::Drop)
             .timeout(timeout)
             .wait()
             .map_err(zerr("sending a control request"))?;
@@ -563,9 +708,18 @@ impl Uplink {
                 Ok(sample) => {
                     decode(&sample.payload().to_bytes()).ok_or(TransportError::Undecodable)
                 }
-                Err(e) => Err(TransportError::Unexpected(
-                    String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
-                )),
+                Err(e) => {
+                    let why = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
+                    // Zenoh's own error reply when the query's timeout passed.
+                    Err(if why == "Timeout" {
+                        TransportError::Network(format!(
+                            "no answer from {} within {timeout:?}",
+                            self.endpoint
+                        ))
+                    } else {
+                        TransportError::Unexpected(why)
+                    })
+                }
             },
             Err(_) => Err(TransportError::NoRemoteRun {
                 run: self.run.clone(),
@@ -599,25 +753,15 @@ impl Uplink {
     }
 
     /// Bridges this host's run services (created by the caller) to the network until dropped:
-    /// local chunks go out reliably; the newest weights come in.
-    pub fn relay(&self) -> Result<Relay, TransportError> {
+    /// local chunks go out reliably; the newest weights come in, asked for when none came for
+    /// `ask_after` (a join starting mid-run, or weights dropped on a congested or cut link).
+    pub fn relay(&self, ask_after: Duration) -> Result<Relay, TransportError> {
         let newest: Arc<Mutex<Option<Vec<u8>>>> = Arc::default();
         let mut workers = Workers::new();
-        // The weights a join starting mid-run begins with.
-        if let Ok(replies) = self
-            .session
-            .get(keys::weights_latest(&self.run))
-            .timeout(Duration::from_secs(5))
-            .wait()
-            && let Ok(reply) = replies.recv()
-            && let Ok(sample) = reply.result()
-            && let Ok(mut n) = newest.lock()
-        {
-            *n = Some(sample.payload().to_bytes().into_owned());
-        }
+        workers.spawn("net-unlinger", |stop, ready| unlinger(&stop, ready))?;
         let (s, r, n) = (self.session.clone(), self.run.clone(), newest.clone());
         workers.spawn("net-weights-in", move |stop, ready| {
-            weights_in(&s, &r, &n, &stop, ready)
+            weights_in(&s, &r, &n, ask_after, &stop, ready)
         })?;
         let (s, r) = (self.session.clone(), self.run.clone());
         workers.spawn("net-chunks-out", move |stop, ready| {
@@ -632,11 +776,14 @@ pub struct Relay {
     _workers: Workers,
 }
 
-/// Network weights → the newest slot, then a wake-up for the relay thread.
+/// Network weights → the newest slot, then a wake-up for the relay thread. With none for
+/// `ask_after`, asks the listener for its newest (it answers only if they are not the ones this
+/// side holds): at the start, and after weights were dropped on the way.
 fn weights_in(
     s: &zenoh::Session,
     run: &str,
     newest: &Mutex<Option<Vec<u8>>>,
+    ask_after: Duration,
     stop: &AtomicBool,
     ready: Ready,
 ) {
@@ -652,20 +799,52 @@ fn weights_in(
     let Some((waker, sub)) = report(ready, setup()) else {
         return;
     };
-    if newest.lock().is_ok_and(|n| n.is_some()) {
-        let _ = waker.wake();
-    }
+    let mut held: Option<WeightsId> = None;
+    let mut asked = Instant::now() - ask_after;
+    let mut came = Instant::now() - ask_after;
     while !stop.load(Ordering::Relaxed) {
-        let Ok(Some(sample)) = sub.recv_timeout(POLL) else {
+        let bytes = match sub.recv_timeout(POLL) {
+            Ok(Some(sample)) => Some(sample.payload().to_bytes().into_owned()),
+            _ if came.elapsed() >= ask_after && asked.elapsed() >= ask_after => {
+                asked = Instant::now();
+                ask_latest(s, run, held, ask_after)
+            }
+            _ => None,
+        };
+        let Some(bytes) = bytes else {
             continue;
         };
+        came = Instant::now();
+        let id = WeightsId::of(&bytes);
+        if id.is_some() && id == held {
+            continue;
+        }
+        held = id;
         if let Ok(mut n) = newest.lock() {
-            *n = Some(sample.payload().to_bytes().into_owned());
+            *n = Some(bytes);
         }
         if let Err(e) = waker.wake() {
             tracing::error!("waking the relay: {e}");
         }
     }
+}
+
+/// The listener's newest weights, unless they are `held` already (then no reply).
+fn ask_latest(
+    s: &zenoh::Session,
+    run: &str,
+    held: Option<WeightsId>,
+    timeout: Duration,
+) -> Option<Vec<u8>> {
+    let replies = s
+        .get(keys::weights_latest(run))
+        .payload(held.map(WeightsId::to_bytes).unwrap_or_default())
+        .congestion_control(CongestionControl::Drop)
+        .timeout(timeout)
+        .wait()
+        .ok()?;
+    let sample = replies.recv().ok()?.into_result().ok()?;
+    Some(sample.payload().to_bytes().into_owned())
 }
 
 /// Local chunks → the network (blocking when it is congested: nothing is dropped); newest

@@ -162,12 +162,12 @@ pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
     let credentials = Credentials::from_toml(&std::fs::read_to_string("/tmp/credentials.toml")?)
         .map_err(anyhow::Error::msg)?;
     let (config, layout) = latency_config();
-    let uplink = Uplink::connect(&endpoint, &credentials)?;
+    let uplink = Uplink::connect(&endpoint, &credentials, config.lease_s)?;
     let _owner = transport::OrchestratorPorts::create(
         &credentials.run,
         &transport::Limits::of(&config, &layout),
     )?;
-    let _relay = uplink.relay()?;
+    let _relay = uplink.relay(Duration::from_secs_f64(config.lease_s / 2.0))?;
     let ports = ActorPorts::join(ClientPorts::open(&credentials.run, Side::Actor)?)?;
     let chunk = synthetic_chunk(2048, layout.obs_dim, layout.act_dim);
     let mut round = 0;
@@ -228,7 +228,7 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
         tls: Some(joiner_tls),
     };
     let ports = LearnerPorts::join(ClientPorts::open(&run, Side::Learner)?, 1)?;
-    let _listener = Listener::start(&run, &endpoint, Some(&listener_tls))?;
+    let _listener = Listener::start(&run, &endpoint, Some(&listener_tls), config.lease_s)?;
     let creds_file = dir.join("latency-credentials.toml");
     std::fs::write(&creds_file, credentials.to_toml())?;
     let peer_args = [

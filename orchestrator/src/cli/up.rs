@@ -357,10 +357,7 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         protocol::run_dir::TOKEN
     );
     let listener = match &listen {
-        Some(endpoint) => Some(
-            crate::remote::listen(&plan.run_dir, &run, &plan.token, endpoint, plan.actors)
-                .map_err(error)?,
-        ),
+        Some(endpoint) => Some(crate::remote::listen(&plan, endpoint).map_err(error)?),
         None => None,
     };
     let runtime = crate::run::runtime::Runtime::new(plan, ports).map_err(error)?;

@@ -70,8 +70,11 @@ struct LocalSeat {
     /// The instance the run welcomed, while it lives (for its Leave).
     instance: Option<u64>,
     /// The run refused its Hello (its index is still held by a predecessor whose lease has not
-    /// run out): restart it later without counting a crash.
+    /// run out), or its Hello went unanswered: restart it later without counting a crash.
     refused: bool,
+    /// The run evicted it while it lived (it lost sight of it: a cut link, a stalled host):
+    /// restart it at once without counting a crash.
+    evicted_by_run: bool,
     /// Its last request (a sign of life): one silent for a lease is killed and restarted, as
     /// the orchestrator does with its own children.
     last_seen: Instant,
@@ -125,11 +128,7 @@ fn check(args: &JoinArgs) -> Result<(Endpoint, String, Credentials), Failure> {
 
 pub fn run(args: &JoinArgs) -> Result<(), Failure> {
     let (endpoint, host, credentials) = check(args)?;
-    let uplink = Uplink::connect(&endpoint, &credentials).map_err(usage)?;
-    let spec = hello(&uplink, &credentials, &host)?;
-    let config = PpoConfig::from_toml(&spec.config_toml)
-        .context("the run's configuration")
-        .map_err(failed)?;
+    let (uplink, spec, config) = connect(&endpoint, &credentials, &host)?;
     let layout = transport::run_layout(&config, spec.obs_dim as usize, spec.act_dim as usize)
         .map_err(|e| failed(anyhow::anyhow!(e)))?;
     let _ = transport::cleanup_stale();
@@ -141,7 +140,9 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
             )),
             e => failed(e),
         })?;
-    let relay = uplink.relay().map_err(failed)?;
+    let relay = uplink
+        .relay(Duration::from_secs_f64(config.lease_s / 2.0))
+        .map_err(failed)?;
     let logs = args
         .logs
         .clone()
@@ -177,6 +178,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
             index,
             instance: None,
             refused: false,
+            evicted_by_run: false,
             last_seen: Instant::now(),
         });
         if let Err(e) = join.children.start(k, &launch(&join.logs, k, index)) {
@@ -216,6 +218,28 @@ fn fetch_task(
         dir.display()
     );
     Ok(Some(run_dir))
+}
+
+/// The link to the run and the run's configuration. The link's lease follows the run's
+/// ([`transport::net::link_lease`]), known only once the run answers: a run whose lease is not
+/// the default one is connected to again with it.
+fn connect(
+    endpoint: &Endpoint,
+    credentials: &Credentials,
+    host: &str,
+) -> Result<(Uplink, protocol::wire::RunSpec, PpoConfig), Failure> {
+    let mut lease_s = PpoConfig::default().lease_s;
+    loop {
+        let uplink = Uplink::connect(endpoint, credentials, lease_s).map_err(usage)?;
+        let spec = hello(&uplink, credentials, host)?;
+        let config = PpoConfig::from_toml(&spec.config_toml)
+            .context("the run's configuration")
+            .map_err(failed)?;
+        if config.lease_s == lease_s {
+            return Ok((uplink, spec, config));
+        }
+        lease_s = config.lease_s;
+    }
 }
 
 /// Join's own Hello: checks the token and run, and fetches the run's spec.
@@ -291,10 +315,12 @@ impl Answers {
 }
 
 /// Sends `req` to the run on a thread of its own; the answer arrives in `answers` under `id`.
+/// A heartbeat waits half a lease, so that join can answer it itself before the actor gives up
+/// ([`held`]); anything else a lease (a run answers in milliseconds; longer is a cut link).
 fn forward(uplink: &Uplink, lease: Duration, id: u64, req: Request, answers: &Answers) {
     let timeout = match req {
-        Request::Heartbeat { .. } => lease,
-        _ => transport::CONTROL_TIMEOUT,
+        Request::Heartbeat { .. } => lease / 2,
+        _ => lease,
     };
     let uplink = uplink.clone();
     let answers = answers.clone();
@@ -324,6 +350,11 @@ impl Policy<u32> for JoinPolicy<'_> {
             Restart::Never
         } else if std::mem::take(&mut seat.refused) {
             Restart::After(self.lease / 2)
+        } else if std::mem::take(&mut seat.evicted_by_run) {
+            tracing::info!(
+                "actor {k} was evicted by the run (it lost sight of it); starting it again"
+            );
+            Restart::After(Duration::ZERO)
         } else {
             Restart::Backoff
         }
@@ -375,21 +406,23 @@ impl Join<'_> {
                 let Some((incoming, req)) = pending.remove(&id) else {
                     continue;
                 };
-                match answer {
+                let resp = match answer {
                     Ok(resp) => {
-                        self.unanswered_since = None;
-                        let resp = self.incoming(&req, resp);
-                        if let Err(e) = incoming.respond(&resp, Notify::Actors) {
-                            tracing::warn!("answering a local actor: {e}");
-                        }
+                        self.answered();
+                        self.incoming(&req, resp)
                     }
-                    // No answer for the actor: it times out as it would with a silent
-                    // orchestrator, and tries again or exits.
                     Err(e) => {
-                        self.unanswered_since.get_or_insert_with(Instant::now);
-                        tracing::warn!("a request to the run was not answered: {e}");
+                        self.unanswered(&e);
+                        self.held(&req)
                     }
+                };
+                if let Err(e) = incoming.respond(&resp, Notify::Actors) {
+                    tracing::warn!("answering a local actor: {e}");
                 }
+            }
+            // An actor waiting for an answer join holds is not silent.
+            for (_, req) in pending.values() {
+                self.saw(req);
             }
             self.supervise(&answers);
             if let Some(outcome) = self.finished() {
@@ -414,6 +447,54 @@ impl Join<'_> {
         }
     }
 
+    /// The run answered: a link that was down is up again.
+    fn answered(&mut self) {
+        if let Some(since) = self.unanswered_since.take() {
+            println!(
+                "join: the run answers again after {:.1} s",
+                since.elapsed().as_secs_f64()
+            );
+        }
+    }
+
+    /// A request the run did not answer: from the first, the link counts as down.
+    fn unanswered(&mut self, e: &TransportError) {
+        if self.unanswered_since.is_none() {
+            self.unanswered_since = Some(Instant::now());
+            println!(
+                "join: the run does not answer ({e}); this host's actors wait for it (at most --patience {} s)",
+                self.args.patience
+            );
+        }
+    }
+
+    /// Join's own answer to a request the run did not answer, so the actor waits for the link
+    /// rather than giving up on it: a heartbeat's lease is held (the actor, short of new
+    /// weights, idles); a Hello is refused, and the actor is started again after half a lease
+    /// without counting a crash. Once the link is back, the run's own answer decides (an actor
+    /// evicted meanwhile is told so, and comes back as a new instance).
+    fn held(&mut self, req: &Request) -> Response {
+        match req {
+            Request::Heartbeat { .. } => Response::Lease {
+                members: Vec::new(),
+                stop: false,
+            },
+            _ => {
+                if let Request::Hello { pid, .. } = req
+                    && let Some(k) = self.children.key_of(*pid)
+                {
+                    self.seats[k as usize].refused = true;
+                }
+                Response::Refused {
+                    reason: format!(
+                        "the run at {} did not answer; join starts this actor again",
+                        self.args.connect
+                    ),
+                }
+            }
+        }
+    }
+
     /// A local request on its way out: join's host goes into Hellos.
     fn outgoing(&self, mut req: Request) -> Request {
         if let Request::Hello { host, .. } = &mut req {
@@ -430,6 +511,15 @@ impl Join<'_> {
             Response::Lease { stop: true, .. } | Response::Ack { stop: true, .. }
         );
         self.run_stopping |= stop;
+        if let (Request::Heartbeat { instance }, Response::Evicted { .. }) = (req, &resp)
+            && let Some(seat) = self
+                .seats
+                .iter_mut()
+                .find(|s| s.instance == Some(*instance))
+        {
+            seat.instance = None;
+            seat.evicted_by_run = true;
+        }
         let Request::Hello {
             role: Role::Actor { .. },
             pid,
@@ -497,8 +587,9 @@ impl Join<'_> {
                 Event::Restarting { key, why } => {
                     tracing::warn!("actor {key} {why}; restarting it")
                 }
+                Event::Waiting { after, .. } if after.is_zero() => {}
                 Event::Waiting { key, after } => {
-                    tracing::info!("actor {key}'s seat is still held; trying again in {after:?}")
+                    tracing::info!("actor {key} is started again in {after:?}")
                 }
                 Event::Stopped { .. } => {}
                 Event::GaveUp { key, why } => tracing::error!(

@@ -96,26 +96,22 @@ fn prepare_credentials(
     }
 }
 
-/// Starts listening for other hosts' actors; prints what they need.
-pub fn listen(
-    run_dir: &Path,
-    run: &str,
-    token: &str,
-    endpoint: &Endpoint,
-    actors: u32,
-) -> anyhow::Result<Listener> {
+/// Starts listening for other hosts' actors of `plan`'s run; prints what they need.
+pub fn listen(plan: &crate::run::RunPlan, endpoint: &Endpoint) -> anyhow::Result<Listener> {
+    let (run_dir, run, token) = (plan.run_dir.as_path(), plan.run.as_str(), &plan.token);
     let tls = prepare_credentials(run_dir, run, token, endpoint.is_tls())?;
-    let mut listener = Listener::start(run, endpoint, tls.as_ref())
+    let mut listener = Listener::start(run, endpoint, tls.as_ref(), plan.config.lease_s)
         .with_context(|| format!("listening on {endpoint}"))?;
     serve_task(&mut listener, run_dir, token)?;
     println!(
-        "listening on {endpoint} ({}); other hosts join with:\n  orchestrator join --connect {} --run {run} --credentials FILE --actors K --index-base {actors}\n  with FILE a copy of {} (owner-only: it holds the run token{})",
+        "listening on {endpoint} ({}); other hosts join with:\n  orchestrator join --connect {} --run {run} --credentials FILE --actors K --index-base {}\n  with FILE a copy of {} (owner-only: it holds the run token{})",
         if endpoint.is_tls() {
             "mutual TLS, the run's own CA"
         } else {
             "plain TCP: for trusted networks only"
         },
         connect_hint(endpoint),
+        plan.actors,
         RunDir::new(run_dir).credentials().display(),
         if endpoint.is_tls() {
             " and a TLS key"
