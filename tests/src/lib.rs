@@ -810,6 +810,16 @@ impl Hosts {
     pub fn heal(&self) {
         self.switch("up");
     }
+
+    /// The joining host's network is gone for good (its namespace deleted: its port, and the
+    /// switch's port to it, vanish once nothing runs inside).
+    pub fn destroy_join_host(&self) {
+        let ok = std::process::Command::new("ip")
+            .args(["netns", "del", &self.names[1]])
+            .status()
+            .is_ok_and(|st| st.success());
+        assert!(ok, "deleting the joining host's network");
+    }
 }
 
 impl Drop for Hosts {

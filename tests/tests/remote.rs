@@ -604,9 +604,9 @@ fn assert_join_killed_nothing(host: &Host) {
     }
 }
 
-/// A cut shorter than a lease (2 s of lease_s = 6, at the moment a row appears: weights are
-/// going out) changes nothing: no eviction, and the run learns bit for bit as on one host, so no
-/// chunk was lost or counted twice.
+/// Cuts shorter than a lease (2 s of lease_s = 6; one as weights go out, one as chunks do)
+/// change nothing: no eviction, and the run learns bit for bit as on one host, so no chunk was
+/// lost or counted twice.
 #[test]
 fn a_link_cut_shorter_than_a_lease_changes_nothing() {
     let _one = lock();
@@ -623,10 +623,14 @@ fn a_link_cut_shorter_than_a_lease_changes_nothing() {
         &endpoint,
         &["--actors", "1", "--index-base", "1"],
     );
-    run.wait_rows(15);
-    hosts.cut();
-    std::thread::sleep(Duration::from_secs(2));
-    hosts.heal();
+    // As a row appears the weights go out; 50 ms later the remote actor's chunks do.
+    for (at, after) in [(15, Duration::ZERO), (30, Duration::from_millis(50))] {
+        run.wait_rows(at);
+        std::thread::sleep(after);
+        hosts.cut();
+        std::thread::sleep(Duration::from_secs(2));
+        hosts.heal();
+    }
     assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
     assert_eq!(host.finish(), 0, "{}", host.output());
     assert_join_killed_nothing(&host);
@@ -722,4 +726,138 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
     assert_eq!(s["learner_restarts"], 0, "{s}");
     assert_each_row_is_one_rollout(&run, true);
     assert!(!pgrep(&run.id), "processes left behind");
+}
+
+/// A link that flaps (down and up every 1–3 s for 20 s, lease_s = 2): the run never stops, the
+/// remote actor is back within two leases of the last heal, and both sides end on time when the
+/// run ends.
+#[test]
+fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
+    let _one = lock();
+    let hosts = Hosts::new("flap");
+    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    let run = Run::new("flap");
+    let lease = Duration::from_secs(2);
+    let mut up = start_listening_on(
+        Some(&hosts),
+        &run,
+        1,
+        1,
+        4000 * 1024,
+        &endpoint,
+        &["--set", "lease_s=2"],
+    );
+    let mut host = Host::start_on(
+        &hosts,
+        &run,
+        "hostb",
+        &endpoint,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    let has = |p: &str| p.contains("hostb=1");
+    wait_placement(&run, "hostb's actor", has);
+    // Down and up for 1–3 s each, from a fixed sequence: the same flaps every run. The last
+    // cut is longer than a lease, so the host is evicted before the final heal.
+    let flaps = [
+        1.0, 2.5, 1.5, 1.0, 3.0, 1.2, 2.0, 1.0, 1.8, 2.2, 1.0, 1.4, 3.0,
+    ];
+    let start = Instant::now();
+    // The longest time without a new row: a cut holds the round for a lease at most (until
+    // the remote actor is evicted), never longer.
+    let (mut last_row, mut last_rise, mut longest_stall) = (rows(&run), start, Duration::ZERO);
+    for (i, secs) in flaps.iter().enumerate() {
+        if i % 2 == 0 {
+            hosts.cut();
+        } else {
+            hosts.heal();
+        }
+        let until = Instant::now() + Duration::from_secs_f64(*secs);
+        while Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(50));
+            let now = rows(&run);
+            if now > last_row {
+                (last_row, last_rise) = (now, Instant::now());
+            }
+            longest_stall = longest_stall.max(last_rise.elapsed());
+        }
+    }
+    let flapped = start.elapsed();
+    wait_placement(&run, "hostb's actor evicted", |p| {
+        !p.is_empty() && !p.contains("hostb")
+    });
+    hosts.heal();
+    let healed = Instant::now();
+    wait_placement(&run, "hostb's actor back", has);
+    let back = healed.elapsed();
+    run.wait_rows(rows(&run) + 5);
+    eprintln!(
+        "flapped {flapped:?}: {last_row} rows, longest stall {longest_stall:?}; back {back:?} after the last heal"
+    );
+    assert!(
+        longest_stall < lease + Duration::from_millis(1500),
+        "the run stood still for {longest_stall:?} while the link flapped (lease {lease:?})"
+    );
+    assert!(back < 2 * lease, "back {back:?} after the last heal");
+
+    Command::new("kill")
+        .args(["-TERM", &up.0.id().to_string()])
+        .status()
+        .expect("kill");
+    let stopping = Instant::now();
+    up.wait_for(WATCHDOG);
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    assert!(
+        stopping.elapsed() < Duration::from_secs(20),
+        "the run and join took {:?} to end",
+        stopping.elapsed()
+    );
+    assert!(host.output().contains("the run ended"), "{}", host.output());
+    assert_join_killed_nothing(&host);
+    let s = run.summary();
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    assert_each_row_is_one_rollout(&run, true);
+    assert!(!pgrep(&run.id), "processes left behind");
+}
+
+/// A joined host lost for good (the link cut, then its processes and its network destroyed):
+/// evicted, and the run completes on its own actors with nothing left behind.
+#[test]
+fn a_host_lost_for_good_is_evicted_and_the_run_completes_without_it() {
+    let _one = lock();
+    let before = iceoryx_files();
+    let hosts = Hosts::new("lost");
+    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    let run = Run::new("lost-host");
+    let total = 60 * 1024;
+    let mut up = start_listening_on(
+        Some(&hosts),
+        &run,
+        1,
+        1,
+        total,
+        &endpoint,
+        &["--set", "lease_s=2"],
+    );
+    let host = Host::start_on(
+        &hosts,
+        &run,
+        "hostb",
+        &endpoint,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    wait_placement(&run, "hostb's actor", |p| p.contains("hostb=1"));
+    run.wait_rows(10);
+    hosts.cut();
+    drop(host.child);
+    hosts.destroy_join_host();
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(s["evictions"], 1, "{s}");
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    run.assert_steps_rise_to(total);
+    assert_each_row_is_one_rollout(&run, true);
+    assert!(!pgrep(&run.id), "processes left behind");
+    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
