@@ -861,3 +861,42 @@ fn a_host_lost_for_good_is_evicted_and_the_run_completes_without_it() {
     let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
+
+/// `up --listen` on a port another process holds, or resuming a listening run whose TLS files
+/// are broken, is refused before anything runs or is written (exit 2), naming what to do.
+#[test]
+fn a_taken_port_or_broken_credentials_at_resume_are_refused_before_anything_runs() {
+    let _one = lock();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let endpoint = format!("tcp/{}", taken.local_addr().expect("addr"));
+    let run = Run::new("listen-taken");
+    let status = run.start(1, 2048, &["--listen", &endpoint]).wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(2), "{}", run.log());
+    assert!(run.log().contains("cannot listen on"), "{}", run.log());
+    assert!(!run.dir.exists(), "a refused up wrote its run dir");
+
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let run = Run::new("listen-resume");
+    let mut up = run.start(1, 2048, &["--listen", &endpoint]);
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    let files = protocol::run_dir::RunDir::new(&run.dir);
+    std::fs::write(files.listener(), "not = [toml").expect("write");
+    let checkpoint = std::fs::read(files.checkpoint()).expect("checkpoint");
+    let out = Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(&run.dir)
+        .args(["--total-steps", "4096", "--listen", &endpoint])
+        .output()
+        .expect("resume");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("listener.toml") && err.contains("delete"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(files.listener()).expect("listener.toml"),
+        "not = [toml"
+    );
+    assert_eq!(std::fs::read(files.checkpoint()).expect("checkpoint"), checkpoint);
+}

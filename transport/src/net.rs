@@ -81,6 +81,11 @@ impl Endpoint {
         self.0.starts_with("tls/")
     }
 
+    /// `HOST:PORT`, without the protocol.
+    pub fn address(&self) -> &str {
+        self.0.split_once('/').map_or(&self.0, |(_, a)| a)
+    }
+
     /// The same host and port over `proto`.
     fn port(&self) -> &str {
         self.0.rsplit_once(':').map_or("", |(_, p)| p)
@@ -118,7 +123,8 @@ impl Credentials {
     }
 
     pub fn from_toml(text: &str) -> Result<Credentials, String> {
-        toml::from_str(text).map_err(|e| format!("not a credentials file: {e}"))
+        toml::from_str(text)
+            .map_err(|e: toml::de::Error| format!("not a credentials file ({})", e.message()))
     }
 }
 

@@ -341,6 +341,9 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
 /// and runs to the end; the exit code says how it ended.
 pub fn launch(resolved: Resolved) -> Result<(), Failure> {
     let Resolved { mut plan, listen } = resolved;
+    if let Some(endpoint) = &listen {
+        crate::remote::check_listen(&plan, endpoint).map_err(usage)?;
+    }
     // Claim the run's name before writing anything: a refused `up` leaves no file behind.
     let ports = crate::run::claim(&plan).map_err(|e| {
         let taken = e

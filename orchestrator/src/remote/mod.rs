@@ -52,8 +52,53 @@ fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
 }
 
-/// Makes sure the run dir holds this run's credentials (kept from before when they are this
-/// run's: a resumed run; else new ones, written there); returns the listener's TLS material.
+/// A resumed run's credentials, kept so that joined hosts can come back with the file they
+/// have: `None` when there are none (a new run) or they are for the other protocol (`tls`
+/// says which is wanted; then new ones are made); else the listener's TLS material (`None`
+/// over plain TCP). Files that are there but cannot be read, or are not this run's, are an
+/// error: new credentials would lock every joined host out without a word.
+fn existing_credentials(
+    run_dir: &Path,
+    run: &str,
+    token: &str,
+    tls: bool,
+) -> anyhow::Result<Option<Option<Tls>>> {
+    let files = RunDir::new(run_dir);
+    let fix = |path: &Path, why: String| {
+        anyhow::anyhow!(
+            "{}: {why}; restore it, or delete {} to make new credentials (joined hosts then need the new credentials.toml)",
+            path.display(),
+            files.remote().display()
+        )
+    };
+    let path = files.credentials();
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(fix(&path, format!("cannot be read ({e})"))),
+    };
+    let c = Credentials::from_toml(&text).map_err(|e| fix(&path, e))?;
+    if c.run != run || !protocol::token::matches(&c.token, token) {
+        return Err(fix(&path, format!("holds run '{}'s credentials, not this run's", c.run)));
+    }
+    if c.tls.is_some() != tls {
+        return Ok(None);
+    }
+    if !tls {
+        return Ok(Some(None));
+    }
+    let path = files.listener();
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| fix(&path, format!("cannot be read ({e})")))?;
+    let listener: Tls =
+        toml::from_str(&text).map_err(|e: toml::de::Error| {
+        fix(&path, format!("is not the listener's TLS material ({})", e.message()))
+    })?;
+    Ok(Some(Some(listener)))
+}
+
+/// Makes sure the run dir holds this run's credentials (a resumed run's, kept: see
+/// [`existing_credentials`]; else new ones, written there); returns the listener's TLS material.
 fn prepare_credentials(
     run_dir: &Path,
     run: &str,
@@ -66,34 +111,40 @@ fn prepare_credentials(
         .mode(0o700)
         .create(&dir)
         .with_context(|| format!("creating {}", dir.display()))?;
-    let read = |p: &Path| std::fs::read_to_string(p).ok();
-    let existing = read(&RunDir::new(run_dir).credentials())
-        .and_then(|t| Credentials::from_toml(&t).ok())
-        .filter(|c| c.run == run && c.token == token && c.tls.is_some() == tls);
-    let listener =
-        read(&RunDir::new(run_dir).listener()).and_then(|t| toml::from_str::<Tls>(&t).ok());
-    match (existing, listener) {
-        (Some(_), _) if !tls => Ok(None),
-        (Some(_), Some(l)) => Ok(Some(l)),
-        _ => {
-            let (listener, joiner) = if tls {
-                let (l, j) = transport::net::generate_tls(run).map_err(anyhow::Error::msg)?;
-                (Some(l), Some(j))
-            } else {
-                (None, None)
-            };
-            let c = Credentials {
-                run: run.to_string(),
-                token: token.to_string(),
-                tls: joiner,
-            };
-            if let Some(l) = &listener {
-                write_private(&RunDir::new(run_dir).listener(), &toml::to_string(l)?)?;
-            }
-            write_private(&RunDir::new(run_dir).credentials(), &c.to_toml())?;
-            Ok(listener)
-        }
+    if let Some(listener) = existing_credentials(run_dir, run, token, tls)? {
+        return Ok(listener);
     }
+    let (listener, joiner) = if tls {
+        let (l, j) = transport::net::generate_tls(run).map_err(anyhow::Error::msg)?;
+        (Some(l), Some(j))
+    } else {
+        (None, None)
+    };
+    let c = Credentials {
+        run: run.to_string(),
+        token: token.to_string(),
+        tls: joiner,
+    };
+    if let Some(l) = &listener {
+        write_private(&RunDir::new(run_dir).listener(), &toml::to_string(l)?)?;
+    }
+    write_private(&RunDir::new(run_dir).credentials(), &c.to_toml())?;
+    Ok(listener)
+}
+
+/// What [`listen`] needs, checked before the run writes or starts anything: the endpoint's
+/// address can be listened on here, and a resumed run's credentials are whole.
+pub fn check_listen(plan: &crate::run::RunPlan, endpoint: &Endpoint) -> anyhow::Result<()> {
+    let addr = endpoint.address();
+    std::net::TcpListener::bind(addr).map_err(|e| {
+        anyhow::anyhow!(
+            "--listen {endpoint}: cannot listen on {addr} ({e}); is another process using the port? Choose another port, or an address of this host"
+        )
+    })?;
+    if plan.resume {
+        existing_credentials(&plan.run_dir, &plan.run, &plan.token, endpoint.is_tls())?;
+    }
+    Ok(())
 }
 
 /// Starts listening for other hosts' actors of `plan`'s run; prints what they need.
