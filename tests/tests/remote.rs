@@ -123,12 +123,13 @@ fn start_listening(
     endpoint: &str,
     extra: &[&str],
 ) -> Guarded {
-    start_listening_on(None, run, local, remote, total, endpoint, extra)
+    start_listening_in(&[], run, local, remote, total, endpoint, extra)
 }
 
-/// [`start_listening`] on the learner's host of `network`.
-fn start_listening_on(
-    network: Option<&Hosts>,
+/// [`start_listening`] under `wrapper` ([`Run::start_in`]): on the learner's host of a
+/// [`Hosts`], or with a failpoint set.
+fn start_listening_in(
+    wrapper: &[String],
     run: &Run,
     local: u32,
     remote: u32,
@@ -142,10 +143,7 @@ fn start_listening_on(
         args.extend(["--remote-actors", &remote]);
     }
     args.extend(extra);
-    let child = match network {
-        Some(hosts) => run.start_in(&hosts.on_learner_host(), local, total, &args),
-        None => run.start(local, total, &args),
-    };
+    let child = run.start_in(wrapper, local, total, &args);
     let creds = run.dir.join("remote/credentials.toml");
     let start = Instant::now();
     while !creds.exists() {
@@ -615,7 +613,15 @@ fn a_link_cut_shorter_than_a_lease_changes_nothing() {
     let run = Run::new("cut-short");
     let lease = ["--set", "lease_s=6"];
     let total = 60 * 1024;
-    let mut up = start_listening_on(Some(&hosts), &run, 1, 1, total, &endpoint, &lease);
+    let mut up = start_listening_in(
+        &hosts.on_learner_host(),
+        &run,
+        1,
+        1,
+        total,
+        &endpoint,
+        &lease,
+    );
     let mut host = Host::start_on(
         &hosts,
         &run,
@@ -656,8 +662,8 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
     let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
     let run = Run::new("cut-long");
     let lease = Duration::from_secs(2);
-    let mut up = start_listening_on(
-        Some(&hosts),
+    let mut up = start_listening_in(
+        &hosts.on_learner_host(),
         &run,
         1,
         1,
@@ -738,8 +744,8 @@ fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
     let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
     let run = Run::new("flap");
     let lease = Duration::from_secs(2);
-    let mut up = start_listening_on(
-        Some(&hosts),
+    let mut up = start_listening_in(
+        &hosts.on_learner_host(),
         &run,
         1,
         1,
@@ -829,8 +835,8 @@ fn a_host_lost_for_good_is_evicted_and_the_run_completes_without_it() {
     let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
     let run = Run::new("lost-host");
     let total = 60 * 1024;
-    let mut up = start_listening_on(
-        Some(&hosts),
+    let mut up = start_listening_in(
+        &hosts.on_learner_host(),
         &run,
         1,
         1,
@@ -870,7 +876,9 @@ fn a_taken_port_or_broken_credentials_at_resume_are_refused_before_anything_runs
     let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
     let endpoint = format!("tcp/{}", taken.local_addr().expect("addr"));
     let run = Run::new("listen-taken");
-    let status = run.start(1, 2048, &["--listen", &endpoint]).wait_for(WATCHDOG);
+    let status = run
+        .start(1, 2048, &["--listen", &endpoint])
+        .wait_for(WATCHDOG);
     assert_eq!(status.code(), Some(2), "{}", run.log());
     assert!(run.log().contains("cannot listen on"), "{}", run.log());
     assert!(!run.dir.exists(), "a refused up wrote its run dir");
@@ -898,5 +906,62 @@ fn a_taken_port_or_broken_credentials_at_resume_are_refused_before_anything_runs
         std::fs::read_to_string(files.listener()).expect("listener.toml"),
         "not = [toml"
     );
-    assert_eq!(std::fs::read(files.checkpoint()).expect("checkpoint"), checkpoint);
+    assert_eq!(
+        std::fs::read(files.checkpoint()).expect("checkpoint"),
+        checkpoint
+    );
+}
+
+/// A listener thread that dies (a failpoint makes the control thread panic once) is started
+/// again and counted, and a joined host takes part as usual; one that keeps dying stops the run
+/// with its checkpoint and the reason (exit 3), never a run whose link half works.
+#[test]
+fn a_listener_thread_that_dies_is_started_again_and_one_that_keeps_dying_stops_the_run() {
+    let _one = lock();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let run = Run::new("listener-revive");
+    let once = ["env".to_string(), "PPO_FAILPOINT=net-control".to_string()];
+    let mut up = start_listening_in(&once, &run, 1, 1, 8 * 1024, &endpoint, &[]);
+    let creds = run.dir.join("remote/credentials.toml");
+    // The thread dies as it starts; the host joins once it runs again.
+    let start = Instant::now();
+    while !run.log().contains("started again") && start.elapsed() < WATCHDOG {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut host = Host::start(
+        &run,
+        "remote1",
+        &endpoint,
+        &creds,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    let s = run.summary();
+    assert_eq!(s["completed"], true, "{s}");
+    assert!(s["chunks_per_actor"]["1"].as_u64().unwrap_or(0) > 0, "{s}");
+    assert_eq!(s["errors"], 1, "{s}");
+    assert!(
+        run.log().contains("started again: net-control (failpoint"),
+        "{}",
+        run.log()
+    );
+
+    let run = Run::new("listener-dies");
+    let always = [
+        "env".to_string(),
+        "PPO_FAILPOINT=net-control:always".to_string(),
+    ];
+    let mut up = run.start_in(&always, 1, 4000 * 1024, &["--listen", &endpoint]);
+    let status = up.wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(3), "{}", run.log());
+    let s = run.summary();
+    let why = s["stopped"].to_string();
+    assert!(why.contains("net-control thread died 3 times"), "{s}");
+    assert!(
+        run.dir.join(protocol::run_dir::CHECKPOINT).is_file(),
+        "no checkpoint:\n{}",
+        run.log()
+    );
+    assert!(!pgrep(&run.id), "processes left behind");
 }

@@ -258,10 +258,32 @@ fn config(
     Ok(c)
 }
 
-/// Threads that stop when the bridge is dropped.
+/// How a bridge thread starts: again after it died, with a fresh stop-flag check.
+type Start = Arc<dyn Fn(Arc<AtomicBool>, Ready) + Send + Sync>;
+
+/// One bridge thread, and when it died (a panic: its loops never end otherwise).
+struct Worker {
+    name: String,
+    start: Start,
+    /// None only while it is being started again.
+    handle: Option<JoinHandle<()>>,
+    deaths: Vec<Instant>,
+}
+
+impl Worker {
+    fn finished(&self) -> bool {
+        self.handle.as_ref().is_none_or(JoinHandle::is_finished)
+    }
+}
+
+/// A bridge thread's death within the last minute past which it is not started again.
+pub const MAX_THREAD_DEATHS: usize = 3;
+
+/// Threads that stop when the bridge is dropped; one that dies is started again by
+/// [`Workers::revive`].
 struct Workers {
     stop: Arc<AtomicBool>,
-    threads: Vec<JoinHandle<()>>,
+    threads: Vec<Worker>,
 }
 
 impl Workers {
@@ -277,18 +299,89 @@ impl Workers {
     fn spawn(
         &mut self,
         name: &str,
-        f: impl FnOnce(Arc<AtomicBool>, Ready) + Send + 'static,
+        f: impl Fn(Arc<AtomicBool>, Ready) + Send + Sync + 'static,
     ) -> Result<(), TransportError> {
-        let stop = self.stop.clone();
+        let start: Start = Arc::new(f);
+        let handle = self.start(name, &start, 0)?;
+        self.threads.push(Worker {
+            name: name.to_string(),
+            start,
+            handle: Some(handle),
+            deaths: Vec::new(),
+        });
+        Ok(())
+    }
+
+    fn start(&self, name: &str, f: &Start, run: usize) -> Result<JoinHandle<()>, TransportError> {
+        let (stop, f) = (self.stop.clone(), f.clone());
+        let fail = failpoint(name, run);
         let (ready, started) = std::sync::mpsc::sync_channel(1);
         let handle = std::thread::Builder::new()
             .name(name.to_string())
-            .spawn(move || f(stop, ready))
+            .spawn(move || {
+                if fail {
+                    let _ = ready.send(Ok(()));
+                    panic!("failpoint PPO_FAILPOINT");
+                }
+                f(stop, ready)
+            })
             .map_err(|e| TransportError::Network(format!("starting the {name} thread: {e}")))?;
-        self.threads.push(handle);
         started
             .recv_timeout(Duration::from_secs(30))
-            .map_err(|_| TransportError::Network(format!("the {name} thread did not start")))?
+            .map_err(|_| TransportError::Network(format!("the {name} thread did not start")))??;
+        Ok(handle)
+    }
+
+    /// Starts again every thread that died, and names them with why; an error when one died
+    /// [`MAX_THREAD_DEATHS`] times within a minute, or cannot be set up again.
+    fn revive(&mut self) -> Result<Vec<String>, TransportError> {
+        if self.stop.load(Ordering::Relaxed) {
+            return Ok(Vec::new());
+        }
+        let mut revived = Vec::new();
+        for i in 0..self.threads.len() {
+            let w = &mut self.threads[i];
+            if !w.finished() {
+                continue;
+            }
+            let why = w.handle.take().map_or_else(String::new, ended);
+            w.deaths.retain(|t| t.elapsed() < Duration::from_secs(60));
+            w.deaths.push(Instant::now());
+            let (name, start, runs) = (w.name.clone(), w.start.clone(), w.deaths.len());
+            if runs >= MAX_THREAD_DEATHS {
+                return Err(TransportError::Network(format!(
+                    "the {name} thread died {runs} times within a minute ({why})"
+                )));
+            }
+            self.threads[i].handle = Some(self.start(&name, &start, runs)?);
+            revived.push(format!("{name} ({why})"));
+        }
+        Ok(revived)
+    }
+}
+
+/// Why a finished thread ended: its panic's message.
+fn ended(handle: JoinHandle<()>) -> String {
+    match handle.join() {
+        Ok(()) => "it returned".to_string(),
+        Err(p) => p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic".to_string()),
+    }
+}
+
+/// Fault injection for the tests, in debug builds only: `PPO_FAILPOINT=NAME` makes bridge thread
+/// NAME panic once set up, on its first start; `NAME:always` on every start.
+fn failpoint(name: &str, run: usize) -> bool {
+    if !cfg!(debug_assertions) {
+        return false;
+    }
+    match std::env::var("PPO_FAILPOINT") {
+        Ok(v) if v == name => run == 0,
+        Ok(v) => v.strip_suffix(":always") == Some(name),
+        Err(_) => false,
     }
 }
 
@@ -298,12 +391,12 @@ impl Drop for Workers {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         let deadline = Instant::now() + Duration::from_secs(2);
-        while self.threads.iter().any(|t| !t.is_finished()) && Instant::now() < deadline {
+        while self.threads.iter().any(|t| !t.finished()) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(10));
         }
         for t in self.threads.drain(..) {
-            if t.is_finished() {
-                let _ = t.join();
+            if let Some(h) = t.handle.filter(JoinHandle::is_finished) {
+                let _ = h.join();
             }
         }
     }
@@ -435,6 +528,13 @@ impl Listener {
             _session: session,
             run: run.to_string(),
         })
+    }
+
+    /// Starts again any of the bridge's threads that died (a panic): their names and why, for
+    /// the caller to report; an error when one keeps dying or cannot be set up again, and the
+    /// run cannot go on with its link to other hosts half working.
+    pub fn revive(&mut self) -> Result<Vec<String>, TransportError> {
+        self._workers.revive()
     }
 
     /// Serves the run's task bundle (`protocol::task_bundle::pack`'s bytes) to joining hosts
@@ -780,6 +880,13 @@ impl Uplink {
 /// The join host's data bridge; stops when dropped.
 pub struct Relay {
     _workers: Workers,
+}
+
+impl Relay {
+    /// As [`Listener::revive`].
+    pub fn revive(&mut self) -> Result<Vec<String>, TransportError> {
+        self._workers.revive()
+    }
 }
 
 /// Network weights → the newest slot, then a wake-up for the relay thread. With none for

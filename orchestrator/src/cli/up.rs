@@ -363,9 +363,10 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         Some(endpoint) => Some(crate::remote::listen(&plan, endpoint).map_err(error)?),
         None => None,
     };
-    let runtime = crate::run::runtime::Runtime::new(plan, ports).map_err(error)?;
+    let runtime = crate::run::runtime::Runtime::new(plan, ports)
+        .map_err(error)?
+        .with_listener(listener);
     let s = runtime.run().map_err(error)?;
-    drop(listener);
     println!(
         "{}: {} steps in {:.1} s, final episode_return_mean {:.1}, {} KL early stops, {} actor and {} learner restarts, {} evictions{}",
         s.base.task,

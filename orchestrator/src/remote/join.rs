@@ -171,6 +171,8 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
         stopping: None,
         unanswered_since: None,
         task_run_dir,
+        relay,
+        broken: None,
     };
     for k in 0..args.actors {
         let index = args.index_base.map(|b| b + k);
@@ -186,9 +188,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
             join.children.retry_later(k);
         }
     }
-    let outcome = join.serve(&ports);
-    drop(relay);
-    outcome
+    join.serve(&ports)
 }
 
 /// A run whose task is a file sends its bundle (task file and model files): it is checked
@@ -277,6 +277,10 @@ struct Join<'a> {
     unanswered_since: Option<Instant>,
     /// Where this host keeps the run's task bundle (a task file's run): the actors' run dir.
     task_run_dir: Option<PathBuf>,
+    /// The bridge of this host's chunks and weights, watched by the loop.
+    relay: transport::net::Relay,
+    /// Why the bridge failed for good (its actors are then stopped, and join exits 3).
+    broken: Option<String>,
 }
 
 /// A forwarded request's answer, by request id.
@@ -372,6 +376,7 @@ impl Join<'_> {
         let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
         let mut next_id = 0u64;
         let mut last_tick = Instant::now();
+        let mut last_revive = Instant::now();
         loop {
             let wake = ports.wait(Duration::from_millis(100)).map_err(failed)?;
             if last_tick.elapsed() > self.lease / 2 {
@@ -424,6 +429,10 @@ impl Join<'_> {
             for (_, req) in pending.values() {
                 self.saw(req);
             }
+            if last_revive.elapsed() > Duration::from_secs(1) {
+                self.revive_relay();
+                last_revive = Instant::now();
+            }
             self.supervise(&answers);
             if let Some(outcome) = self.finished() {
                 self.leave_all();
@@ -443,6 +452,28 @@ impl Join<'_> {
             };
             if sender {
                 seat.last_seen = now;
+            }
+        }
+    }
+
+    /// A bridge thread that died is started again; one that keeps dying stops this host's
+    /// actors (join then exits 3): they would collect for nobody.
+    fn revive_relay(&mut self) {
+        if self.broken.is_some() {
+            return;
+        }
+        match self.relay.revive() {
+            Ok(revived) => {
+                for thread in revived {
+                    tracing::error!("a bridge thread died, started again: {thread}");
+                }
+            }
+            Err(e) => {
+                tracing::error!("the bridge to the run failed: {e}; stopping this host's actors");
+                self.broken = Some(e.to_string());
+                if self.stopping.is_none() {
+                    self.stop_actors(libc::SIGTERM);
+                }
             }
         }
     }
@@ -632,7 +663,11 @@ impl Join<'_> {
             }
             return None;
         }
-        Some(if self.lost {
+        Some(if let Some(why) = &self.broken {
+            Err(failed(anyhow::anyhow!(
+                "the bridge to the run failed ({why}); this host's actors were stopped"
+            )))
+        } else if self.lost {
             Err(failed(anyhow::anyhow!(
                 "the run stopped answering at {}; is it still going?",
                 self.args.connect

@@ -79,7 +79,10 @@ fn existing_credentials(
     };
     let c = Credentials::from_toml(&text).map_err(|e| fix(&path, e))?;
     if c.run != run || !protocol::token::matches(&c.token, token) {
-        return Err(fix(&path, format!("holds run '{}'s credentials, not this run's", c.run)));
+        return Err(fix(
+            &path,
+            format!("holds run '{}'s credentials, not this run's", c.run),
+        ));
     }
     if c.tls.is_some() != tls {
         return Ok(None);
@@ -88,11 +91,13 @@ fn existing_credentials(
         return Ok(Some(None));
     }
     let path = files.listener();
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| fix(&path, format!("cannot be read ({e})")))?;
-    let listener: Tls =
-        toml::from_str(&text).map_err(|e: toml::de::Error| {
-        fix(&path, format!("is not the listener's TLS material ({})", e.message()))
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| fix(&path, format!("cannot be read ({e})")))?;
+    let listener: Tls = toml::from_str(&text).map_err(|e: toml::de::Error| {
+        fix(
+            &path,
+            format!("is not the listener's TLS material ({})", e.message()),
+        )
     })?;
     Ok(Some(Some(listener)))
 }

@@ -62,6 +62,8 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     pub(super) life: Lifecycle,
     /// When the loop last looked at the leases.
     last_tick: Instant,
+    /// The bridge to other hosts (`up --listen`), watched by the loop.
+    listener: Option<transport::net::Listener>,
 }
 
 /// How the run's children start: the learner (with `--resume` to continue from the checkpoint)
@@ -134,6 +136,7 @@ impl<P: ControlServer> Runtime<P> {
             spec,
             life: Lifecycle::default(),
             last_tick: Instant::now(),
+            listener: None,
         })
     }
 
@@ -144,6 +147,13 @@ impl<P: ControlServer> Runtime<P> {
     }
 
     /// Runs the whole run; returns the summary (also written to summary.json).
+    /// Hands the run the bridge to other hosts, so that its threads are watched while it runs
+    /// and it stops only after the run.
+    pub fn with_listener(mut self, listener: Option<transport::net::Listener>) -> Self {
+        self.listener = listener;
+        self
+    }
+
     pub fn run(mut self) -> anyhow::Result<RuntimeSummary> {
         if self.plan.remote_actors > 0 {
             tracing::info!(
@@ -166,6 +176,7 @@ impl<P: ControlServer> Runtime<P> {
             self.check_actors_left();
             if last_cleanup.elapsed() > Duration::from_secs(1) {
                 self.ports.cleanup_dead_peers();
+                self.revive_listener();
                 last_cleanup = Instant::now();
             }
             let learner_gone = self
@@ -224,6 +235,29 @@ impl<P: ControlServer> Runtime<P> {
             self.begin_stop(StopReason::Failed(format!(
                 "cannot start the learner: {e:#}"
             )));
+        }
+    }
+
+    /// A listener thread that died is started again and counted (`errors`); one that keeps
+    /// dying stops the run: other hosts' actors would be cut off without a word.
+    fn revive_listener(&mut self) {
+        let Some(listener) = &mut self.listener else {
+            return;
+        };
+        match listener.revive() {
+            Ok(revived) => {
+                for thread in revived {
+                    self.report
+                        .error(format!("a listener thread died, started again: {thread}"));
+                }
+            }
+            Err(e) => {
+                self.listener = None;
+                self.report.error(format!("the listener failed: {e}"));
+                self.begin_stop(StopReason::Failed(format!(
+                    "the listener for other hosts failed: {e}"
+                )));
+            }
         }
     }
 
