@@ -12,10 +12,21 @@
 #                                                #   then the chaos soak's checks. Default 2M steps.
 #   scripts/soak.sh memory [OUT] [TOTAL_STEPS]   # 2 actors, 10M steps; RSS of every process
 #                                                #   sampled every 10 s, start vs end.
+#   scripts/soak.sh hosts  [OUT] [TOTAL_STEPS]   # root: 2 local actors and two joined hosts of
+#                                                #   one remote actor each, behind a link of their
+#                                                #   own (network namespaces and a switch, as
+#                                                #   tests/tests/remote.rs), lease_s = 3; every
+#                                                #   6-10 s one of: a short cut (1 s), a long cut
+#                                                #   (6-12 s), a flapping link (5 flips of 1-2 s),
+#                                                #   SIGKILL of a join (started again), SIGSTOP of
+#                                                #   a join for 1-6 s, SIGKILL or SIGSTOP (1-6 s)
+#                                                #   of a remote actor; then the chaos soak's
+#                                                #   checks and the figures (cuts, evictions,
+#                                                #   rejoins, time lost against time cut). 3M steps.
 #
 # Each prints its figures and ends with PASS or FAIL (exit 1). Build first: make build.
 set -euo pipefail
-mode=${1:?usage: soak.sh chaos|hang|memory [OUT] [TOTAL_STEPS]}
+mode=${1:?usage: soak.sh chaos|hang|memory|hosts [OUT] [TOTAL_STEPS]}
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 bin="$root/target/release/orchestrator"
 [ -x "$bin" ] || { echo "soak: build first (make build)" >&2; exit 1; }
@@ -241,5 +252,98 @@ sys.exit(0 if ok else 1)
 PY
   [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
   ;;
-*) echo "usage: soak.sh chaos|hang|memory [OUT] [TOTAL_STEPS]" >&2; exit 2 ;;
+hosts)
+  out=${2:-"$root/runs/soak/hosts-$stamp"}
+  total=${3:-3000000}
+  lease=3
+  mkdir -p "$out"
+  before=$(iox_files)
+  name="hosts-$stamp"
+  ns=(ppo-soak-$stamp-l ppo-soak-$stamp-j ppo-soak-$stamp-s)
+  cleanup() { for n in "${ns[@]}"; do ip netns del "$n" 2>/dev/null || true; done; }
+  trap cleanup EXIT
+  for n in "${ns[@]}"; do ip netns add "$n"; ip -n "$n" link set lo up; done
+  ip -n "${ns[2]}" link add br0 type bridge
+  for side in "0 vl 127.1.0.1 127.1.0.2" "1 vj 127.1.0.2 127.1.0.1"; do
+    read -r i port addr peer <<<"$side"
+    ip link add "$port" netns "${ns[$i]}" type veth peer name "s$port" netns "${ns[2]}"
+    ip -n "${ns[2]}" link set "s$port" master br0
+    ip -n "${ns[2]}" link set "s$port" up
+    ip netns exec "${ns[$i]}" sysctl -qw net.ipv4.conf.all.route_localnet=1 "net.ipv4.conf.$port.route_localnet=1"
+    ip -n "${ns[$i]}" addr add "$addr/32" dev "$port"
+    ip -n "${ns[$i]}" link set "$port" up
+    ip -n "${ns[$i]}" route add "$peer/32" dev "$port"
+  done
+  ip -n "${ns[2]}" link set br0 up
+  cut() { ip -n "${ns[2]}" link set br0 down; }
+  heal() { ip -n "${ns[2]}" link set br0 up; }
+  endpoint="tcp/127.1.0.1:7447"
+  ip netns exec "${ns[0]}" "$bin" up --actors 2 --task Hopper --seed 1 --total-steps "$total" \
+    --name "$name" --set lease_s=$lease --listen "$endpoint" --remote-actors 2 \
+    --run-dir "$out/faults" >"$out/faults.out" 2>&1 &
+  run=$!
+  while [ ! -f "$out/faults/remote/credentials.toml" ]; do sleep 0.2; done; sleep 1
+  creds=$(cat "$out/faults/remote/credentials.toml")
+  join() { # HOST INDEX: a joined host in namespaces of its own, behind the link
+    CREDS="$creds" ip netns exec "${ns[1]}" unshare --mount --pid --fork --mount-proc --kill-child=SIGKILL \
+      sh -c "mount -t tmpfs tmpfs /dev/shm; mount -t tmpfs tmpfs /tmp; umask 077; printf '%s' \"\$CREDS\" > /tmp/c.toml;
+             exec $bin join --connect $endpoint --run $name --credentials /tmp/c.toml --host $1 --actors 1 --index-base $2" \
+      >>"$out/join-$1.out" 2>&1 &
+  }
+  join hosta 2; join hostb 3
+  declare -A counts=()
+  cut_s=0
+  start=$(date +%s)
+  remote_actor() { pgrep -f "actor --run $name --index $((2 + RANDOM % 2))\$" | head -n 1; }
+  while kill -0 "$run" 2>/dev/null; do
+    sleep $((6 + RANDOM % 5))
+    kill -0 "$run" 2>/dev/null || break
+    t=$(( $(date +%s) - start )); host=$([ $((RANDOM % 2)) -eq 0 ] && echo hosta || echo hostb)
+    case $((RANDOM % 7)) in
+    0) cut; sleep 1; heal; cut_s=$((cut_s + 1)); counts[short_cuts]=$((${counts[short_cuts]:-0} + 1)); echo "soak: t=${t}s cut 1 s" ;;
+    1) d=$((2 * lease + RANDOM % (2 * lease + 1))); cut; sleep "$d"; heal; cut_s=$((cut_s + d))
+       counts[long_cuts]=$((${counts[long_cuts]:-0} + 1)); echo "soak: t=${t}s cut ${d} s" ;;
+    2) for f in 1 2 3 4 5; do cut; d=$((1 + RANDOM % 2)); sleep "$d"; heal; cut_s=$((cut_s + d)); sleep $((1 + RANDOM % 2)); done
+       counts[flaps]=$((${counts[flaps]:-0} + 1)); echo "soak: t=${t}s flapping link" ;;
+    3) if pkill -KILL -f "^$bin join --connect $endpoint --run $name --credentials /tmp/c.toml --host $host "; then
+         sleep 1; join "$host" "$([ "$host" = hosta ] && echo 2 || echo 3)"
+         counts[join_kills]=$((${counts[join_kills]:-0} + 1)); echo "soak: t=${t}s SIGKILL join of $host, started again"; fi ;;
+    4) d=$((1 + RANDOM % 6))
+       if pkill -STOP -f "^$bin join --connect $endpoint --run $name --credentials /tmp/c.toml --host $host "; then
+         sleep "$d"; pkill -CONT -f "^$bin join --connect $endpoint --run $name --credentials /tmp/c.toml --host $host " || true
+         counts[join_stops]=$((${counts[join_stops]:-0} + 1)); echo "soak: t=${t}s SIGSTOP join of $host for ${d} s"; fi ;;
+    5) p=$(remote_actor); [ -n "$p" ] && kill -KILL "$p" && counts[remote_actor_kills]=$((${counts[remote_actor_kills]:-0} + 1)) && echo "soak: t=${t}s SIGKILL remote actor $p" ;;
+    6) p=$(remote_actor); d=$((1 + RANDOM % 6))
+       if [ -n "$p" ] && kill -STOP "$p"; then sleep "$d"; kill -CONT "$p" || true
+         counts[remote_actor_stops]=$((${counts[remote_actor_stops]:-0} + 1)); echo "soak: t=${t}s SIGSTOP remote actor $p for ${d} s"; fi ;;
+    esac
+  done
+  heal
+  fail=0
+  faults=""; for k in "${!counts[@]}"; do faults+="$k=${counts[$k]} "; done
+  faulted_done "$run" "$out" "$start" "$before" "${faults}(${cut_s} s cut in all)" || fail=1
+  sleep 5
+  for h in hosta hostb; do
+    echo "soak: join of $h: $(grep -c 'the run ended' "$out/join-$h.out" || true) saw the run end, $(grep -c 'answers again' "$out/join-$h.out" || true) links back"
+  done
+  pgrep -f "join --connect $endpoint --run $name" >/dev/null && { echo "FAIL: a join still runs"; fail=1; }
+  rejoins=$(grep -cE "actor [23] \(pid [0-9]+ on host[ab]\) joined" "$out/faults.out" || true)
+  python3 - "$out/faults/summary.json" "$rejoins" "$cut_s" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1])); rejoins, cut_s = int(sys.argv[2]), int(sys.argv[3])
+print(f"soak: {s['evictions']} evictions, {rejoins - 2} rejoins of remote actors after the first two, "
+      f"{s['chunks_invalid']} chunks refused (evicted senders), {s['errors']} errors; "
+      f"{cut_s} s of cut link in {s['wall_s']:.0f} s")
+PY
+  against_clean "$out" "$total" || fail=1
+  python3 - "$out" "$cut_s" <<'PY'
+import json, sys
+out, cut_s = sys.argv[1], int(sys.argv[2])
+f = json.load(open(f"{out}/faults/summary.json"))["wall_s"]
+c = json.load(open(f"{out}/clean-s1/summary.json"))["wall_s"]
+print(f"soak: time lost {f - c:.0f} s (faulted {f:.0f} s, clean seed 1 {c:.0f} s) against {cut_s} s of cuts")
+PY
+  [ "$fail" -eq 0 ] && echo PASS || { echo FAIL; exit 1; }
+  ;;
+*) echo "usage: soak.sh chaos|hang|memory|hosts [OUT] [TOTAL_STEPS]" >&2; exit 2 ;;
 esac
