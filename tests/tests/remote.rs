@@ -558,6 +558,34 @@ fn a_task_files_bundle_goes_to_the_joining_host_and_learns_as_the_built_in() {
     assert_eq!(learning_columns(&run.dir), learning_columns(&local.dir));
 }
 
+/// A run with one local actor on the learner's host of `hosts` and one on its joining host
+/// (`hostb`, index 1), seed 3 and `lease_s`; returns once hostb's actor is in the run.
+fn across_the_link(hosts: &Hosts, name: &str, total: u64, lease_s: u32) -> (Run, Guarded, Host) {
+    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    let run = Run::new(name);
+    let lease = format!("lease_s={lease_s}");
+    let wrapper = hosts.on_learner_host();
+    let up = start_listening_in(&wrapper, &run, 1, 1, total, &endpoint, &["--set", &lease]);
+    let host = Host::start_on(
+        hosts,
+        &run,
+        "hostb",
+        &endpoint,
+        &["--actors", "1", "--index-base", "1"],
+    );
+    wait_placement(&run, "hostb's actor", |p| p.contains("hostb=1"));
+    (run, up, host)
+}
+
+/// SIGTERM to `up`, as a user stops a run; waits for it to end.
+fn stop(up: &mut Guarded) {
+    Command::new("kill")
+        .args(["-TERM", &up.0.id().to_string()])
+        .status()
+        .expect("kill");
+    up.wait_for(WATCHDOG);
+}
+
 /// Each metrics row adds one rollout (1024 steps, as [`Run`] sets it): no chunk counted twice,
 /// none missing; and every chunk the learner refused came from an evicted actor (`evicted`:
 /// whether the run evicted any), none failed a check.
@@ -609,26 +637,8 @@ fn assert_join_killed_nothing(host: &Host) {
 fn a_link_cut_shorter_than_a_lease_changes_nothing() {
     let _one = lock();
     let hosts = Hosts::new("short");
-    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
-    let run = Run::new("cut-short");
-    let lease = ["--set", "lease_s=6"];
     let total = 60 * 1024;
-    let mut up = start_listening_in(
-        &hosts.on_learner_host(),
-        &run,
-        1,
-        1,
-        total,
-        &endpoint,
-        &lease,
-    );
-    let mut host = Host::start_on(
-        &hosts,
-        &run,
-        "hostb",
-        &endpoint,
-        &["--actors", "1", "--index-base", "1"],
-    );
+    let (run, mut up, mut host) = across_the_link(&hosts, "cut-short", total, 6);
     // As a row appears the weights go out; 50 ms later the remote actor's chunks do.
     for (at, after) in [(15, Duration::ZERO), (30, Duration::from_millis(50))] {
         run.wait_rows(at);
@@ -659,28 +669,10 @@ fn a_link_cut_shorter_than_a_lease_changes_nothing() {
 fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_brings_it_back() {
     let _one = lock();
     let hosts = Hosts::new("long");
-    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
-    let run = Run::new("cut-long");
     let lease = Duration::from_secs(2);
-    let mut up = start_listening_in(
-        &hosts.on_learner_host(),
-        &run,
-        1,
-        1,
-        4000 * 1024,
-        &endpoint,
-        &["--set", "lease_s=2"],
-    );
-    let mut host = Host::start_on(
-        &hosts,
-        &run,
-        "hostb",
-        &endpoint,
-        &["--actors", "1", "--index-base", "1"],
-    );
+    let (run, mut up, mut host) = across_the_link(&hosts, "cut-long", 4000 * 1024, 2);
     let has = |p: &str| p.contains("hostb=1");
     let lacks = |p: &str| !p.is_empty() && !p.contains("hostb");
-    wait_placement(&run, "hostb's actor", has);
     run.wait_rows(rows(&run) + 5);
 
     let cut = Instant::now();
@@ -713,11 +705,7 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
         host.output()
     );
 
-    Command::new("kill")
-        .args(["-TERM", &up.0.id().to_string()])
-        .status()
-        .expect("kill");
-    up.wait_for(WATCHDOG);
+    stop(&mut up);
     assert_eq!(host.finish(), 0, "{}", host.output());
     assert!(host.output().contains("the run ended"), "{}", host.output());
     assert!(
@@ -741,27 +729,9 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
 fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
     let _one = lock();
     let hosts = Hosts::new("flap");
-    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
-    let run = Run::new("flap");
     let lease = Duration::from_secs(2);
-    let mut up = start_listening_in(
-        &hosts.on_learner_host(),
-        &run,
-        1,
-        1,
-        4000 * 1024,
-        &endpoint,
-        &["--set", "lease_s=2"],
-    );
-    let mut host = Host::start_on(
-        &hosts,
-        &run,
-        "hostb",
-        &endpoint,
-        &["--actors", "1", "--index-base", "1"],
-    );
+    let (run, mut up, mut host) = across_the_link(&hosts, "flap", 4000 * 1024, 2);
     let has = |p: &str| p.contains("hostb=1");
-    wait_placement(&run, "hostb's actor", has);
     // Down and up for 1–3 s each, from a fixed sequence: the same flaps every run. The last
     // cut is longer than a lease, so the host is evicted before the final heal.
     let flaps = [
@@ -805,12 +775,8 @@ fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
     );
     assert!(back < 2 * lease, "back {back:?} after the last heal");
 
-    Command::new("kill")
-        .args(["-TERM", &up.0.id().to_string()])
-        .status()
-        .expect("kill");
     let stopping = Instant::now();
-    up.wait_for(WATCHDOG);
+    stop(&mut up);
     assert_eq!(host.finish(), 0, "{}", host.output());
     assert!(
         stopping.elapsed() < Duration::from_secs(20),
@@ -832,26 +798,8 @@ fn a_host_lost_for_good_is_evicted_and_the_run_completes_without_it() {
     let _one = lock();
     let before = iceoryx_files();
     let hosts = Hosts::new("lost");
-    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
-    let run = Run::new("lost-host");
     let total = 60 * 1024;
-    let mut up = start_listening_in(
-        &hosts.on_learner_host(),
-        &run,
-        1,
-        1,
-        total,
-        &endpoint,
-        &["--set", "lease_s=2"],
-    );
-    let host = Host::start_on(
-        &hosts,
-        &run,
-        "hostb",
-        &endpoint,
-        &["--actors", "1", "--index-base", "1"],
-    );
-    wait_placement(&run, "hostb's actor", |p| p.contains("hostb=1"));
+    let (run, mut up, host) = across_the_link(&hosts, "lost-host", total, 2);
     run.wait_rows(10);
     hosts.cut();
     drop(host.child);
