@@ -192,6 +192,34 @@ fn a_run_whose_every_actor_is_given_up_stops_with_exit_3_and_keeps_checkpoint_an
     assert!(s["stopped"]["failed"].is_string(), "{s}");
 }
 
+/// A /dev/shm too small for the run (6 MB in a mount namespace of its own; four Humanoid actors
+/// reserve about 22 MB each): the actors die of SIGBUS, and the run stops saying so, with the
+/// free space and what to do, instead of only "every actor was given up".
+#[test]
+fn a_dev_shm_too_small_for_the_run_stops_it_naming_shared_memory() {
+    let _one = lock();
+    let run = Run::with_task("small-shm", "Humanoid");
+    let small_shm = [
+        "unshare",
+        "--mount",
+        "sh",
+        "-c",
+        "mount -t tmpfs -o size=6m tmpfs /dev/shm && exec \"$0\" \"$@\"",
+    ]
+    .map(String::from);
+    let status = run
+        .start_in(&small_shm, 4, 100 * 1024, &[])
+        .wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(3), "{}", run.log());
+    let why = run.summary()["stopped"]["failed"].to_string();
+    assert!(
+        why.contains("every actor was given up")
+            && why.contains("died of SIGBUS: out of shared memory? /dev/shm has")
+            && why.contains("--shm-size"),
+        "{why}"
+    );
+}
+
 #[test]
 fn sigterm_inside_a_long_update_leaves_checkpoint_and_model_and_resume_completes() {
     let _one = lock();

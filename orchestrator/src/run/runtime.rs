@@ -64,6 +64,8 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     last_tick: Instant,
     /// The bridge to other hosts (`up --listen`), watched by the loop.
     listener: Option<transport::net::Listener>,
+    /// How the last actor given up ended, for the stop's reason.
+    last_give_up: Option<String>,
 }
 
 /// How the run's children start: the learner (with `--resume` to continue from the checkpoint)
@@ -137,6 +139,7 @@ impl<P: ControlServer> Runtime<P> {
             life: Lifecycle::default(),
             last_tick: Instant::now(),
             listener: None,
+            last_give_up: None,
         })
     }
 
@@ -436,6 +439,7 @@ impl<P: ControlServer> Runtime<P> {
                 why,
             } => {
                 self.report.summary.actors_given_up.push(i);
+                self.last_give_up = Some(format!("actor {i} {why}"));
                 self.ports.cleanup_dead_peers();
                 tracing::error!(
                     "actor {i} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
@@ -462,8 +466,9 @@ impl<P: ControlServer> Runtime<P> {
         }
         if all_given_up && self.members.actor_count() == 0 {
             self.begin_stop(StopReason::Failed(format!(
-                "every actor was given up (actors {:?}); see {}",
+                "every actor was given up (actors {:?}; last, {}); see {}",
                 self.report.summary.actors_given_up,
+                self.last_give_up.as_deref().unwrap_or("?"),
                 self.run_dir.logs().display()
             )));
         }

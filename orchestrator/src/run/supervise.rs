@@ -131,13 +131,13 @@ impl Slot {
         self.evicted = false;
     }
 
-    /// Reaps an exited child; returns its exit status text.
+    /// Reaps an exited child; returns how it ended ([`describe`]).
     fn reap(&mut self) -> Option<String> {
         let child = self.child.as_mut()?;
         match child.try_wait() {
             Ok(Some(status)) => {
                 self.child = None;
-                Some(status.to_string())
+                Some(describe(status))
             }
             _ => None,
         }
@@ -171,6 +171,36 @@ impl Slot {
         self.evicted = true;
         self.signal(libc::SIGKILL);
     }
+}
+
+/// How a child ended, as the logs say it: "exited (STATUS)"; a SIGBUS says what it almost
+/// always means here — shared memory the process had mapped could not be backed, /dev/shm is
+/// full — with /dev/shm's free space.
+pub fn describe(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    if status.signal() == Some(libc::SIGBUS) {
+        return format!(
+            "died of SIGBUS: out of shared memory? {} (a container has 64 MB unless given more, as Docker's --shm-size)",
+            shm_space()
+        );
+    }
+    format!("exited ({status})")
+}
+
+/// "/dev/shm has X MB free of Y MB".
+fn shm_space() -> String {
+    let path = c"/dev/shm";
+    // SAFETY: statvfs fills the zeroed struct it is given; the path is a valid C string.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
+        return "/dev/shm could not be read".to_string();
+    }
+    let mb = |blocks: libc::fsblkcnt_t| blocks as f64 * st.f_frsize as f64 / 1e6;
+    format!(
+        "/dev/shm has {:.1} MB free of {:.1} MB",
+        mb(st.f_bavail),
+        mb(st.f_blocks)
+    )
 }
 
 /// How to start a child: which binary, its arguments after `--run RUN`, and its log file.
@@ -302,7 +332,7 @@ impl<K: Ord + Copy> Supervisor<K> {
             let why = if slot.evicted {
                 "was evicted".to_string()
             } else {
-                format!("exited ({status})")
+                status
             };
             let exit = Exit { pid: slot.pid, why };
             events.push(match policy.exited(key, &exit) {
@@ -390,6 +420,19 @@ mod tests {
                 log: self.log.clone(),
             }
         }
+    }
+
+    #[test]
+    fn a_sigbus_names_shared_memory_and_its_free_space() {
+        use std::os::unix::process::ExitStatusExt;
+        let why = describe(std::process::ExitStatus::from_raw(libc::SIGBUS));
+        assert!(
+            why.starts_with("died of SIGBUS: out of shared memory? /dev/shm has "),
+            "{why}"
+        );
+        assert!(why.contains("--shm-size"), "{why}");
+        let why = describe(std::process::ExitStatus::from_raw(libc::SIGKILL));
+        assert_eq!(why, "exited (signal: 9 (SIGKILL))");
     }
 
     fn supervisor(test: &str) -> (Supervisor<u32>, Failing) {
