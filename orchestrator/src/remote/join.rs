@@ -8,7 +8,7 @@
 //! name to its actors' Hellos. An actor that stops is reported with a Leave, so its seat frees at
 //! once; Ctrl-C stops the actors and leaves. Exit codes: 0 the run ended or join was stopped,
 //! 2 bad arguments or refused (token, run id, TLS), 3 failed (the run did not answer for
-//! `--patience`, or every actor was given up).
+//! `--patience`, every actor was given up, or the bridge to the run kept failing).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
