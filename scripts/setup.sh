@@ -15,9 +15,12 @@ verified() { (cd "$tp" && sha256sum --check --quiet --status "$sums") 2>/dev/nul
 
 # System packages for `orchestrator render` and `up --video-every` only: EGL on Mesa's software
 # rasterizer (no display, no GPU) and ffmpeg for MP4, listed in render-packages.txt (which the
-# orchestrator's error messages quote too). Installed with apt-get as root; without root, set-up
-# warns and goes on, since training and every test but rendering work without them.
+# orchestrator's error messages quote too); and those the tests drive (test-packages.txt: `ip`
+# for the two-host networks, `unshare`, `pgrep`). Installed with apt-get as root; without root,
+# set-up warns and goes on, since training works without them.
 read -r -a system_packages <"$root/scripts/render-packages.txt"
+read -r -a test_packages <"$root/scripts/test-packages.txt"
+system_packages+=("${test_packages[@]}")
 missing_packages() {
   for p in "${system_packages[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || echo "$p"
@@ -26,7 +29,7 @@ missing_packages() {
 if command -v dpkg-query >/dev/null; then
   mapfile -t missing < <(missing_packages)
   if [ "${#missing[@]}" -gt 0 ] && [ "$(id -u)" -ne 0 ]; then
-    echo "setup: warning: rendering (orchestrator render, up --video-every) needs ${missing[*]}; as root: apt-get install -y ${missing[*]}" >&2
+    echo "setup: warning: rendering (orchestrator render, up --video-every) and the tests need ${missing[*]}; as root: apt-get install -y ${missing[*]}" >&2
   elif [ "${#missing[@]}" -gt 0 ]; then
     echo "setup: installing ${missing[*]} (apt-get)"
     export DEBIAN_FRONTEND=noninteractive
