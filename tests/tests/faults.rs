@@ -6,12 +6,49 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Guarded, Run, TempDir, WATCHDOG, bin, field, pids, pkill, read_metrics};
+use integration_tests::{
+    Guarded, Run, TempDir, WATCHDOG, bin, field, iceoryx_files, pgrep, pids, pkill, read_metrics,
+};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-fn lock() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+/// One test at a time; when it ends, the check that it left nothing: no iceoryx2 file in
+/// /tmp/iceoryx2 or /dev/shm that was not there before it, no process of its runs.
+struct Clean {
+    _one: std::sync::MutexGuard<'static, ()>,
+    before: std::collections::BTreeSet<std::path::PathBuf>,
+}
+
+fn lock() -> Clean {
+    let one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    Clean {
+        _one: one,
+        before: iceoryx_files(),
+    }
+}
+
+impl Drop for Clean {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            return;
+        }
+        // Children stop within a second of their run.
+        let start = Instant::now();
+        let left = loop {
+            let left: Vec<_> = iceoryx_files().difference(&self.before).cloned().collect();
+            if left.is_empty() || start.elapsed() > Duration::from_secs(5) {
+                break left;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        assert!(left.is_empty(), "iceoryx2 files left behind: {left:?}");
+        let ours = format!("--run t-[^ ]*-{}-", std::process::id());
+        assert!(
+            !pgrep(&ours),
+            "a test run's process is left: {:?}",
+            pids(&ours)
+        );
+    }
 }
 
 fn rows(run: &Run) -> usize {
