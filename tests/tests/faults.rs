@@ -240,24 +240,39 @@ fn a_run_whose_every_actor_is_given_up_stops_with_exit_3_and_keeps_checkpoint_an
     assert!(s["stopped"]["failed"].is_string(), "{s}");
 }
 
-/// A /dev/shm too small for the run (6 MB in a mount namespace of its own; four Humanoid actors
-/// reserve about 22 MB each): the actors die of SIGBUS, and the run stops saying so, with the
-/// free space and what to do, instead of only "every actor was given up".
+/// A /dev/shm too small for the run, in a mount namespace of its own: 6 MB for four Humanoid
+/// actors (11 MB of chunk samples each at the tests' rollout_len) is refused before anything
+/// runs (exit 2), saying what the run needs; 64 MB for one, filled up once the run goes, makes
+/// the actor die of SIGBUS when it starts again, and the run stops (exit 3) saying so, with the
+/// free space and what to do.
 #[test]
-fn a_dev_shm_too_small_for_the_run_stops_it_naming_shared_memory() {
+fn a_dev_shm_too_small_for_the_run_is_refused_or_named_when_it_runs_out() {
     let _one = lock();
     let run = Run::with_task("small-shm", "Humanoid");
-    let small_shm = [
-        "unshare",
-        "--mount",
-        "sh",
-        "-c",
-        "mount -t tmpfs -o size=6m tmpfs /dev/shm && exec \"$0\" \"$@\"",
-    ]
-    .map(String::from);
-    let status = run
-        .start_in(&small_shm, 4, 100 * 1024, &[])
-        .wait_for(WATCHDOG);
+    let small_shm = |script: &str| ["unshare", "--mount", "sh", "-c", script].map(String::from);
+    let six = small_shm("mount -t tmpfs -o size=6m tmpfs /dev/shm && exec \"$0\" \"$@\"");
+    let status = run.start_in(&six, 4, 100 * 1024, &[]).wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(2), "{}", run.log());
+    assert!(
+        run.log()
+            .contains("the run needs 44.0 MB of shared memory (4 actor(s) × 11.01 MB")
+            && run.log().contains("--shm-size"),
+        "{}",
+        run.log()
+    );
+    assert!(!run.dir.exists(), "a refused up wrote its run dir");
+
+    // Pages once touched stay backed: the actor killed after the fill must map its memory anew.
+    let metrics = run.dir.join(protocol::run_dir::METRICS);
+    let fill = small_shm(&format!(
+        "mount -t tmpfs -o size=64m tmpfs /dev/shm || exit 9; \"$0\" \"$@\" & up=$!; \
+         while [ ! -s '{}' ] && kill -0 $up; do sleep 0.2; done; \
+         dd if=/dev/zero of=/dev/shm/fill bs=1M 2>/dev/null; \
+         pkill -KILL -f '[a]ctor --run {} --index 0'; wait $up",
+        metrics.display(),
+        run.id
+    ));
+    let status = run.start_in(&fill, 1, 4000 * 1024, &[]).wait_for(WATCHDOG);
     assert_eq!(status.code(), Some(3), "{}", run.log());
     let why = run.summary()["stopped"]["failed"].to_string();
     assert!(

@@ -341,6 +341,7 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
 /// and runs to the end; the exit code says how it ended.
 pub fn launch(resolved: Resolved) -> Result<(), Failure> {
     let Resolved { mut plan, listen } = resolved;
+    crate::run::check_shared_memory(&plan).map_err(usage)?;
     if let Some(endpoint) = &listen {
         crate::remote::check_listen(&plan, endpoint).map_err(usage)?;
     }

@@ -59,6 +59,31 @@ pub enum StopReason {
     Failed(String),
 }
 
+/// The run's shared memory fits in /dev/shm: its actors' chunk samples (what `up` reports per
+/// actor; each actor's buffer fills as the run goes) against the free space, checked before
+/// anything is made or written. Past this, an actor that cannot back its memory dies of SIGBUS,
+/// which the logs then name ([`supervise::describe`]).
+pub fn check_shared_memory(plan: &RunPlan) -> anyhow::Result<()> {
+    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
+        .map_err(anyhow::Error::msg)?;
+    let per_actor = transport::Limits::of(&plan.config, &layout).chunk_bytes_per_actor() as u64;
+    let need = per_actor * u64::from(plan.actors);
+    let Some((free, total)) = supervise::shm_bytes() else {
+        return Ok(());
+    };
+    let mb = |b: u64| b as f64 / 1e6;
+    anyhow::ensure!(
+        need <= free,
+        "the run needs {:.1} MB of shared memory ({} actor(s) × {:.2} MB of chunk samples), but /dev/shm has {:.1} MB free of {:.1} MB: run fewer actors, free /dev/shm (`orchestrator clean` removes dead runs' files), or give it more (in a container, as Docker's --shm-size=1g)",
+        mb(need),
+        plan.actors,
+        mb(per_actor),
+        mb(free),
+        mb(total)
+    );
+    Ok(())
+}
+
 /// Claims run `plan.run` on this machine: its services, created by this orchestrator. Refused
 /// (`RunExists`) when a live run has the name. Nothing is written to the run dir here.
 pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {

@@ -189,18 +189,26 @@ pub fn describe(status: std::process::ExitStatus) -> String {
 
 /// "/dev/shm has X MB free of Y MB".
 fn shm_space() -> String {
+    match shm_bytes() {
+        Some((free, total)) => format!(
+            "/dev/shm has {:.1} MB free of {:.1} MB",
+            free as f64 / 1e6,
+            total as f64 / 1e6
+        ),
+        None => "/dev/shm could not be read".to_string(),
+    }
+}
+
+/// /dev/shm's free and total bytes (where iceoryx2 keeps a run's shared memory).
+pub fn shm_bytes() -> Option<(u64, u64)> {
     let path = c"/dev/shm";
     // SAFETY: statvfs fills the zeroed struct it is given; the path is a valid C string.
     let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
     if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
-        return "/dev/shm could not be read".to_string();
+        return None;
     }
-    let mb = |blocks: libc::fsblkcnt_t| blocks as f64 * st.f_frsize as f64 / 1e6;
-    format!(
-        "/dev/shm has {:.1} MB free of {:.1} MB",
-        mb(st.f_bavail),
-        mb(st.f_blocks)
-    )
+    let bytes = |blocks: libc::fsblkcnt_t| blocks * st.f_frsize;
+    Some((bytes(st.f_bavail), bytes(st.f_blocks)))
 }
 
 /// How to start a child: which binary, its arguments after `--run RUN`, and its log file.
