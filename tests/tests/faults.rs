@@ -18,9 +18,8 @@ struct Clean {
     _one: std::sync::MutexGuard<'static, ()>,
     before: std::collections::BTreeSet<std::path::PathBuf>,
     /// A test that SIGKILLs processes as they start may leave node files in
-    /// /tmp/iceoryx2/nodes: a process killed while iceoryx2 creates its node leaves one that
-    /// iceoryx2 0.10 lists as `Undefined`, neither alive nor dead, and never removes
-    /// (docs/FAILURES.md). Shared memory must still be gone.
+    /// /tmp/iceoryx2/nodes: a process killed while iceoryx2 creates its node leaves files that
+    /// iceoryx2 0.10 cannot remove (docs/FAILURES.md). Shared memory must still be gone.
     nodes_may_remain: bool,
 }
 

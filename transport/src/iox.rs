@@ -700,22 +700,63 @@ impl crate::ControlServer for OrchestratorPorts {
 
 /// Removes stale resources of dead nodes on this machine (any run); returns how many nodes.
 pub fn cleanup_stale() -> Result<usize, TransportError> {
+    Ok(cleanup_stale_nodes()?.removed)
+}
+
+/// Where iceoryx2's default configuration (the one every process here uses) keeps its nodes.
+pub const NODES_DIR: &str = "/tmp/iceoryx2/nodes";
+
+/// What [`cleanup_stale_nodes`] did, and what it had to leave.
+#[derive(Debug, Clone, Default)]
+pub struct Cleanup {
+    /// Dead nodes whose resources were removed.
+    pub removed: usize,
+    /// Nodes iceoryx2 lists as `Undefined`: their files are incomplete (their process was killed
+    /// while iceoryx2 created the node), so it cannot tell whether they live, and leaves them.
+    pub undefined: usize,
+    /// Nodes of processes this user may not inspect.
+    pub inaccessible: usize,
+    /// Dead nodes whose resources could not be removed, with the first one's reason.
+    pub not_removed: usize,
+    pub not_removed_why: Option<String>,
+    /// Node folders in [`NODES_DIR`] that iceoryx2 does not list at all: a process killed
+    /// before iceoryx2 wrote its node's details leaves them (a tag file or two and its monitor
+    /// files, no shared memory), and iceoryx2 never removes them.
+    pub unlisted: usize,
+}
+
+/// [`cleanup_stale`], with the nodes it could not remove counted.
+pub fn cleanup_stale_nodes() -> Result<Cleanup, TransportError> {
     quiet();
-    let mut removed = 0;
-    let mut dead = Vec::new();
+    let mut cleanup = Cleanup::default();
+    let (mut dead, mut listed) = (Vec::new(), 0);
     Node::<Svc>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            dead.push(view);
+        listed += 1;
+        match state {
+            NodeState::Dead(view) => dead.push(view),
+            NodeState::Undefined(_) => cleanup.undefined += 1,
+            NodeState::Inaccessible(_) => cleanup.inaccessible += 1,
+            NodeState::Alive(_) => {}
         }
         CallbackProgression::Continue
     })
     .map_err(iox)?;
     for view in dead {
-        if view.try_remove_stale_resources().is_ok() {
-            removed += 1;
+        match view.try_remove_stale_resources() {
+            Ok(()) => cleanup.removed += 1,
+            Err(e) => {
+                cleanup.not_removed += 1;
+                cleanup
+                    .not_removed_why
+                    .get_or_insert_with(|| format!("{e:?}"));
+            }
         }
     }
-    Ok(removed)
+    let folders = std::fs::read_dir(NODES_DIR)
+        .map(|d| d.flatten().filter(|e| e.path().is_dir()).count())
+        .unwrap_or(0);
+    cleanup.unlisted = folders.saturating_sub(listed - cleanup.removed);
+    Ok(cleanup)
 }
 
 /// A node of its own and the run's services, for a bridge thread (ports stay on the thread that

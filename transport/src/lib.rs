@@ -26,7 +26,8 @@ pub use codec::{
     ChunkRejection, ChunkRules, ReceivedChunk, ReceivedWeights, check_peer, run_layout,
 };
 pub use iox::{
-    ActorPorts, ClientPorts, IncomingRequest, LearnerPorts, OrchestratorPorts, Side, cleanup_stale,
+    ActorPorts, Cleanup, ClientPorts, IncomingRequest, LearnerPorts, OrchestratorPorts, Side,
+    cleanup_stale, cleanup_stale_nodes,
 };
 
 #[derive(Debug, thiserror::Error)]

@@ -66,7 +66,33 @@ pub fn attach(args: &AttachArgs) -> Result<(), Failure> {
 }
 
 pub fn clean() -> Result<(), Failure> {
-    let removed = transport::cleanup_stale().map_err(error)?;
-    println!("removed the stale resources of {removed} dead iceoryx2 node(s)");
+    let c = transport::cleanup_stale_nodes().map_err(error)?;
+    println!(
+        "removed the stale resources of {} dead iceoryx2 node(s)",
+        c.removed
+    );
+    let incomplete = c.undefined + c.unlisted;
+    if incomplete > 0 {
+        println!(
+            "left {incomplete} incomplete node(s) in {} ({} listed as undefined, {} not listed at all): a process killed while iceoryx2 created its node leaves a few files there, and iceoryx2 cannot tell whether it lives; they hold no shared memory, and can be deleted by hand when no run is live on this machine",
+            transport::iox::NODES_DIR,
+            c.undefined,
+            c.unlisted
+        );
+    }
+    if c.not_removed > 0 {
+        println!(
+            "left {} dead node(s) iceoryx2 could not remove ({}): a node whose process was killed while iceoryx2 created it is such a one, its files incomplete; they hold no shared memory, and can be deleted by hand from {} when no run is live on this machine",
+            c.not_removed,
+            c.not_removed_why.as_deref().unwrap_or("?"),
+            transport::iox::NODES_DIR
+        );
+    }
+    if c.inaccessible > 0 {
+        println!(
+            "left {} node(s) of processes this user may not inspect (another user's runs)",
+            c.inaccessible
+        );
+    }
     Ok(())
 }
