@@ -722,7 +722,7 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
     assert!(!pgrep(&run.id), "processes left behind");
 }
 
-/// A link that flaps (down and up every 1–3 s for 20 s, lease_s = 2): the run never stops, the
+/// A link that flaps (down and up every 1–3 s for a minute, lease_s = 2): the run never stops, the
 /// remote actor is back within two leases of the last heal, and both sides end on time when the
 /// run ends.
 #[test]
@@ -732,14 +732,17 @@ fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
     let lease = Duration::from_secs(2);
     let (run, mut up, mut host) = across_the_link(&hosts, "flap", 4000 * 1024, 2);
     let has = |p: &str| p.contains("hostb=1");
-    // Down and up for 1–3 s each, from a fixed sequence: the same flaps every run. The last
-    // cut is longer than a lease, so the host is evicted before the final heal.
-    let flaps = [
-        1.0, 2.5, 1.5, 1.0, 3.0, 1.2, 2.0, 1.0, 1.8, 2.2, 1.0, 1.4, 3.0,
-    ];
+    // Down and up for 1–3 s each for a minute, from a fixed sequence: the same flaps every run.
+    // The last cut is longer than a lease, so the host is evicted before the final heal.
+    let some = [1.0, 2.5, 1.5, 1.0, 3.0, 1.2, 2.0, 1.0, 1.8, 2.2, 1.0, 1.4];
+    let flaps: Vec<f64> = (some.iter().chain(&some).chain(&some))
+        .copied()
+        .chain([3.0])
+        .collect();
     let start = Instant::now();
-    // The longest time without a new row: a cut holds the round for a lease at most (until
-    // the remote actor is evicted), never longer.
+    // The longest time without a new row: a cut holds the round until the remote actor is
+    // evicted (a lease after its last heartbeat got through), and a heal followed at once by the
+    // next cut can hold the round it rejoined once more: two leases and a row at most.
     let (mut last_row, mut last_rise, mut longest_stall) = (rows(&run), start, Duration::ZERO);
     for (i, secs) in flaps.iter().enumerate() {
         if i % 2 == 0 {
@@ -770,7 +773,7 @@ fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
         "flapped {flapped:?}: {last_row} rows, longest stall {longest_stall:?}; back {back:?} after the last heal"
     );
     assert!(
-        longest_stall < lease + Duration::from_millis(1500),
+        longest_stall < 2 * lease + Duration::from_millis(1500),
         "the run stood still for {longest_stall:?} while the link flapped (lease {lease:?})"
     );
     assert!(back < 2 * lease, "back {back:?} after the last heal");
