@@ -216,6 +216,11 @@ pub fn iceoryx_files() -> std::collections::BTreeSet<PathBuf> {
     files
 }
 
+/// iceoryx2's files now that were not among `before` (an earlier [`iceoryx_files`]).
+pub fn iceoryx_files_since(before: &std::collections::BTreeSet<PathBuf>) -> Vec<PathBuf> {
+    iceoryx_files().difference(before).cloned().collect()
+}
+
 /// A unique run id for one test.
 pub fn run_id(name: &str) -> String {
     let nanos = std::time::SystemTime::now()

@@ -7,7 +7,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, Run, TempDir, WATCHDOG, bin, field, iceoryx_files, pgrep, pids, pkill, read_metrics,
+    Guarded, Run, TempDir, WATCHDOG, bin, field, iceoryx_files, iceoryx_files_since, pgrep, pids,
+    pkill, read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -40,17 +41,19 @@ impl Drop for Clean {
         }
         // Children stop within a second of their run.
         let start = Instant::now();
-        let left = loop {
-            let left: Vec<_> = (iceoryx_files().difference(&self.before))
-                .filter(|_| !self.files_may_remain)
-                .cloned()
-                .collect();
-            if left.is_empty() || start.elapsed() > Duration::from_secs(5) {
-                break left;
+        if !self.files_may_remain {
+            loop {
+                let left = iceoryx_files_since(&self.before);
+                if left.is_empty() {
+                    break;
+                }
+                assert!(
+                    start.elapsed() < Duration::from_secs(5),
+                    "iceoryx2 files left behind: {left:?}"
+                );
+                std::thread::sleep(Duration::from_millis(100));
             }
-            std::thread::sleep(Duration::from_millis(100));
-        };
-        assert!(left.is_empty(), "iceoryx2 files left behind: {left:?}");
+        }
         let ours = format!("--run t-[^ ]*-{}-", std::process::id());
         assert!(
             !pgrep(&ours),

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use integration_tests::{
     Guarded, Hosts, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field,
-    iceoryx_files, pgrep, read_metrics,
+    iceoryx_files, iceoryx_files_since, pgrep, read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -312,7 +312,7 @@ fn a_remote_actor_contributes_and_the_run_learns_as_on_one_host() {
         !pgrep(&run.id) && !pgrep(&local.id),
         "processes left behind"
     );
-    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    let left = iceoryx_files_since(&before);
     assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
 
@@ -391,7 +391,7 @@ fn a_killed_or_frozen_host_is_evicted_and_comes_back() {
         "{s}"
     );
     assert!(!pgrep(&run.id), "processes left behind");
-    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    let left = iceoryx_files_since(&before);
     assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
 
@@ -586,6 +586,24 @@ fn stop(up: &mut Guarded) {
     up.wait_for(WATCHDOG);
 }
 
+/// Stops a run [`across_the_link`] and checks both sides ended in order: join exits 0 seeing
+/// the run end, having killed none of its actors; nothing restarted the learner; every row is
+/// one rollout (chunks refused only from evicted senders); no process is left. Returns how long
+/// the stop took.
+fn stop_across_the_link(up: &mut Guarded, host: &mut Host, run: &Run) -> Duration {
+    let stopping = Instant::now();
+    stop(up);
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    let took = stopping.elapsed();
+    assert!(host.output().contains("the run ended"), "{}", host.output());
+    assert_join_killed_nothing(host);
+    let s = run.summary();
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    assert_each_row_is_one_rollout(run, true);
+    assert!(!pgrep(&run.id), "processes left behind");
+    took
+}
+
 /// Each metrics row adds one rollout (1024 steps, as [`Run`] sets it): no chunk counted twice,
 /// none missing; and every chunk the learner refused came from an evicted actor (`evicted`:
 /// whether the run evicted any), none failed a check.
@@ -705,21 +723,15 @@ fn a_link_cut_for_several_leases_evicts_the_remote_actor_and_the_same_join_bring
         host.output()
     );
 
-    stop(&mut up);
-    assert_eq!(host.finish(), 0, "{}", host.output());
-    assert!(host.output().contains("the run ended"), "{}", host.output());
+    stop_across_the_link(&mut up, &mut host, &run);
     assert!(
         host.output().contains("the run answers again"),
         "{}",
         host.output()
     );
-    assert_join_killed_nothing(&host);
     let s = run.summary();
     assert_eq!(s["evictions"], 1, "{s}");
     assert_eq!(s["actor_restarts"], 0, "{s}");
-    assert_eq!(s["learner_restarts"], 0, "{s}");
-    assert_each_row_is_one_rollout(&run, true);
-    assert!(!pgrep(&run.id), "processes left behind");
 }
 
 /// A link that flaps (down and up every 1–3 s for a minute, lease_s = 2): the run never stops, the
@@ -778,20 +790,11 @@ fn a_flapping_link_never_stops_the_run_and_both_sides_end_in_order() {
     );
     assert!(back < 2 * lease, "back {back:?} after the last heal");
 
-    let stopping = Instant::now();
-    stop(&mut up);
-    assert_eq!(host.finish(), 0, "{}", host.output());
+    let took = stop_across_the_link(&mut up, &mut host, &run);
     assert!(
-        stopping.elapsed() < Duration::from_secs(20),
-        "the run and join took {:?} to end",
-        stopping.elapsed()
+        took < Duration::from_secs(20),
+        "the run and join took {took:?} to end"
     );
-    assert!(host.output().contains("the run ended"), "{}", host.output());
-    assert_join_killed_nothing(&host);
-    let s = run.summary();
-    assert_eq!(s["learner_restarts"], 0, "{s}");
-    assert_each_row_is_one_rollout(&run, true);
-    assert!(!pgrep(&run.id), "processes left behind");
 }
 
 /// A joined host lost for good (the link cut, then its processes and its network destroyed):
@@ -815,7 +818,7 @@ fn a_host_lost_for_good_is_evicted_and_the_run_completes_without_it() {
     run.assert_steps_rise_to(total);
     assert_each_row_is_one_rollout(&run, true);
     assert!(!pgrep(&run.id), "processes left behind");
-    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    let left = iceoryx_files_since(&before);
     assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
 

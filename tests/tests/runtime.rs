@@ -7,8 +7,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, Run, TempDir, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field, iceoryx_files, pgrep, pkill,
-    read_metrics,
+    Guarded, Run, TempDir, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field, iceoryx_files,
+    iceoryx_files_since, pgrep, pkill, read_metrics,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -70,7 +70,7 @@ fn up_with_two_actors_trains_and_leaves_no_shared_memory() {
     );
     // The policy learned something: Hopper's random policy scores ~20.
     assert!(field(&header, last, "episode_return_mean") > 50.0);
-    let leftover: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    let leftover = iceoryx_files_since(&before);
     assert!(
         leftover.is_empty(),
         "iceoryx2 files left behind: {leftover:?}"
@@ -462,7 +462,7 @@ fn children_die_with_a_sigkilled_orchestrator_and_clean_removes_what_is_left() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("removed the stale resources of"));
-    let left: Vec<_> = iceoryx_files().difference(&before).cloned().collect();
+    let left = iceoryx_files_since(&before);
     assert!(left.is_empty(), "left after clean: {left:?}");
 }
 

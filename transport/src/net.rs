@@ -276,7 +276,7 @@ impl Worker {
     }
 }
 
-/// A bridge thread's death within the last minute past which it is not started again.
+/// A bridge thread that dies this many times within a minute is not started again.
 pub const MAX_THREAD_DEATHS: usize = 3;
 
 /// Threads that stop when the bridge is dropped; one that dies is started again by
@@ -483,7 +483,7 @@ fn report<T>(ready: Ready, setup: Result<T, TransportError>) -> Option<T> {
 /// The learner host's side of the network: `up --listen`.
 pub struct Listener {
     // Dropped first: the threads stop before the session closes.
-    _workers: Workers,
+    workers: Workers,
     _session: zenoh::Session,
     run: String,
 }
@@ -524,7 +524,7 @@ impl Listener {
             control_in(&s, &r, &stop, ready)
         })?;
         Ok(Listener {
-            _workers: workers,
+            workers,
             _session: session,
             run: run.to_string(),
         })
@@ -534,14 +534,14 @@ impl Listener {
     /// the caller to report; an error when one keeps dying or cannot be set up again, and the
     /// run cannot go on with its link to other hosts half working.
     pub fn revive(&mut self) -> Result<Vec<String>, TransportError> {
-        self._workers.revive()
+        self.workers.revive()
     }
 
     /// Serves the run's task bundle (`protocol::task_bundle::pack`'s bytes) to joining hosts
     /// that present the run token, so they need no copy of the robot.
     pub fn serve_task(&mut self, token: String, bundle: Vec<u8>) -> Result<(), TransportError> {
         let (s, r) = (self._session.clone(), self.run.clone());
-        self._workers.spawn("net-task", move |stop, ready| {
+        self.workers.spawn("net-task", move |stop, ready| {
             task_out(&s, &r, &token, &bundle, &stop, ready)
         })
     }
@@ -612,15 +612,16 @@ impl WeightsId {
     }
 
     fn from_bytes(bytes: &[u8]) -> Option<WeightsId> {
+        let bytes: &[u8; 24] = bytes.try_into().ok()?;
         let field = |i: usize| {
-            let b = bytes.get(8 * i..8 * i + 8)?;
-            Some(u64::from_le_bytes(b.try_into().ok()?))
+            let mut f = [0u8; 8];
+            f.copy_from_slice(&bytes[8 * i..8 * i + 8]);
+            u64::from_le_bytes(f)
         };
-        (bytes.len() == 24).then_some(())?;
         Some(WeightsId {
-            learner: field(0)?,
-            round: field(1)?,
-            version: field(2)?,
+            learner: field(0),
+            round: field(1),
+            version: field(2),
         })
     }
 }
@@ -873,19 +874,19 @@ impl Uplink {
         workers.spawn("net-chunks-out", move |stop, ready| {
             chunks_out(&s, &r, &newest, &stop, ready)
         })?;
-        Ok(Relay { _workers: workers })
+        Ok(Relay { workers })
     }
 }
 
 /// The join host's data bridge; stops when dropped.
 pub struct Relay {
-    _workers: Workers,
+    workers: Workers,
 }
 
 impl Relay {
     /// As [`Listener::revive`].
     pub fn revive(&mut self) -> Result<Vec<String>, TransportError> {
-        self._workers.revive()
+        self.workers.revive()
     }
 }
 
@@ -1007,5 +1008,25 @@ fn chunks_out(
             tracing::error!("waiting for chunks: {e}");
             std::thread::sleep(POLL);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::WeightsId;
+
+    #[test]
+    fn a_weights_id_is_three_little_endian_u64s() {
+        let id = WeightsId {
+            learner: 1,
+            round: 0x0203,
+            version: u64::MAX,
+        };
+        let mut want = vec![1, 0, 0, 0, 0, 0, 0, 0, 3, 2, 0, 0, 0, 0, 0, 0];
+        want.extend([0xff; 8]);
+        assert_eq!(id.to_bytes(), want);
+        assert_eq!(WeightsId::from_bytes(&want), Some(id));
+        assert_eq!(WeightsId::from_bytes(&want[..23]), None);
+        assert_eq!(WeightsId::from_bytes(&[]), None);
     }
 }

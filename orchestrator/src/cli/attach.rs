@@ -71,20 +71,14 @@ pub fn clean() -> Result<(), Failure> {
         "removed the stale resources of {} dead iceoryx2 node(s)",
         c.removed
     );
-    let incomplete = c.undefined + c.unlisted;
-    if incomplete > 0 {
+    let left = c.not_removed + c.undefined + c.unlisted;
+    if left > 0 {
         println!(
-            "left {incomplete} incomplete node(s) in {} ({} listed as undefined, {} not listed at all): a process killed while iceoryx2 created its node leaves a few files there, and iceoryx2 cannot tell whether it lives; they hold no shared memory, and can be deleted by hand when no run is live on this machine",
-            transport::iox::NODES_DIR,
-            c.undefined,
-            c.unlisted
-        );
-    }
-    if c.not_removed > 0 {
-        println!(
-            "left {} dead node(s) iceoryx2 could not remove ({}): a node whose process was killed while iceoryx2 created it is such a one, its files incomplete; they hold no shared memory, and can be deleted by hand from {} when no run is live on this machine",
+            "left {left} node(s) iceoryx2 cannot remove ({} dead but failing: {}; {} undefined; {} not listed at all): a process killed while iceoryx2 created its node leaves a few incomplete files in {}; they hold no shared memory, and can be deleted by hand when no run is live on this machine",
             c.not_removed,
-            c.not_removed_why.as_deref().unwrap_or("?"),
+            c.not_removed_why.as_deref().unwrap_or("-"),
+            c.undefined,
+            c.unlisted,
             transport::iox::NODES_DIR
         );
     }

@@ -64,9 +64,7 @@ pub enum StopReason {
 /// anything is made or written. Past this, an actor that cannot back its memory dies of SIGBUS,
 /// which the logs then name ([`supervise::describe`]).
 pub fn check_shared_memory(plan: &RunPlan) -> anyhow::Result<()> {
-    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
-        .map_err(anyhow::Error::msg)?;
-    let per_actor = transport::Limits::of(&plan.config, &layout).chunk_bytes_per_actor() as u64;
+    let per_actor = limits(plan)?.chunk_bytes_per_actor() as u64;
     let need = per_actor * u64::from(plan.actors);
     let Some((free, total)) = supervise::shm_bytes() else {
         return Ok(());
@@ -84,6 +82,13 @@ pub fn check_shared_memory(plan: &RunPlan) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The sizes of `plan`'s services: its layout's chunk samples and buffers.
+fn limits(plan: &RunPlan) -> anyhow::Result<transport::Limits> {
+    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
+        .map_err(anyhow::Error::msg)?;
+    Ok(transport::Limits::of(&plan.config, &layout))
+}
+
 /// Claims run `plan.run` on this machine: its services, created by this orchestrator. Refused
 /// (`RunExists`) when a live run has the name. Nothing is written to the run dir here.
 pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
@@ -92,9 +97,7 @@ pub fn claim(plan: &RunPlan) -> anyhow::Result<OrchestratorPorts> {
         tracing::info!("removed stale resources of {removed} dead iceoryx2 node(s)");
     }
     supervise::bins()?;
-    let layout = transport::run_layout(&plan.config, plan.obs_dim, plan.act_dim)
-        .map_err(anyhow::Error::msg)?;
-    let limits = transport::Limits::of(&plan.config, &layout);
+    let limits = limits(plan)?;
     let ports = OrchestratorPorts::create(&plan.run, &limits)?;
     tracing::info!(
         "shared memory per actor: {:.2} MB of chunk samples",

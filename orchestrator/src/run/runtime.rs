@@ -149,7 +149,6 @@ impl<P: ControlServer> Runtime<P> {
             .start(seat, &launch(&self.run_dir, seat, resume))
     }
 
-    /// Runs the whole run; returns the summary (also written to summary.json).
     /// Hands the run the bridge to other hosts, so that its threads are watched while it runs
     /// and it stops only after the run.
     pub fn with_listener(mut self, listener: Option<transport::net::Listener>) -> Self {
@@ -157,6 +156,7 @@ impl<P: ControlServer> Runtime<P> {
         self
     }
 
+    /// Runs the whole run; returns the summary (also written to summary.json).
     pub fn run(mut self) -> anyhow::Result<RuntimeSummary> {
         if self.plan.remote_actors > 0 {
             tracing::info!(

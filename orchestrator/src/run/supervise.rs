@@ -336,11 +336,11 @@ impl<K: Ord + Copy> Supervisor<K> {
     pub fn tick(&mut self, ending: bool, policy: &mut impl Policy<K>) -> Vec<Event<K>> {
         let mut events = Vec::new();
         for (&key, slot) in self.children.iter_mut() {
-            let Some(status) = slot.reap() else { continue };
+            let Some(ended) = slot.reap() else { continue };
             let why = if slot.evicted {
                 "was evicted".to_string()
             } else {
-                status
+                ended
             };
             let exit = Exit { pid: slot.pid, why };
             events.push(match policy.exited(key, &exit) {
