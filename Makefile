@@ -30,12 +30,14 @@ bench: build
 		target/release/actor bench --task $$t --steps 20000 || exit 1; done
 
 # Re-records tests/fixtures/gymnasium/ with the real Gymnasium, tests/fixtures/dm_control/ with
-# dm_control's own suite tasks, and tests/fixtures/ppo/ with the numpy reference of one PPO
-# update, each in a throwaway venv.
+# dm_control's own suite tasks, tests/fixtures/ppo/ with the numpy reference of one PPO update,
+# and tests/fixtures/sb3/ with Stable-Baselines3's own update (torch: a large download), each in
+# a throwaway venv.
 fixtures:
 	tests/gymnasium/make_fixtures.sh
 	tests/dm_control/make_fixtures.sh
 	tests/reference/make_fixture.sh
+	tests/sb3/make_fixture.sh
 
 clean:
 	$(CARGO) clean

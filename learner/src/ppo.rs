@@ -4,7 +4,8 @@
 //! after each epoch whether to go on.
 //!
 //! Choices where implementations differ (all documented in docs/ARCHITECTURE.md):
-//! - advantages are normalized per minibatch (mean 0, population std 1; with batchify = false the
+//! - advantages are normalized per minibatch (mean 0, std 1: population std, or with
+//!   advantage_std = "sample" PyTorch's Bessel-corrected one as SB3 takes it; with batchify = false the
 //!   minibatch is the whole rollout) unless normalize_advantages is off; with recompute_advantages
 //!   the states are valued anew before each later epoch and advantages, returns and the values
 //!   value clipping refers to are estimated again from the same scaled rewards;
@@ -35,7 +36,10 @@ use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::{AsStream, Stream};
 use policy::snapshot::PolicySnapshot;
-use protocol::config::{AdvantageCalc, GradClip, LagObjective, PpoConfig, RewardNormReset};
+use protocol::config::{
+    AdvantageCalc, AdvantageStd, GradClip, LagObjective, PpoConfig, RewardNormOrder,
+    RewardNormReset,
+};
 /// One update's figures; a wire type, as the learner process reports it.
 pub use protocol::wire::UpdateStats;
 use rand::{RngExt, SeedableRng};
@@ -513,8 +517,8 @@ impl Learner {
         let (old_log_probs, weights) =
             self.proximal(rollouts, behaviour, (&obs, &actions), old_log_probs);
 
-        // 2. Rewards scaled per stream (once: the scaler's state moves).
-        let streams: Vec<ScaledStream> = rollouts
+        // 2. Rewards scaled (once: the scaler's state moves), stream by stream or in lockstep.
+        let mut streams: Vec<ScaledStream> = rollouts
             .iter()
             .map(|r| {
                 let steps = || {
@@ -523,26 +527,16 @@ impl Learner {
                         .flat_map(|p| (0..p.len()).map(move |t| (p, t)))
                 };
                 ScaledStream {
-                    rewards: steps()
-                        .map(|(p, t)| {
-                            let (terminated, truncated) = (p.terminated.get(t), p.truncated.get(t));
-                            let reset = match cfg.reward_norm_reset {
-                                RewardNormReset::Episode => terminated || truncated,
-                                RewardNormReset::Termination => terminated,
-                            };
-                            if cfg.normalize_reward {
-                                self.reward_scaler.scale(r.actor, p.rewards[t], reset)
-                            } else {
-                                p.rewards[t]
-                            }
-                        })
-                        .collect(),
+                    rewards: steps().map(|(p, t)| p.rewards[t]).collect(),
                     terminated: steps().map(|(p, t)| p.terminated.get(t)).collect(),
                     truncated: steps().map(|(p, t)| p.truncated.get(t)).collect(),
                     n_trunc: r.parts.iter().map(|p| p.final_obs.len() / obs_dim).sum(),
                 }
             })
             .collect();
+        if cfg.normalize_reward {
+            self.scale_rewards(rollouts, &mut streams);
+        }
 
         // 3. Values of all states in two batched passes, then advantages per stream.
         let value_scale = self.value_scale();
@@ -562,6 +556,46 @@ impl Learner {
             boot,
             streams,
             targets: Arc::new(targets),
+        }
+    }
+
+    /// Step 2: each stream's raw rewards replaced by the scaled ones, in `reward_norm_order`.
+    fn scale_rewards(&mut self, rollouts: &[Stream], streams: &mut [ScaledStream]) {
+        let reset_at = self.config.reward_norm_reset;
+        let resets: Vec<Vec<bool>> = streams
+            .iter()
+            .map(|s| {
+                s.terminated
+                    .iter()
+                    .zip(&s.truncated)
+                    .map(|(&terminated, &truncated)| match reset_at {
+                        RewardNormReset::Episode => terminated || truncated,
+                        RewardNormReset::Termination => terminated,
+                    })
+                    .collect()
+            })
+            .collect();
+        let scaler = &mut self.reward_scaler;
+        match self.config.reward_norm_order {
+            RewardNormOrder::Stream => {
+                for ((r, s), resets) in rollouts.iter().zip(streams.iter_mut()).zip(&resets) {
+                    for (reward, &reset) in s.rewards.iter_mut().zip(resets) {
+                        *reward = scaler.scale(r.actor, *reward, reset);
+                    }
+                }
+            }
+            RewardNormOrder::Lockstep => {
+                let inputs: Vec<(u32, &[f32], &[bool])> = rollouts
+                    .iter()
+                    .zip(streams.iter())
+                    .zip(&resets)
+                    .map(|((r, s), resets)| (r.actor, s.rewards.as_slice(), resets.as_slice()))
+                    .collect();
+                let scaled = scaler.scale_lockstep(&inputs);
+                for (s, scaled) in streams.iter_mut().zip(scaled) {
+                    s.rewards = scaled;
+                }
+            }
         }
     }
 
@@ -792,7 +826,14 @@ fn shuffle(order: &mut [usize], rng: &mut Pcg64) {
 
 /// The policy's minibatch of columns `idx`, advantages normalized within it when `normalize`
 /// (no returns or values: the value network's half gathers those).
-fn gather(idx: &[usize], batch: &Batch, targets: &Targets, normalize: bool) -> Minibatch {
+/// Minibatch `idx` of the batch, its advantages normalized with `normalize`'s std (SB3 leaves a
+/// minibatch of one sample as it is, where the sample std is undefined).
+fn gather(
+    idx: &[usize],
+    batch: &Batch,
+    targets: &Targets,
+    normalize: Option<AdvantageStd>,
+) -> Minibatch {
     let (obs, actions) = (&batch.obs, &batch.actions);
     let b = idx.len();
     let (obs_dim, act_dim) = (obs.nrows(), actions.nrows());
@@ -803,9 +844,14 @@ fn gather(idx: &[usize], batch: &Batch, targets: &Targets, normalize: bool) -> M
         mb_act.column_mut(k).copy_from(&actions.column(i));
     }
     let mut adv: Vec<f32> = idx.iter().map(|&i| targets.advantages[i]).collect();
-    if normalize {
+    let divisor = match normalize {
+        Some(AdvantageStd::Population) => Some(b as f64),
+        Some(AdvantageStd::Sample) if b > 1 => Some(b as f64 - 1.0),
+        _ => None,
+    };
+    if let Some(divisor) = divisor {
         let mean = adv.iter().map(|&a| a as f64).sum::<f64>() / b as f64;
-        let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / b as f64;
+        let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / divisor;
         let std = var.sqrt();
         adv.iter_mut()
             .for_each(|a| *a = ((*a as f64 - mean) / (std + 1e-8)) as f32);
@@ -1020,7 +1066,11 @@ impl EpochPlan<'_> {
         targets: &Targets,
         cache: &mut ForwardCache,
     ) -> (f64, f64) {
-        let mb = gather(idx, self.batch, targets, self.config.normalize_advantages);
+        let normalize = self
+            .config
+            .normalize_advantages
+            .then_some(self.config.advantage_std);
+        let mb = gather(idx, self.batch, targets, normalize);
         policy_loss_and_grad(
             &self.layout,
             net.params,

@@ -66,6 +66,18 @@ impl RunningMeanStd {
         self.merge(&[x], &[0.0], 1.0);
     }
 
+    /// Merges scalar values (dim 1) as one batch, in f64 (VecNormalize's update with every
+    /// environment's return of a step).
+    pub fn update_scalars(&mut self, xs: &[f64]) {
+        if xs.is_empty() {
+            return;
+        }
+        let n = xs.len() as f64;
+        let mean = xs.iter().sum::<f64>() / n;
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        self.merge(&[mean], &[var], n);
+    }
+
     fn merge(&mut self, batch_mean: &[f64], batch_var: &[f64], batch_count: f64) {
         let total = self.count + batch_count;
         for i in 0..self.dim() {

@@ -52,6 +52,27 @@ pub enum RewardNormReset {
     Termination,
 }
 
+/// The std advantages are normalized by (normalize_advantages).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AdvantageStd {
+    /// √(Σ(A − Ā)² / n) (ours).
+    Population,
+    /// √(Σ(A − Ā)² / (n − 1)), Bessel-corrected: PyTorch's `std()`, as SB3 and CleanRL take it.
+    Sample,
+}
+
+/// In which order reward scaling takes the steps of a round's streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardNormOrder {
+    /// Stream by stream: each step's return joins the statistics, then that step is scaled.
+    Stream,
+    /// Step t of every stream together: their returns join the statistics as one batch, then
+    /// each is scaled (SB3's VecNormalize, which steps its environments at once).
+    Lockstep,
+}
+
 /// One task parameter's value: a weight or scale, a switch, a `[low, high]` range, or a text
 /// (a model file's path, a body's name).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -211,6 +232,9 @@ pub struct PpoConfig {
     /// Normalize advantages per minibatch (mean 0, std 1; CleanRL, SB3); false = as estimated
     /// (Tianshou's MuJoCo PPO).
     pub normalize_advantages: bool,
+    /// The std of that normalization: "population" (÷n) or "sample" (÷(n − 1), PyTorch's
+    /// `std()` as SB3 and CleanRL use it).
+    pub advantage_std: AdvantageStd,
     /// Value the states anew before each later epoch and recompute advantages and returns from
     /// the same scaled rewards (Tianshou; "What Matters in On-Policy RL", Andrychowicz et al.
     /// 2021); false = once per rollout.
@@ -240,6 +264,9 @@ pub struct PpoConfig {
     /// When reward scaling's return accumulator starts over: "episode" (termination or
     /// truncation, SB3) or "termination" (Gymnasium's NormalizeReward, CleanRL).
     pub reward_norm_reset: RewardNormReset,
+    /// In which order the streams of a round are scaled: "stream" (one after the other) or
+    /// "lockstep" (step t of every stream at once, as VecNormalize steps its environments).
+    pub reward_norm_order: RewardNormOrder,
     /// Steps per trajectory chunk an actor publishes (distributed runtime).
     pub chunk_len: usize,
     /// Chunks collected with a policy older than this many versions are dropped (0: only the
@@ -312,6 +339,7 @@ impl Default for PpoConfig {
             vf_clip: 0.2,
             advantage_calc: AdvantageCalc::Gae,
             normalize_advantages: true,
+            advantage_std: AdvantageStd::Population,
             recompute_advantages: false,
             learn_std: true,
             std_start: 1.0,
@@ -322,6 +350,7 @@ impl Default for PpoConfig {
             normalize_reward: true,
             normalize_value: false,
             reward_norm_reset: RewardNormReset::Episode,
+            reward_norm_order: RewardNormOrder::Stream,
             chunk_len: 512,
             max_policy_lag: 0,
             pipelined: false,

@@ -836,3 +836,45 @@ impl Drop for Hosts {
         }
     }
 }
+
+/// One environment stream's steps as the update reference fixtures write them
+/// (tests/fixtures/ppo/, tests/fixtures/sb3/).
+#[derive(serde::Deserialize)]
+pub struct FixtureStream {
+    pub actor: u32,
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    pub final_obs: Vec<f32>,
+    pub next_obs: Vec<f32>,
+}
+
+impl FixtureStream {
+    /// The stream as a rollout collected by `policy_version`.
+    pub fn rollout(
+        &self,
+        obs_dim: usize,
+        act_dim: usize,
+        policy_version: u64,
+    ) -> policy::rollout::Rollout {
+        policy::rollout::Rollout {
+            actor: self.actor,
+            policy_version,
+            obs_dim,
+            act_dim,
+            obs: self.obs.clone(),
+            actions: self.actions.clone(),
+            log_probs: self.log_probs.clone(),
+            rewards: self.rewards.clone(),
+            terminated: self.terminated.clone(),
+            truncated: self.truncated.clone(),
+            final_obs: self.final_obs.clone(),
+            next_obs: self.next_obs.clone(),
+            episode_returns: Vec::new(),
+            episode_lengths: Vec::new(),
+        }
+    }
+}

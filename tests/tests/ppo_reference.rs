@@ -10,6 +10,7 @@
 
 use std::collections::BTreeMap;
 
+use integration_tests::FixtureStream;
 use learner::ppo::{KlLimit, Learner};
 use policy::normalizer::RunningMeanStd;
 use policy::rollout::Rollout;
@@ -29,24 +30,11 @@ struct Case {
     config: serde_json::Value,
     obs_dim: usize,
     act_dim: usize,
-    streams: Vec<Stream>,
+    streams: Vec<FixtureStream>,
     state: State,
     obs_stats: Vec<Stats>,
     orders: Vec<Vec<usize>>,
     expected: Expected,
-}
-
-#[derive(Deserialize)]
-struct Stream {
-    actor: u32,
-    obs: Vec<f32>,
-    actions: Vec<f32>,
-    log_probs: Vec<f32>,
-    rewards: Vec<f32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
-    final_obs: Vec<f32>,
-    next_obs: Vec<f32>,
 }
 
 /// What an update reads and leaves behind, as the fixture writes it before and after.
@@ -107,25 +95,6 @@ fn load() -> Fixture {
     serde_json::from_str(&text).expect("the fixture parses")
 }
 
-fn rollout(s: &Stream, obs_dim: usize, act_dim: usize) -> Rollout {
-    Rollout {
-        actor: s.actor,
-        policy_version: 0,
-        obs_dim,
-        act_dim,
-        obs: s.obs.clone(),
-        actions: s.actions.clone(),
-        log_probs: s.log_probs.clone(),
-        rewards: s.rewards.clone(),
-        terminated: s.terminated.clone(),
-        truncated: s.truncated.clone(),
-        final_obs: s.final_obs.clone(),
-        next_obs: s.next_obs.clone(),
-        episode_returns: Vec::new(),
-        episode_lengths: Vec::new(),
-    }
-}
-
 /// A learner in the case's state: parameters, Adam, running statistics, reward accumulators.
 fn learner(case: &Case) -> Learner {
     let config: PpoConfig = serde_json::from_value(case.config.clone()).expect("the config");
@@ -184,7 +153,7 @@ fn check(case: &Case, threads: usize) {
     let rollouts: Vec<Rollout> = case
         .streams
         .iter()
-        .map(|s| rollout(s, case.obs_dim, case.act_dim))
+        .map(|s| s.rollout(case.obs_dim, case.act_dim, 0))
         .collect();
     let behaviour: Vec<_> = case
         .obs_stats

@@ -327,12 +327,18 @@ fn every_mujoco_entry_of_the_zoo_file_resolves_to_what_sb3_runs() {
             b("normalize_advantages") && !b("recompute_advantages"),
             "{t}"
         );
+        assert_eq!(s("advantage_std"), "sample", "{t}: PyTorch's std()");
         // normalize: true is VecNormalize on observations and rewards, reset with each episode.
         assert!(
             b("normalize_obs") && b("normalize_reward") && !b("normalize_value"),
             "{t}"
         );
         assert_eq!(s("reward_norm_reset"), "episode", "{t}");
+        assert_eq!(
+            s("reward_norm_order"),
+            "lockstep",
+            "{t}: VecNormalize steps them at once"
+        );
         assert!(
             i("max_policy_lag") == 0 && !b("pipelined"),
             "{t}: SB3 collects and updates in turn"

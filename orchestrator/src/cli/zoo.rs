@@ -354,6 +354,7 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
                 ("normalize_obs", s.norm_obs.to_string()),
                 ("normalize_reward", s.norm_reward.to_string()),
                 ("reward_norm_reset", "\"episode\"".into()),
+                ("reward_norm_order", "\"lockstep\"".into()),
             ],
             "",
         ),
@@ -394,6 +395,8 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
                 ("clip_vloss", "false".into()),
                 ("max_kl_divergence", "inf".into()),
                 ("normalize_advantages", "true".into()),
+                // PyTorch's std(): Bessel-corrected.
+                ("advantage_std", "\"sample\"".into()),
                 ("recompute_advantages", "false".into()),
                 ("normalize_value", "false".into()),
                 // SB3 collects and updates in turn; --set max_policy_lag=1 pipelined=true after.
