@@ -8,7 +8,9 @@
 #
 # OLD_BIN_DIR and NEW_BIN_DIR each hold orchestrator, learner and actor (e.g. a copy of an older
 # target/release and target/release). STEPS defaults to 100000. Runs go to $OUT (default a temp
-# dir, removed unless KEEP=1). Exit 0 when every case is identical, 1 otherwise.
+# dir, removed unless KEEP=1). ZOO=ppo.yml (rl-zoo's file) adds rl-zoo's HalfCheetah and Swimmer
+# recipes through `up --zoo` (joint clipping, 256-wide ReLU networks, four actors in lockstep).
+# Exit 0 when every case is identical, 1 otherwise.
 set -euo pipefail
 old=${1:?usage: same-numbers.sh OLD_BIN_DIR NEW_BIN_DIR [STEPS]}
 new=${2:?usage: same-numbers.sh OLD_BIN_DIR NEW_BIN_DIR [STEPS]}
@@ -28,6 +30,8 @@ cases=(
   "humanoid-2-sync|Humanoid|2|max_policy_lag=0"
   "humanoid-2-pipelined|Humanoid|2|max_policy_lag=1 pipelined=true"
 )
+# An actor count of "zoo": the entry's n_envs, through --zoo.
+[ -n "${ZOO:-}" ] && cases+=("halfcheetah-zoo|HalfCheetah|zoo|" "swimmer-zoo|Swimmer|zoo|")
 
 strip() {
   python3 - "$1" <<'PY'
@@ -42,9 +46,11 @@ PY
 fail=0
 for c in "${cases[@]}"; do
   IFS='|' read -r name task actors sets <<<"$c"
-  read -r -a pairs <<<"$sets"
-  args=(up --task "$task" --actors "$actors" --total-steps "$steps" --seed 1)
-  for p in "${pairs[@]}"; do args+=(--set "$p"); done
+  pairs=()
+  [ -n "$sets" ] && read -r -a pairs <<<"$sets"
+  args=(up --task "$task" --total-steps "$steps" --seed 1)
+  if [ "$actors" = zoo ]; then args+=(--zoo "$ZOO"); else args+=(--actors "$actors"); fi
+  for p in "${pairs[@]+"${pairs[@]}"}"; do args+=(--set "$p"); done
   for build in old new; do
     bin=$old; [ "$build" = new ] && bin=$new
     RUST_LOG=warn "$bin/orchestrator" "${args[@]}" --name "same-$name-$build-$$" \

@@ -53,20 +53,27 @@ pub fn step_slices(
     m: &mut [f32],
     v: &mut [f32],
 ) {
-    let (b1, b2) = (beta1 as f32, beta2 as f32);
     let bias1 = 1.0 - beta1.powi(t as i32);
     let bias2 = 1.0 - beta2.powi(t as i32);
     let step = (lr / bias1) as f32;
     let bias2_sqrt = bias2.sqrt() as f32;
-    let eps = eps as f32;
     assert!(
         grad.len() == params.len() && m.len() == params.len() && v.len() == params.len(),
         "Adam: slices of one length"
     );
-    // Zipped, not indexed: no bounds checks, so the loop vectorizes (the same IEEE operations).
-    for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
-        *m = b1 * *m + (1.0 - b1) * g;
-        *v = b2 * *v + (1.0 - b2) * g * g;
-        *p -= step * *m / (v.sqrt() / bias2_sqrt + eps);
+    let constants = [beta1 as f32, beta2 as f32, step, bias2_sqrt, eps as f32];
+    update(constants, params, grad, m, v);
+}
+
+policy::avx512_or_baseline! {
+    /// The element-wise step, 16 lanes wide on AVX-512 (the same bits).
+    fn update(constants: [f32; 5], params: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let [b1, b2, step, bias2_sqrt, eps] = constants;
+        // Zipped, not indexed: no bounds checks, so the loop vectorizes (the same IEEE operations).
+        for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= step * *m / (v.sqrt() / bias2_sqrt + eps);
+        }
     }
 }

@@ -150,6 +150,11 @@ pub fn run(reps: usize) {
         value_hidden: vec![256, 256],
         ..batch64.clone()
     };
+    // rl-zoo's tuned recipes: one norm over both networks' gradients.
+    let joint = PpoConfig {
+        grad_clip: protocol::config::GradClip::Joint,
+        ..wide.clone()
+    };
     let full = PpoConfig {
         batchify: false,
         ..base
@@ -159,12 +164,14 @@ pub fn run(reps: usize) {
     let mb = time_update(&batch64, &rollout, reps);
     let fb = time_update(&full, &rollout, reps);
     let wb = time_update(&wide, &rollout, reps);
+    let jb = time_update(&joint, &rollout, reps);
     let fraction = mb.gflops / peak;
     println!(
         "PPO update, Hopper shape (obs {obs_dim}, act {act_dim}), rollout {rollout_len}, 10 epochs:\n  \
          batch 64:   {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
          full batch: {:.1} ms/update, {:.0} samples·epochs/s, {:.2} GFLOP/s ({:.0}% of peak)\n  \
          2×256, batch 64: {:.1} ms/update, {:.2} GFLOP/s ({:.0}% of peak)\n  \
+         2×256, batch 64, joint clipping (rl-zoo's): {:.1} ms/update ({:.0}% of peak)\n  \
          peak: the same f32 gemm on 512³, two threads {:.2} GFLOP/s (one thread {:.2})",
         mb.update_ms,
         mb.samples_epochs_per_s,
@@ -177,6 +184,8 @@ pub fn run(reps: usize) {
         wb.update_ms,
         wb.gflops,
         100.0 * wb.gflops / peak,
+        jb.update_ms,
+        100.0 * jb.gflops / peak,
         peak,
         peak_one
     );
@@ -194,6 +203,7 @@ pub fn run(reps: usize) {
             "full_batch_update_ms": fb.update_ms,
             "wide_2x256_update_ms": wb.update_ms,
             "wide_2x256_fraction_of_peak": wb.gflops / peak,
+            "wide_2x256_joint_update_ms": jb.update_ms,
         })
     );
 }

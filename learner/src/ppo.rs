@@ -337,8 +337,8 @@ pub struct Learner {
     pub iteration: u64,
     /// Environment steps learned from.
     pub global_step: u64,
-    /// Threads of the epochs with per-network clipping: 2 trains the value network on a second
-    /// thread; 1 computes the same in one (tests compare them). Not part of the state.
+    /// Threads of the epochs: 2 trains the value network on a second thread; 1 computes the
+    /// same in one (tests compare them). Not part of the state.
     pub threads: usize,
     /// The hash of the task's bundle (run dir's task/manifest.json), recorded in checkpoints and
     /// models; not part of the numbers.
@@ -695,10 +695,10 @@ impl Learner {
         let (policy_v, value_v) = self.adam.v.split_at_mut(split);
         let policy = Net::new(policy_params, policy_m, policy_v);
         let value = Net::new(value_params, value_m, value_v);
-        let (mut stats, steps) = if joint || self.threads == 1 {
+        let (mut stats, steps) = if self.threads == 1 {
             plan.one_thread(policy, value, joint, gate)
         } else {
-            plan.two_threads(policy, value, gate)
+            plan.two_threads(policy, value, joint, gate)
         };
         (stats.figures.lr, stats.figures.std) = (lr, std);
         self.adam.t += steps;
@@ -759,6 +759,70 @@ fn log_probs_of(
 /// 64 columns so that the gemm tiles the columns as one pass over the whole batch would.
 fn kl_split(total: usize) -> usize {
     total / 2 / 64 * 64
+}
+
+/// One squared norm over both networks' gradients (policy's first): a step of either needs both
+/// finite.
+fn joint_norm(policy: Option<f64>, value: Option<f64>) -> Option<f64> {
+    Some(policy? + value?)
+}
+
+/// Which side of a [`Meeting`] a thread is.
+const POLICY: usize = 0;
+const VALUE: usize = 1;
+
+/// Where the two threads of a joint-clipped update swap each minibatch's squared gradient norm.
+/// A minibatch is tens of microseconds at 2×64, shorter than waking a sleeping thread, so a
+/// thread waits spinning, then yielding. Slots alternate by the step's parity: a thread can be
+/// at most one step ahead of the other, so it never overwrites a value not yet read.
+#[derive(Default)]
+struct Meeting {
+    /// [side][step parity]: the norm's bits (NaN: not finite).
+    slots: [[std::sync::atomic::AtomicU64; 2]; 2],
+    /// The last step each side published.
+    steps: [std::sync::atomic::AtomicU64; 2],
+    /// A side that left (ended or panicked): the other stops waiting for it.
+    gone: [std::sync::atomic::AtomicBool; 2],
+}
+
+/// Marks its side of the meeting gone when dropped (also when its thread unwinds).
+struct Leave<'a>(&'a Meeting, usize);
+
+impl Drop for Leave<'_> {
+    fn drop(&mut self) {
+        self.0.gone[self.1].store(true, std::sync::atomic::Ordering::Release);
+    }
+}
+
+impl Meeting {
+    fn leave_on_drop(&self, side: usize) -> Leave<'_> {
+        Leave(self, side)
+    }
+
+    /// Publishes `side`'s norm of step `k` (1-based) and returns the other side's of the same
+    /// step; `Err` when the other side left first.
+    fn swap(&self, side: usize, k: u64, sq: Option<f64>) -> Result<Option<f64>, ()> {
+        use std::sync::atomic::Ordering::{Acquire, Release};
+        let parity = (k % 2) as usize;
+        let bits = sq.unwrap_or(f64::NAN).to_bits();
+        self.slots[side][parity].store(bits, Release);
+        self.steps[side].store(k, Release);
+        let other = 1 - side;
+        let mut spins = 0u32;
+        while self.steps[other].load(Acquire) < k {
+            if self.gone[other].load(Acquire) {
+                return Err(());
+            }
+            if spins < 20_000 {
+                std::hint::spin_loop();
+                spins += 1;
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        let theirs = f64::from_bits(self.slots[other][parity].load(Acquire));
+        Ok((!theirs.is_nan()).then_some(theirs))
+    }
 }
 
 /// What the policy thread tells the value thread after each epoch.
@@ -1189,11 +1253,10 @@ impl EpochPlan<'_> {
                     self.policy_step(&mut policy, idx, &targets, &mut policy_cache);
                 let value_loss = self.value_step(&mut value, idx, &targets, &mut value_cache);
                 let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
-                let (p, v) = match (joint, p, v) {
-                    // One norm over both: a step of either needs both finite.
-                    (true, Some(p), Some(v)) => (Some(p + v), Some(p + v)),
-                    (true, _, _) => (None, None),
-                    (false, p, v) => (p, v),
+                let (p, v) = if joint {
+                    (joint_norm(p, v), joint_norm(p, v))
+                } else {
+                    (p, v)
                 };
                 match p {
                     Some(sq) => {
@@ -1224,17 +1287,21 @@ impl EpochPlan<'_> {
         (stats, k)
     }
 
-    /// Per-network clipping on two cores: the networks share no parameters and are clipped
-    /// apart, so the value network trains on a second thread over the same minibatches, one
-    /// epoch at a time behind the gate; after each epoch the two threads share the KL pass over
-    /// the batch, which keeps them equally busy. The result is what [`EpochPlan::one_thread`]
-    /// computes, bit for bit.
+    /// Two cores: the networks share no parameters, so the value network trains on a second
+    /// thread over the same minibatches, one epoch at a time behind the gate; after each epoch
+    /// the two threads share the KL pass over the batch, which keeps them equally busy. Clipped
+    /// apart, the threads meet only then; with `joint` clipping they also swap their gradients'
+    /// squared norms at every minibatch ([`Meeting`]). The result is what
+    /// [`EpochPlan::one_thread`] computes, bit for bit.
     fn two_threads(
         &self,
         mut policy: Net,
         mut value: Net,
+        joint: bool,
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
+        let meeting = Meeting::default();
+        let meeting = &meeting;
         let obs_dim = self.layout.obs_dim;
         let norm = self.max_grad.is_some();
         let total = self.batch.len();
@@ -1249,12 +1316,20 @@ impl EpochPlan<'_> {
                     (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
                 let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
                 let mut targets = self.batch.targets.clone();
+                let _gone = meeting.leave_on_drop(VALUE);
                 for ord in self.orders {
                     let mut sums = EpochSums::default();
                     for idx in ord.chunks(self.batch_size) {
                         k += 1;
                         let loss = self.value_step(&mut value, idx, &targets, &mut cache);
-                        let Some(sq) = value.checked(loss, norm) else {
+                        let mut sq = value.checked(loss, norm);
+                        if joint {
+                            let Ok(policy_sq) = meeting.swap(VALUE, k, sq) else {
+                                return (last_loss, skipped);
+                            };
+                            sq = joint_norm(policy_sq, sq);
+                        }
+                        let Some(sq) = sq else {
                             skipped += 1;
                             continue;
                         };
@@ -1280,6 +1355,7 @@ impl EpochPlan<'_> {
                 }
                 (last_loss, skipped)
             });
+            let _gone = meeting.leave_on_drop(POLICY);
             let mut cache = ForwardCache::new(obs_dim, 0);
             let mut stats = UpdateStats::default();
             let mut k = 0u64;
@@ -1294,7 +1370,15 @@ impl EpochPlan<'_> {
                 for idx in ord.chunks(self.batch_size) {
                     k += 1;
                     let (loss, entropy) = self.policy_step(&mut policy, idx, &targets, &mut cache);
-                    let Some(sq) = policy.checked(loss, norm) else {
+                    let mut sq = policy.checked(loss, norm);
+                    if joint {
+                        // The value thread is gone: its panic surfaces at the join.
+                        let Ok(value_sq) = meeting.swap(POLICY, k, sq) else {
+                            break;
+                        };
+                        sq = joint_norm(sq, value_sq);
+                    }
+                    let Some(sq) = sq else {
                         stats.skipped_steps += 1;
                         continue;
                     };

@@ -464,19 +464,25 @@ fn update_of(
 
 #[test]
 fn the_two_thread_update_equals_the_one_thread_update_bit_for_bit() {
-    let config = protocol::config::PpoConfig {
-        rollout_len: 80,
-        batch_size: 16,
-        ..Default::default()
-    };
-    for gate in [f64::INFINITY, 1e-4] {
-        let (a, sa) = update_of(&config, 2, gate);
-        let (b, sb) = update_of(&config, 1, gate);
-        assert_eq!(a.params, b.params, "gate {gate}");
-        assert_eq!(a.adam, b.adam);
-        assert_eq!(sa, sb);
-        if gate < 1.0 {
-            assert!(sa.kl_early_stop, "the gate stopped the epochs early");
+    use protocol::config::GradClip;
+    // Per network, and one norm over both at a limit it reaches (the threads swap norms).
+    for (grad_clip, max_grad) in [(GradClip::PerNetwork, 0.5), (GradClip::Joint, 0.05)] {
+        let config = protocol::config::PpoConfig {
+            rollout_len: 80,
+            batch_size: 16,
+            grad_clip,
+            max_grad,
+            ..Default::default()
+        };
+        for gate in [f64::INFINITY, 1e-4] {
+            let (a, sa) = update_of(&config, 2, gate);
+            let (b, sb) = update_of(&config, 1, gate);
+            assert_eq!(a.params, b.params, "{grad_clip:?}, gate {gate}");
+            assert_eq!(a.adam, b.adam);
+            assert_eq!(sa, sb);
+            if gate < 1.0 {
+                assert!(sa.kl_early_stop, "the gate stopped the epochs early");
+            }
         }
     }
 }
@@ -491,12 +497,18 @@ fn the_two_thread_update_equals_the_one_thread_update_at_hoppers_size_and_wide()
             r
         })
         .collect();
-    for hidden in [vec![64, 64], vec![256, 256]] {
+    let joint = protocol::config::GradClip::Joint;
+    for (hidden, grad_clip) in [
+        (vec![64, 64], protocol::config::GradClip::PerNetwork),
+        (vec![256, 256], protocol::config::GradClip::PerNetwork),
+        (vec![256, 256], joint),
+    ] {
         let config = protocol::config::PpoConfig {
             rollout_len: 2000,
             n_updates_per_iteration: 2,
             policy_hidden: hidden.clone(),
             value_hidden: hidden,
+            grad_clip,
             ..Default::default()
         };
         let run = |threads| {

@@ -12,6 +12,7 @@ pub mod mlp;
 pub mod normalizer;
 pub mod onnx;
 pub mod rollout;
+pub mod simd;
 pub mod snapshot;
 
 pub use layout::PolicyLayout;

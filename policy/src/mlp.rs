@@ -29,32 +29,16 @@ impl Activation {
     }
 
     /// [`Activation::apply`] to every element, in a loop per activation (the match resolved
-    /// outside it) so that it vectorizes.
+    /// outside it) so that it vectorizes, 16 lanes wide on AVX-512 ([`crate::simd`]).
     pub fn apply_all(self, xs: &mut [f32]) {
-        #[inline(always)]
-        fn each(act: Activation, xs: &mut [f32]) {
-            xs.iter_mut().for_each(|x| *x = act.apply(*x));
-        }
-        match self {
-            Activation::Tanh => each(Activation::Tanh, xs),
-            Activation::Relu => each(Activation::Relu, xs),
-        }
+        apply_all(self, xs)
     }
 
     /// Multiplies each `d` by [`Activation::derivative_from_output`] at the matching output `y`,
-    /// in a loop per activation so that it vectorizes.
+    /// in a loop per activation so that it vectorizes (16 lanes on AVX-512).
     pub fn scale_by_derivative(self, d: &mut [f32], y: &[f32]) {
-        #[inline(always)]
-        fn each(act: Activation, d: &mut [f32], y: &[f32]) {
-            d.iter_mut()
-                .zip(y)
-                .for_each(|(d, &y)| *d *= act.derivative_from_output(y));
-        }
         assert_eq!(d.len(), y.len(), "one output per gradient");
-        match self {
-            Activation::Tanh => each(Activation::Tanh, d, y),
-            Activation::Relu => each(Activation::Relu, d, y),
-        }
+        scale_by_derivative(self, d, y)
     }
 
     /// The derivative expressed through the activation's output y (tanh: 1 − y², ReLU: y > 0).
@@ -73,10 +57,38 @@ impl Activation {
     }
 }
 
+crate::avx512_or_baseline! {
+    fn apply_all(act: Activation, xs: &mut [f32]) {
+        #[inline(always)]
+        fn each(act: Activation, xs: &mut [f32]) {
+            xs.iter_mut().for_each(|x| *x = act.apply(*x));
+        }
+        match act {
+            Activation::Tanh => each(Activation::Tanh, xs),
+            Activation::Relu => each(Activation::Relu, xs),
+        }
+    }
+}
+
+crate::avx512_or_baseline! {
+    fn scale_by_derivative(act: Activation, d: &mut [f32], y: &[f32]) {
+        #[inline(always)]
+        fn each(act: Activation, d: &mut [f32], y: &[f32]) {
+            d.iter_mut()
+                .zip(y)
+                .for_each(|(d, &y)| *d *= act.derivative_from_output(y));
+        }
+        match act {
+            Activation::Tanh => each(Activation::Tanh, d, y),
+            Activation::Relu => each(Activation::Relu, d, y),
+        }
+    }
+}
+
 /// tanh as a [13/6] rational approximation on [−7.9053, 7.9053] (beyond, tanh rounds to ±1 in
 /// f32): the form Eigen and TensorFlow use, vectorizable, within a few ulp of libm's `tanhf` and
 /// about 10× faster — tanh dominated the update's time otherwise.
-#[inline]
+#[inline(always)]
 pub fn fast_tanh(x: f32) -> f32 {
     let c = x.clamp(-7.905_311, 7.905_311);
     let x2 = c * c;
