@@ -767,6 +767,10 @@ fn joint_norm(policy: Option<f64>, value: Option<f64>) -> Option<f64> {
     Some(policy? + value?)
 }
 
+/// Waits a [`Meeting`] spins before it yields: tens of microseconds, about a minibatch's
+/// imbalance between the threads; longer would take the core from actors that share it.
+const SPINS: u32 = 2_000;
+
 /// Which side of a [`Meeting`] a thread is.
 const POLICY: usize = 0;
 const VALUE: usize = 1;
@@ -813,7 +817,7 @@ impl Meeting {
             if self.gone[other].load(Acquire) {
                 return Err(());
             }
-            if spins < 20_000 {
+            if spins < SPINS {
                 std::hint::spin_loop();
                 spins += 1;
             } else {

@@ -236,6 +236,16 @@ pub struct Guarded(pub std::process::Child);
 impl Guarded {
     /// Waits up to `limit` for the child to exit; kills it and panics past that.
     pub fn wait_for(&mut self, limit: std::time::Duration) -> std::process::ExitStatus {
+        self.wait_or_report(limit, String::new)
+    }
+
+    /// [`Guarded::wait_for`], and past the limit the panic also shows `report()` (the run's
+    /// log, a peer's output), read after the child is killed.
+    pub fn wait_or_report(
+        &mut self,
+        limit: std::time::Duration,
+        report: impl FnOnce() -> String,
+    ) -> std::process::ExitStatus {
         let start = std::time::Instant::now();
         loop {
             if let Some(status) = self.0.try_wait().expect("try_wait") {
@@ -243,7 +253,11 @@ impl Guarded {
             }
             if start.elapsed() > limit {
                 let _ = self.0.kill();
-                panic!("watchdog: process still running after {limit:?}");
+                let _ = self.0.wait();
+                panic!(
+                    "watchdog: process still running after {limit:?}\n{}",
+                    report()
+                );
             }
             std::thread::sleep(std::time::Duration::from_millis(50));
         }

@@ -538,7 +538,13 @@ fn a_task_files_bundle_goes_to_the_joining_host_and_learns_as_the_built_in() {
         &creds,
         &["--actors", "1", "--index-base", "1"],
     );
-    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    // (CI once saw this run outlive the watchdog: the report says where it stood.)
+    let report = || format!("{}\n--- join:\n{}", run.log(), host.output());
+    assert!(
+        up.wait_or_report(WATCHDOG, report).success(),
+        "{}",
+        run.log()
+    );
     assert_eq!(host.finish(), 0, "{}", host.output());
     let out = host.output();
     assert!(
