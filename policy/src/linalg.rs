@@ -217,8 +217,7 @@ mod small {
             let (a, c) = unsafe { (a.add(i), c.add(i)) };
             let block = Block {
                 rows,
-                lda: m,
-                ldc: m,
+                ld: m,
                 k,
                 rsb,
                 csb,
@@ -236,12 +235,11 @@ mod small {
         }
     }
 
-    /// One block of up to 64 rows of `c`.
+    /// One block of up to 64 rows of `c`; `ld`: the column stride of both `a` and `c` (m).
     #[derive(Clone, Copy)]
     struct Block {
         rows: usize,
-        lda: usize,
-        ldc: usize,
+        ld: usize,
         k: usize,
         rsb: isize,
         csb: isize,
@@ -260,11 +258,11 @@ mod small {
             let mut j = 0;
             unsafe {
                 while j + 4 <= n {
-                    self.tile::<NR, 4>(a, b.offset(j as isize * self.csb), c.add(j * self.ldc));
+                    self.tile::<NR, 4>(a, b.offset(j as isize * self.csb), c.add(j * self.ld));
                     j += 4;
                 }
                 while j < n {
-                    self.tile::<NR, 1>(a, b.offset(j as isize * self.csb), c.add(j * self.ldc));
+                    self.tile::<NR, 1>(a, b.offset(j as isize * self.csb), c.add(j * self.ld));
                     j += 1;
                 }
             }
@@ -284,7 +282,7 @@ mod small {
             if tail < 16 {
                 masks[NR - 1] = ((1u32 << tail) - 1) as u16;
             }
-            let c_at = |col: usize, r: usize| unsafe { c.add(col * self.ldc + 16 * r) };
+            let c_at = |col: usize, r: usize| unsafe { c.add(col * self.ld + 16 * r) };
             if self.k == 0 && self.beta == 0.0 {
                 for col in 0..NC {
                     for (r, &mask) in masks.iter().enumerate() {
@@ -299,7 +297,7 @@ mod small {
                 for p in start..end {
                     let mut column = [_mm512_setzero_ps(); NR];
                     for (r, (v, &mask)) in column.iter_mut().zip(&masks).enumerate() {
-                        *v = unsafe { _mm512_maskz_loadu_ps(mask, a.add(p * self.lda + 16 * r)) };
+                        *v = unsafe { _mm512_maskz_loadu_ps(mask, a.add(p * self.ld + 16 * r)) };
                     }
                     for (col, acc) in acc.iter_mut().enumerate() {
                         let x =
