@@ -13,7 +13,7 @@ use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 use serde_json::json;
 
-use crate::ppo::{KlLimit, Learner};
+use crate::ppo::{KlLimit, Learner, Threads};
 
 /// Figures of one benchmark case.
 #[derive(Debug, Clone, Copy)]
@@ -77,11 +77,22 @@ pub fn update_flops(
     per_epoch * epochs as f64 + mlp(&v, false)
 }
 
-/// Times the update on a fresh learner; best of `reps`.
+/// Times the update on a fresh learner with the config's learner_threads; best of `reps`.
 pub fn time_update(config: &PpoConfig, rollout: &Rollout, reps: usize) -> Case {
+    time_update_on(config, rollout, reps, Threads::of(config.learner_threads))
+}
+
+/// [`time_update`] with the epochs on `threads`.
+pub fn time_update_on(
+    config: &PpoConfig,
+    rollout: &Rollout,
+    reps: usize,
+    threads: Threads,
+) -> Case {
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let mut learner = Learner::new(config, rollout.obs_dim, rollout.act_dim);
+        learner.threads = threads;
         let start = Instant::now();
         let stats = learner.update(std::slice::from_ref(rollout), &mut KlLimit(f64::INFINITY));
         best = best.min(start.elapsed().as_secs_f64());
@@ -189,6 +200,24 @@ pub fn run(reps: usize) {
         peak,
         peak_one
     );
+    let modes = thread_modes(&[&batch64, &joint], &rollout, reps);
+    println!("  threads (learner_threads), ms/update: 2×64 batch 64 | 2×256 joint, batch 64");
+    for (name, cases) in &modes {
+        println!(
+            "    {name:<20} {:>7.1} | {:>7.1}",
+            cases[0].update_ms, cases[1].update_ms
+        );
+    }
+    let modes: Vec<_> = modes
+        .iter()
+        .map(|(name, c)| {
+            json!({
+                "threads": name,
+                "update_ms": c[0].update_ms,
+                "wide_2x256_joint_update_ms": c[1].update_ms,
+            })
+        })
+        .collect();
     println!(
         "{}",
         json!({
@@ -204,6 +233,36 @@ pub fn run(reps: usize) {
             "wide_2x256_update_ms": wb.update_ms,
             "wide_2x256_fraction_of_peak": wb.gflops / peak,
             "wide_2x256_joint_update_ms": jb.update_ms,
+            "threads": modes,
         })
     );
+}
+
+/// Each way the epochs can use this machine's cores, timed on each of `configs`: one thread, the
+/// policy/value split, and data-parallel on 1 up to the cores (at most 16; 2 is not a
+/// learner_threads setting, 2 means the split there, but it shows which of the two is faster).
+fn thread_modes(
+    configs: &[&PpoConfig],
+    rollout: &Rollout,
+    reps: usize,
+) -> Vec<(String, Vec<Case>)> {
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let mut modes = vec![
+        ("1".to_string(), Threads::One),
+        ("2 (split)".to_string(), Threads::Split),
+    ];
+    // 1 data-parallel: the crew's own overhead, beside one thread.
+    for n in 1..=cores.clamp(2, 16) {
+        modes.push((format!("{n} (data-parallel)"), Threads::Data(n)));
+    }
+    modes
+        .into_iter()
+        .map(|(name, threads)| {
+            let cases = configs
+                .iter()
+                .map(|c| time_update_on(c, rollout, reps, threads))
+                .collect();
+            (name, cases)
+        })
+        .collect()
 }

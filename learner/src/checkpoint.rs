@@ -300,6 +300,7 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         return Err(corrupt("sizes do not match its layout"));
     }
     Ok(Learner {
+        threads: crate::Threads::of(config.learner_threads),
         config,
         layout,
         params: s.params,
@@ -310,7 +311,6 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         rng: s.rng,
         iteration: s.iteration,
         global_step: s.global_step,
-        threads: 2,
         task_hash,
     })
 }

@@ -7,8 +7,9 @@ pub mod advantage;
 pub mod backward;
 pub mod bench;
 pub mod checkpoint;
+pub mod crew;
 pub mod ppo;
 pub mod process;
 pub mod reward_scale;
 
-pub use ppo::{Behaviour, EpochGate, EpochReport, KlLimit, Learner, UpdateStats};
+pub use ppo::{Behaviour, EpochGate, EpochReport, KlLimit, Learner, Threads, UpdateStats};

@@ -50,6 +50,8 @@ use crate::advantage;
 use crate::backward::backward;
 use crate::reward_scale::RewardScaler;
 
+mod data_parallel;
+
 /// What the learner reports after each epoch; the gate answers whether to run another.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EpochReport {
@@ -206,28 +208,66 @@ fn policy_loss_and_grad(
     mb: &Minibatch,
     settings: LossSettings,
     cache: &mut ForwardCache,
-    grad: Option<&mut [f32]>,
+    mut grad: Option<&mut [f32]>,
 ) -> (f64, f64) {
     let batch = mb.obs.ncols();
-    let n = batch as f32;
-    let LossSettings {
-        clip,
-        ent_coeff,
-        learn_std,
-        ..
-    } = settings;
-    let (act_dim, clip) = (layout.act_dim, clip as f32);
+    let sum = policy_shard(
+        layout,
+        params,
+        mb,
+        0..batch,
+        settings,
+        cache,
+        grad.as_deref_mut(),
+    );
+    if let Some(grad) = grad {
+        add_entropy_bonus(layout, settings, grad);
+    }
+    (
+        sum / batch as f64,
+        gaussian::entropy(&params[layout.log_std_range()]) as f64,
+    )
+}
+
+/// The entropy bonus −c·Σ log_std contributes −c to each log_std's gradient (0 without
+/// learn_std), added once to the minibatch's gradient.
+fn add_entropy_bonus(layout: &PolicyLayout, settings: LossSettings, grad: &mut [f32]) {
+    if settings.learn_std {
+        let c = settings.ent_coeff as f32;
+        grad[layout.log_std_range()]
+            .iter_mut()
+            .for_each(|g| *g -= c);
+    }
+}
+
+/// [`policy_loss_and_grad`]'s part over the minibatch's columns `cols`: the sum of their
+/// surrogate terms, and into `grad` their gradient of the minibatch's mean (log_std's without
+/// the entropy bonus; zero without learn_std). The parts of a minibatch add up to it.
+fn policy_shard(
+    layout: &PolicyLayout,
+    params: &[f32],
+    mb: &Minibatch,
+    cols: std::ops::Range<usize>,
+    settings: LossSettings,
+    cache: &mut ForwardCache,
+    grad: Option<&mut [f32]>,
+) -> f64 {
+    let n = mb.obs.ncols() as f32;
+    let (act_dim, clip) = (layout.act_dim, settings.clip as f32);
     let log_std = &params[layout.log_std_range()];
-    cache.input_mut(batch).copy_from(&mb.obs);
+    let width = cols.len();
+    cache
+        .input_mut(width)
+        .copy_from(&mb.obs.columns(cols.start, width));
     let shape = layout.policy_shape();
     shape.forward(&params[layout.policy_range()], cache);
     let mean = cache.output();
-    let mut d_mean = DMatrix::<f32>::zeros(act_dim, batch);
+    let mut d_mean = DMatrix::<f32>::zeros(act_dim, width);
     let mut d_log_std = vec![0.0f32; act_dim];
     let inv_std: Vec<f32> = log_std.iter().map(|ls| (-ls).exp()).collect();
     let mut loss = 0.0f64;
-    for i in 0..batch {
-        let (mu, a) = (mean.column(i), mb.actions.column(i));
+    for (c, i) in cols.enumerate() {
+        let (mu, a) = (mean.column(c), mb.actions.column(i));
         let log_prob = gaussian::log_prob(mu.as_slice(), log_std, a.as_slice());
         let ratio = (log_prob - mb.old_log_probs[i]).exp();
         let (adv, w) = (mb.advantages[i], mb.weights[i]);
@@ -242,12 +282,10 @@ fn policy_loss_and_grad(
         };
         for j in 0..act_dim {
             let z = (a[j] - mu[j]) * inv_std[j];
-            d_mean[(j, i)] = d_log_prob * z * inv_std[j];
+            d_mean[(j, c)] = d_log_prob * z * inv_std[j];
             d_log_std[j] += d_log_prob * (z * z - 1.0);
         }
     }
-    loss /= batch as f64;
-    let entropy = gaussian::entropy(log_std) as f64;
     if let Some(grad) = grad {
         backward(
             &shape,
@@ -257,11 +295,10 @@ fn policy_loss_and_grad(
             &mut grad[layout.policy_range()],
         );
         for (g, d) in grad[layout.log_std_range()].iter_mut().zip(&d_log_std) {
-            // The entropy bonus −c·Σ log_std contributes −c to each.
-            *g = if learn_std { d - ent_coeff as f32 } else { 0.0 };
+            *g = if settings.learn_std { *d } else { 0.0 };
         }
     }
-    (loss, entropy)
+    loss
 }
 
 /// What the value loss of a minibatch needs.
@@ -283,30 +320,47 @@ fn value_loss_and_grad(
     grad: Option<&mut [f32]>,
 ) -> f64 {
     let batch = mb.obs.ncols();
-    cache.input_mut(batch).copy_from(mb.obs);
+    value_shard(layout, params, mb, 0..batch, settings, cache, grad) / batch as f64
+}
+
+/// [`value_loss_and_grad`]'s part over the minibatch's columns `cols`: the sum of their terms,
+/// and into `grad` their gradient of the minibatch's mean. The parts add up to it.
+fn value_shard(
+    layout: &PolicyLayout,
+    params: &[f32],
+    mb: &ValueBatch,
+    cols: std::ops::Range<usize>,
+    settings: LossSettings,
+    cache: &mut ForwardCache,
+    grad: Option<&mut [f32]>,
+) -> f64 {
+    let width = cols.len();
+    cache
+        .input_mut(width)
+        .copy_from(&mb.obs.columns(cols.start, width));
     let shape = layout.value_shape();
     shape.forward(params, cache);
     let values = cache.output();
-    let mut d_value = DMatrix::<f32>::zeros(1, batch);
+    let mut d_value = DMatrix::<f32>::zeros(1, width);
     let mut loss = 0.0f64;
     // d loss / dV of a squared error e: vf_coef · e / batch (with vf_coef = 1 exactly e / batch).
-    let (coef, n) = (settings.vf_coef as f32, batch as f32);
-    for i in 0..batch {
-        let v = values[(0, i)];
+    let (coef, n) = (settings.vf_coef as f32, mb.obs.ncols() as f32);
+    for (c, i) in cols.enumerate() {
+        let v = values[(0, c)];
         let err = v - mb.returns[i];
-        let Some(c) = settings.vf_clip else {
+        let Some(clip) = settings.vf_clip else {
             loss += 0.5 * (err * err) as f64;
-            d_value[(0, i)] = err * coef / n;
+            d_value[(0, c)] = err * coef / n;
             continue;
         };
         let old = mb.old_values[i];
-        let clipped_v = old + (v - old).clamp(-c as f32, c as f32);
+        let clipped_v = old + (v - old).clamp(-clip as f32, clip as f32);
         let err_clipped = clipped_v - mb.returns[i];
         let (sq, sq_clipped) = (err * err, err_clipped * err_clipped);
         loss += 0.5 * sq.max(sq_clipped) as f64;
         // The clipped branch moves with V only inside the clip range.
-        let inside = (v - old).abs() < c as f32;
-        d_value[(0, i)] = if sq >= sq_clipped {
+        let inside = (v - old).abs() < clip as f32;
+        d_value[(0, c)] = if sq >= sq_clipped {
             err * coef / n
         } else if inside {
             err_clipped * coef / n
@@ -317,7 +371,47 @@ fn value_loss_and_grad(
     if let Some(grad) = grad {
         backward(&shape, params, cache, d_value, grad);
     }
-    loss / batch as f64
+    loss
+}
+
+/// How an update's epochs use threads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Threads {
+    /// Both networks on one thread, minibatch by minibatch.
+    One,
+    /// The value network on a second thread ([`EpochPlan::two_threads`]): the numbers of
+    /// [`Threads::One`], bit for bit.
+    Split,
+    /// Each minibatch's columns shared among this many threads (at most one per
+    /// [`data_parallel::MIN_SHARD`] columns), both networks on each; reproducible for a given
+    /// count, which sets the order of the gradients' sums. `Data(1)` is [`Threads::One`].
+    Data(usize),
+}
+
+impl Threads {
+    /// What `learner_threads = n` means: 1 one thread, 2 the policy/value split (the same
+    /// numbers as one), more data-parallel; 0 the cores of this host.
+    pub fn of(n: usize) -> Threads {
+        let n = if n == 0 {
+            std::thread::available_parallelism().map_or(1, |c| c.get())
+        } else {
+            n
+        };
+        match n {
+            1 => Threads::One,
+            2 => Threads::Split,
+            n => Threads::Data(n),
+        }
+    }
+
+    /// Threads an update of minibatches of `batch_size` columns runs on.
+    pub fn count(self, batch_size: usize) -> usize {
+        match self {
+            Threads::One => 1,
+            Threads::Split => 2,
+            Threads::Data(n) => data_parallel::crew_size(n, batch_size),
+        }
+    }
 }
 
 /// The learner's whole state: parameters, optimizer, statistics and RNG. Checkpoints hold all of it.
@@ -337,9 +431,9 @@ pub struct Learner {
     pub iteration: u64,
     /// Environment steps learned from.
     pub global_step: u64,
-    /// Threads of the epochs: 2 trains the value network on a second thread; 1 computes the
-    /// same in one (tests compare them). Not part of the state.
-    pub threads: usize,
+    /// How the epochs use threads, from learner_threads. Not part of the state (a checkpoint
+    /// resumed elsewhere takes that host's), but part of what makes a run's numbers.
+    pub threads: Threads,
     /// The hash of the task's bundle (run dir's task/manifest.json), recorded in checkpoints and
     /// models; not part of the numbers.
     pub task_hash: Option<String>,
@@ -369,7 +463,7 @@ impl Learner {
             rng,
             iteration: 0,
             global_step: 0,
-            threads: 2,
+            threads: Threads::of(config.learner_threads),
             task_hash: None,
         };
         learner.set_scheduled_std();
@@ -695,10 +789,10 @@ impl Learner {
         let (policy_v, value_v) = self.adam.v.split_at_mut(split);
         let policy = Net::new(policy_params, policy_m, policy_v);
         let value = Net::new(value_params, value_m, value_v);
-        let (mut stats, steps) = if self.threads == 1 {
-            plan.one_thread(policy, value, joint, gate)
-        } else {
-            plan.two_threads(policy, value, joint, gate)
+        let (mut stats, steps) = match self.threads {
+            Threads::One => plan.one_thread(policy, value, joint, gate),
+            Threads::Split => plan.two_threads(policy, value, joint, gate),
+            Threads::Data(n) => plan.data_parallel(policy, value, joint, n, gate),
         };
         (stats.figures.lr, stats.figures.std) = (lr, std);
         self.adam.t += steps;
@@ -1229,6 +1323,43 @@ impl EpochPlan<'_> {
         log_probs_of(&self.layout, params, batch, cols, cache)
     }
 
+    /// Minibatch step `k` of both networks from their gradients just computed and their
+    /// `(policy loss, entropy, value loss)`: each gradient clipped (with `joint` by one norm over
+    /// both), Adam's step taken, or the step skipped where a loss or gradient is not finite.
+    fn step_both(
+        &self,
+        (policy, value): (&mut Net, &mut Net),
+        (loss, entropy, value_loss): (f64, f64, f64),
+        (k, joint): (u64, bool),
+        sums: &mut EpochSums,
+        stats: &mut UpdateStats,
+    ) {
+        let norm = self.max_grad.is_some();
+        let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
+        let (p, v) = if joint {
+            (joint_norm(p, v), joint_norm(p, v))
+        } else {
+            (p, v)
+        };
+        match p {
+            Some(sq) => {
+                policy.apply(&self.adam, k, self.max_grad, sq);
+                sums.policy += loss;
+                sums.entropy += entropy;
+                sums.policy_steps += 1;
+            }
+            None => stats.skipped_steps += 1,
+        }
+        match v {
+            Some(sq) => {
+                value.apply(&self.adam, k, self.max_grad, sq);
+                sums.value += value_loss;
+                sums.value_steps += 1;
+            }
+            None => stats.skipped_steps += 1,
+        }
+    }
+
     /// Both networks in one thread, minibatch by minibatch; with `joint` their gradients are
     /// clipped by one norm over both (CleanRL), else each by its own. Returns the figures and the
     /// minibatch steps taken.
@@ -1243,7 +1374,6 @@ impl EpochPlan<'_> {
         let (mut policy_cache, mut value_cache) =
             (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
         let mut stats = UpdateStats::default();
-        let norm = self.max_grad.is_some();
         let mut k = 0u64;
         let mut targets = self.batch.targets.clone();
         for (e, ord) in self.orders.iter().enumerate() {
@@ -1256,29 +1386,15 @@ impl EpochPlan<'_> {
                 let (loss, entropy) =
                     self.policy_step(&mut policy, idx, &targets, &mut policy_cache);
                 let value_loss = self.value_step(&mut value, idx, &targets, &mut value_cache);
-                let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
-                let (p, v) = if joint {
-                    (joint_norm(p, v), joint_norm(p, v))
-                } else {
-                    (p, v)
-                };
-                match p {
-                    Some(sq) => {
-                        policy.apply(&self.adam, k, self.max_grad, sq);
-                        sums.policy += loss;
-                        sums.entropy += entropy;
-                        sums.policy_steps += 1;
-                    }
-                    None => stats.skipped_steps += 1,
-                }
-                match v {
-                    Some(sq) => {
-                        value.apply(&self.adam, k, self.max_grad, sq);
-                        sums.value += value_loss;
-                        sums.value_steps += 1;
-                    }
-                    None => stats.skipped_steps += 1,
-                }
+                let losses = (loss, entropy, value_loss);
+                let step = (k, joint);
+                self.step_both(
+                    (&mut policy, &mut value),
+                    losses,
+                    step,
+                    &mut sums,
+                    &mut stats,
+                );
             }
             stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
             let total = self.batch.len();

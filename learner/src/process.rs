@@ -304,6 +304,12 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
     };
     let mut learner = learner;
     learner.task_hash = task_hash(&run_dir);
+    tracing::info!(
+        "the update runs on {} thread(s) ({:?}, learner_threads = {})",
+        learner.threads.count(learner.config.minibatch_size()),
+        learner.threads,
+        learner.config.learner_threads
+    );
     // Data ports only once welcomed: a refused learner never touches a topic.
     let ports = LearnerPorts::join(control, instance)?;
     serve(

@@ -453,6 +453,14 @@ fn update_of(
     threads: usize,
     gate: f64,
 ) -> (learner::Learner, learner::UpdateStats) {
+    update_on(config, learner::Threads::of(threads), gate)
+}
+
+fn update_on(
+    config: &protocol::config::PpoConfig,
+    threads: learner::Threads,
+    gate: f64,
+) -> (learner::Learner, learner::UpdateStats) {
     let mut l = learner::Learner::new(config, 3, 2);
     l.threads = threads;
     let mut stats = Default::default();
@@ -513,7 +521,7 @@ fn the_two_thread_update_equals_the_one_thread_update_at_hoppers_size_and_wide()
         };
         let run = |threads| {
             let mut l = learner::Learner::new(&config, 11, 3);
-            l.threads = threads;
+            l.threads = learner::Threads::of(threads);
             let stats = l.update(&rollouts, &mut learner::KlLimit(f64::INFINITY));
             (l.params, stats)
         };
@@ -856,4 +864,73 @@ fn clipping_around_a_stale_behaviour_policy_pulls_the_std_back_and_the_decoupled
         "behaviour-clipped: {around_behaviour}"
     );
     assert!(decoupled.abs() < 0.02, "decoupled: {decoupled}");
+}
+
+/// The configurations the data-parallel tests run: per-network and joint clipping at limits
+/// they reach, value clipping, recomputed advantages, a KL gate that stops early, and a
+/// minibatch size that leaves a short last minibatch (80 = 3 × 24 + 8).
+fn data_parallel_cases() -> Vec<(protocol::config::PpoConfig, f64)> {
+    use protocol::config::{GradClip, PpoConfig};
+    let base = PpoConfig {
+        rollout_len: 80,
+        batch_size: 24,
+        ..Default::default()
+    };
+    vec![
+        (base.clone(), f64::INFINITY),
+        (
+            PpoConfig {
+                grad_clip: GradClip::Joint,
+                max_grad: 0.05,
+                clip_vloss: true,
+                ..base.clone()
+            },
+            f64::INFINITY,
+        ),
+        (
+            PpoConfig {
+                recompute_advantages: true,
+                ent_coeff: 0.01,
+                ..base.clone()
+            },
+            1e-4,
+        ),
+    ]
+}
+
+#[test]
+fn the_data_parallel_update_on_one_thread_is_the_one_thread_update_bit_for_bit() {
+    for (config, gate) in data_parallel_cases() {
+        let (a, sa) = update_on(&config, learner::Threads::Data(1), gate);
+        let (b, sb) = update_on(&config, learner::Threads::One, gate);
+        assert_eq!((a.params, a.adam, sa), (b.params, b.adam, sb), "{config:?}");
+    }
+}
+
+#[test]
+fn the_data_parallel_update_is_reproducible_per_thread_count_and_close_to_one_thread() {
+    for (config, gate) in data_parallel_cases() {
+        let (one, one_stats) = update_on(&config, learner::Threads::One, gate);
+        let scale = one.params.iter().fold(0.0f32, |m, p| m.max(p.abs()));
+        for n in [2, 3] {
+            let (a, sa) = update_on(&config, learner::Threads::Data(n), gate);
+            let (b, sb) = update_on(&config, learner::Threads::Data(n), gate);
+            assert_eq!(
+                (&a.params, &a.adam, sa),
+                (&b.params, &b.adam, sb),
+                "{n} threads"
+            );
+            // Three updates of 3 × 4 minibatch steps: rounding apart, the same steps.
+            let far = a
+                .params
+                .iter()
+                .zip(&one.params)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(far <= 1e-4 * scale, "{n} threads: {far} from one thread's");
+            assert_eq!(sa.figures.epochs_run, one_stats.figures.epochs_run);
+            // Another order of sums: the bits differ (else the threads did not share the work).
+            assert_ne!(a.params, one.params, "{n} threads");
+        }
+    }
 }

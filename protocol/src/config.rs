@@ -267,6 +267,11 @@ pub struct PpoConfig {
     /// In which order the streams of a round are scaled: "stream" (one after the other) or
     /// "lockstep" (step t of every stream at once, as VecNormalize steps its environments).
     pub reward_norm_order: RewardNormOrder,
+    /// Threads of the learner's update: 1; 2 (the value network on the second, the same numbers
+    /// as 1); more: each minibatch's columns split among them (at most one per 8 columns), whose
+    /// numbers depend on the count; 0 = the learner host's cores. Part of what makes a run
+    /// reproducible: set it to reproduce a run on a host with another core count.
+    pub learner_threads: usize,
     /// Steps per trajectory chunk an actor publishes (distributed runtime).
     pub chunk_len: usize,
     /// Chunks collected with a policy older than this many versions are dropped (0: only the
@@ -351,6 +356,7 @@ impl Default for PpoConfig {
             normalize_value: false,
             reward_norm_reset: RewardNormReset::Episode,
             reward_norm_order: RewardNormOrder::Stream,
+            learner_threads: 0,
             chunk_len: 512,
             max_policy_lag: 0,
             pipelined: false,
@@ -535,6 +541,15 @@ impl Rule {
 impl PpoConfig {
     /// Rejects values outside each key's range; NaN is rejected everywhere. The first rule a
     /// value breaks, in the order of [`PpoConfig::rules`], is the error.
+    /// Samples per minibatch of a full rollout: batch_size, or the rollout with batchify off.
+    pub fn minibatch_size(&self) -> usize {
+        if self.batchify {
+            self.batch_size
+        } else {
+            self.rollout_len
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         match self.rules().into_iter().find(|r| !r.ok) {
             Some(r) => Err(ConfigError::Invalid {
@@ -693,6 +708,12 @@ impl PpoConfig {
     fn runtime_rules(&self) -> Vec<Rule> {
         let c = self;
         vec![
+            Rule::new(
+                "learner_threads",
+                c.learner_threads <= 1024,
+                c.learner_threads,
+                "must be in [0, 1024] (0: the learner host's cores)",
+            ),
             Rule::new("chunk_len", c.chunk_len >= 1, c.chunk_len, "must be ≥ 1"),
             Rule::new(
                 "max_policy_lag",

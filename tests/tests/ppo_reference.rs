@@ -149,7 +149,7 @@ fn deviation(ours: impl IntoIterator<Item = f64>, reference: &[f64]) -> (f64, us
 
 fn check(case: &Case, threads: usize) {
     let mut l = learner(case);
-    l.threads = threads;
+    l.threads = learner::Threads::of(threads);
     let rollouts: Vec<Rollout> = case
         .streams
         .iter()
@@ -251,7 +251,8 @@ fn one_update_matches_the_numpy_reference() {
     let fixture = load();
     assert!(fixture.cases.len() >= 3, "the fixture's cases");
     for case in &fixture.cases {
-        for threads in [1, 2] {
+        // Data-parallel too (3 and 4 threads): the gradients' sums in another order.
+        for threads in [1, 2, 3, 4] {
             check(case, threads);
         }
     }

@@ -205,15 +205,18 @@ fn deviations(case: &Case, alter: impl Fn(&mut PpoConfig)) -> Vec<(&'static str,
 fn one_update_matches_stable_baselines3() {
     let fixture = load();
     assert_eq!(fixture.cases.len(), 3, "the fixture's cases");
-    for case in &fixture.cases {
-        for (what, d, ours, sb3) in deviations(case, |_| ()) {
-            println!("{}: {what}: deviation {d:.2e}", case.name);
-            assert!(
-                d <= TOLERANCE,
-                "{}: {what} = {ours} vs SB3's {sb3} where they differ most (deviation {d:.2e} \
-                 of the largest)",
-                case.name
-            );
+    // One thread, the policy/value split and data-parallel on 3 and 4 (another order of sums).
+    for threads in [1, 2, 3, 4] {
+        for case in &fixture.cases {
+            let name = format!("{} ({threads} thread(s))", case.name);
+            for (what, d, ours, sb3) in deviations(case, |c| c.learner_threads = threads) {
+                println!("{name}: {what}: deviation {d:.2e}");
+                assert!(
+                    d <= TOLERANCE,
+                    "{name}: {what} = {ours} vs SB3's {sb3} where they differ most (deviation \
+                     {d:.2e} of the largest)"
+                );
+            }
         }
     }
 }

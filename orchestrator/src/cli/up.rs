@@ -133,6 +133,10 @@ fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<super::z
 pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
     let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
     let actors = args.actors.or(zoo.as_ref().map(|z| z.actors)).unwrap_or(2);
+    let config = PpoConfig {
+        learner_threads: learner_threads(&config, actors),
+        ..config
+    };
     let mut out = String::new();
     if let Some(z) = &zoo {
         out.push_str(&super::zoo::describe(z));
@@ -270,6 +274,21 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
     Ok((config, info))
 }
 
+/// learner_threads as the run records it (a resumed run keeps it, and with it its numbers):
+/// as set, or for 0 this host's cores; where actors collect while the learner trains
+/// (max_policy_lag > 0), those the `actors` spawned here leave it, at least 2.
+fn learner_threads(config: &PpoConfig, actors: u32) -> usize {
+    if config.learner_threads > 0 {
+        return config.learner_threads;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    if config.max_policy_lag == 0 {
+        cores
+    } else {
+        cores.saturating_sub(actors as usize).max(2)
+    }
+}
+
 /// Everything `up` needs, checked: the configuration, a valid run id and actor count, the task's
 /// sizes (the model loads), a free run dir (or the resumed one) and the run token.
 pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
@@ -288,6 +307,10 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs").join(&run));
             let actors = args.actors.or(zoo.map(|z| z.actors)).unwrap_or(2);
+            let config = PpoConfig {
+                learner_threads: learner_threads(&config, actors),
+                ..config
+            };
             (config, run, run_dir, actors, args.assets.dir.clone())
         }
     };
@@ -463,4 +486,31 @@ fn prepare_run_dir(dir: &Path) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("run dir {} is not writable: {e}", dir.display()))?;
     let _ = std::fs::remove_file(probe);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learner_threads_is_kept_when_set_and_otherwise_leaves_overlapping_actors_their_cores() {
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        let sync = PpoConfig::default();
+        let lagged = PpoConfig {
+            max_policy_lag: 1,
+            pipelined: true,
+            ..PpoConfig::default()
+        };
+        for config in [&sync, &lagged] {
+            let set = PpoConfig {
+                learner_threads: 3,
+                ..config.clone()
+            };
+            assert_eq!(learner_threads(&set, 2), 3, "as set");
+        }
+        // Synchronous rounds: the actors wait while the learner trains.
+        assert_eq!(learner_threads(&sync, 2), cores);
+        assert_eq!(learner_threads(&lagged, 1), cores.saturating_sub(1).max(2));
+        assert_eq!(learner_threads(&lagged, 64), 2, "at least the two networks' threads");
+    }
 }
