@@ -1173,26 +1173,43 @@ impl<'a> Net<'a> {
     /// The squared L2 norm of the gradient just computed (0 unless `norm`), or `None` when the
     /// loss or the gradient is not finite: that minibatch step is skipped.
     fn checked(&self, loss: f64, norm: bool) -> Option<f64> {
-        if !loss.is_finite() || !self.grad.iter().all(|g| g.is_finite()) {
+        if !loss.is_finite() {
             return None;
         }
-        Some(if norm {
-            self.grad.iter().map(|&g| (g as f64) * (g as f64)).sum()
-        } else {
-            0.0
-        })
+        checked_part(&self.grad, norm)
     }
 
     /// Scales the gradient to an L2 norm of at most `max` given its squared norm (PyTorch's
     /// clip_grad_norm_), then takes Adam's step k.
     fn apply(&mut self, adam: &AdamSettings, k: u64, max: Option<f64>, sq_norm: f64) {
-        if let Some(max) = max {
-            let coef = max / (sq_norm.sqrt() + 1e-6);
-            if coef < 1.0 {
-                self.grad.iter_mut().for_each(|g| *g *= coef as f32);
-            }
-        }
+        scale_grad(&mut self.grad, clip_scale(max, sq_norm));
         adam.step(k, self.params, &self.grad, self.m, self.v);
+    }
+}
+
+/// The squared L2 norm of a gradient (or a part of one), summed in order (0 unless `norm`), or
+/// `None` when an entry is not finite.
+fn checked_part(grad: &[f32], norm: bool) -> Option<f64> {
+    if !grad.iter().all(|g| g.is_finite()) {
+        return None;
+    }
+    Some(if norm {
+        grad.iter().map(|&g| (g as f64) * (g as f64)).sum()
+    } else {
+        0.0
+    })
+}
+
+/// The factor PyTorch's clip_grad_norm_ scales a gradient of squared norm `sq_norm` by to an L2
+/// norm of at most `max`; `None` where it stays as it is.
+fn clip_scale(max: Option<f64>, sq_norm: f64) -> Option<f32> {
+    let coef = max? / (sq_norm.sqrt() + 1e-6);
+    (coef < 1.0).then_some(coef as f32)
+}
+
+fn scale_grad(grad: &mut [f32], scale: Option<f32>) {
+    if let Some(c) = scale {
+        grad.iter_mut().for_each(|g| *g *= c);
     }
 }
 
@@ -1335,15 +1352,36 @@ impl EpochPlan<'_> {
         stats: &mut UpdateStats,
     ) {
         let norm = self.max_grad.is_some();
-        let (p, v) = (policy.checked(loss, norm), value.checked(value_loss, norm));
+        let checked = (policy.checked(loss, norm), value.checked(value_loss, norm));
+        let losses = (loss, entropy, value_loss);
+        let (p, v) = self.steps_to_take(checked, losses, joint, sums, stats);
+        if let Some(sq) = p {
+            policy.apply(&self.adam, k, self.max_grad, sq);
+        }
+        if let Some(sq) = v {
+            value.apply(&self.adam, k, self.max_grad, sq);
+        }
+    }
+
+    /// Which of the two networks take minibatch step k, given their gradients' squared norms
+    /// (`None`: a loss or gradient not finite): with `joint` clipping both take one norm over
+    /// both. Returns the norms each is clipped by (`None`: skipped, counted in `stats`) and adds
+    /// the losses of the steps taken to `sums`.
+    fn steps_to_take(
+        &self,
+        (p, v): (Option<f64>, Option<f64>),
+        (loss, entropy, value_loss): (f64, f64, f64),
+        joint: bool,
+        sums: &mut EpochSums,
+        stats: &mut UpdateStats,
+    ) -> (Option<f64>, Option<f64>) {
         let (p, v) = if joint {
             (joint_norm(p, v), joint_norm(p, v))
         } else {
             (p, v)
         };
         match p {
-            Some(sq) => {
-                policy.apply(&self.adam, k, self.max_grad, sq);
+            Some(_) => {
                 sums.policy += loss;
                 sums.entropy += entropy;
                 sums.policy_steps += 1;
@@ -1351,13 +1389,13 @@ impl EpochPlan<'_> {
             None => stats.skipped_steps += 1,
         }
         match v {
-            Some(sq) => {
-                value.apply(&self.adam, k, self.max_grad, sq);
+            Some(_) => {
                 sums.value += value_loss;
                 sums.value_steps += 1;
             }
             None => stats.skipped_steps += 1,
         }
+        (p, v)
     }
 
     /// Both networks in one thread, minibatch by minibatch; with `joint` their gradients are

@@ -1,18 +1,26 @@
-//! The update's epochs on a crew of threads, data-parallel: every minibatch's columns are split
-//! into one shard per thread, each thread computes both networks' loss and gradient over its
-//! shard, and the leader adds the shards' gradients in shard order before it clips and takes
-//! Adam's step. The KL pass after each epoch is split the same way. The sums' order depends on
-//! the thread count, so a run is reproducible for a given count; with one thread this is
+//! The update's epochs on a crew of threads, data-parallel. Each minibatch step is three
+//! meetings of the crew:
+//! 1. every thread computes both networks' loss and gradient over its shard of the minibatch's
+//!    columns;
+//! 2. every thread adds the shards' gradients, in shard order, over its own range of the
+//!    parameters, and the squared norm of that range;
+//! 3. the leader, from the ranges' norms (added in range order), decides each network's
+//!    clipping or skip, and every thread takes Adam's step over its range.
+//!
+//! The KL pass after each epoch is split the same way. The sums' order depends on the thread
+//! count, so a run is reproducible for a given count; with one thread this is
 //! [`EpochPlan::one_thread`], bit for bit.
 
-use std::sync::{Arc, Mutex, RwLock};
+use std::marker::PhantomData;
+use std::ops::Range;
+use std::sync::{Arc, RwLock};
 
 use policy::gaussian;
 use policy::mlp::ForwardCache;
 
 use super::{
     EpochGate, EpochPlan, EpochSums, Minibatch, Net, Targets, UpdateStats, ValueBatch,
-    add_entropy_bonus, gather, policy_shard, value_shard,
+    checked_part, clip_scale, gather, policy_shard, scale_grad, value_shard,
 };
 use crate::crew::{Crew, share};
 
@@ -20,24 +28,86 @@ use crate::crew::{Crew, share};
 /// saves (the products' kernel works 4 columns at a time).
 pub const MIN_SHARD: usize = 8;
 
-/// What a crew member computes.
+const POLICY: usize = 0;
+const VALUE: usize = 1;
+
+/// What a crew member does next.
 enum Task {
     /// Its shard of this minibatch: both networks' losses and gradients.
     Step(Minibatch),
+    /// The shards' gradients added over its ranges of the parameters.
+    Reduce,
+    /// Adam's step `k` over its ranges, per network: `None` skips it, else the gradient's
+    /// clipping factor (`Some(None)`: not clipped).
+    Adam(u64, [Option<Option<f32>>; 2]),
     /// Its slice of the KL pass: the policy's log-probs of the whole batch.
     KlPass,
 }
 
-/// One member's result of the current task.
+/// One member's results, read by the others (the gradients, while they reduce) and the leader.
 #[derive(Default)]
 struct Share {
-    /// Columns it took (0: none, its sums are not part of this step).
+    /// Columns of the minibatch it took (0: none, its sums are not part of this step).
     cols: usize,
-    policy_loss: f64,
-    value_loss: f64,
-    policy_grad: Vec<f32>,
-    value_grad: Vec<f32>,
+    /// Per network: the sum of its shard's loss terms and gradient.
+    loss: [f64; 2],
+    grad: [Vec<f32>; 2],
+    /// Per network, after the reduction: its range's squared norm (`None`: not finite).
+    part_sq: [Option<f64>; 2],
     log_probs: Vec<f32>,
+}
+
+/// What one member owns of the update: its ranges of each network's parameters, their Adam
+/// moments, and the reduced gradient over them.
+struct Own<'a> {
+    ranges: [Range<usize>; 2],
+    m: [&'a mut [f32]; 2],
+    v: [&'a mut [f32]; 2],
+    reduced: [Vec<f32>; 2],
+    caches: [ForwardCache; 2],
+}
+
+/// A network's parameters, shared by the crew in phases its meetings keep apart: every thread
+/// reads them while it computes (steps 1 and the KL pass), each writes only its own range while
+/// it takes Adam's step (3), and nobody touches them while they reduce (2).
+struct Phased<'a> {
+    ptr: *mut f32,
+    len: usize,
+    _borrow: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: the pointer comes from a `&mut [f32]` the struct borrows for its lifetime; access
+// across threads follows the phases above, each phase's accesses ordered after the last's by the
+// crew's meeting (a release by each member, an acquire by the leader, a release in the next
+// hand-out and an acquire by each member).
+unsafe impl Send for Phased<'_> {}
+unsafe impl Sync for Phased<'_> {}
+
+impl<'a> Phased<'a> {
+    fn new(params: &'a mut [f32]) -> Phased<'a> {
+        Phased {
+            ptr: params.as_mut_ptr(),
+            len: params.len(),
+            _borrow: PhantomData,
+        }
+    }
+
+    /// # Safety
+    /// Only in a reading phase: no thread writes any of it until the next meeting.
+    unsafe fn read(&self) -> &[f32] {
+        // SAFETY: valid for `len` floats (borrowed); nobody writes it now (the caller's promise).
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+
+    /// # Safety
+    /// Only in the writing phase, for the caller's own range: no other thread reads or writes
+    /// `range` until the next meeting (the members' ranges do not overlap).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn range_mut(&self, range: Range<usize>) -> &mut [f32] {
+        assert!(range.end <= self.len, "a range of the parameters");
+        // SAFETY: in bounds; this range is the caller's alone now (the caller's promise).
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(range.start), range.len()) }
+    }
 }
 
 /// Threads a minibatch of `batch_size` columns is shared among with `threads` asked for.
@@ -47,7 +117,7 @@ pub fn crew_size(threads: usize, batch_size: usize) -> usize {
 
 /// Slice `i` of `n` of the KL pass over `total` columns: cut at multiples of 64 columns, so that
 /// the products tile the columns as one pass over the whole batch would.
-fn kl_slice(total: usize, n: usize, i: usize) -> std::ops::Range<usize> {
+fn kl_slice(total: usize, n: usize, i: usize) -> Range<usize> {
     let cut = |j: usize| {
         if j == n {
             total
@@ -56,6 +126,26 @@ fn kl_slice(total: usize, n: usize, i: usize) -> std::ops::Range<usize> {
         }
     };
     cut(i)..cut(i + 1)
+}
+
+/// `slice` cut into the `n` ranges of [`share`], in order.
+fn cut_into(mut slice: &mut [f32], n: usize) -> std::vec::IntoIter<&mut [f32]> {
+    let len = slice.len();
+    let parts: Vec<_> = (0..n)
+        .map(|i| {
+            let (part, rest) = std::mem::take(&mut slice).split_at_mut(share(len, n, i).len());
+            slice = rest;
+            part
+        })
+        .collect();
+    parts.into_iter()
+}
+
+/// Where the crew's threads meet.
+struct Board<'a> {
+    crew: Crew<Task>,
+    shares: Vec<RwLock<Share>>,
+    params: [Phased<'a>; 2],
 }
 
 impl EpochPlan<'_> {
@@ -70,47 +160,55 @@ impl EpochPlan<'_> {
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
         let n = crew_size(threads, self.batch_size);
-        let crew = Crew::<Task>::default();
-        let shares: Vec<Mutex<Share>> = (0..n).map(|_| Mutex::default()).collect();
-        let nets = (RwLock::new(policy), RwLock::new(value));
+        let lens = [policy.params.len(), value.params.len()];
+        let (mut pm, mut pv) = (cut_into(policy.m, n), cut_into(policy.v, n));
+        let (mut vm, mut vv) = (cut_into(value.m, n), cut_into(value.v, n));
         let obs_dim = self.layout.obs_dim;
-        let caches = || (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
+        let owns = (0..n).map(|i| Own {
+            ranges: lens.map(|len| share(len, n, i)),
+            m: [pm.next(), vm.next()].map(|m| m.expect("a part per member")),
+            v: [pv.next(), vv.next()].map(|v| v.expect("a part per member")),
+            reduced: [Vec::new(), Vec::new()],
+            caches: [(); 2].map(|_| ForwardCache::new(obs_dim, 0)),
+        });
+        let board = Board {
+            crew: Crew::default(),
+            shares: (0..n).map(|_| RwLock::default()).collect(),
+            params: [Phased::new(policy.params), Phased::new(value.params)],
+        };
+        let mut owns = owns.enumerate();
+        let (_, mut leader) = owns.next().expect("a crew of one at least");
         std::thread::scope(|s| {
-            for (i, out) in shares.iter().enumerate().skip(1) {
-                let (crew, nets) = (&crew, &nets);
+            for (i, mut own) in owns {
+                let board = &board;
                 s.spawn(move || {
-                    let mut me = crew.join();
-                    let mut caches = caches();
+                    let mut me = board.crew.join();
                     while let Some(task) = me.next_task() {
-                        self.do_share((i, n), &task, nets, &mut caches, out);
+                        self.do_share((i, n), &task, board, &mut own);
                         me.done();
                     }
                 });
             }
-            let _dismiss = crew.lead();
-            self.lead((&crew, &shares), &nets, joint, gate)
+            let _dismiss = board.crew.lead();
+            self.lead(&board, &mut leader, joint, gate)
         })
     }
 
-    /// The leader's side of [`EpochPlan::data_parallel`]: it gathers each minibatch, hands it
-    /// out, does share 0 and reduces. A member that panicked ends the epochs (its panic
-    /// surfaces when the scope joins it).
+    /// The leader's side of [`EpochPlan::data_parallel`]: it gathers each minibatch, hands out
+    /// each task and does share 0 of it, and decides each step. A member that panicked ends the
+    /// epochs (its panic surfaces when the scope joins it).
     fn lead(
         &self,
-        (crew, shares): (&Crew<Task>, &[Mutex<Share>]),
-        nets: &(RwLock<Net>, RwLock<Net>),
+        board: &Board,
+        own: &mut Own,
         joint: bool,
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
-        let n = shares.len();
-        let mut caches = (
-            ForwardCache::new(self.layout.obs_dim, 0),
-            ForwardCache::new(self.layout.obs_dim, 0),
-        );
-        let run = |task: Task, caches: &mut (ForwardCache, ForwardCache)| {
-            let task = crew.hand_out(task);
-            self.do_share((0, n), &task, nets, caches, &shares[0]);
-            crew.wait(n - 1).is_ok()
+        let n = board.shares.len();
+        let mut run = |task: Task| {
+            let task = board.crew.hand_out(task);
+            self.do_share((0, n), &task, board, own);
+            board.crew.wait(n - 1).is_ok()
         };
         let normalize = self
             .config
@@ -121,42 +219,30 @@ impl EpochPlan<'_> {
         let mut targets = self.batch.targets.clone();
         for (e, ord) in self.orders.iter().enumerate() {
             if e > 0 && self.config.recompute_advantages {
-                targets = Arc::new(self.reestimate(read(&nets.1).params));
+                // SAFETY: between epochs every member waits for a task: nobody writes.
+                let value = unsafe { board.params[VALUE].read() };
+                targets = Arc::new(self.reestimate(value));
             }
             let mut sums = EpochSums::default();
             for idx in ord.chunks(self.batch_size) {
                 k += 1;
                 let mb = gather_both(idx, self, &targets, normalize);
-                if !run(Task::Step(mb), &mut caches) {
+                if !run(Task::Step(mb)) || !run(Task::Reduce) {
                     return (stats, k);
                 }
-                let (mut policy, mut value) = (write(&nets.0), write(&nets.1));
-                let b = idx.len() as f64;
-                let loss = reduce(
-                    shares,
-                    |s| (&s.policy_grad, s.policy_loss),
-                    &mut policy.grad,
-                );
-                add_entropy_bonus(&self.layout, self.settings, &mut policy.grad);
-                let log_std = &policy.params[self.layout.log_std_range()];
-                let entropy = gaussian::entropy(log_std) as f64;
-                let value_loss = reduce(shares, |s| (&s.value_grad, s.value_loss), &mut value.grad);
-                let losses = (loss / b, entropy, value_loss / b);
-                self.step_both(
-                    (&mut policy, &mut value),
-                    losses,
-                    (k, joint),
-                    &mut sums,
-                    &mut stats,
-                );
+                let steps = self.decide(board, idx.len(), joint, &mut sums, &mut stats);
+                if !run(Task::Adam(k, steps)) {
+                    return (stats, k);
+                }
             }
             stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
-            if !run(Task::KlPass, &mut caches) {
+            if !run(Task::KlPass) {
                 return (stats, k);
             }
-            let log_probs: Vec<f32> = shares
+            let log_probs: Vec<f32> = board
+                .shares
                 .iter()
-                .flat_map(|s| lock(s).log_probs.clone())
+                .flat_map(|s| read(s).log_probs.clone())
                 .collect();
             if !self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate) {
                 break;
@@ -165,48 +251,77 @@ impl EpochPlan<'_> {
         (stats, k)
     }
 
-    /// Member `i` of `n`'s share of `task`, into `out`.
-    fn do_share(
+    /// After the reduction of a minibatch of `b` columns: the losses and norms from the shares,
+    /// and what Adam's step does to each network (see [`Task::Adam`]).
+    fn decide(
         &self,
-        (i, n): (usize, usize),
-        task: &Task,
-        (policy, value): &(RwLock<Net>, RwLock<Net>),
-        (policy_cache, value_cache): &mut (ForwardCache, ForwardCache),
-        out: &Mutex<Share>,
-    ) {
-        let mut out = lock(out);
-        let out = &mut *out;
+        board: &Board,
+        b: usize,
+        joint: bool,
+        sums: &mut EpochSums,
+        stats: &mut UpdateStats,
+    ) -> [Option<Option<f32>>; 2] {
+        let shares: Vec<_> = board.shares.iter().map(read).collect();
+        let took = || shares.iter().filter(|s| s.cols > 0);
+        // In shard order, the first as it is (one shard: the one-thread sum, to the bit).
+        let loss = |net: usize| {
+            let mut terms = took().map(|s| s.loss[net]);
+            let first = terms.next().unwrap_or(0.0);
+            terms.fold(first, |sum, l| sum + l) / b as f64
+        };
+        // In range order, each range's norm from every member (ranges cover the parameters).
+        let sq = |net: usize, loss: f64| {
+            let mut parts = shares.iter().map(|s| s.part_sq[net]);
+            let first = parts.next().flatten();
+            let sq = parts.try_fold(first?, |sum, p| Some(sum + p?));
+            sq.filter(|_| loss.is_finite())
+        };
+        let (policy_loss, value_loss) = (loss(POLICY), loss(VALUE));
+        // SAFETY: after the reduction nobody writes the parameters until Adam's step.
+        let policy = unsafe { board.params[POLICY].read() };
+        let entropy = gaussian::entropy(&policy[self.layout.log_std_range()]) as f64;
+        let checked = (sq(POLICY, policy_loss), sq(VALUE, value_loss));
+        let losses = (policy_loss, entropy, value_loss);
+        let (p, v) = self.steps_to_take(checked, losses, joint, sums, stats);
+        [p, v].map(|sq| sq.map(|sq| clip_scale(self.max_grad, sq)))
+    }
+
+    /// Member `i` of `n`'s share of `task`.
+    fn do_share(&self, (i, n): (usize, usize), task: &Task, board: &Board, own: &mut Own) {
         match task {
             Task::Step(mb) => {
+                let mut out = write(&board.shares[i]);
                 let cols = share(mb.obs.ncols(), n, i);
                 out.cols = cols.len();
                 if cols.is_empty() {
                     return;
                 }
-                let policy = read(policy);
-                out.policy_grad.resize(policy.params.len(), 0.0);
-                let grad = Some(&mut out.policy_grad[..]);
+                // SAFETY: step 1 reads the parameters; they are written only in step 3.
+                let params = unsafe { [board.params[POLICY].read(), board.params[VALUE].read()] };
                 let (layout, settings) = (&self.layout, self.settings);
-                out.policy_loss = policy_shard(
+                let out = &mut *out;
+                let [policy_cache, value_cache] = &mut own.caches;
+                out.grad[POLICY].resize(params[POLICY].len(), 0.0);
+                let grad = Some(&mut out.grad[POLICY][..]);
+                out.loss[POLICY] = policy_shard(
                     layout,
-                    policy.params,
+                    params[POLICY],
                     mb,
                     cols.clone(),
                     settings,
                     policy_cache,
                     grad,
                 );
-                let value = read(value);
-                out.value_grad.resize(value.params.len(), 0.0);
-                let grad = Some(&mut out.value_grad[..]);
+                out.grad[VALUE].resize(params[VALUE].len(), 0.0);
+                let grad = Some(&mut out.grad[VALUE][..]);
                 let batch = ValueBatch {
                     obs: &mb.obs,
                     returns: &mb.returns,
                     old_values: &mb.old_values,
                 };
-                out.value_loss = value_shard(
+                out.loss[VALUE] = value_shard(
                     layout,
-                    value.params,
+                    params[VALUE],
                     &batch,
                     cols,
                     settings,
@@ -214,15 +329,63 @@ impl EpochPlan<'_> {
                     grad,
                 );
             }
+            Task::Reduce => {
+                let part_sq = [POLICY, VALUE].map(|net| self.reduce(board, own, net));
+                write(&board.shares[i]).part_sq = part_sq;
+            }
+            Task::Adam(k, steps) => {
+                for net in [POLICY, VALUE] {
+                    let Some(scale) = steps[net] else { continue };
+                    let grad = &mut own.reduced[net];
+                    scale_grad(grad, scale);
+                    // SAFETY: step 3 writes each member's own range only; nobody reads.
+                    let params = unsafe { board.params[net].range_mut(own.ranges[net].clone()) };
+                    let (m, v) = (&mut *own.m[net], &mut *own.v[net]);
+                    self.adam.step(*k, params, grad, m, v);
+                }
+            }
             Task::KlPass => {
                 let cols = kl_slice(self.batch.len(), n, i);
-                out.log_probs = if cols.is_empty() {
+                let log_probs = if cols.is_empty() {
                     Vec::new()
                 } else {
-                    self.log_probs(read(policy).params, cols, policy_cache)
+                    // SAFETY: the KL pass reads the parameters; nobody writes them now.
+                    let policy = unsafe { board.params[POLICY].read() };
+                    self.log_probs(policy, cols, &mut own.caches[POLICY])
                 };
+                write(&board.shares[i]).log_probs = log_probs;
             }
         }
+    }
+
+    /// Step 2 for network `net` over this member's range: the shards' gradients added in shard
+    /// order (the entropy bonus on log_std's entries once), and the range's squared norm.
+    fn reduce(&self, board: &Board, own: &mut Own, net: usize) -> Option<f64> {
+        let range = own.ranges[net].clone();
+        let reduced = &mut own.reduced[net];
+        reduced.resize(range.len(), 0.0);
+        let mut first = true;
+        for s in &board.shares {
+            let s = read(s);
+            if s.cols == 0 {
+                continue;
+            }
+            let part = &s.grad[net][range.clone()];
+            if first {
+                reduced.copy_from_slice(part);
+                first = false;
+            } else {
+                reduced.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+            }
+        }
+        if net == POLICY && self.settings.learn_std {
+            let c = self.settings.ent_coeff as f32;
+            let log_std = self.layout.log_std_range();
+            for j in log_std.start.max(range.start)..log_std.end.min(range.end) {
+                reduced[j - range.start] -= c;
+            }
+        }
+        checked_part(reduced, self.max_grad.is_some())
     }
 }
 
@@ -239,44 +402,12 @@ fn gather_both(
     mb
 }
 
-/// The shards' gradients added in shard order into `grad`; returns their losses' sum, in the
-/// same order.
-fn reduce(
-    shares: &[Mutex<Share>],
-    pick: impl Fn(&Share) -> (&Vec<f32>, f64),
-    grad: &mut [f32],
-) -> f64 {
-    let mut loss = None;
-    for s in shares {
-        let s = lock(s);
-        if s.cols == 0 {
-            continue;
-        }
-        let (g, l) = pick(&s);
-        loss = Some(match loss {
-            None => {
-                grad.copy_from_slice(g);
-                l
-            }
-            Some(sum) => {
-                grad.iter_mut().zip(g).for_each(|(a, b)| *a += b);
-                sum + l
-            }
-        });
-    }
-    loss.unwrap_or(0.0)
-}
-
-// A lock held by a thread that panicked: the panic surfaces at the scope's join; the data is
-// not read again after it, so the poison carries nothing.
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn read<'a, 'n>(l: &'a RwLock<Net<'n>>) -> std::sync::RwLockReadGuard<'a, Net<'n>> {
+// A lock held by a thread that panicked: the panic surfaces at the scope's join, and the leader
+// stops at the failed meeting, so the poisoned data is not used.
+fn read(l: &RwLock<Share>) -> std::sync::RwLockReadGuard<'_, Share> {
     l.read().unwrap_or_else(|e| e.into_inner())
 }
 
-fn write<'a, 'n>(l: &'a RwLock<Net<'n>>) -> std::sync::RwLockWriteGuard<'a, Net<'n>> {
+fn write(l: &RwLock<Share>) -> std::sync::RwLockWriteGuard<'_, Share> {
     l.write().unwrap_or_else(|e| e.into_inner())
 }

@@ -511,6 +511,10 @@ mod tests {
         // Synchronous rounds: the actors wait while the learner trains.
         assert_eq!(learner_threads(&sync, 2), cores);
         assert_eq!(learner_threads(&lagged, 1), cores.saturating_sub(1).max(2));
-        assert_eq!(learner_threads(&lagged, 64), 2, "at least the two networks' threads");
+        assert_eq!(
+            learner_threads(&lagged, 64),
+            2,
+            "at least the two networks' threads"
+        );
     }
 }
