@@ -208,6 +208,22 @@ pub fn run(reps: usize) {
             cases[0].update_ms, cases[1].update_ms
         );
     }
+    let per_thread = per_thread_figures(&[&batch64, &joint], &rollout, reps);
+    let meeting = meeting_us(20_000);
+    println!(
+        "  one thread per minibatch step (KL pass included), µs: 2×64 | 2×256 joint; \
+         a crew meeting of 2 threads: {meeting:.2} µs"
+    );
+    for (b, us) in &per_thread {
+        println!(
+            "    minibatch {b:>3}            {:>7.1} | {:>7.1}",
+            us[0], us[1]
+        );
+    }
+    let per_thread: Vec<_> = per_thread
+        .iter()
+        .map(|(b, us)| json!({"minibatch": b, "step_us": us[0], "wide_2x256_joint_step_us": us[1]}))
+        .collect();
     let modes: Vec<_> = modes
         .iter()
         .map(|(name, c)| {
@@ -234,6 +250,8 @@ pub fn run(reps: usize) {
             "wide_2x256_fraction_of_peak": wb.gflops / peak,
             "wide_2x256_joint_update_ms": jb.update_ms,
             "threads": modes,
+            "one_thread_step_us": per_thread,
+            "crew_meeting_us": meeting,
         })
     );
 }
@@ -265,4 +283,55 @@ fn thread_modes(
             (name, cases)
         })
         .collect()
+}
+
+/// What one thread takes per minibatch step at minibatches of 64, 32, 16 and 8 samples (the
+/// shards a crew of 1, 2, 4 and 8 cuts a minibatch of 64 into), on each of `configs`: the
+/// measured figures behind docs/PERFORMANCE.md's estimate for larger learner hosts.
+fn per_thread_figures(
+    configs: &[&PpoConfig],
+    rollout: &Rollout,
+    reps: usize,
+) -> Vec<(usize, Vec<f64>)> {
+    [64, 32, 16, 8]
+        .into_iter()
+        .map(|b| {
+            let us = configs
+                .iter()
+                .map(|c| {
+                    let config = PpoConfig {
+                        batch_size: b,
+                        ..(*c).clone()
+                    };
+                    let case = time_update_on(&config, rollout, reps, Threads::One);
+                    let steps = config.n_updates_per_iteration * rollout.len().div_ceil(b);
+                    case.update_ms * 1e3 / steps as f64
+                })
+                .collect();
+            (b, us)
+        })
+        .collect()
+}
+
+/// Microseconds per meeting of a crew of two (the leader hands out a task, both do nothing,
+/// the leader waits): what each of a data-parallel step's three meetings costs at the least.
+pub fn meeting_us(meetings: usize) -> f64 {
+    let crew = crate::crew::Crew::<()>::default();
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            let mut me = crew.join();
+            while me.next_task().is_some() {
+                me.done();
+            }
+        });
+        let _dismiss = crew.lead();
+        let start = Instant::now();
+        for _ in 0..meetings {
+            crew.hand_out(());
+            if crew.wait(1).is_err() {
+                break;
+            }
+        }
+        start.elapsed().as_secs_f64() * 1e6 / meetings as f64
+    })
 }
