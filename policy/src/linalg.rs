@@ -129,16 +129,14 @@ mod small {
 
     /// matrixmultiply's KC for f32 (archparam_defaults::S_KC).
     const KC: usize = 256;
-    /// Largest `a` (m·k entries) taken here: 256 KB, within the L2 cache; a transposed one only
-    /// to 64 KB (beyond, sgemm's vectorized packing beats copying it transposed; measured).
+    /// Largest `a` (m·k entries) taken here: 256 KB, within the L2 cache, transposed or not (a
+    /// transposed one is copied in 8 × 8 AVX tiles, cheaper than sgemm packing it; measured).
     const MAX_A: usize = 256 * 256;
-    const MAX_TRANSPOSED_A: usize = 128 * 128;
 
     pub fn applies(alpha: f32, a: Operand<'_>, beta: f32) -> bool {
-        let limit = if a.transpose { MAX_TRANSPOSED_A } else { MAX_A };
         alpha == 1.0
             && (beta == 0.0 || beta == 1.0)
-            && a.rows * a.cols <= limit
+            && a.rows * a.cols <= MAX_A
             && std::arch::is_x86_feature_detected!("avx512f")
     }
 
@@ -181,16 +179,96 @@ mod small {
         });
     }
 
-    /// `t` (m × k column-major) = the transpose of `a` (k × m column-major), in 8 × 8 tiles.
+    /// `t` (m × k column-major) = the transpose of `a` (k × m column-major), in 8 × 8 tiles
+    /// (whole tiles with AVX shuffles, the edges one entry at a time). A copy: no arithmetic.
     fn transpose(a: &[f32], k: usize, m: usize, t: &mut [f32]) {
         const TILE: usize = 8;
         assert!(a.len() == m * k && t.len() == m * k, "transpose: sizes");
-        for i0 in (0..m).step_by(TILE) {
-            for p0 in (0..k).step_by(TILE) {
-                for i in i0..(i0 + TILE).min(m) {
-                    for p in p0..(p0 + TILE).min(k) {
-                        // SAFETY: i < m and p < k, so both indices are below m·k (asserted).
-                        unsafe { *t.get_unchecked_mut(p * m + i) = *a.get_unchecked(i * k + p) };
+        let (whole_m, whole_k) = (m / TILE * TILE, k / TILE * TILE);
+        for i0 in (0..whole_m).step_by(TILE) {
+            for p0 in (0..whole_k).step_by(TILE) {
+                // SAFETY: gemm runs here only where applies() found AVX-512F (so AVX); the tile's
+                // rows i0..i0 + 8 of `a` (each from p0, 8 long) end at (i0 + 7)·k + p0 + 8 ≤ m·k,
+                // and its columns of `t` at (p0 + 7)·m + i0 + 8 ≤ m·k.
+                unsafe {
+                    transpose8(
+                        a.as_ptr().add(i0 * k + p0),
+                        k,
+                        t.as_mut_ptr().add(p0 * m + i0),
+                        m,
+                    )
+                };
+            }
+        }
+        let edge = |t: &mut [f32], is: std::ops::Range<usize>, ps: std::ops::Range<usize>| {
+            for i in is {
+                for p in ps.clone() {
+                    t[p * m + i] = a[i * k + p];
+                }
+            }
+        };
+        edge(t, 0..whole_m, whole_k..k);
+        edge(t, whole_m..m, 0..k);
+    }
+
+    /// The 8 × 8 tile at `a` (rows `lda` apart) transposed into `t` (rows `ldt` apart).
+    #[target_feature(enable = "avx")]
+    unsafe fn transpose8(a: *const f32, lda: usize, t: *mut f32, ldt: usize) {
+        // SAFETY (all loads and stores): the caller's tile, 8 rows of 8 entries on each side.
+        let r: [__m256; 8] = std::array::from_fn(|j| unsafe { _mm256_loadu_ps(a.add(j * lda)) });
+        let (t0, t1) = (
+            _mm256_unpacklo_ps(r[0], r[1]),
+            _mm256_unpackhi_ps(r[0], r[1]),
+        );
+        let (t2, t3) = (
+            _mm256_unpacklo_ps(r[2], r[3]),
+            _mm256_unpackhi_ps(r[2], r[3]),
+        );
+        let (t4, t5) = (
+            _mm256_unpacklo_ps(r[4], r[5]),
+            _mm256_unpackhi_ps(r[4], r[5]),
+        );
+        let (t6, t7) = (
+            _mm256_unpacklo_ps(r[6], r[7]),
+            _mm256_unpackhi_ps(r[6], r[7]),
+        );
+        const LO: i32 = 0b01_00_01_00;
+        const HI: i32 = 0b11_10_11_10;
+        let u = [
+            _mm256_shuffle_ps::<LO>(t0, t2),
+            _mm256_shuffle_ps::<HI>(t0, t2),
+            _mm256_shuffle_ps::<LO>(t1, t3),
+            _mm256_shuffle_ps::<HI>(t1, t3),
+            _mm256_shuffle_ps::<LO>(t4, t6),
+            _mm256_shuffle_ps::<HI>(t4, t6),
+            _mm256_shuffle_ps::<LO>(t5, t7),
+            _mm256_shuffle_ps::<HI>(t5, t7),
+        ];
+        for j in 0..4 {
+            let low = _mm256_permute2f128_ps::<0x20>(u[j], u[j + 4]);
+            let high = _mm256_permute2f128_ps::<0x31>(u[j], u[j + 4]);
+            unsafe {
+                _mm256_storeu_ps(t.add(j * ldt), low);
+                _mm256_storeu_ps(t.add((j + 4) * ldt), high);
+            }
+        }
+    }
+
+    #[cfg(test)]
+    #[test]
+    fn the_tiled_transpose_is_the_transpose() {
+        if !std::arch::is_x86_feature_detected!("avx") {
+            eprintln!("no AVX here: the kernel (and its transpose) never runs");
+            return;
+        }
+        for m in [1, 7, 8, 9, 16, 64, 65, 256] {
+            for k in [1, 7, 8, 9, 64, 257] {
+                let a: Vec<f32> = (0..m * k).map(|x| x as f32).collect();
+                let mut t = vec![f32::NAN; m * k];
+                transpose(&a, k, m, &mut t);
+                for i in 0..m {
+                    for p in 0..k {
+                        assert_eq!(t[p * m + i], a[i * k + p], "{m}×{k} at ({i}, {p})");
                     }
                 }
             }
