@@ -1409,8 +1409,13 @@ impl EpochPlan<'_> {
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
         let obs_dim = self.layout.obs_dim;
-        let (mut policy_cache, mut value_cache) =
-            (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
+        // The KL pass over the whole batch has a cache of its own: one cache alternating
+        // between a minibatch's width and the batch's would be reallocated twice an epoch.
+        let (mut policy_cache, mut value_cache, mut kl_cache) = (
+            ForwardCache::new(obs_dim, 0),
+            ForwardCache::new(obs_dim, 0),
+            ForwardCache::new(obs_dim, 0),
+        );
         let mut stats = UpdateStats::default();
         let mut k = 0u64;
         let mut targets = self.batch.targets.clone();
@@ -1436,7 +1441,7 @@ impl EpochPlan<'_> {
             }
             stats.figures.value_loss = sums.value / sums.value_steps.max(1) as f64;
             let total = self.batch.len();
-            let log_probs = self.log_probs(policy.params, 0..total, &mut policy_cache);
+            let log_probs = self.log_probs(policy.params, 0..total, &mut kl_cache);
             let go = self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate);
             if !go {
                 break;
@@ -1514,7 +1519,8 @@ impl EpochPlan<'_> {
                 (last_loss, skipped)
             });
             let _gone = meeting.leave_on_drop(POLICY);
-            let mut cache = ForwardCache::new(obs_dim, 0);
+            let (mut cache, mut kl_cache) =
+                (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
             let mut stats = UpdateStats::default();
             let mut k = 0u64;
             let mut targets = self.batch.targets.clone();
@@ -1547,12 +1553,12 @@ impl EpochPlan<'_> {
                 }
                 let shared = Arc::new(policy.params.to_vec());
                 let _ = to_value.send(ToValue::KlPass(shared));
-                let mut log_probs = self.log_probs(policy.params, 0..split, &mut cache);
+                let mut log_probs = self.log_probs(policy.params, 0..split, &mut kl_cache);
                 match policy_inbox.recv() {
                     Ok(rest) => log_probs.extend(rest),
                     // The value thread is gone (its panic surfaces at the join): do its share.
                     Err(_) => {
-                        log_probs.extend(self.log_probs(policy.params, split..total, &mut cache))
+                        log_probs.extend(self.log_probs(policy.params, split..total, &mut kl_cache))
                     }
                 }
                 let go = self.end_epoch(e + 1, &sums, &log_probs, &mut stats, gate);

@@ -64,7 +64,8 @@ struct Own<'a> {
     m: [&'a mut [f32]; 2],
     v: [&'a mut [f32]; 2],
     reduced: [Vec<f32>; 2],
-    caches: [ForwardCache; 2],
+    /// The policy's and the value network's for the minibatches, and the KL pass's.
+    caches: [ForwardCache; 3],
 }
 
 /// A network's parameters, shared by the crew in phases its meetings keep apart: every thread
@@ -169,7 +170,7 @@ impl EpochPlan<'_> {
             m: [pm.next(), vm.next()].map(|m| m.expect("a part per member")),
             v: [pv.next(), vv.next()].map(|v| v.expect("a part per member")),
             reduced: [Vec::new(), Vec::new()],
-            caches: [(); 2].map(|_| ForwardCache::new(obs_dim, 0)),
+            caches: [(); 3].map(|_| ForwardCache::new(obs_dim, 0)),
         });
         let board = Board {
             crew: Crew::default(),
@@ -300,7 +301,7 @@ impl EpochPlan<'_> {
                 let params = unsafe { [board.params[POLICY].read(), board.params[VALUE].read()] };
                 let (layout, settings) = (&self.layout, self.settings);
                 let out = &mut *out;
-                let [policy_cache, value_cache] = &mut own.caches;
+                let [policy_cache, value_cache, _] = &mut own.caches;
                 out.grad[POLICY].resize(params[POLICY].len(), 0.0);
                 let grad = Some(&mut out.grad[POLICY][..]);
                 out.loss[POLICY] = policy_shard(
@@ -351,7 +352,7 @@ impl EpochPlan<'_> {
                 } else {
                     // SAFETY: the KL pass reads the parameters; nobody writes them now.
                     let policy = unsafe { board.params[POLICY].read() };
-                    self.log_probs(policy, cols, &mut own.caches[POLICY])
+                    self.log_probs(policy, cols, &mut own.caches[2])
                 };
                 write(&board.shares[i]).log_probs = log_probs;
             }
