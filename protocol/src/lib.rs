@@ -8,6 +8,7 @@ pub mod task_bundle;
 pub mod token;
 pub mod wire;
 
-/// Bumped on any change to a wire type or service name; processes of different versions refuse
-/// to talk.
-pub const PROTOCOL_VERSION: u32 = 7;
+/// Bumped on any change to a wire type or service name, or to the configuration's keys (the
+/// Welcome carries the run's config.toml, which a peer without a key would refuse); processes of
+/// different versions refuse to talk. 8: learner_threads.
+pub const PROTOCOL_VERSION: u32 = 8;

@@ -276,6 +276,41 @@ fn same_seed_and_actor_count_give_identical_metrics_alone_or_beside_another_run(
     assert_eq!(other.summary()["completed"], true);
 }
 
+/// The learner_threads a run's config.toml recorded.
+fn recorded_learner_threads(run: &Run) -> usize {
+    let text = std::fs::read_to_string(run.dir.join(protocol::run_dir::CONFIG)).expect("config");
+    protocol::config::PpoConfig::from_toml(&text)
+        .expect("a valid config.toml")
+        .learner_threads
+}
+
+#[test]
+fn a_data_parallel_learner_is_reproducible_and_its_thread_count_is_recorded() {
+    let _one = lock();
+    let start = |name: &str, sets: &[&str]| {
+        let run = Run::new(name);
+        let mut extra = vec!["--seed", "5"];
+        extra.extend(sets);
+        assert!(
+            run.start(2, 6 * 1024, &extra).wait_for(WATCHDOG).success(),
+            "{}",
+            run.log()
+        );
+        run
+    };
+    let three = ["--set", "learner_threads=3"];
+    let (a, b) = (start("threads-3a", &three), start("threads-3b", &three));
+    assert_eq!(timeless(&a), timeless(&b), "3 threads, twice");
+    assert_eq!(recorded_learner_threads(&a), 3);
+    // Another thread count sums the gradients in another order: other numbers.
+    let split = start("threads-2", &["--set", "learner_threads=2"]);
+    assert_ne!(timeless(&a)[1..], timeless(&split)[1..]);
+    // 0 is resolved before the learner starts: synchronous rounds get the host's cores.
+    let auto = start("threads-auto", &[]);
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    assert_eq!(recorded_learner_threads(&auto), cores);
+}
+
 #[test]
 fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_completes() {
     let _one = lock();
