@@ -178,6 +178,11 @@ fn probe(
 /// `up --serial`: the whole run in this process.
 pub fn serial(args: &UpArgs) -> Result<(), Failure> {
     let config = resolve_config(args).map_err(usage)?;
+    // As the one-actor distributed run it equals resolves it.
+    let config = PpoConfig {
+        learner_threads: learner_threads(&config, 1),
+        ..config
+    };
     crate::run::serial::check(&config).map_err(usage)?;
     // The model loads and every name resolves before the run dir is made.
     probe(&config, None, args.assets.dir.clone()).map_err(usage)?;
