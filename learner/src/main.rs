@@ -23,7 +23,9 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Time the PPO update alone on synthetic Hopper-shaped data against this machine's f32
-    /// matrix-multiply peak; the last line is JSON.
+    /// matrix-multiply peak: one thread, the policy/value split, data-parallel on 1 up to this
+    /// host's cores (at most 16), one core's minibatch step at 64/32/16/8 columns and a crew
+    /// meeting's cost; the last line is JSON.
     Bench {
         /// Repetitions of each case (the best is reported).
         #[arg(long, default_value_t = 3)]
