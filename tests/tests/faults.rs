@@ -277,9 +277,13 @@ fn a_dev_shm_too_small_for_the_run_is_refused_or_named_when_it_runs_out() {
     ));
     let status = run.start_in(&fill, 1, 4000 * 1024, &[]).wait_for(WATCHDOG);
     assert_eq!(status.code(), Some(3), "{}", run.log());
+    // Which process touches a page the fill left unbacked first is a race: the restarted actor
+    // mapping its memory, or the learner publishing weights into a slot it had not used yet
+    // (then actors restarted meanwhile find no run). Either way the stop names SIGBUS, the free
+    // space and what to do.
     let why = run.summary()["stopped"]["failed"].to_string();
     assert!(
-        why.contains("every actor was given up")
+        (why.contains("every actor was given up") || why.contains("the learner died of SIGBUS"))
             && why.contains("died of SIGBUS: out of shared memory? /dev/shm has")
             && why.contains("--shm-size"),
         "{why}"

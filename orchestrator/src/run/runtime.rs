@@ -66,6 +66,9 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     listener: Option<transport::net::Listener>,
     /// How the last actor given up ended, for the stop's reason.
     last_give_up: Option<String>,
+    /// When and how the learner's latest streak of failures began: actors restarted while it is
+    /// down find no run and fail for that, so a stop for their give-ups names it too.
+    last_learner_failure: Option<(Instant, String)>,
 }
 
 /// How the run's children start: the learner (with `--resume` to continue from the checkpoint)
@@ -140,6 +143,7 @@ impl<P: ControlServer> Runtime<P> {
             last_tick: Instant::now(),
             listener: None,
             last_give_up: None,
+            last_learner_failure: None,
         })
     }
 
@@ -399,6 +403,13 @@ impl<P: ControlServer> Runtime<P> {
             } => {
                 self.report.summary.learner_restarts += 1;
                 tracing::warn!("learner {why}; restarting from the last checkpoint");
+                // The first failure of a streak is the cause; the ones after it, restarts that
+                // found what the first left (a full /dev/shm: no node can be made).
+                let streak = matches!(&self.last_learner_failure,
+                    Some((at, _)) if at.elapsed() <= CRASH_WINDOW);
+                if !streak {
+                    self.last_learner_failure = Some((Instant::now(), why.to_string()));
+                }
                 self.ports.cleanup_dead_peers();
             }
             Event::Restarting {
@@ -465,8 +476,14 @@ impl<P: ControlServer> Runtime<P> {
             return;
         }
         if all_given_up && self.members.actor_count() == 0 {
+            let learner = match &self.last_learner_failure {
+                Some((at, why)) if at.elapsed() <= CRASH_WINDOW => {
+                    format!("; the learner failed meanwhile, first: it {why}")
+                }
+                _ => String::new(),
+            };
             self.begin_stop(StopReason::Failed(format!(
-                "every actor was given up (actors {:?}; last, {}); see {}",
+                "every actor was given up (actors {:?}; last, {}){learner}; see {}",
                 self.report.summary.actors_given_up,
                 self.last_give_up.as_deref().unwrap_or("?"),
                 self.run_dir.logs().display()
