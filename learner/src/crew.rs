@@ -123,7 +123,8 @@ impl<T> Member<'_, T> {
     }
 }
 
-fn pause(spins: &mut u32) {
+/// One turn of a wait: spin while `spins` is below [`SPINS`], then yield the core.
+pub fn pause(spins: &mut u32) {
     if *spins < SPINS {
         std::hint::spin_loop();
         *spins += 1;

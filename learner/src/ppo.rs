@@ -221,7 +221,7 @@ fn policy_loss_and_grad(
         grad.as_deref_mut(),
     );
     if let Some(grad) = grad {
-        add_entropy_bonus(layout, settings, grad);
+        add_entropy_bonus(layout, settings, grad, 0);
     }
     (
         sum / batch as f64,
@@ -230,13 +230,20 @@ fn policy_loss_and_grad(
 }
 
 /// The entropy bonus −c·Σ log_std contributes −c to each log_std's gradient (0 without
-/// learn_std), added once to the minibatch's gradient.
-fn add_entropy_bonus(layout: &PolicyLayout, settings: LossSettings, grad: &mut [f32]) {
+/// learn_std), added once to the minibatch's gradient. `grad` holds the policy's entries from
+/// `at` on (all of them from 0, or one thread's range of them).
+fn add_entropy_bonus(layout: &PolicyLayout, settings: LossSettings, grad: &mut [f32], at: usize) {
     if settings.learn_std {
         let c = settings.ent_coeff as f32;
-        grad[layout.log_std_range()]
+        let log_std = layout.log_std_range();
+        let (start, end) = (log_std.start.max(at), log_std.end.min(at + grad.len()));
+        for g in grad
             .iter_mut()
-            .for_each(|g| *g -= c);
+            .take(end.saturating_sub(at))
+            .skip(start.saturating_sub(at))
+        {
+            *g -= c;
+        }
     }
 }
 
@@ -861,10 +868,6 @@ fn joint_norm(policy: Option<f64>, value: Option<f64>) -> Option<f64> {
     Some(policy? + value?)
 }
 
-/// Waits a [`Meeting`] spins before it yields: tens of microseconds, about a minibatch's
-/// imbalance between the threads; longer would take the core from actors that share it.
-const SPINS: u32 = 2_000;
-
 /// Which side of a [`Meeting`] a thread is.
 const POLICY: usize = 0;
 const VALUE: usize = 1;
@@ -911,12 +914,7 @@ impl Meeting {
             if self.gone[other].load(Acquire) {
                 return Err(());
             }
-            if spins < SPINS {
-                std::hint::spin_loop();
-                spins += 1;
-            } else {
-                std::thread::yield_now();
-            }
+            crate::crew::pause(&mut spins);
         }
         let theirs = f64::from_bits(self.slots[other][parity].load(Acquire));
         Ok((!theirs.is_nan()).then_some(theirs))
@@ -1039,8 +1037,14 @@ fn gather_value(
     for (k, &i) in idx.iter().enumerate() {
         mb_obs.column_mut(k).copy_from(&batch.obs.column(i));
     }
+    let (returns, old_values) = value_targets(idx, targets);
+    (mb_obs, returns, old_values)
+}
+
+/// The returns and the values they were estimated with (value clipping's reference) of
+/// columns `idx`.
+fn value_targets(idx: &[usize], targets: &Targets) -> (Vec<f32>, Vec<f32>) {
     (
-        mb_obs,
         idx.iter().map(|&i| targets.returns[i]).collect(),
         idx.iter().map(|&i| targets.values[i]).collect(),
     )

@@ -20,7 +20,8 @@ use policy::mlp::ForwardCache;
 
 use super::{
     EpochGate, EpochPlan, EpochSums, Minibatch, Net, Targets, UpdateStats, ValueBatch,
-    checked_part, clip_scale, gather, policy_shard, scale_grad, value_shard,
+    add_entropy_bonus, checked_part, clip_scale, gather, policy_shard, scale_grad, value_shard,
+    value_targets,
 };
 use crate::crew::{Crew, share};
 
@@ -379,12 +380,8 @@ impl EpochPlan<'_> {
                 reduced.iter_mut().zip(part).for_each(|(a, b)| *a += b);
             }
         }
-        if net == POLICY && self.settings.learn_std {
-            let c = self.settings.ent_coeff as f32;
-            let log_std = self.layout.log_std_range();
-            for j in log_std.start.max(range.start)..log_std.end.min(range.end) {
-                reduced[j - range.start] -= c;
-            }
+        if net == POLICY {
+            add_entropy_bonus(&self.layout, self.settings, reduced, range.start);
         }
         checked_part(reduced, self.max_grad.is_some())
     }
@@ -398,8 +395,7 @@ fn gather_both(
     normalize: Option<protocol::config::AdvantageStd>,
 ) -> Minibatch {
     let mut mb = gather(idx, plan.batch, targets, normalize);
-    mb.returns = idx.iter().map(|&i| targets.returns[i]).collect();
-    mb.old_values = idx.iter().map(|&i| targets.values[i]).collect();
+    (mb.returns, mb.old_values) = value_targets(idx, targets);
     mb
 }
 
