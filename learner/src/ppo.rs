@@ -1194,14 +1194,15 @@ impl<'a> Net<'a> {
 /// The squared L2 norm of a gradient (or a part of one), summed in order (0 unless `norm`), or
 /// `None` when an entry is not finite.
 fn checked_part(grad: &[f32], norm: bool) -> Option<f64> {
-    if !grad.iter().all(|g| g.is_finite()) {
-        return None;
+    if norm {
+        // One pass: the squares of f32s summed in f64 cannot overflow, so the sum is finite
+        // exactly when every entry is (an infinity or a NaN makes it ∞ or NaN).
+        let sq: f64 = grad.iter().map(|&g| (g as f64) * (g as f64)).sum();
+        return sq.is_finite().then_some(sq);
     }
-    Some(if norm {
-        grad.iter().map(|&g| (g as f64) * (g as f64)).sum()
-    } else {
-        0.0
-    })
+    // Without short-circuiting, so the check vectorizes.
+    let finite = grad.iter().fold(true, |all, g| all & g.is_finite());
+    finite.then_some(0.0)
 }
 
 /// The factor PyTorch's clip_grad_norm_ scales a gradient of squared norm `sq_norm` by to an L2
