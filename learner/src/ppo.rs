@@ -1579,3 +1579,27 @@ impl EpochPlan<'_> {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::checked_part;
+
+    #[test]
+    fn a_gradient_is_checked_finite_with_or_without_its_norm() {
+        let g = [3.0f32, -4.0, 0.5];
+        assert_eq!(checked_part(&g, true), Some(9.0 + 16.0 + 0.25));
+        assert_eq!(checked_part(&g, false), Some(0.0));
+        // The largest f32s square and sum in f64 without overflowing: still finite.
+        let big = vec![f32::MAX; 1000];
+        let sq = checked_part(&big, true).expect("finite");
+        assert!(sq.is_finite() && sq > 1e79);
+        for bad in [f32::INFINITY, f32::NEG_INFINITY, f32::NAN] {
+            for at in 0..g.len() {
+                let mut h = g;
+                h[at] = bad;
+                assert_eq!(checked_part(&h, true), None, "{bad} at {at}, with the norm");
+                assert_eq!(checked_part(&h, false), None, "{bad} at {at}, without");
+            }
+        }
+    }
+}
