@@ -1191,18 +1191,49 @@ impl<'a> Net<'a> {
     }
 }
 
-/// The squared L2 norm of a gradient (or a part of one), summed in order (0 unless `norm`), or
+/// The squared L2 norm of a gradient (or a part of one), [`squared_norm`] (0 unless `norm`), or
 /// `None` when an entry is not finite.
 fn checked_part(grad: &[f32], norm: bool) -> Option<f64> {
     if norm {
         // One pass: the squares of f32s summed in f64 cannot overflow, so the sum is finite
         // exactly when every entry is (an infinity or a NaN makes it ∞ or NaN).
-        let sq: f64 = grad.iter().map(|&g| (g as f64) * (g as f64)).sum();
+        let sq = squared_norm(grad);
         return sq.is_finite().then_some(sq);
     }
     // Without short-circuiting, so the check vectorizes.
     let finite = grad.iter().fold(true, |all, g| all & g.is_finite());
     finite.then_some(0.0)
+}
+
+/// Lanes of [`squared_norm`]: independent f64 chains, as many as hide an addition's latency.
+const NORM_LANES: usize = 32;
+
+policy::avx512_or_baseline! {
+    /// Σ g² in f64, entry i summed into lane i mod [`NORM_LANES`], the lanes then added in
+    /// halves (lane j with lane j + half): a fixed order whatever the CPU, so the same bits, and
+    /// no chain one entry long (a single chain was latency-bound: 9% of a 2×256 update). Its last
+    /// bits differ from one chain's, but the clipping factor it gives is cast to f32, which
+    /// absorbs them (docs/PERFORMANCE.md, "The norm in lanes").
+    fn squared_norm(grad: &[f32]) -> f64 {
+        let mut lanes = [0.0f64; NORM_LANES];
+        let mut chunks = grad.chunks_exact(NORM_LANES);
+        for chunk in &mut chunks {
+            for (lane, &g) in lanes.iter_mut().zip(chunk) {
+                *lane += (g as f64) * (g as f64);
+            }
+        }
+        for (lane, &g) in lanes.iter_mut().zip(chunks.remainder()) {
+            *lane += (g as f64) * (g as f64);
+        }
+        let mut half = NORM_LANES / 2;
+        while half > 0 {
+            for j in 0..half {
+                lanes[j] += lanes[j + half];
+            }
+            half /= 2;
+        }
+        lanes[0]
+    }
 }
 
 /// The factor PyTorch's clip_grad_norm_ scales a gradient of squared norm `sq_norm` by to an L2
@@ -1582,7 +1613,23 @@ impl EpochPlan<'_> {
 
 #[cfg(test)]
 mod tests {
-    use super::checked_part;
+    use super::{checked_part, squared_norm};
+
+    #[test]
+    fn the_squared_norm_in_lanes_is_the_sum_of_squares() {
+        // Multiples of 1/8: every square and partial sum is exact in f64, in any order.
+        for n in [0, 1, 7, 31, 32, 33, 64, 1000, 70_001] {
+            let g: Vec<f32> = (0..n).map(|i| ((i % 97) as f32 - 48.0) / 8.0).collect();
+            let exact: f64 = g.iter().map(|&x| (x as f64) * (x as f64)).sum();
+            assert_eq!(squared_norm(&g), exact, "{n} entries");
+        }
+        // Any values: within f64 rounding of the sum in order.
+        let g: Vec<f32> = (0..10_000)
+            .map(|i| ((i as f32) * 0.618).sin() * 1e-3)
+            .collect();
+        let in_order: f64 = g.iter().map(|&x| (x as f64) * (x as f64)).sum();
+        assert!((squared_norm(&g) - in_order).abs() <= 1e-12 * in_order);
+    }
 
     #[test]
     fn a_gradient_is_checked_finite_with_or_without_its_norm() {
