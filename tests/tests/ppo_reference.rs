@@ -210,6 +210,8 @@ fn check(case: &Case, threads: usize) {
             1.0
         };
         let (d, at) = deviation_over(&ours, reference, floor);
+        // Printed (`cargo test -- --nocapture`) for the notes that quote it.
+        eprintln!("{name}: {what} deviates from numpy by at most {d:.2e}");
         assert!(
             d <= TOLERANCE,
             "{name}: {what}[{at}] = {} vs numpy's {} (deviation {d:.2e})",
