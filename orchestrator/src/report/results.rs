@@ -231,6 +231,14 @@ fn interval((lo, hi): (f64, f64)) -> String {
     format!("[{lo:.1}, {hi:.1}]")
 }
 
+/// `xs`'s 95% bootstrap CI of `statistic`, or "—" for a single seed (nothing to resample).
+fn ci_of(xs: &[f64], statistic: fn(&[f64]) -> f64) -> String {
+    if xs.len() < 2 {
+        return "—".to_string();
+    }
+    interval(bootstrap_ci(xs, statistic))
+}
+
 /// One row per task over its completed seeds; the others are named in the last column.
 pub fn markdown(tasks: &[String], results: &[SeedResult]) -> String {
     let mut text = String::from(
@@ -268,23 +276,24 @@ pub fn markdown(tasks: &[String], results: &[SeedResult]) -> String {
         let eval = if evals.is_empty() {
             "—".to_string()
         } else {
-            format!(
-                "{:.1} {}",
-                mean(&evals),
-                interval(bootstrap_ci(&evals, mean))
-            )
+            format!("{:.1} {}", mean(&evals), ci_of(&evals, mean))
+        };
+        // The sample std of one seed is undefined.
+        let spread = if finals.len() < 2 {
+            "—".to_string()
+        } else {
+            format!("{:.1}", std(&finals))
         };
         let _ = writeln!(
             text,
-            "| {task} | {}/{} | {:.1} ± {:.1} | {:.1} | {:.1} | {} | {} | {eval} | {:.0} | {failed} |",
+            "| {task} | {}/{} | {:.1} ± {spread} | {:.1} | {:.1} | {} | {} | {eval} | {:.0} | {failed} |",
             done.len(),
             mine.len(),
             mean(&finals),
-            std(&finals),
             median(&finals),
             iqm(&finals),
-            interval(bootstrap_ci(&finals, mean)),
-            interval(bootstrap_ci(&finals, iqm)),
+            ci_of(&finals, mean),
+            ci_of(&finals, iqm),
             mean(&walls),
         );
     }
@@ -443,6 +452,18 @@ mod tests {
             csv.contains("Hopper,4,NaN,NaN,10.0,1000,no run dir"),
             "{csv}"
         );
+    }
+
+    #[test]
+    fn one_seed_has_no_spread_and_no_interval() {
+        let results = vec![seed("Ant", 101, 312.6, "completed")];
+        let table = markdown(&["Ant".into()], &results);
+        let row = table.lines().nth(2).expect("the task's row");
+        assert!(
+            row.starts_with("| Ant | 1/1 | 312.6 ± — | 312.6 | 312.6 | — | — |"),
+            "{row}"
+        );
+        assert!(!row.contains("NaN"), "{row}");
     }
 
     #[test]
