@@ -1213,7 +1213,7 @@ policy::avx512_or_baseline! {
     /// halves (lane j with lane j + half): a fixed order whatever the CPU, so the same bits, and
     /// no chain one entry long (a single chain was latency-bound: 9% of a 2×256 update). Its last
     /// bits differ from one chain's, but the clipping factor it gives is cast to f32, which
-    /// absorbs them (docs/PERFORMANCE.md, "The norm in lanes").
+    /// all but always absorbs them (docs/PERFORMANCE.md, "The norm in lanes").
     fn squared_norm(grad: &[f32]) -> f64 {
         let mut lanes = [0.0f64; NORM_LANES];
         let mut chunks = grad.chunks_exact(NORM_LANES);
