@@ -236,13 +236,10 @@ fn add_entropy_bonus(layout: &PolicyLayout, settings: LossSettings, grad: &mut [
     if settings.learn_std {
         let c = settings.ent_coeff as f32;
         let log_std = layout.log_std_range();
+        // The log_stds within grad's range of the policy's entries, at..at + grad.len().
         let (start, end) = (log_std.start.max(at), log_std.end.min(at + grad.len()));
-        for g in grad
-            .iter_mut()
-            .take(end.saturating_sub(at))
-            .skip(start.saturating_sub(at))
-        {
-            *g -= c;
+        if start < end {
+            grad[start - at..end - at].iter_mut().for_each(|g| *g -= c);
         }
     }
 }

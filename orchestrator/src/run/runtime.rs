@@ -395,6 +395,15 @@ impl<P: ControlServer> Runtime<P> {
         }
     }
 
+    /// How the learner's current streak of failures began: its first failure within the last
+    /// [`CRASH_WINDOW`], if any.
+    fn learner_streak_began(&self) -> Option<&str> {
+        match &self.last_learner_failure {
+            Some((at, why)) if at.elapsed() <= CRASH_WINDOW => Some(why),
+            _ => None,
+        }
+    }
+
     fn on_child_event(&mut self, event: Event<Seat>) {
         match event {
             Event::Restarting {
@@ -405,9 +414,7 @@ impl<P: ControlServer> Runtime<P> {
                 tracing::warn!("learner {why}; restarting from the last checkpoint");
                 // The first failure of a streak is the cause; the ones after it, restarts that
                 // found what the first left (a full /dev/shm: no node can be made).
-                let streak = matches!(&self.last_learner_failure,
-                    Some((at, _)) if at.elapsed() <= CRASH_WINDOW);
-                if !streak {
+                if self.learner_streak_began().is_none() {
                     self.last_learner_failure = Some((Instant::now(), why.to_string()));
                 }
                 self.ports.cleanup_dead_peers();
@@ -476,11 +483,9 @@ impl<P: ControlServer> Runtime<P> {
             return;
         }
         if all_given_up && self.members.actor_count() == 0 {
-            let learner = match &self.last_learner_failure {
-                Some((at, why)) if at.elapsed() <= CRASH_WINDOW => {
-                    format!("; the learner failed meanwhile, first: it {why}")
-                }
-                _ => String::new(),
+            let learner = match self.learner_streak_began() {
+                Some(why) => format!("; the learner failed meanwhile, first: it {why}"),
+                None => String::new(),
             };
             self.begin_stop(StopReason::Failed(format!(
                 "every actor was given up (actors {:?}; last, {}){learner}; see {}",
