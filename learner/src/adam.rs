@@ -65,8 +65,8 @@ pub fn step_slices(
     update(constants, params, grad, m, v);
 }
 
-policy::avx512_or_baseline! {
-    /// The element-wise step, 16 lanes wide on AVX-512 (the same bits).
+policy::simd_or_baseline! {
+    /// The element-wise step, as wide as the CPU allows (the same bits: [`policy::simd`]).
     fn update(constants: [f32; 5], params: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) {
         let [b1, b2, step, bias2_sqrt, eps] = constants;
         // Zipped, not indexed: no bounds checks, so the loop vectorizes (the same IEEE operations).

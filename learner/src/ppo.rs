@@ -1205,7 +1205,7 @@ fn checked_part(grad: &[f32], norm: bool) -> Option<f64> {
 /// Lanes of [`squared_norm`]: independent f64 chains, as many as hide an addition's latency.
 const NORM_LANES: usize = 32;
 
-policy::avx512_or_baseline! {
+policy::simd_or_baseline! {
     /// Σ g² in f64, entry i summed into lane i mod [`NORM_LANES`], the lanes then added in
     /// halves (lane j with lane j + half): a fixed order whatever the CPU, so the same bits, and
     /// no chain one entry long (a single chain was latency-bound: 9% of a 2×256 update). Its last

@@ -2,9 +2,9 @@
 //! multiplied by matrixmultiply's sgemm, the kernel nalgebra itself uses for f32, called directly
 //! so that transposed operands are just strides (nalgebra's small-matrix fallback mis-handles
 //! strided views). The networks' products are small (a layer's weights times a minibatch), where
-//! sgemm spends much of its time packing both operands into a fresh buffer: on AVX-512 they go
-//! to [`small`], a kernel that reads the weights in place and sums every entry in sgemm's own
-//! order, so both give the same bits.
+//! sgemm spends much of its time packing both operands into a fresh buffer: on AVX-512 or AVX2
+//! with FMA they go to [`small`], a kernel that reads the weights in place and sums every entry
+//! in sgemm's own order, so both give the same bits.
 
 /// An operand: a column-major `rows × cols` matrix in `data`, used as is or transposed.
 #[derive(Debug, Clone, Copy)]
@@ -69,8 +69,8 @@ pub fn gemm(alpha: f32, a: Operand<'_>, b: Operand<'_>, beta: f32, c: &mut [f32]
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if small::applies(alpha, a, beta) {
-        small::gemm(a, b, beta, c);
+    if let Some(kernel) = small::kernel(alpha, a, beta) {
+        small::gemm(kernel, a, b, beta, c);
         return;
     }
     packed(alpha, a, b, beta, c, (m, k, n));
@@ -113,13 +113,14 @@ pub fn gemm_flops(m: usize, n: usize, k: usize) -> f64 {
     2.0 * m as f64 * n as f64 * k as f64
 }
 
-/// `c = a · b + beta · c` for the networks' products on AVX-512: 64 rows × 4 columns of `c` at a
-/// time in registers, the weights' columns read where they are (a transposed `a` is copied
-/// transposed first, once per product), `b`'s entries broadcast through its strides; nothing is
-/// packed. Every entry is summed as matrixmultiply's AVX-512 kernel sums it: fused multiply-adds
+/// `c = a · b + beta · c` for the networks' products on AVX-512 or AVX2 with FMA: a tile of `c`
+/// at a time in registers (64 rows × 4 columns in 16 AVX-512 registers, 16 rows × 6 columns in 12
+/// AVX2 ones, which have 16 in all), the weights' columns read where they are (a transposed `a` is copied transposed
+/// first, once per product), `b`'s entries broadcast through its strides; nothing is packed.
+/// Every entry is summed as matrixmultiply's kernels for these CPUs sum it: fused multiply-adds
 /// over k in order from zero, in runs of its KC = 256, each run added to `c` (`beta · c` for the
 /// first), so the two agree to the bit (tests below) and a column's value never depends on the
-/// columns beside it.
+/// columns beside it, nor on the CPU.
 #[cfg(target_arch = "x86_64")]
 mod small {
     use std::arch::x86_64::*;
@@ -127,17 +128,41 @@ mod small {
 
     use super::Operand;
 
-    /// matrixmultiply's KC for f32 (archparam_defaults::S_KC).
+    /// matrixmultiply's KC for f32 (archparam_defaults::S_KC), the same for all its x86 kernels.
     const KC: usize = 256;
     /// Largest `a` (m·k entries) taken here: 256 KB, within the L2 cache, transposed or not (a
     /// transposed one is copied in 8 × 8 AVX tiles, cheaper than sgemm packing it; measured).
     const MAX_A: usize = 256 * 256;
 
-    pub fn applies(alpha: f32, a: Operand<'_>, beta: f32) -> bool {
-        alpha == 1.0
-            && (beta == 0.0 || beta == 1.0)
-            && a.rows * a.cols <= MAX_A
-            && std::arch::is_x86_feature_detected!("avx512f")
+    /// Which copy of the kernel this CPU runs (matrixmultiply picks its kernel the same way).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Kernel {
+        Avx512,
+        Avx2Fma,
+    }
+
+    impl Kernel {
+        /// The widest kernel this CPU has, if any.
+        pub fn detect() -> Option<Kernel> {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                Some(Kernel::Avx512)
+            } else if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                Some(Kernel::Avx2Fma)
+            } else {
+                None
+            }
+        }
+    }
+
+    /// The kernel for this product, where one applies.
+    pub fn kernel(alpha: f32, a: Operand<'_>, beta: f32) -> Option<Kernel> {
+        if alpha == 1.0 && (beta == 0.0 || beta == 1.0) && a.rows * a.cols <= MAX_A {
+            Kernel::detect()
+        } else {
+            None
+        }
     }
 
     thread_local! {
@@ -145,26 +170,31 @@ mod small {
         static TRANSPOSED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     }
 
-    /// `gemm` for what [`applies`]; shapes checked by the caller.
-    pub fn gemm(a: Operand<'_>, b: Operand<'_>, beta: f32, c: &mut [f32]) {
+    /// `gemm` for what [`kernel`] found; shapes checked by the caller.
+    pub fn gemm(kernel: Kernel, a: Operand<'_>, b: Operand<'_>, beta: f32, c: &mut [f32]) {
         let (m, k) = a.shape();
         let n = b.shape().1;
         let (rsb, csb) = b.strides();
         let run = |a: &[f32], c: &mut [f32]| {
-            // SAFETY: applies() checked AVX-512F; `a` holds m × k column-major, `b` reaches
-            // (k − 1)·rsb + (n − 1)·csb < its length (the caller's asserts), `c` holds m × n.
+            let args = Product {
+                m,
+                k,
+                n,
+                a: a.as_ptr(),
+                b: b.data.as_ptr(),
+                rsb,
+                csb,
+                beta,
+                c: c.as_mut_ptr(),
+            };
+            // SAFETY: `kernel` was detected on this CPU; `a` holds m × k column-major, `b`
+            // reaches (k − 1)·rsb + (n − 1)·csb < its length (the caller's asserts), `c` holds
+            // m × n.
             unsafe {
-                product(
-                    m,
-                    k,
-                    n,
-                    a.as_ptr(),
-                    b.data.as_ptr(),
-                    rsb,
-                    csb,
-                    beta,
-                    c.as_mut_ptr(),
-                )
+                match kernel {
+                    Kernel::Avx512 => args.avx512(),
+                    Kernel::Avx2Fma => args.avx2_fma(),
+                }
             }
         };
         if !a.transpose || k == 0 {
@@ -187,8 +217,8 @@ mod small {
         let (whole_m, whole_k) = (m / TILE * TILE, k / TILE * TILE);
         for i0 in (0..whole_m).step_by(TILE) {
             for p0 in (0..whole_k).step_by(TILE) {
-                // SAFETY: gemm runs here only where applies() found AVX-512F (so AVX); the tile's
-                // rows i0..i0 + 8 of `a` (each from p0, 8 long) end at (i0 + 7)·k + p0 + 8 ≤ m·k,
+                // SAFETY: gemm runs here only where kernel() found AVX-512F or AVX2 (so AVX); the
+                // tile's rows i0..i0 + 8 of `a` (each from p0, 8 long) end at (i0 + 7)·k + p0 + 8 ≤ m·k,
                 // and its columns of `t` at (p0 + 7)·m + i0 + 8 ≤ m·k.
                 unsafe {
                     transpose8(
@@ -275,10 +305,127 @@ mod small {
         }
     }
 
-    /// Rows in blocks of 64 (four registers, the last masked), columns in fours.
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn product(
+    /// One register's operations, masked to its first `lanes` entries where a block's rows end.
+    /// The methods are only called from functions compiled for the instruction set, into which
+    /// they inline.
+    trait Lanes {
+        const LANES: usize;
+        /// Registers of rows in a block.
+        const BLOCK_REGS: usize;
+        type V: Copy;
+        type Mask: Copy;
+        unsafe fn mask(lanes: usize) -> Self::Mask;
+        unsafe fn zero() -> Self::V;
+        unsafe fn splat(x: f32) -> Self::V;
+        unsafe fn load(p: *const f32, mask: Self::Mask) -> Self::V;
+        unsafe fn store(p: *mut f32, mask: Self::Mask, v: Self::V);
+        unsafe fn load_all(p: *const f32) -> Self::V;
+        unsafe fn store_all(p: *mut f32, v: Self::V);
+        /// a · b + c, rounded once.
+        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+    }
+
+    struct Avx512;
+
+    impl Lanes for Avx512 {
+        const LANES: usize = 16;
+        const BLOCK_REGS: usize = 4;
+        type V = __m512;
+        type Mask = u16;
+        #[inline(always)]
+        unsafe fn mask(lanes: usize) -> u16 {
+            ((1u32 << lanes) - 1) as u16
+        }
+        #[inline(always)]
+        unsafe fn zero() -> __m512 {
+            unsafe { _mm512_setzero_ps() }
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m512 {
+            unsafe { _mm512_set1_ps(x) }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32, mask: u16) -> __m512 {
+            unsafe { _mm512_maskz_loadu_ps(mask, p) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, mask: u16, v: __m512) {
+            unsafe { _mm512_mask_storeu_ps(p, mask, v) }
+        }
+        #[inline(always)]
+        unsafe fn load_all(p: *const f32) -> __m512 {
+            unsafe { _mm512_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store_all(p: *mut f32, v: __m512) {
+            unsafe { _mm512_storeu_ps(p, v) }
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            unsafe { _mm512_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m512, b: __m512) -> __m512 {
+            unsafe { _mm512_add_ps(a, b) }
+        }
+    }
+
+    struct Avx2Fma;
+
+    impl Lanes for Avx2Fma {
+        const LANES: usize = 8;
+        // 16 registers: 2 × 6 accumulators, 2 columns of `a`, a broadcast and a mask (3 × 4
+        // spilled one and measured slower than sgemm).
+        const BLOCK_REGS: usize = 2;
+        type V = __m256;
+        type Mask = __m256i;
+        #[inline(always)]
+        unsafe fn mask(lanes: usize) -> __m256i {
+            // Lane i is on (all ones) where i < lanes.
+            unsafe {
+                _mm256_cmpgt_epi32(
+                    _mm256_set1_epi32(lanes as i32),
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                )
+            }
+        }
+        #[inline(always)]
+        unsafe fn zero() -> __m256 {
+            unsafe { _mm256_setzero_ps() }
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m256 {
+            unsafe { _mm256_set1_ps(x) }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32, mask: __m256i) -> __m256 {
+            unsafe { _mm256_maskload_ps(p, mask) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, mask: __m256i, v: __m256) {
+            unsafe { _mm256_maskstore_ps(p, mask, v) }
+        }
+        #[inline(always)]
+        unsafe fn load_all(p: *const f32) -> __m256 {
+            unsafe { _mm256_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store_all(p: *mut f32, v: __m256) {
+            unsafe { _mm256_storeu_ps(p, v) }
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            unsafe { _mm256_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m256, b: __m256) -> __m256 {
+            unsafe { _mm256_add_ps(a, b) }
+        }
+    }
+
+    /// One product's operands: `a` m × k column-major, `b` through its strides, `c` m × n.
+    struct Product {
         m: usize,
         k: usize,
         n: usize,
@@ -288,32 +435,55 @@ mod small {
         csb: isize,
         beta: f32,
         c: *mut f32,
-    ) {
-        let mut i = 0;
-        while i < m {
-            let rows = (m - i).min(64);
-            let (a, c) = unsafe { (a.add(i), c.add(i)) };
-            let block = Block {
-                rows,
-                ld: m,
-                k,
-                rsb,
-                csb,
-                beta,
-            };
-            unsafe {
-                match rows.div_ceil(16) {
-                    1 => block.columns::<1>(n, a, b, c),
-                    2 => block.columns::<2>(n, a, b, c),
-                    3 => block.columns::<3>(n, a, b, c),
-                    _ => block.columns::<4>(n, a, b, c),
+    }
+
+    impl Product {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn avx512(&self) {
+            unsafe { self.run::<Avx512, 4>() }
+        }
+
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2_fma(&self) {
+            unsafe { self.run::<Avx2Fma, 6>() }
+        }
+
+        /// Rows in blocks of `BLOCK_REGS` registers (the last masked), columns in `NC`s, then
+        /// fours, then ones.
+        #[inline(always)]
+        unsafe fn run<S: Lanes, const NC: usize>(&self) {
+            let mut i = 0;
+            while i < self.m {
+                let rows = (self.m - i).min(S::BLOCK_REGS * S::LANES);
+                let (a, c) = unsafe { (self.a.add(i), self.c.add(i)) };
+                let block = Block {
+                    rows,
+                    ld: self.m,
+                    k: self.k,
+                    rsb: self.rsb,
+                    csb: self.csb,
+                    beta: self.beta,
+                };
+                let (n, b) = (self.n, self.b);
+                // Masks only where the block's last register is partial (AVX2's take registers).
+                unsafe {
+                    match (rows.div_ceil(S::LANES), rows % S::LANES != 0) {
+                        (1, false) => block.columns::<S, 1, NC, false>(n, a, b, c),
+                        (1, true) => block.columns::<S, 1, NC, true>(n, a, b, c),
+                        (2, false) => block.columns::<S, 2, NC, false>(n, a, b, c),
+                        (2, true) => block.columns::<S, 2, NC, true>(n, a, b, c),
+                        (3, false) => block.columns::<S, 3, NC, false>(n, a, b, c),
+                        (3, true) => block.columns::<S, 3, NC, true>(n, a, b, c),
+                        (_, false) => block.columns::<S, 4, NC, false>(n, a, b, c),
+                        (_, true) => block.columns::<S, 4, NC, true>(n, a, b, c),
+                    }
                 }
+                i += rows;
             }
-            i += rows;
         }
     }
 
-    /// One block of up to 64 rows of `c`; `ld`: the column stride of both `a` and `c` (m).
+    /// One block of rows of `c`; `ld`: the column stride of both `a` and `c` (m).
     #[derive(Clone, Copy)]
     struct Block {
         rows: usize,
@@ -325,8 +495,8 @@ mod small {
     }
 
     impl Block {
-        #[target_feature(enable = "avx512f")]
-        unsafe fn columns<const NR: usize>(
+        #[inline(always)]
+        unsafe fn columns<S: Lanes, const NR: usize, const NC: usize, const MASKED: bool>(
             self,
             n: usize,
             a: *const f32,
@@ -335,67 +505,85 @@ mod small {
         ) {
             let mut j = 0;
             unsafe {
+                while j + NC <= n {
+                    let (b, c) = (b.offset(j as isize * self.csb), c.add(j * self.ld));
+                    self.tile::<S, NR, NC, MASKED>(a, b, c);
+                    j += NC;
+                }
                 while j + 4 <= n {
-                    self.tile::<NR, 4>(a, b.offset(j as isize * self.csb), c.add(j * self.ld));
+                    let (b, c) = (b.offset(j as isize * self.csb), c.add(j * self.ld));
+                    self.tile::<S, NR, 4, MASKED>(a, b, c);
                     j += 4;
                 }
                 while j < n {
-                    self.tile::<NR, 1>(a, b.offset(j as isize * self.csb), c.add(j * self.ld));
+                    let (b, c) = (b.offset(j as isize * self.csb), c.add(j * self.ld));
+                    self.tile::<S, NR, 1, MASKED>(a, b, c);
                     j += 1;
                 }
             }
         }
 
         /// `NR` registers of rows × `NC` columns: each run of KC products summed from zero
-        /// with fused multiply-adds, then added to `c` (the first run to `beta · c`).
-        #[target_feature(enable = "avx512f")]
-        unsafe fn tile<const NR: usize, const NC: usize>(
+        /// with fused multiply-adds, then added to `c` (the first run to `beta · c`). With
+        /// `MASKED`, the last register holds only the block's remaining rows.
+        #[inline(always)]
+        unsafe fn tile<S: Lanes, const NR: usize, const NC: usize, const MASKED: bool>(
             self,
             a: *const f32,
             b: *const f32,
             c: *mut f32,
         ) {
-            let mut masks = [u16::MAX; NR];
-            let tail = self.rows - 16 * (NR - 1);
-            if tail < 16 {
-                masks[NR - 1] = ((1u32 << tail) - 1) as u16;
-            }
-            let c_at = |col: usize, r: usize| unsafe { c.add(col * self.ld + 16 * r) };
+            let lanes = S::LANES;
+            let mask = unsafe { S::mask(self.rows - lanes * (NR - 1)) };
+            // `r` is a constant once the loops over registers unroll.
+            let load = |p: *const f32, r: usize| unsafe {
+                if MASKED && r + 1 == NR {
+                    S::load(p, mask)
+                } else {
+                    S::load_all(p)
+                }
+            };
+            let store = |p: *mut f32, r: usize, v: S::V| unsafe {
+                if MASKED && r + 1 == NR {
+                    S::store(p, mask, v)
+                } else {
+                    S::store_all(p, v)
+                }
+            };
+            let c_at = |col: usize, r: usize| unsafe { c.add(col * self.ld + lanes * r) };
             if self.k == 0 && self.beta == 0.0 {
                 for col in 0..NC {
-                    for (r, &mask) in masks.iter().enumerate() {
-                        unsafe { _mm512_mask_storeu_ps(c_at(col, r), mask, _mm512_setzero_ps()) };
+                    for r in 0..NR {
+                        store(c_at(col, r), r, unsafe { S::zero() });
                     }
                 }
             }
             let mut start = 0;
             while start < self.k {
                 let end = (start + KC).min(self.k);
-                let mut acc = [[_mm512_setzero_ps(); NR]; NC];
+                let mut acc = [[unsafe { S::zero() }; NR]; NC];
                 for p in start..end {
-                    let mut column = [_mm512_setzero_ps(); NR];
-                    for (r, (v, &mask)) in column.iter_mut().zip(&masks).enumerate() {
-                        *v = unsafe { _mm512_maskz_loadu_ps(mask, a.add(p * self.ld + 16 * r)) };
-                    }
+                    let column: [S::V; NR] =
+                        std::array::from_fn(|r| load(unsafe { a.add(p * self.ld + lanes * r) }, r));
                     for (col, acc) in acc.iter_mut().enumerate() {
                         let x =
                             unsafe { *b.offset(p as isize * self.rsb + col as isize * self.csb) };
-                        let x = _mm512_set1_ps(x);
+                        let x = unsafe { S::splat(x) };
                         for (acc, &v) in acc.iter_mut().zip(&column) {
-                            *acc = _mm512_fmadd_ps(v, x, *acc);
+                            *acc = unsafe { S::fmadd(v, x, *acc) };
                         }
                     }
                 }
+                // A sum from +0 is never −0, so storing it is what sgemm's `α·ab + 0` stores.
                 let keep = start > 0 || self.beta != 0.0;
                 for (col, acc) in acc.iter().enumerate() {
-                    for (r, (&sum, &mask)) in acc.iter().zip(&masks).enumerate() {
+                    for (r, &sum) in acc.iter().enumerate() {
                         let out = if keep {
-                            let old = unsafe { _mm512_maskz_loadu_ps(mask, c_at(col, r)) };
-                            _mm512_add_ps(sum, old)
+                            unsafe { S::add(sum, load(c_at(col, r), r)) }
                         } else {
                             sum
                         };
-                        unsafe { _mm512_mask_storeu_ps(c_at(col, r), mask, out) };
+                        store(c_at(col, r), r, out);
                     }
                 }
                 start = end;
@@ -404,16 +592,40 @@ mod small {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use rand::{RngExt, SeedableRng};
     use rand_pcg::Pcg64;
 
-    use super::{Operand, gemm, packed};
+    use super::{Operand, packed};
 
-    /// The networks' kernel gives matrixmultiply's bits, whatever the shape, transposes and β.
+    /// Every kernel this CPU can run (AVX-512 CPUs have AVX2 and FMA too), each compared with
+    /// matrixmultiply, whose own kernel for the CPU sums in the same order.
+    fn kernels() -> Vec<super::small::Kernel> {
+        use super::small::Kernel;
+        let mut kernels = Vec::new();
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            kernels.push(Kernel::Avx512);
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            kernels.push(Kernel::Avx2Fma);
+        }
+        assert_eq!(
+            kernels.first().copied(),
+            Kernel::detect(),
+            "the widest is the one used"
+        );
+        if kernels.is_empty() {
+            eprintln!("neither AVX-512 nor AVX2 with FMA here: gemm is sgemm alone");
+        }
+        kernels
+    }
+
+    /// The networks' kernels give matrixmultiply's bits, whatever the shape, transposes and β.
     #[test]
     fn every_product_is_sgemm_to_the_bit() {
+        let kernels = kernels();
         let mut rng = Pcg64::seed_from_u64(5);
         let mut draw =
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-2.0..2.0)).collect() };
@@ -439,15 +651,18 @@ mod tests {
                         } else {
                             Operand::new(&b, k, n)
                         };
-                        let (mut ours, mut theirs) = (c0.clone(), c0.clone());
-                        gemm(1.0, a, b, beta, &mut ours);
+                        let mut theirs = c0.clone();
                         packed(1.0, a, b, beta, &mut theirs, (m, k, n));
                         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                        assert_eq!(
-                            bits(&ours),
-                            bits(&theirs),
-                            "{m}×{k}×{n}, transposed {ta} {tb}, β {beta}"
-                        );
+                        for &kernel in &kernels {
+                            let mut ours = c0.clone();
+                            super::small::gemm(kernel, a, b, beta, &mut ours);
+                            assert_eq!(
+                                bits(&ours),
+                                bits(&theirs),
+                                "{kernel:?}: {m}×{k}×{n}, transposed {ta} {tb}, β {beta}"
+                            );
+                        }
                         cases += 1;
                     }
                 }

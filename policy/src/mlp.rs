@@ -29,13 +29,13 @@ impl Activation {
     }
 
     /// [`Activation::apply`] to every element, in a loop per activation (the match resolved
-    /// outside it) so that it vectorizes, 16 lanes wide on AVX-512 ([`crate::simd`]).
+    /// outside it) so that it vectorizes, as wide as the CPU allows ([`crate::simd`]).
     pub fn apply_all(self, xs: &mut [f32]) {
         apply_all(self, xs)
     }
 
     /// Multiplies each `d` by [`Activation::derivative_from_output`] at the matching output `y`,
-    /// in a loop per activation so that it vectorizes (16 lanes on AVX-512).
+    /// in a loop per activation so that it vectorizes ([`crate::simd`]).
     pub fn scale_by_derivative(self, d: &mut [f32], y: &[f32]) {
         assert_eq!(d.len(), y.len(), "one output per gradient");
         scale_by_derivative(self, d, y)
@@ -57,7 +57,7 @@ impl Activation {
     }
 }
 
-crate::avx512_or_baseline! {
+crate::simd_or_baseline! {
     fn apply_all(act: Activation, xs: &mut [f32]) {
         #[inline(always)]
         fn each(act: Activation, xs: &mut [f32]) {
@@ -70,7 +70,7 @@ crate::avx512_or_baseline! {
     }
 }
 
-crate::avx512_or_baseline! {
+crate::simd_or_baseline! {
     fn scale_by_derivative(act: Activation, d: &mut [f32], y: &[f32]) {
         #[inline(always)]
         fn each(act: Activation, d: &mut [f32], y: &[f32]) {

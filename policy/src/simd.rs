@@ -1,12 +1,12 @@
-//! Hot element-wise loops compiled twice: for the baseline x86-64 the binaries are built for (SSE2,
-//! 4 lanes), and for AVX-512F (16 lanes), chosen when the CPU has it. The loops are the same IEEE
-//! operations either way (Rust never fuses a multiply and an add, nor reorders a sum), so both
-//! copies give the same bits; only the width differs.
+//! Hot element-wise loops compiled three times: for the baseline x86-64 the binaries are built
+//! for (SSE2, 4 lanes), for AVX2 (8 lanes) and for AVX-512F (16 lanes), the widest this CPU has
+//! chosen at run time. The loops are the same IEEE operations in every copy (Rust never fuses a
+//! multiply and an add, nor reorders a sum), so all give the same bits; only the width differs.
 
-/// Defines `fn $name(args) -> R` whose body runs as an AVX-512F copy when this CPU has it, else
-/// as built. The body is inlined into both copies.
+/// Defines `fn $name(args) -> R` whose body runs as the AVX-512F copy when this CPU has it, else
+/// as the AVX2 copy when it has that, else as built. The body is inlined into every copy.
 #[macro_export]
-macro_rules! avx512_or_baseline {
+macro_rules! simd_or_baseline {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
         $vis fn $name($($arg: $ty),*) $(-> $ret)? {
@@ -17,12 +17,21 @@ macro_rules! avx512_or_baseline {
             {
                 #[target_feature(enable = "avx512f")]
                 #[allow(clippy::too_many_arguments)]
-                fn wide($($arg: $ty),*) $(-> $ret)? {
+                fn avx512($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                #[allow(clippy::too_many_arguments)]
+                fn avx2($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F, all `wide` was compiled to need.
-                    return unsafe { wide($($arg),*) };
+                    // SAFETY: the CPU has AVX-512F, all `avx512` was compiled to need.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2, all `avx2` was compiled to need.
+                    return unsafe { avx2($($arg),*) };
                 }
             }
             body($($arg),*)
@@ -32,7 +41,7 @@ macro_rules! avx512_or_baseline {
 
 #[cfg(test)]
 mod tests {
-    crate::avx512_or_baseline! {
+    crate::simd_or_baseline! {
         fn sum_of_squares(xs: &[f32]) -> f32 {
             xs.iter().map(|x| x * x).sum()
         }
