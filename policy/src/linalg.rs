@@ -115,8 +115,9 @@ pub fn gemm_flops(m: usize, n: usize, k: usize) -> f64 {
 
 /// `c = a · b + beta · c` for the networks' products on AVX-512 or AVX2 with FMA: a tile of `c`
 /// at a time in registers (64 rows × 4 columns in 16 AVX-512 registers, 16 rows × 6 columns in 12
-/// AVX2 ones, which have 16 in all), the weights' columns read where they are (a transposed `a` is copied transposed
-/// first, once per product), `b`'s entries broadcast through its strides; nothing is packed.
+/// AVX2 ones, which have 16 in all), the weights' columns read where they are (a transposed `a`
+/// is copied transposed first, once per product), `b`'s entries broadcast through its strides;
+/// nothing is packed.
 /// Every entry is summed as matrixmultiply's kernels for these CPUs sum it: fused multiply-adds
 /// over k in order from zero, in runs of its KC = 256, each run added to `c` (`beta · c` for the
 /// first), so the two agree to the bit (tests below) and a column's value never depends on the
@@ -218,8 +219,8 @@ mod small {
         for i0 in (0..whole_m).step_by(TILE) {
             for p0 in (0..whole_k).step_by(TILE) {
                 // SAFETY: gemm runs here only where kernel() found AVX-512F or AVX2 (so AVX); the
-                // tile's rows i0..i0 + 8 of `a` (each from p0, 8 long) end at (i0 + 7)·k + p0 + 8 ≤ m·k,
-                // and its columns of `t` at (p0 + 7)·m + i0 + 8 ≤ m·k.
+                // tile's rows i0..i0 + 8 of `a` (each from p0, 8 long) end at
+                // (i0 + 7)·k + p0 + 8 ≤ m·k, and its columns of `t` at (p0 + 7)·m + i0 + 8 ≤ m·k.
                 unsafe {
                     transpose8(
                         a.as_ptr().add(i0 * k + p0),
