@@ -143,17 +143,23 @@ mod small {
     }
 
     impl Kernel {
+        /// Every kernel, widest first.
+        pub const ALL: [Kernel; 2] = [Kernel::Avx512, Kernel::Avx2Fma];
+
+        /// Whether this CPU has what the kernel was compiled for.
+        pub fn runs_here(self) -> bool {
+            match self {
+                Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Kernel::Avx2Fma => {
+                    std::arch::is_x86_feature_detected!("avx2")
+                        && std::arch::is_x86_feature_detected!("fma")
+                }
+            }
+        }
+
         /// The widest kernel this CPU has, if any.
         pub fn detect() -> Option<Kernel> {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                Some(Kernel::Avx512)
-            } else if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                Some(Kernel::Avx2Fma)
-            } else {
-                None
-            }
+            Kernel::ALL.into_iter().find(|k| k.runs_here())
         }
     }
 
@@ -603,20 +609,9 @@ mod tests {
     /// Every kernel this CPU can run (AVX-512 CPUs have AVX2 and FMA too), each compared with
     /// matrixmultiply, whose own kernel for the CPU sums in the same order.
     fn kernels() -> Vec<super::small::Kernel> {
-        use super::small::Kernel;
-        let mut kernels = Vec::new();
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            kernels.push(Kernel::Avx512);
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            kernels.push(Kernel::Avx2Fma);
-        }
-        assert_eq!(
-            kernels.first().copied(),
-            Kernel::detect(),
-            "the widest is the one used"
-        );
+        let kernels: Vec<_> = (super::small::Kernel::ALL.into_iter())
+            .filter(|k| k.runs_here())
+            .collect();
         if kernels.is_empty() {
             eprintln!("neither AVX-512 nor AVX2 with FMA here: gemm is sgemm alone");
         }
