@@ -2,20 +2,36 @@
 CARGO ?= cargo
 TASK ?= Hopper
 
-.PHONY: up test setup build lint bench fixtures clean
+.PHONY: up test setup test-setup build dist install image lint bench fixtures clean
 
 setup:
 	scripts/setup.sh
 
+test-setup:
+	scripts/setup.sh --test
+
 build: setup
 	$(CARGO) build --release --workspace --bins
+
+# A release that runs on any Linux x86-64 (glibc 2.28+) from any path: bin/, lib/, share/ppo-iox/
+# (docs/DEPLOY.md). `make install PREFIX=/opt/ppo-iox` lays out the same tree there.
+PREFIX ?= /opt/ppo-iox
+dist: build
+	scripts/dist.sh
+
+install: build
+	scripts/dist.sh --prefix $(PREFIX)
+
+# An OCI image of the release, from scratch (no base image to pull), entrypoint orchestrator.
+image: dist
+	scripts/image.sh
 
 # The main job: PPO with a learner and two actor processes; writes runs/<task>-s<seed>-<time>/.
 up: build
 	target/release/orchestrator up --actors 2 --task $(TASK)
 
 # Integration tests spawn the real binaries, so build them first.
-test: setup
+test: test-setup
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace
 

@@ -13,14 +13,19 @@ die() { echo "setup: $*" >&2; exit 1; }
 
 verified() { (cd "$tp" && sha256sum --check --quiet --status "$sums") 2>/dev/null && [ -L "$tp/mujoco/lib/libmujoco.so" ]; }
 
-# System packages for `orchestrator render` and `up --video-every` only: EGL on Mesa's software
-# rasterizer (no display, no GPU) and ffmpeg for MP4, listed in render-packages.txt (which the
-# orchestrator's error messages quote too); and those the tests drive (test-packages.txt: `ip`
-# for the two-host networks, `unshare`, `pgrep`). Installed with apt-get as root; without root,
-# set-up warns and goes on, since training works without them.
+# System packages, installed with apt-get as root (without root, set-up warns and goes on, since
+# training works without them): for `orchestrator render` and `up --video-every`, EGL on Mesa's
+# software rasterizer (no display, no GPU) and ffmpeg for MP4 (render-packages.txt, which the
+# orchestrator's error messages quote too); for `make dist`, patchelf (dist-packages.txt); with
+# --test, those the tests drive (test-packages.txt: `ip` for the two-host networks, `unshare`,
+# `pgrep`, a one-node Slurm cluster, buildah for the image).
 read -r -a system_packages <"$root/scripts/render-packages.txt"
-read -r -a test_packages <"$root/scripts/test-packages.txt"
-system_packages+=("${test_packages[@]}")
+read -r -a dist_packages <"$root/scripts/dist-packages.txt"
+system_packages+=("${dist_packages[@]}")
+if [ "${1:-}" = "--test" ]; then
+  read -r -a test_packages <"$root/scripts/test-packages.txt"
+  system_packages+=("${test_packages[@]}")
+fi
 missing_packages() {
   for p in "${system_packages[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || echo "$p"
@@ -29,7 +34,7 @@ missing_packages() {
 if command -v dpkg-query >/dev/null; then
   mapfile -t missing < <(missing_packages)
   if [ "${#missing[@]}" -gt 0 ] && [ "$(id -u)" -ne 0 ]; then
-    echo "setup: warning: rendering (orchestrator render, up --video-every) and the tests need ${missing[*]}; as root: apt-get install -y ${missing[*]}" >&2
+    echo "setup: warning: rendering (orchestrator render, up --video-every), make dist or the tests need ${missing[*]}; as root: apt-get install -y ${missing[*]}" >&2
   elif [ "${#missing[@]}" -gt 0 ]; then
     echo "setup: installing ${missing[*]} (apt-get)"
     export DEBIAN_FRONTEND=noninteractive

@@ -16,7 +16,7 @@ use crate::task::{Env, EnvOptions, TaskSpec, builtin, find_task};
 #[derive(Parser, Debug)]
 #[command(
     name = "actor",
-    version,
+    version = protocol::long_version(env!("PPO_COMMIT")),
     about = "Actor process: owns one Gymnasium-v5 MuJoCo environment",
     long_about = "Actor process: owns one Gymnasium-v5 MuJoCo environment.\n\n\
         `actor --run ID` joins a live run (started by `orchestrator up`) and collects for it;\n\
@@ -66,7 +66,8 @@ pub enum Command {
 /// orchestrator's up, join, eval and render).
 #[derive(Args, Debug, Clone, Default)]
 pub struct Assets {
-    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else the one set up at build].
+    /// Folder with Gymnasium's model files [default: $PPO_ASSETS_DIR, else a release's
+    /// share/ppo-iox/third_party/assets beside the binary, else the one set up at build].
     #[arg(long = "assets", value_name = "DIR")]
     pub dir: Option<PathBuf>,
 }

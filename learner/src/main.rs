@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 /// Learner process: gathers trajectory chunks, computes advantages, runs the PPO epochs and
 /// publishes weights. Started by `orchestrator up`, which passes --run.
 #[derive(Parser, Debug)]
-#[command(name = "learner", version, args_conflicts_with_subcommands = true)]
+#[command(name = "learner", version = protocol::long_version(env!("PPO_COMMIT")), args_conflicts_with_subcommands = true)]
 struct Cli {
     /// The run to join (its orchestrator must be running).
     #[arg(long)]

@@ -40,6 +40,10 @@ pub const VIDEOS: &str = "videos";
 pub const POLICIES: &str = "policies";
 /// `up --listen`: the credentials a joining host needs, and the listener's address.
 pub const REMOTE: &str = "remote";
+/// In remote/, and in a folder `orchestrator credentials` makes before a run: what a joining host
+/// needs (run id, token, its side's TLS certificate) and the listener's TLS material.
+pub const CREDENTIALS: &str = "credentials.toml";
+pub const LISTENER: &str = "listener.toml";
 /// The run token every peer presents (owner-only).
 pub const TOKEN: &str = "token";
 /// The task's bundle: a task file's copy with its model's files, and `manifest.json` (a
@@ -182,12 +186,12 @@ impl RunDir {
 
     /// What a joining host needs: the run token and its side's TLS certificate.
     pub fn credentials(&self) -> PathBuf {
-        self.remote().join("credentials.toml")
+        self.remote().join(CREDENTIALS)
     }
 
     /// Where the run listens for other hosts.
     pub fn listener(&self) -> PathBuf {
-        self.remote().join("listener.toml")
+        self.remote().join(LISTENER)
     }
 
     pub fn task(&self) -> PathBuf {

@@ -126,14 +126,19 @@ impl EnvError {
 pub const ASSETS_ENV: &str = "PPO_ASSETS_DIR";
 
 /// The folder holding Gymnasium's model files: `explicit` (from `--assets`), else `$PPO_ASSETS_DIR`,
-/// else the `third_party/assets` that scripts/setup.sh filled when this binary was built.
+/// else the release's beside the executable (`<exe>/../share/ppo-iox/third_party/assets`), else
+/// (a binary in its build tree) the `third_party/assets` that scripts/setup.sh filled when it was
+/// built.
 pub fn assets_dir(explicit: Option<&Path>) -> PathBuf {
     if let Some(dir) = explicit {
         return dir.to_path_buf();
     }
     match std::env::var_os(ASSETS_ENV) {
         Some(dir) if !dir.is_empty() => PathBuf::from(dir),
-        _ => PathBuf::from(env!("PPO_BUILD_ASSETS_DIR")),
+        _ => match protocol::install::share_dir() {
+            Some(share) => share.join(protocol::install::ASSETS),
+            None => PathBuf::from(env!("PPO_BUILD_ASSETS_DIR")),
+        },
     }
 }
 

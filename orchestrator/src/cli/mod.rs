@@ -15,7 +15,7 @@ use crate::exit::{Failure, error, usage};
 #[derive(Parser, Debug)]
 #[command(
     name = "orchestrator",
-    version,
+    version = protocol::long_version(env!("PPO_COMMIT")),
     about = "Runs PPO training on the Gymnasium-v5 MuJoCo tasks"
 )]
 pub struct Cli {
@@ -32,6 +32,9 @@ pub enum Command {
     /// Run K actors on this host for a run whose learner is on another (`up --listen` there):
     /// supervises them here and bridges them to it over Zenoh. Ctrl-C removes them cleanly.
     Join(crate::remote::join::JoinArgs),
+    /// Make a run's credentials before it starts (the run id, token and mutual-TLS
+    /// certificates), for `up --listen … --credentials DIR` and every `join --credentials`.
+    Credentials(crate::remote::CredentialsArgs),
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::replay::eval::EvalArgs),
@@ -76,6 +79,7 @@ fn dispatch(command: Command) -> Result<(), Failure> {
         Command::Up(args) => up::launch(up::resolve(&args)?),
         Command::Attach(args) => attach::attach(&args),
         Command::Join(args) => crate::remote::join::run(&args),
+        Command::Credentials(args) => crate::remote::make_credentials(&args),
         Command::Eval(args) if args.curve => eval::run_curve(&args)
             .map(|(path, n)| {
                 let json = serde_json::json!({ "curve": path, "policies": n });

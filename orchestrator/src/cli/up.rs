@@ -75,6 +75,11 @@ pub struct UpArgs {
     /// Without it nothing listens.
     #[arg(long, value_name = "ENDPOINT", conflicts_with = "serial")]
     pub listen: Option<String>,
+    /// Listen with the credentials `orchestrator credentials --out DIR` made (needs --listen):
+    /// the run takes its id and token from them; unreadable or mismatched files are refused
+    /// before anything starts [default: new ones, written into <run dir>/remote/].
+    #[arg(long, value_name = "DIR", requires = "listen")]
+    pub credentials: Option<PathBuf>,
     /// Wait for K actors from other hosts before starting the learner, so the first round is
     /// shared among them too (needs --listen; others may join at any time regardless).
     #[arg(long, value_name = "K", default_value_t = 0, requires = "listen")]
@@ -239,10 +244,14 @@ fn default_run_dir(config: &PpoConfig) -> PathBuf {
 pub struct Resolved {
     plan: RunPlan,
     listen: Option<Endpoint>,
+    credentials: Option<crate::remote::CredentialFiles>,
+    /// A resumed run whose checkpoint is its last iteration: there is nothing to run.
+    complete: bool,
 }
 
-/// A stopped run to continue: its config.toml (with a new total), run.json and checkpoint.
-fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
+/// A stopped run to continue: its config.toml (with a new total), run.json and checkpoint, and
+/// whether that checkpoint is already the run's last iteration (nothing is left to do).
+fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo, bool), Failure> {
     let files = RunDir::new(dir);
     let info_path = files.run_info();
     let text = std::fs::read_to_string(&info_path).map_err(|e| {
@@ -276,7 +285,8 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo), Failure> {
         let hash = learner.task_hash.as_deref();
         crate::run::task::check_hash(&ckpt, &config.task, hash, &spec, now).map_err(usage)?;
     }
-    Ok((config, info))
+    let complete = learner.iteration >= config.iterations();
+    Ok((config, info, complete))
 }
 
 /// learner_threads as the run records it (a resumed run keeps it, and with it its numbers):
@@ -295,18 +305,41 @@ fn learner_threads(config: &PpoConfig, actors: u32) -> usize {
 }
 
 /// Everything `up` needs, checked: the configuration, a valid run id and actor count, the task's
-/// sizes (the model loads), a free run dir (or the resumed one) and the run token.
+/// sizes (the model loads), a free run dir (or the resumed one: `--resume D`, or a run dir that
+/// holds this very run, as a requeued job finds it) and the run token.
 pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
-    let (config, run, run_dir, actors, assets) = match &args.resume {
+    let listen = args
+        .listen
+        .as_deref()
+        .map(Endpoint::parse)
+        .transpose()
+        .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
+    let premade = match (&args.credentials, &listen) {
+        (Some(dir), Some(endpoint)) => {
+            Some(crate::remote::read_premade(dir, endpoint.is_tls()).map_err(usage)?)
+        }
+        _ => None,
+    };
+    let named = args
+        .name
+        .clone()
+        .or_else(|| premade.as_ref().map(|p| p.joiners.run.clone()));
+    let resume_dir = match &args.resume {
+        Some(dir) => Some(dir.clone()),
+        None => requeued(args, named.as_deref())?,
+    };
+    let mut complete = false;
+    let (config, run, run_dir, actors, assets) = match &resume_dir {
         Some(dir) => {
-            let (config, info) = resume(args, dir)?;
+            let (config, info, done) = resume(args, dir)?;
+            complete = done;
             let actors = args.actors.unwrap_or(info.actors);
             let assets = args.assets.dir.clone().or(info.assets);
             (config, info.run, dir.clone(), actors, assets)
         }
         None => {
             let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
-            let run = args.name.clone().unwrap_or_else(|| default_run_id(&config));
+            let run = named.clone().unwrap_or_else(|| default_run_id(&config));
             let run_dir = args
                 .run_dir
                 .clone()
@@ -319,10 +352,16 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
             (config, run, run_dir, actors, args.assets.dir.clone())
         }
     };
-    let resume = args.resume.is_some();
+    let resume = resume_dir.is_some();
     if !protocol::wire::valid_run_id(&run) {
         return Err(usage(anyhow::anyhow!(
             "run id '{run}': use 1–64 letters, digits, '-' or '_'"
+        )));
+    }
+    if let Some(name) = named.as_ref().filter(|n| **n != run) {
+        return Err(usage(anyhow::anyhow!(
+            "{} holds run '{run}', not '{name}' (--name or the credentials' run); choose another --run-dir",
+            run_dir.display()
         )));
     }
     if actors == 0 || actors as usize > config.max_actors {
@@ -331,24 +370,13 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
             config.max_actors
         )));
     }
-    let listen = args
-        .listen
-        .as_deref()
-        .map(Endpoint::parse)
-        .transpose()
-        .map_err(|e| usage(anyhow::anyhow!("--listen {e}")))?;
     // A resumed run's task file is its copy, named relative to the run dir.
     let base = resume.then_some(run_dir.as_path());
     let probe = probe(&config, base, assets.clone()).map_err(usage)?;
     if !resume {
         check_run_dir_free(&run_dir).map_err(usage)?;
     }
-    let kept = std::fs::read_to_string(RunDir::new(&run_dir).token()).ok();
-    let token = match kept.as_deref().map(str::trim) {
-        Some(text) if resume && protocol::token::valid(text) => text.to_string(),
-        _ => protocol::token::generate()
-            .map_err(|e| usage(anyhow::anyhow!("cannot make a run token: {e}")))?,
-    };
+    let token = run_token(&run_dir, resume, premade.as_ref())?;
     let plan = RunPlan {
         run,
         run_dir,
@@ -362,16 +390,134 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         remote_actors: args.remote_actors,
         host: crate::remote::hostname(),
     };
-    Ok(Resolved { plan, listen })
+    Ok(Resolved {
+        plan,
+        listen,
+        credentials: premade,
+        complete,
+    })
+}
+
+/// The run token: premade credentials' (a resumed run's must be the same), else a resumed
+/// run's own, else a new one.
+fn run_token(
+    run_dir: &Path,
+    resume: bool,
+    premade: Option<&crate::remote::CredentialFiles>,
+) -> Result<String, Failure> {
+    let path = RunDir::new(run_dir).token();
+    let kept = std::fs::read_to_string(&path).ok();
+    let kept = kept
+        .as_deref()
+        .map(str::trim)
+        .filter(|t| resume && protocol::token::valid(t));
+    match (premade, kept) {
+        (Some(p), Some(kept)) if !protocol::token::matches(&p.joiners.token, kept) => {
+            Err(usage(anyhow::anyhow!(
+                "--credentials hold another token than the run's {}: pass the credentials the run started with",
+                path.display()
+            )))
+        }
+        (Some(p), _) => Ok(p.joiners.token.clone()),
+        (None, Some(kept)) => Ok(kept.to_string()),
+        (None, None) => protocol::token::generate()
+            .map_err(|e| usage(anyhow::anyhow!("cannot make a run token: {e}"))),
+    }
+}
+
+/// A job started again with the same command (a requeue, a preemption) finds its run dir
+/// holding a run: that run is continued when its config.toml is this command's configuration
+/// (learner_threads = 0 takes the run's), refused when it differs. `None`: the run dir is new
+/// (or empty), or none was named (the default's name holds the time, so it is always new).
+fn requeued(args: &UpArgs, name: Option<&str>) -> Result<Option<PathBuf>, Failure> {
+    let dir = match (&args.run_dir, name) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(name)) => PathBuf::from("runs").join(name),
+        (None, None) => return Ok(None),
+    };
+    let files = RunDir::new(&dir);
+    if !files.config().exists() || !files.run_info().exists() {
+        return Ok(None);
+    }
+    let (wanted, _) = resolve_with_zoo(args).map_err(usage)?;
+    let stored = PpoConfig::load(Some(&files.config()), &[]).map_err(|e| {
+        usage(anyhow::anyhow!(
+            "{} holds a run whose config.toml does not load ({e}); choose another --run-dir",
+            dir.display()
+        ))
+    })?;
+    let wanted = PpoConfig {
+        learner_threads: match wanted.learner_threads {
+            0 => stored.learner_threads,
+            n => n,
+        },
+        task: same_task(&wanted, &stored, &dir, args.assets.dir.as_deref())
+            .map_err(usage)?
+            .unwrap_or(wanted.task.clone()),
+        ..wanted.clone()
+    };
+    if let Some(key) = first_difference(&wanted, &stored) {
+        return Err(usage(anyhow::anyhow!(
+            "run dir {} holds a run of another configuration ({key} differs); to continue that run use `up --resume {}`, else choose another --run-dir (nothing was changed)",
+            dir.display(),
+            dir.display()
+        )));
+    }
+    println!("run dir {} holds this run: resuming it", dir.display());
+    Ok(Some(dir))
+}
+
+/// A task file's run names its copy (`task/…`): `stored.task` when `wanted`'s task file and
+/// its model files hash as that copy does, so the same command finds the same task.
+fn same_task(
+    wanted: &PpoConfig,
+    stored: &PpoConfig,
+    run_dir: &Path,
+    assets: Option<&Path>,
+) -> anyhow::Result<Option<String>> {
+    if wanted.task == stored.task {
+        return Ok(None);
+    }
+    let (_, Some(recorded)) = crate::run::task::of_run(&stored.task, run_dir)? else {
+        return Ok(None);
+    };
+    let spec = actor::task::find_task(&wanted.task)?;
+    let bundle = actor::task::bundle::collect(&spec, &wanted.task_params, assets)?;
+    Ok((bundle.hash() == recorded).then(|| stored.task.clone()))
+}
+
+/// The first key whose value differs between two configurations, as config.toml spells it.
+fn first_difference(a: &PpoConfig, b: &PpoConfig) -> Option<String> {
+    let table = |c: &PpoConfig| toml::from_str::<toml::Table>(&c.to_toml()).unwrap_or_default();
+    let (a, b) = (table(a), table(b));
+    let keys = a.keys().chain(b.keys().filter(|k| !a.contains_key(*k)));
+    keys.filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| k.to_string())
+        .next()
 }
 
 /// Claims the run's name, writes the run dir's launch files, listens for other hosts when asked,
 /// and runs to the end; the exit code says how it ended.
 pub fn launch(resolved: Resolved) -> Result<(), Failure> {
-    let Resolved { mut plan, listen } = resolved;
+    let Resolved {
+        mut plan,
+        listen,
+        credentials,
+        complete,
+    } = resolved;
+    if complete {
+        // A requeued job of a run that already ended: done, and nothing is touched.
+        println!(
+            "run {} in {} is complete ({} iterations); nothing to do (a larger --total-steps with --resume extends it)",
+            plan.run,
+            plan.run_dir.display(),
+            plan.config.iterations()
+        );
+        return Ok(());
+    }
     crate::run::check_shared_memory(&plan).map_err(usage)?;
     if let Some(endpoint) = &listen {
-        crate::remote::check_listen(&plan, endpoint).map_err(usage)?;
+        crate::remote::check_listen(&plan, endpoint, credentials.as_ref()).map_err(usage)?;
     }
     // Claim the run's name before writing anything: a refused `up` leaves no file behind.
     let ports = crate::run::claim(&plan).map_err(|e| {
@@ -389,7 +535,10 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         protocol::run_dir::TOKEN
     );
     let listener = match &listen {
-        Some(endpoint) => Some(crate::remote::listen(&plan, endpoint).map_err(error)?),
+        Some(endpoint) => {
+            let listener = crate::remote::listen(&plan, endpoint, credentials.as_ref());
+            Some(listener.map_err(error)?)
+        }
         None => None,
     };
     let runtime = crate::run::runtime::Runtime::new(plan, ports)

@@ -33,11 +33,11 @@ pub struct JoinArgs {
     /// when the run listens on plain TCP).
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: String,
-    /// The run's id.
+    /// The run's id; checked against the credentials' [default: the credentials' run].
     #[arg(long, value_name = "ID")]
-    pub run: String,
-    /// A copy of the run dir's remote/credentials.toml (the run token and this side's TLS
-    /// certificate); keep it owner-only.
+    pub run: Option<String>,
+    /// A copy of the run dir's remote/credentials.toml, or of the one `orchestrator credentials`
+    /// made (the run id and token and this side's TLS certificate); keep it owner-only.
     #[arg(long, value_name = "FILE")]
     pub credentials: PathBuf,
     /// Actors to run on this host.
@@ -115,12 +115,11 @@ fn check(args: &JoinArgs) -> Result<(Endpoint, String, Credentials), Failure> {
     })?;
     let credentials = Credentials::from_toml(&text)
         .map_err(|e| usage(anyhow::anyhow!("{}: {e}", path.display())))?;
-    if credentials.run != args.run {
+    if let Some(run) = args.run.as_ref().filter(|r| **r != credentials.run) {
         return Err(usage(anyhow::anyhow!(
-            "{} holds the credentials of run '{}', not of --run {}",
+            "{} holds the credentials of run '{}', not of --run {run}",
             path.display(),
             credentials.run,
-            args.run
         )));
     }
     Ok((endpoint, host, credentials))
@@ -132,11 +131,11 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
     let layout = transport::run_layout(&config, spec.obs_dim as usize, spec.act_dim as usize)
         .map_err(|e| failed(anyhow::anyhow!(e)))?;
     let _ = transport::cleanup_stale();
-    let ports = OrchestratorPorts::create(&args.run, &transport::Limits::of(&config, &layout))
+    let ports = OrchestratorPorts::create(&credentials.run, &transport::Limits::of(&config, &layout))
         .map_err(|e| match e {
             TransportError::RunExists { .. } => usage(anyhow::anyhow!(
                 "run '{}' is live on this host: join brings actors from other hosts; on the learner's host use `orchestrator attach`",
-                args.run
+                credentials.run
             )),
             e => failed(e),
         })?;
@@ -146,21 +145,22 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
     let logs = args
         .logs
         .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("ppo-join-{}", args.run)));
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("ppo-join-{}", credentials.run)));
     std::fs::create_dir_all(&logs)
         .with_context(|| format!("creating {}", logs.display()))
         .map_err(usage)?;
     let task_run_dir = fetch_task(&uplink, &credentials, &config, &logs)?;
     println!(
         "joined run {} at {endpoint} as host {host}: {} actor(s), logs in {}",
-        args.run,
+        credentials.run,
         args.actors,
         logs.display()
     );
     let bins = crate::run::supervise::bins().map_err(failed)?;
     let mut join = Join {
         args,
-        children: Supervisor::new(bins, &args.run, &credentials.token),
+        run: credentials.run.clone(),
+        children: Supervisor::new(bins, &credentials.run, &credentials.token),
         uplink,
         host,
         lease: Duration::from_secs_f64(config.lease_s),
@@ -261,6 +261,8 @@ fn hello(uplink: &Uplink, c: &Credentials, host: &str) -> Result<protocol::wire:
 
 struct Join<'a> {
     args: &'a JoinArgs,
+    /// The run's id (the credentials').
+    run: String,
     children: Supervisor<u32>,
     seats: Vec<LocalSeat>,
     uplink: Uplink,
@@ -372,7 +374,7 @@ impl Policy<u32> for JoinPolicy<'_> {
 impl Join<'_> {
     /// The loop: forward requests, supervise, stop in order.
     fn serve(&mut self, ports: &OrchestratorPorts) -> Result<(), Failure> {
-        let (answers, rx) = Answers::new(&self.args.run);
+        let (answers, rx) = Answers::new(&self.run);
         let mut pending: HashMap<u64, (transport::IncomingRequest<'_>, Request)> = HashMap::new();
         let mut next_id = 0u64;
         let mut last_tick = Instant::now();

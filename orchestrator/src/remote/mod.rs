@@ -52,17 +52,69 @@ fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
 }
 
+/// A folder's credentials: the joiners' file (run id, token, their TLS certificate) and the
+/// listener's TLS material (`None` over plain TCP). A run dir's remote/, or the folder
+/// `orchestrator credentials` made before the run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CredentialFiles {
+    pub joiners: Credentials,
+    pub listener: Option<Tls>,
+}
+
+/// `dir`'s credentials.toml and listener.toml; `None` when it holds no credentials.toml. A file
+/// that is there but cannot be read, or does not belong with the other, is an error naming it.
+fn read_credential_files(dir: &Path) -> Result<Option<CredentialFiles>, (PathBuf, String)> {
+    let path = dir.join(protocol::run_dir::CREDENTIALS);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err((path, format!("cannot be read ({e})"))),
+    };
+    let joiners = Credentials::from_toml(&text).map_err(|e| (path.clone(), e))?;
+    if !protocol::wire::valid_run_id(&joiners.run) || !protocol::token::valid(&joiners.token) {
+        return Err((path, "holds no valid run id and token".to_string()));
+    }
+    let Some(joiner_tls) = &joiners.tls else {
+        return Ok(Some(CredentialFiles {
+            joiners,
+            listener: None,
+        }));
+    };
+    let path = dir.join(protocol::run_dir::LISTENER);
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| (path.clone(), format!("cannot be read ({e})")))?;
+    let listener: Tls = toml::from_str(&text).map_err(|e: toml::de::Error| {
+        (
+            path.clone(),
+            format!("is not the listener's TLS material ({})", e.message()),
+        )
+    })?;
+    if listener.ca != joiner_tls.ca {
+        return Err((
+            path,
+            format!(
+                "was signed by another CA than {}: the two files are of different runs",
+                protocol::run_dir::CREDENTIALS
+            ),
+        ));
+    }
+    Ok(Some(CredentialFiles {
+        joiners,
+        listener: Some(listener),
+    }))
+}
+
 /// A resumed run's credentials, kept so that joined hosts can come back with the file they
 /// have: `None` when there are none (a new run) or they are for the other protocol (`tls`
-/// says which is wanted; then new ones are made); else the listener's TLS material (`None`
-/// over plain TCP). Files that are there but cannot be read, or are not this run's, are an
-/// error: new credentials would lock every joined host out without a word.
+/// says which is wanted; then new ones are made). Files that are there but cannot be read, or
+/// are not this run's, are an error: new credentials would lock every joined host out without a
+/// word.
 fn existing_credentials(
     run_dir: &Path,
     run: &str,
     token: &str,
     tls: bool,
-) -> anyhow::Result<Option<Option<Tls>>> {
+) -> anyhow::Result<Option<CredentialFiles>> {
     let files = RunDir::new(run_dir);
     let fix = |path: &Path, why: String| {
         anyhow::anyhow!(
@@ -71,75 +123,177 @@ fn existing_credentials(
             files.remote().display()
         )
     };
-    let path = files.credentials();
-    let text = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(fix(&path, format!("cannot be read ({e})"))),
+    let Some(found) = read_credential_files(&files.remote()).map_err(|(p, why)| fix(&p, why))?
+    else {
+        return Ok(None);
     };
-    let c = Credentials::from_toml(&text).map_err(|e| fix(&path, e))?;
+    let c = &found.joiners;
     if c.run != run || !protocol::token::matches(&c.token, token) {
         return Err(fix(
-            &path,
+            &files.credentials(),
             format!("holds run '{}'s credentials, not this run's", c.run),
         ));
     }
-    if c.tls.is_some() != tls {
-        return Ok(None);
-    }
-    if !tls {
-        return Ok(Some(None));
-    }
-    let path = files.listener();
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| fix(&path, format!("cannot be read ({e})")))?;
-    let listener: Tls = toml::from_str(&text).map_err(|e: toml::de::Error| {
-        fix(
-            &path,
-            format!("is not the listener's TLS material ({})", e.message()),
-        )
-    })?;
-    Ok(Some(Some(listener)))
+    Ok((c.tls.is_some() == tls).then_some(found))
 }
 
-/// Makes sure the run dir holds this run's credentials (a resumed run's, kept: see
-/// [`existing_credentials`]; else new ones, written there); returns the listener's TLS material.
-fn prepare_credentials(
-    run_dir: &Path,
-    run: &str,
-    token: &str,
-    tls: bool,
-) -> anyhow::Result<Option<Tls>> {
-    let dir = RunDir::new(run_dir).remote();
-    std::fs::DirBuilder::new()
-        .recursive(true)
-        .mode(0o700)
-        .create(&dir)
-        .with_context(|| format!("creating {}", dir.display()))?;
-    if let Some(listener) = existing_credentials(run_dir, run, token, tls)? {
-        return Ok(listener);
+/// Reads the credentials `orchestrator credentials` made (`up --credentials DIR`), checked for
+/// an endpoint that wants TLS or not: both files readable, of one run and one CA.
+pub fn read_premade(dir: &Path, tls: bool) -> anyhow::Result<CredentialFiles> {
+    let fix = |path: &Path, why: String| {
+        anyhow::anyhow!(
+            "--credentials {}: {} {why}; make them again with `orchestrator credentials --out DIR --run ID`",
+            dir.display(),
+            path.display()
+        )
+    };
+    let found = read_credential_files(dir)
+        .map_err(|(p, why)| fix(&p, why))?
+        .ok_or_else(|| {
+            let path = dir.join(protocol::run_dir::CREDENTIALS);
+            fix(&path, "is missing".to_string())
+        })?;
+    if found.joiners.tls.is_some() != tls {
+        let (made, other) = if tls { ("tcp", "tls") } else { ("tls", "tcp") };
+        anyhow::bail!(
+            "--credentials {}: made for a {made}/ listener, not {other}/; use --listen {made}/ADDR:PORT, or make them again (`orchestrator credentials` {})",
+            dir.display(),
+            if tls { "without --tcp" } else { "with --tcp" }
+        );
     }
+    Ok(found)
+}
+
+/// New credentials for run `run` with `token`: the run's CA, the listener's and the joiners'
+/// certificates (`tls`), or the token alone (plain TCP).
+fn new_credentials(run: &str, token: &str, tls: bool) -> anyhow::Result<CredentialFiles> {
     let (listener, joiner) = if tls {
         let (l, j) = transport::net::generate_tls(run).map_err(anyhow::Error::msg)?;
         (Some(l), Some(j))
     } else {
         (None, None)
     };
-    let c = Credentials {
+    let joiners = Credentials {
         run: run.to_string(),
         token: token.to_string(),
         tls: joiner,
     };
-    if let Some(l) = &listener {
-        write_private(&RunDir::new(run_dir).listener(), &toml::to_string(l)?)?;
+    Ok(CredentialFiles { joiners, listener })
+}
+
+/// Writes `files` into `dir` (created owner-only), each file owner-only.
+fn write_credential_files(dir: &Path, files: &CredentialFiles) -> anyhow::Result<()> {
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
+        .with_context(|| format!("creating {}", dir.display()))?;
+    if let Some(l) = &files.listener {
+        write_private(&dir.join(protocol::run_dir::LISTENER), &toml::to_string(l)?)?;
     }
-    write_private(&RunDir::new(run_dir).credentials(), &c.to_toml())?;
-    Ok(listener)
+    write_private(
+        &dir.join(protocol::run_dir::CREDENTIALS),
+        &files.joiners.to_toml(),
+    )
+}
+
+/// Makes sure the run dir holds this run's credentials (a resumed run's, kept: see
+/// [`existing_credentials`]; else `premade`'s or new ones, written there); returns the
+/// listener's TLS material. Premade ones must equal those a resumed run kept.
+fn prepare_credentials(
+    plan: &crate::run::RunPlan,
+    tls: bool,
+    premade: Option<&CredentialFiles>,
+) -> anyhow::Result<Option<Tls>> {
+    if let Some(kept) = kept_credentials(plan, tls, premade)? {
+        return Ok(kept.listener);
+    }
+    let files = match premade {
+        Some(p) => p.clone(),
+        None => new_credentials(&plan.run, &plan.token, tls)?,
+    };
+    write_credential_files(&RunDir::new(&plan.run_dir).remote(), &files)?;
+    Ok(files.listener)
+}
+
+/// The credentials the run dir keeps ([`existing_credentials`]), which `premade` ones must equal.
+fn kept_credentials(
+    plan: &crate::run::RunPlan,
+    tls: bool,
+    premade: Option<&CredentialFiles>,
+) -> anyhow::Result<Option<CredentialFiles>> {
+    let kept = existing_credentials(&plan.run_dir, &plan.run, &plan.token, tls)?;
+    if let (Some(kept), Some(premade)) = (&kept, premade)
+        && kept != premade
+    {
+        anyhow::bail!(
+            "--credentials differ from those the run dir keeps in {}; pass the same folder as before, or leave --credentials out to keep these",
+            RunDir::new(&plan.run_dir).remote().display()
+        );
+    }
+    Ok(kept)
+}
+
+/// `orchestrator credentials`: a run's credentials made before it starts, so a scheduler can
+/// hand them out first (a shared folder, a Kubernetes Secret).
+#[derive(clap::Args, Debug)]
+pub struct CredentialsArgs {
+    /// Folder to write credentials.toml (for joining hosts) and listener.toml (for `up
+    /// --listen … --credentials DIR`) into; created owner-only, never overwritten.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// The run's id: `up` takes it from the credentials (1–64 letters, digits, '-' or '_').
+    #[arg(long, value_name = "ID")]
+    pub run: String,
+    /// For a plain-TCP listener (`--listen tcp/…`, trusted networks only): the token alone, no
+    /// certificates.
+    #[arg(long)]
+    pub tcp: bool,
+}
+
+pub fn make_credentials(args: &CredentialsArgs) -> Result<(), crate::exit::Failure> {
+    use crate::exit::{error, usage};
+    if !protocol::wire::valid_run_id(&args.run) {
+        return Err(usage(anyhow::anyhow!(
+            "--run '{}': use 1–64 letters, digits, '-' or '_'",
+            args.run
+        )));
+    }
+    for name in [protocol::run_dir::CREDENTIALS, protocol::run_dir::LISTENER] {
+        let path = args.out.join(name);
+        if path.exists() {
+            return Err(usage(anyhow::anyhow!(
+                "{} already exists; choose another --out (nothing was overwritten)",
+                path.display()
+            )));
+        }
+    }
+    let token = protocol::token::generate()
+        .map_err(|e| error(anyhow::anyhow!("cannot make a run token: {e}")))?;
+    let files = new_credentials(&args.run, &token, !args.tcp).map_err(error)?;
+    write_credential_files(&args.out, &files).map_err(usage)?;
+    println!(
+        "credentials of run {run} in {dir} (owner-only):\n  {creds}: for every joining host (`join --credentials FILE`)\n  {listener}the learner's host: `up --listen {proto}/ADDR:PORT --credentials {dir}`",
+        run = args.run,
+        dir = args.out.display(),
+        creds = protocol::run_dir::CREDENTIALS,
+        listener = if args.tcp {
+            String::new()
+        } else {
+            format!("{}: for ", protocol::run_dir::LISTENER)
+        },
+        proto = if args.tcp { "tcp" } else { "tls" },
+    );
+    Ok(())
 }
 
 /// What [`listen`] needs, checked before the run writes or starts anything: the endpoint's
 /// address can be listened on here, and a resumed run's credentials are whole.
-pub fn check_listen(plan: &crate::run::RunPlan, endpoint: &Endpoint) -> anyhow::Result<()> {
+pub fn check_listen(
+    plan: &crate::run::RunPlan,
+    endpoint: &Endpoint,
+    premade: Option<&CredentialFiles>,
+) -> anyhow::Result<()> {
     let addr = endpoint.address();
     std::net::TcpListener::bind(addr).map_err(|e| {
         anyhow::anyhow!(
@@ -147,15 +301,20 @@ pub fn check_listen(plan: &crate::run::RunPlan, endpoint: &Endpoint) -> anyhow::
         )
     })?;
     if plan.resume {
-        existing_credentials(&plan.run_dir, &plan.run, &plan.token, endpoint.is_tls())?;
+        kept_credentials(plan, endpoint.is_tls(), premade)?;
     }
     Ok(())
 }
 
-/// Starts listening for other hosts' actors of `plan`'s run; prints what they need.
-pub fn listen(plan: &crate::run::RunPlan, endpoint: &Endpoint) -> anyhow::Result<Listener> {
+/// Starts listening for other hosts' actors of `plan`'s run (with `premade` credentials, or
+/// the run dir's); prints what they need.
+pub fn listen(
+    plan: &crate::run::RunPlan,
+    endpoint: &Endpoint,
+    premade: Option<&CredentialFiles>,
+) -> anyhow::Result<Listener> {
     let (run_dir, run, token) = (plan.run_dir.as_path(), plan.run.as_str(), &plan.token);
-    let tls = prepare_credentials(run_dir, run, token, endpoint.is_tls())?;
+    let tls = prepare_credentials(plan, endpoint.is_tls(), premade)?;
     let mut listener = Listener::start(run, endpoint, tls.as_ref(), plan.config.lease_s)
         .with_context(|| format!("listening on {endpoint}"))?;
     serve_task(&mut listener, run_dir, token)?;
