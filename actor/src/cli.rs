@@ -148,7 +148,7 @@ impl From<anyhow::Error> for Failure {
 
 /// Runs the parsed command line and reports a failure on stderr.
 pub fn main_with(cli: Cli) -> ExitCode {
-    transport::init_logging();
+    transport::init_process();
     // SAFETY: first thing in main; no thread and no model exist yet.
     unsafe { crate::task::route_mujoco_log() };
     let result = match (cli.command, cli.run) {

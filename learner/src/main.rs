@@ -45,7 +45,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         (None, Some(run)) => {
-            transport::init_logging();
+            transport::init_process();
             match learner::process::run(&run, cli.resume, cli.token_file.as_deref()) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {

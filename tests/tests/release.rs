@@ -255,7 +255,7 @@ fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
         let placed = text.lines().skip(1).any(|l| {
             l.rsplit(',')
                 .next()
-                .is_some_and(|p| p.split_whitespace().any(|h| h == "bare=1"))
+                .is_some_and(|p| p.split(';').any(|h| h == "bare=1"))
         });
         if placed {
             break started.elapsed();

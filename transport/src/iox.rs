@@ -49,6 +49,9 @@ impl Waiter {
 
     /// Sleeps until a notification or `timeout`, then drains the listener.
     fn wait(&self, timeout: Duration) -> Result<Wake, TransportError> {
+        if crate::stop::take_wake() {
+            return Ok(Wake::Terminate);
+        }
         let guard = self
             .waitset
             .attach_notification(&self.listener)
@@ -69,8 +72,10 @@ impl Waiter {
         drop(guard);
         let _ = self.listener.try_wait(|_| {});
         Ok(match result {
-            // SIGINT and SIGTERM: iceoryx2 checks its termination flag before it waits.
+            // SIGINT and SIGTERM: iceoryx2 checks its termination flag before it waits; ours
+            // keeps one that a later signal overwrote there (see crate::stop).
             iceoryx2::waitset::WaitSetRunResult::TerminationRequest => Wake::Terminate,
+            _ if crate::stop::take_wake() => Wake::Terminate,
             // Any other signal cut the wait short (EINTR: SIGCONT after a SIGSTOP, SIGCHLD…):
             // a spurious wake-up, not a request to stop. A SIGINT that interrupts lands here too,
             // and the next wait reports it.
@@ -387,7 +392,7 @@ impl Control for ClientPorts {
     }
 
     fn termination_requested(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_err()
+        crate::stop::requested() || self.node.wait(Duration::ZERO).is_err()
     }
 }
 

@@ -13,6 +13,7 @@ pub mod codec;
 pub mod frame;
 pub mod iox;
 pub mod net;
+pub mod stop;
 
 use std::time::Duration;
 
@@ -197,9 +198,11 @@ pub fn print_stdout(text: &str) {
     let _ = out.write_all(text.as_bytes()).and_then(|_| out.flush());
 }
 
-/// Every process of a run logs to stderr the same way; RUST_LOG filters (default info, and
-/// warnings only from the Zenoh crates).
-pub fn init_logging() {
+/// Every process of a run starts the same way: its stop signals kept ([`stop::install`]), and
+/// logging to stderr, filtered by RUST_LOG (default info, and warnings only from the Zenoh
+/// crates).
+pub fn init_process() {
+    stop::install();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -59,7 +59,7 @@ pub enum Command {
 }
 
 pub fn main_with(cli: Cli) -> ExitCode {
-    transport::init_logging();
+    transport::init_process();
     // SAFETY: first thing in main; no thread and no model exist yet.
     unsafe { actor::task::route_mujoco_log() };
     match dispatch(cli.command) {

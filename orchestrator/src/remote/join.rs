@@ -389,7 +389,8 @@ impl Join<'_> {
                 }
             }
             last_tick = Instant::now();
-            if wake == Wake::Terminate && self.stopping.is_none() {
+            let signalled = wake == Wake::Terminate || transport::stop::requested();
+            if signalled && self.stopping.is_none() {
                 println!("join: stopping this host's actors");
                 self.stop_actors(libc::SIGTERM);
             }

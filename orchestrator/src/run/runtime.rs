@@ -172,7 +172,10 @@ impl<P: ControlServer> Runtime<P> {
         let mut last_cleanup = Instant::now();
         loop {
             let wake = ports.wait(Duration::from_millis(100))?;
-            if wake == Wake::Terminate && self.life.stop.is_none() {
+            // The sticky flag too: under Slurm the children get the same SIGTERM, and their
+            // exits must not be taken for crashes and restarted.
+            let signalled = wake == Wake::Terminate || transport::stop::requested();
+            if signalled && self.life.stop.is_none() {
                 tracing::warn!("termination requested: stopping the run in order");
                 self.begin_stop(StopReason::Signal);
             }
