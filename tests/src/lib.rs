@@ -851,6 +851,27 @@ impl Drop for Hosts {
     }
 }
 
+/// `scripts/dist.sh` into `out`; the tarball's path. It packs the debug build `make test` has
+/// (`PPO_DIST_PROFILE=release`: the release build, for timings as closing notes quote them).
+pub fn release_tarball(out: &Path) -> PathBuf {
+    let profile = std::env::var("PPO_DIST_PROFILE").unwrap_or_else(|_| "debug".to_string());
+    let status = std::process::Command::new(repo_root().join("scripts/dist.sh"))
+        .args(["--profile", &profile, "--out"])
+        .arg(out)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .expect("scripts/dist.sh");
+    assert!(status.success(), "scripts/dist.sh failed");
+    let tarballs: Vec<std::path::PathBuf> = std::fs::read_dir(out)
+        .expect("dist out")
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with("-x86_64-linux.tar.gz"))
+        .collect();
+    assert_eq!(tarballs.len(), 1, "one tarball: {tarballs:?}");
+    tarballs[0].clone()
+}
+
 /// One environment stream's steps as the update reference fixtures write them
 /// (tests/fixtures/ppo/, tests/fixtures/sb3/).
 #[derive(serde::Deserialize)]

@@ -5,41 +5,19 @@
 //! `orchestrator credentials` before that run started. Needs root (unshare, ip netns), as CI
 //! runs.
 //!
-//! The tarball is made of the debug build `make test` has (`PPO_DIST_PROFILE=release` packs the
-//! release build instead, for timing the bare host to its first chunk as the closing notes
-//! quote it).
+//! The tarball is made of the debug build `make test` has ([`release_tarball`]).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Guarded, Hosts, Run, TempDir, WATCHDOG, bin, repo_root};
+use integration_tests::{Guarded, Hosts, Run, TempDir, WATCHDOG, bin, release_tarball, repo_root};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn lock() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// `scripts/dist.sh` into `out`; the tarball's path.
-fn dist(out: &Path) -> PathBuf {
-    let profile = std::env::var("PPO_DIST_PROFILE").unwrap_or_else(|_| "debug".to_string());
-    let status = Command::new(repo_root().join("scripts/dist.sh"))
-        .args(["--profile", &profile, "--out"])
-        .arg(out)
-        .stdout(Stdio::null())
-        .status()
-        .expect("scripts/dist.sh");
-    assert!(status.success(), "scripts/dist.sh failed");
-    let tarballs: Vec<PathBuf> = std::fs::read_dir(out)
-        .expect("dist out")
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.to_string_lossy().ends_with("-x86_64-linux.tar.gz"))
-        .collect();
-    assert_eq!(tarballs.len(), 1, "one tarball: {tarballs:?}");
-    tarballs[0].clone()
 }
 
 /// `sh -c THEN` on a bare host: `files` copied into /mnt (a fresh tmpfs, the host's disk), the
@@ -97,7 +75,7 @@ fn output_of(mut cmd: Command) -> (i32, String) {
 fn the_release_has_relative_runpaths_and_everything_it_loads() {
     let _one = lock();
     let tmp = TempDir::new("dist-layout");
-    let tarball = dist(tmp.path());
+    let tarball = release_tarball(tmp.path());
     let ok = Command::new("tar")
         .arg("xzf")
         .arg(&tarball)
@@ -138,8 +116,11 @@ fn the_release_has_relative_runpaths_and_everything_it_loads() {
             ]
             .iter()
             .any(|g| lib.starts_with(g));
+            let ours = [root.join("lib"), root.join("bin/../lib")]
+                .iter()
+                .any(|dir| line.contains(&*dir.to_string_lossy()));
             assert!(
-                glibc || line.contains(&*root.join("lib").to_string_lossy()),
+                glibc || ours,
                 "{b} loads {lib} from outside the release: {line}"
             );
         }
@@ -172,7 +153,7 @@ fn the_release_has_relative_runpaths_and_everything_it_loads() {
 fn an_unpacked_release_trains_on_a_bare_host() {
     let _one = lock();
     let tmp = TempDir::new("dist-bare");
-    let tarball = dist(tmp.path());
+    let tarball = release_tarball(tmp.path());
     let then = "\
         for b in orchestrator actor learner; do\n\
           ldd $R/bin/$b | grep 'not found' && { echo \"ldd: $b does not resolve\"; exit 91; }\n\
@@ -200,8 +181,8 @@ fn free_port() -> u16 {
 #[test]
 fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
     let _one = lock();
-    let tmp = TempDir::new("dist-join");
-    let tarball = dist(tmp.path());
+    let tmp = TempDir::new("dist-join-files");
+    let tarball = release_tarball(tmp.path());
     let run = Run::new("dist-join");
     let creds = tmp.path().join("creds");
     let out = Command::new(bin("orchestrator"))
@@ -260,10 +241,13 @@ fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
         if placed {
             break started.elapsed();
         }
+        let gone = join.0.try_wait().ok().flatten();
         assert!(
-            started.elapsed() < WATCHDOG,
-            "the bare host never contributed:\n{}",
-            run.log()
+            started.elapsed() < WATCHDOG && gone.is_none(),
+            "the bare host never contributed ({gone:?}):\n{}\n--- the bare host:\n{}\n{}",
+            run.log(),
+            std::fs::read_to_string(&join_out).unwrap_or_default(),
+            std::fs::read_to_string(join_out.with_extension("err")).unwrap_or_default()
         );
         std::thread::sleep(Duration::from_millis(50));
     };

@@ -35,6 +35,12 @@ pub enum Command {
     /// Make a run's credentials before it starts (the run id, token and mutual-TLS
     /// certificates), for `up --listen … --credentials DIR` and every `join --credentials`.
     Credentials(crate::remote::CredentialsArgs),
+    /// Exit 0 when FILE exists, 1 when not: `join --ready-file FILE` keeps it while the host is
+    /// in the run, so an image without a shell has a readiness check (Kubernetes exec probe).
+    Ready {
+        #[arg(value_name = "FILE")]
+        file: std::path::PathBuf,
+    },
     /// Run episodes with a trained policy (its mean action unless --stochastic); the last line
     /// is JSON with return_mean, return_std, length_mean, episodes.
     Eval(crate::replay::eval::EvalArgs),
@@ -80,6 +86,10 @@ fn dispatch(command: Command) -> Result<(), Failure> {
         Command::Attach(args) => attach::attach(&args),
         Command::Join(args) => crate::remote::join::run(&args),
         Command::Credentials(args) => crate::remote::make_credentials(&args),
+        Command::Ready { file } => match file.exists() {
+            true => Ok(()),
+            false => Err(error(anyhow::anyhow!("{} is not there", file.display()))),
+        },
         Command::Eval(args) if args.curve => eval::run_curve(&args)
             .map(|(path, n)| {
                 let json = serde_json::json!({ "curve": path, "policies": n });

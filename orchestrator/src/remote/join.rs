@@ -56,6 +56,11 @@ pub struct JoinArgs {
     pub logs: Option<PathBuf>,
     #[command(flatten)]
     pub assets: actor::cli::Assets,
+    /// Keep FILE while this host is in the run (its link answers and one of its actors is a
+    /// member), removed otherwise: a readiness check (`orchestrator ready FILE`, a Kubernetes
+    /// exec probe in an image without a shell).
+    #[arg(long, value_name = "FILE")]
+    pub ready_file: Option<PathBuf>,
     /// How long join keeps trying while the run does not answer (the link is cut, or the
     /// learner's host is gone) before it stops its actors and exits 3; within it, a link that
     /// comes back brings the actors in again.
@@ -100,6 +105,15 @@ fn check(args: &JoinArgs) -> Result<(Endpoint, String, Credentials), Failure> {
     }
     if args.actors == 0 {
         return Err(usage(anyhow::anyhow!("--actors must be ≥ 1")));
+    }
+    if let Some(dir) = args.ready_file.as_ref().and_then(|f| f.parent())
+        && !dir.as_os_str().is_empty()
+        && !dir.is_dir()
+    {
+        return Err(usage(anyhow::anyhow!(
+            "--ready-file: folder {} does not exist",
+            dir.display()
+        )));
     }
     if !(args.patience.is_finite() && args.patience > 0.0) {
         return Err(usage(anyhow::anyhow!(
@@ -173,7 +187,10 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
         task_run_dir,
         relay,
         broken: None,
+        ready: false,
     };
+    // One left by a join that died is not this one's.
+    join.ready_file(false);
     for k in 0..args.actors {
         let index = args.index_base.map(|b| b + k);
         join.seats.push(LocalSeat {
@@ -283,6 +300,8 @@ struct Join<'a> {
     relay: transport::net::Relay,
     /// Why the bridge failed for good (its actors are then stopped, and join exits 3).
     broken: Option<String>,
+    /// Whether `--ready-file` is there now.
+    ready: bool,
 }
 
 /// A forwarded request's answer, by request id.
@@ -437,8 +456,10 @@ impl Join<'_> {
                 last_revive = Instant::now();
             }
             self.supervise(&answers);
+            self.mark_ready();
             if let Some(outcome) = self.finished() {
                 self.leave_all();
+                self.ready_file(false);
                 return outcome;
             }
         }
@@ -641,6 +662,38 @@ impl Join<'_> {
         {
             tracing::warn!("actors did not stop within {STOP_GRACE:?}; killing them");
             self.children.signal_all(libc::SIGKILL);
+        }
+    }
+
+    /// `--ready-file` follows whether this host is in the run: the link answers, join is not
+    /// stopping, and one of its actors is a member.
+    fn mark_ready(&mut self) {
+        let ready = self.unanswered_since.is_none()
+            && self.stopping.is_none()
+            && !self.run_stopping
+            && self.seats.iter().any(|s| s.instance.is_some());
+        if ready != self.ready {
+            self.ready_file(ready);
+        }
+    }
+
+    fn ready_file(&mut self, ready: bool) {
+        self.ready = ready;
+        let Some(path) = &self.args.ready_file else {
+            return;
+        };
+        let result = if ready {
+            let text = format!("joined run {} as host {}\n", self.run, self.host);
+            let tmp = path.with_extension("tmp");
+            std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path))
+        } else {
+            match std::fs::remove_file(path) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+                r => r,
+            }
+        };
+        if let Err(e) = result {
+            tracing::warn!("--ready-file {}: {e}", path.display());
         }
     }
 
