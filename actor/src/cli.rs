@@ -34,6 +34,10 @@ pub struct Cli {
     /// score the learner's policies in deterministic episodes; never collect training data.
     #[arg(long, requires = "run", conflicts_with = "index")]
     pub evaluate: bool,
+    /// Continue the episodes this index left in the run dir when the run stopped (`up` passes it
+    /// to a resumed run's first actors).
+    #[arg(long, requires = "run", conflicts_with = "evaluate")]
+    pub resume: bool,
     /// The run token [default: $PPO_RUN_TOKEN, else runs/<ID>/token]; `up` writes it into the
     /// run dir (owner-only).
     #[arg(long, value_name = "FILE", requires = "run")]
@@ -159,7 +163,8 @@ pub fn main_with(cli: Cli) -> ExitCode {
             crate::evaluate::run(&run, cli.token_file.as_deref()).map_err(Failure::from)
         }
         (None, Some(run)) => {
-            crate::process::run(&run, cli.index, cli.token_file.as_deref()).map_err(Failure::from)
+            crate::process::run(&run, cli.index, cli.token_file.as_deref(), cli.resume)
+                .map_err(Failure::from)
         }
         (None, None) => Err(Failure::usage(anyhow::anyhow!(
             "pass --run ID to join a run, or a subcommand (step, bench, tasks); see --help"

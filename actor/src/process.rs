@@ -13,12 +13,18 @@ use protocol::config::PpoConfig;
 use protocol::wire::{ChunkHeader, Request, Response, Role, RunSpec};
 use transport::{ActorLink, ActorPorts, Beat, ClientPorts, Control, ReceivedWeights, Side, Wake};
 
-use crate::rollout::{Collector, actor_seeds};
+use crate::rollout::{Collector, CollectorState, actor_seeds};
 use crate::task::{Env, EnvOptions, find_task_in};
 
 /// Joins run `run` as actor `index` (or one the orchestrator assigns) and collects until the run
-/// ends, this actor is evicted, or a termination signal arrives.
-pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::Result<()> {
+/// ends, this actor is evicted, or a termination signal arrives. `resume`: continue the episodes
+/// this index left in the run dir when the run stopped ([`Kept`]).
+pub fn run(
+    run: &str,
+    index: Option<u32>,
+    token_file: Option<&Path>,
+    resume: bool,
+) -> anyhow::Result<()> {
     let control = ClientPorts::open(run, Side::Actor)?;
     let token = protocol::token::find(token_file, run).map_err(anyhow::Error::msg)?;
     let instance = protocol::wire::instance_id("actor");
@@ -35,11 +41,113 @@ pub fn run(run: &str, index: Option<u32>, token_file: Option<&Path>) -> anyhow::
         other => bail!("unexpected answer to hello: {other:?}"),
     };
     let config = PpoConfig::from_toml(&spec.config_toml).context("the run's configuration")?;
-    let collector = collector(&config, &spec, index, start)?;
+    let mut collector = collector(&config, &spec, index, start)?;
+    let mut kept = Kept::new(&spec, index, resume);
     // Data ports only once welcomed: a refused actor never touches a topic.
     let ports = ActorPorts::join(control)?;
     tracing::info!(index, run, "actor joined");
-    collect(&ports, &config, &spec, index, instance, collector)
+    let result = collect(
+        &ports,
+        &config,
+        &spec,
+        index,
+        instance,
+        &mut collector,
+        &mut kept,
+    );
+    kept.write();
+    result
+}
+
+/// The collector's state at the start of the last two rounds, written into the run dir when the
+/// actor stops: the learner's checkpoint is of one of those rounds (the last completed update),
+/// and a resumed run's actor with this index continues from that round's state, so that with
+/// `max_policy_lag = 0` the resumed run learns as an uninterrupted one.
+struct Kept {
+    /// Where to write them: a local run dir (remote hosts have none).
+    path: Option<PathBuf>,
+    rounds: Vec<(u64, CollectorState)>,
+    /// A resumed run's: the states a stopped actor of this index kept, until the first round.
+    saved: Option<Vec<(u64, CollectorState)>>,
+}
+
+impl Kept {
+    fn new(spec: &RunSpec, index: u32, resume: bool) -> Kept {
+        let run_dir = protocol::run_dir::RunDir::new(Path::new(&spec.run_dir));
+        let path = run_dir
+            .config()
+            .exists()
+            .then(|| run_dir.actor_state(index));
+        let saved = match (&path, resume) {
+            (Some(p), true) => Self::read(p),
+            _ => None,
+        };
+        Kept {
+            path,
+            rounds: Vec::new(),
+            saved,
+        }
+    }
+
+    /// The states a stopped actor wrote. The file stays: the resumed learner reads which rounds
+    /// it holds too, and only a resumed run's first actors (`--resume`) read it; a stale one
+    /// holds older rounds than any checkpoint after it.
+    fn read(path: &Path) -> Option<Vec<(u64, CollectorState)>> {
+        let text = std::fs::read_to_string(path).ok()?;
+        match serde_json::from_str(&text) {
+            Ok(rounds) => Some(rounds),
+            Err(e) => {
+                tracing::warn!(
+                    "{}: not a saved collector ({e}); starting new episodes",
+                    path.display()
+                );
+                None
+            }
+        }
+    }
+
+    /// Round `round` begins: a resumed actor first continues the stopped one's state of that
+    /// round, then every round's start is kept.
+    fn round_begins(&mut self, round: u64, collector: &mut Collector) {
+        if let Some(saved) = self.saved.take() {
+            match saved.iter().find(|(r, _)| *r == round) {
+                Some((_, state)) => match collector.restore_state(state) {
+                    Ok(()) => tracing::info!(round, "continuing the stopped actor's episodes"),
+                    Err(e) => tracing::warn!("cannot continue the stopped actor's episodes: {e}"),
+                },
+                None => tracing::info!(
+                    round,
+                    "the stopped actor kept no state of this round; starting new episodes"
+                ),
+            }
+        }
+        self.rounds.retain(|(r, _)| *r != round);
+        self.rounds.push((round, collector.save_state()));
+        if self.rounds.len() > 2 {
+            self.rounds.remove(0);
+        }
+    }
+
+    fn write(&self) {
+        let Some(path) = &self.path else {
+            return;
+        };
+        if self.rounds.is_empty() {
+            return;
+        }
+        let write = || -> std::io::Result<()> {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            let tmp = path.with_extension("tmp");
+            let text = serde_json::to_string(&self.rounds).map_err(std::io::Error::other)?;
+            std::fs::write(&tmp, text)?;
+            std::fs::rename(&tmp, path)
+        };
+        if let Err(e) = write() {
+            tracing::warn!("keeping this actor's episodes in {}: {e}", path.display());
+        }
+    }
 }
 
 fn collector(
@@ -79,7 +187,8 @@ fn collect(
     spec: &RunSpec,
     index: u32,
     instance: u64,
-    mut collector: Collector,
+    collector: &mut Collector,
+    kept: &mut Kept,
 ) -> anyhow::Result<()> {
     let lease = Duration::from_secs_f64(config.lease_s);
     let beat_every = config.heartbeat_every();
@@ -115,6 +224,7 @@ fn collect(
                 });
                 if new_round {
                     round_steps = 0;
+                    kept.round_begins(w.header.round, collector);
                 }
                 current = Some(w);
             }

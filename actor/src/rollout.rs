@@ -27,6 +27,17 @@ pub fn actor_seeds(run_seed: u64, index: u32, start: (u32, u64)) -> (u64, u64) {
     (mix(base ^ 1), mix(base ^ 2))
 }
 
+/// A collector between two steps: its episode, its sampling generator and what the episode has
+/// gathered ([`Collector::save_state`]), to go on bit for bit in another process.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CollectorState {
+    env: crate::task::EnvState,
+    rng: Pcg64,
+    obs: Vec<f64>,
+    episode_return: f64,
+    episode_len: u32,
+}
+
 /// Steps one environment with the current snapshot, episode after episode.
 pub struct Collector {
     env: Env,
@@ -67,6 +78,29 @@ impl Collector {
             clipped: vec![0.0; act_dim],
             times: CollectTimes::default(),
         }
+    }
+
+    pub fn save_state(&self) -> CollectorState {
+        CollectorState {
+            env: self.env.save_state(),
+            rng: self.rng.clone(),
+            obs: self.obs.clone(),
+            episode_return: self.episode_return,
+            episode_len: self.episode_len,
+        }
+    }
+
+    /// Continues where `state` was saved (by a collector of the same task).
+    pub fn restore_state(&mut self, state: &CollectorState) -> Result<(), EnvError> {
+        if state.obs.len() != self.obs.len() {
+            return Err(EnvError::Param("a saved collector of another task".into()));
+        }
+        self.env.restore_state(&state.env)?;
+        self.rng = state.rng.clone();
+        self.obs.clone_from(&state.obs);
+        self.episode_return = state.episode_return;
+        self.episode_len = state.episode_len;
+        Ok(())
     }
 
     /// The inference and physics time since the last call.

@@ -254,6 +254,16 @@ fn task_hash(run_dir: &Path) -> Option<String> {
     }
 }
 
+/// Whether the actor state file at `path` holds the state of round `round`, which the resumed
+/// run's actor of that index continues (its rounds' numbers alone are read here).
+fn kept_round(path: &Path, round: u64) -> bool {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return false;
+    };
+    serde_json::from_str::<Vec<(u64, serde::de::IgnoredAny)>>(&text)
+        .is_ok_and(|rounds| rounds.iter().any(|(r, _)| *r == round))
+}
+
 fn quota(rollout_len: usize, actors: usize) -> u64 {
     rollout_len.div_ceil(actors.max(1)) as u64
 }
@@ -295,8 +305,12 @@ pub fn run(run: &str, resume: bool, token_file: Option<&Path>) -> anyhow::Result
             l.replan(config.total_timesteps);
         }
         if generation == 0 {
-            // `up --resume`: every actor is a new process, its episodes new ones.
-            l.reward_scaler.reset_streams();
+            // `up --resume`: every actor is a new process; its episodes are new ones unless it
+            // continues those its index kept at the checkpoint's round (actor::process::Kept).
+            let files = RunDir::new(&run_dir);
+            let round = l.iteration;
+            l.reward_scaler
+                .reset_streams_but(|stream| kept_round(&files.actor_state(stream), round));
         }
         l
     } else {

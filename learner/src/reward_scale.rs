@@ -80,9 +80,10 @@ impl RewardScaler {
         self.returns.remove(&stream);
     }
 
-    /// Every stream starts over (a resumed run's actors are new processes).
-    pub fn reset_streams(&mut self) {
-        self.returns.clear();
+    /// Every stream starts over but those `goes_on` keeps (a resumed run's actors are new
+    /// processes; those that continue their predecessors' episodes keep their streams).
+    pub fn reset_streams_but(&mut self, goes_on: impl Fn(u32) -> bool) {
+        self.returns.retain(|&stream, _| goes_on(stream));
     }
 }
 

@@ -46,6 +46,11 @@ pub const CREDENTIALS: &str = "credentials.toml";
 pub const LISTENER: &str = "listener.toml";
 /// The run token every peer presents (owner-only).
 pub const TOKEN: &str = "token";
+/// Each local actor's episodes in progress when it stopped (`actor-<index>.json`), which the
+/// actors of a resumed run continue.
+pub const ACTORS: &str = "actors";
+/// The orchestrator's window of recent episodes when the run stopped, for a resumed run's rows.
+pub const EPISODES: &str = "episodes.json";
 /// The task's bundle: a task file's copy with its model's files, and `manifest.json` (a
 /// built-in's manifest alone). The run's config names a task file's copy relative to the run dir.
 pub const TASK: &str = "task";
@@ -182,6 +187,15 @@ impl RunDir {
 
     pub fn remote(&self) -> PathBuf {
         self.join(REMOTE)
+    }
+
+    /// Actor `index`'s episodes in progress, kept when it stopped.
+    pub fn actor_state(&self, index: u32) -> PathBuf {
+        self.join(ACTORS).join(format!("actor-{index}.json"))
+    }
+
+    pub fn episodes(&self) -> PathBuf {
+        self.join(EPISODES)
     }
 
     /// What a joining host needs: the run token and its side's TLS certificate.

@@ -175,11 +175,17 @@ fn the_kubernetes_manifests_run_the_release_with_arguments_it_accepts() {
                     }
                 }
             }
+            let shm_volume = c["volumeMounts"]
+                .as_sequence()
+                .into_iter()
+                .flatten()
+                .find(|m| m["mountPath"] == "/dev/shm")
+                .and_then(|m| m["name"].as_str());
             let shm = pod["volumes"]
                 .as_sequence()
                 .into_iter()
                 .flatten()
-                .find(|v| mounts.get("/dev/shm").is_some() && v["emptyDir"]["medium"] == "Memory");
+                .find(|v| v["name"].as_str() == shm_volume && v["emptyDir"]["medium"] == "Memory");
             let shm = shm.unwrap_or_else(|| panic!("{what}: /dev/shm is an in-memory emptyDir"));
             assert!(
                 shm["emptyDir"]["sizeLimit"].as_str().is_some(),

@@ -97,12 +97,7 @@ fn the_image_from_scratch_trains_with_nothing_of_the_host() {
     );
     let entrypoint = run(
         "buildah",
-        &[
-            "inspect",
-            "--format",
-            "{{.OCIv1.Config.Entrypoint}}",
-            &tag,
-        ],
+        &["inspect", "--format", "{{.OCIv1.Config.Entrypoint}}", &tag],
     );
     assert_eq!(entrypoint, "[/opt/ppo-iox/bin/orchestrator]");
     let workdir = run(

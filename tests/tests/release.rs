@@ -7,7 +7,7 @@
 //!
 //! The tarball is made of the debug build `make test` has ([`release_tarball`]).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};

@@ -387,6 +387,46 @@ fn a_second_up_with_the_name_of_a_live_run_is_refused_and_sigterm_then_resume_co
 }
 
 #[test]
+fn sigterm_midway_then_the_same_command_again_learns_as_an_uninterrupted_run() {
+    let _one = lock();
+    let total = 40 * 1024;
+    let extra = ["--seed", "4", "--set", "max_policy_lag=0"];
+    let whole = Run::new("whole");
+    let status = whole.start(2, total, &extra).wait_for(WATCHDOG);
+    assert!(status.success(), "{}", whole.log());
+    // As a scheduler stops a job (SIGTERM), then starts the same command again.
+    let cut = Run::new("cut");
+    let mut first = cut.start(2, total, &extra);
+    cut.wait_rows(12);
+    let ok = Command::new("kill")
+        .args(["-TERM", &first.0.id().to_string()])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "kill -TERM");
+    assert_eq!(first.wait_for(WATCHDOG).code(), Some(1), "{}", cut.log());
+    let (_, stopped) = read_metrics(&cut.dir.join(protocol::run_dir::METRICS));
+    assert!(
+        stopped.len() < 40,
+        "the run ended before the stop; make it longer"
+    );
+    let status = cut.start(2, total, &extra).wait_for(WATCHDOG);
+    assert!(status.success(), "{}", cut.log());
+    for i in 0..2 {
+        let log = std::fs::read_to_string(cut.dir.join(format!("logs/actor-{i}.log")))
+            .unwrap_or_default();
+        assert!(
+            log.contains("continuing the stopped actor's episodes"),
+            "actor {i}: {log}"
+        );
+    }
+    assert_eq!(
+        timeless(&whole),
+        timeless(&cut),
+        "the stopped and resumed run learned otherwise than the uninterrupted one"
+    );
+}
+
+#[test]
 fn a_peer_of_another_protocol_version_is_refused_and_the_run_goes_on() {
     use protocol::wire::{Request, Response, Role, build_id};
     let _one = lock();

@@ -663,3 +663,61 @@ fn a_commanded_velocity_is_drawn_observed_and_tracked() {
         "{err}"
     );
 }
+
+/// Steps `env` `n` times with actions drawn from `seed`, resetting when an episode ends; every
+/// observation, reward and flag, as bits.
+fn trajectory(env: &mut Env, n: usize, seed: u64) -> Vec<u64> {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let (low, high) = env.action_bounds();
+    let (low, high) = (low.to_vec(), high.to_vec());
+    let mut out = Vec::new();
+    for _ in 0..n {
+        let action: Vec<f64> = low
+            .iter()
+            .zip(&high)
+            .map(|(l, h)| l + (h - l) * rng.random::<f64>())
+            .collect();
+        let step = env.step(&action).expect("step");
+        out.extend(env.obs().iter().map(|o| o.to_bits()));
+        out.extend([
+            step.reward.to_bits(),
+            step.terminated as u64,
+            step.truncated as u64,
+        ]);
+        if step.terminated || step.truncated {
+            out.extend(env.reset().iter().map(|o| o.to_bits()));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_saved_episode_continues_bit_for_bit_in_another_environment() {
+    let root = integration_tests::repo_root();
+    let mut tasks: Vec<_> = builtin::all().to_vec();
+    for file in ["cheetah_run.toml", "walker_walk.toml", "dog_forward.toml"] {
+        let path = root.join("examples/tasks").join(file);
+        tasks.push(find_task(path.to_str().expect("utf8")).expect("task file"));
+    }
+    for spec in &tasks {
+        // Short episodes, so the continuation crosses resets (their noise, commands and model
+        // fields come from the saved generator).
+        let options = |seed| EnvOptions {
+            seed,
+            max_episode_len: Some(40),
+            ..EnvOptions::default()
+        };
+        let task = spec.gym_id();
+        let mut a = Env::new(spec.clone(), &options(7)).expect("env");
+        a.reset();
+        trajectory(&mut a, 57, 1);
+        let saved = a.save_state();
+        let want = trajectory(&mut a, 150, 2);
+        let mut b = Env::new(spec.clone(), &options(99)).expect("env");
+        b.reset();
+        trajectory(&mut b, 13, 3);
+        b.restore_state(&saved).expect("restore");
+        assert_eq!(trajectory(&mut b, 150, 2), want, "{task}");
+    }
+}

@@ -11,6 +11,9 @@ pub mod builtin;
 pub mod bundle;
 mod compile;
 mod read;
+mod state;
+
+pub use state::EnvState;
 pub mod spec;
 
 use std::path::{Path, PathBuf};
@@ -181,6 +184,8 @@ pub struct Env {
     reward_info: Vec<(String, f64)>,
     /// Values before the step of the points velocities differentiate.
     befores: Vec<f64>,
+    /// `befores` came with a restored episode ([`state`]): the next step uses them as they are.
+    befores_saved: bool,
     /// The episode's command (`[[command]]`), drawn at each reset.
     command: Vec<f64>,
     /// The last action of this episode, for action-rate penalties.
@@ -237,6 +242,7 @@ impl Env {
                 .map(|t| (t.name().to_string(), 0.0))
                 .collect(),
             befores: vec![0.0; task.befores.len()],
+            befores_saved: false,
             spec,
             params,
             data,
@@ -361,6 +367,7 @@ impl Env {
         self.data.forward();
         self.elapsed = 0;
         self.prev_action = None;
+        self.befores_saved = false;
         self.write_obs();
         &self.obs
     }
@@ -504,8 +511,10 @@ impl Env {
                 want: self.act_dim(),
             });
         }
-        for i in 0..self.befores.len() {
-            self.befores[i] = self.scalar(self.task.befores[i]);
+        if !std::mem::take(&mut self.befores_saved) {
+            for i in 0..self.befores.len() {
+                self.befores[i] = self.scalar(self.task.befores[i]);
+            }
         }
         let bad_before = self.bad_state_warnings();
         // The observation before this step stays in prev_obs (a swap, not a copy).

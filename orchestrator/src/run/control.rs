@@ -248,7 +248,7 @@ impl<P: ControlServer> Runtime<P> {
             // Actors from other hosts the run waited for are members already.
             let remote = self.members.actor_count();
             for index in 0..self.plan.actors {
-                if let Err(e) = self.start(Seat::Actor(index), false) {
+                if let Err(e) = self.start(Seat::Actor(index), self.plan.resume) {
                     self.report.error(format!("starting actor {index}: {e:#}"));
                     self.children.retry_later(Seat::Actor(index));
                 }

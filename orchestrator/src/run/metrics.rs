@@ -19,7 +19,7 @@ pub const EPISODE_WINDOW: usize = 100;
 pub const RECENT_WINDOW: usize = 10;
 
 /// The most recent finished episodes.
-#[derive(Debug, Default, Clone)]
+#[derive(Debug, Default, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeWindow {
     episodes: VecDeque<(f64, u32)>,
     pub total: u64,

@@ -103,12 +103,17 @@ impl Reporter {
             } else {
                 (MetricsWriter::create(&plan.run_dir, columns)?, 0, 0, 0.0)
             };
+        let episodes = if plan.resume {
+            kept_episodes(&run_dir, last_iteration)
+        } else {
+            EpisodeWindow::default()
+        };
         let best = BestKeeper::open(&plan.run_dir);
         std::fs::create_dir_all(run_dir.logs()).context("creating the logs dir")?;
         let config = &plan.config;
         Ok(Reporter {
             metrics,
-            episodes: EpisodeWindow::default(),
+            episodes,
             started: Instant::now(),
             wall_offset,
             kl_stopped: BTreeSet::new(),
@@ -274,7 +279,34 @@ impl Reporter {
         s.base.final_episode_length_mean = len;
         s.base.episodes = self.episodes.total;
         write_json_atomic(&self.run_dir.summary(), &self.summary)?;
+        let kept = KeptEpisodes {
+            iteration: self.summary.base.iterations,
+            window: self.episodes,
+        };
+        write_json_atomic(&self.run_dir.episodes(), &kept)?;
         Ok(self.summary)
+    }
+}
+
+/// The episode window as of a metrics row, which a resumed run's rows go on from.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct KeptEpisodes {
+    iteration: u64,
+    window: EpisodeWindow,
+}
+
+/// A resumed run's window: the one kept with its last row, else (a run from before, or stopped
+/// by SIGKILL) an empty one.
+fn kept_episodes(run_dir: &RunDir, last_iteration: u64) -> EpisodeWindow {
+    let kept = std::fs::read_to_string(run_dir.episodes())
+        .ok()
+        .and_then(|t| serde_json::from_str::<KeptEpisodes>(&t).ok());
+    match kept {
+        Some(k) if k.iteration == last_iteration => k.window,
+        _ => {
+            tracing::info!("no episode window kept with the last row; episode means start anew");
+            EpisodeWindow::default()
+        }
     }
 }
 

@@ -71,7 +71,8 @@ pub struct Runtime<P: ControlServer = OrchestratorPorts> {
     last_learner_failure: Option<(Instant, String)>,
 }
 
-/// How the run's children start: the learner (with `--resume` to continue from the checkpoint)
+/// How the run's children start: the learner (with `--resume` to continue from the checkpoint;
+/// a resumed run's first actors continue their episodes with it too)
 /// and actor `i` (with `--index i`), each logging to logs/.
 fn launch(run_dir: &RunDir, seat: Seat, resume: bool) -> Launch {
     match seat {
@@ -86,7 +87,11 @@ fn launch(run_dir: &RunDir, seat: Seat, resume: bool) -> Launch {
         },
         Seat::Actor(i) => Launch {
             bin: "actor",
-            args: vec!["--index".into(), i.to_string()],
+            args: if resume {
+                vec!["--index".into(), i.to_string(), "--resume".into()]
+            } else {
+                vec!["--index".into(), i.to_string()]
+            },
             log: run_dir.log(&format!("actor-{i}")),
         },
         Seat::Evaluator => Launch {
@@ -114,8 +119,9 @@ impl Policy<Seat> for RunPolicy<'_> {
         }
     }
 
+    /// A restarted learner resumes from the checkpoint; a restarted actor starts new episodes.
     fn relaunch(&self, seat: Seat) -> Launch {
-        launch(self.run_dir, seat, true)
+        launch(self.run_dir, seat, seat == Seat::Learner)
     }
 }
 
