@@ -6,7 +6,8 @@
 # With policy_every > 0 in the config, each run's kept policies are evaluated into
 # eval_curve.csv too (`results` then adds the best of the mean eval curve). Resumable: a run
 # whose summary.json says completed is skipped, an interrupted one resumes from its checkpoint
-# (new episodes: not an uninterrupted run's numbers; delete its folder to redo it from scratch).
+# (its actors continue their episodes: an uninterrupted run's numbers after a SIGTERM or Ctrl-C;
+# not after a SIGKILL, whose actors start new episodes; delete its folder to redo it from scratch).
 # Seeds 101–110 are the report's
 # (never used for tuning).
 #

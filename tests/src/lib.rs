@@ -872,6 +872,16 @@ pub fn release_tarball(out: &Path) -> PathBuf {
     tarballs[0].clone()
 }
 
+/// A finished command's exit code, and its stdout and stderr for an assertion's message.
+pub fn exit_and_output(out: &std::process::Output) -> (i32, String) {
+    let text = format!(
+        "{}\n--- stderr:\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.code().unwrap_or(-1), text)
+}
+
 /// One environment stream's steps as the update reference fixtures write them
 /// (tests/fixtures/ppo/, tests/fixtures/sb3/).
 #[derive(serde::Deserialize)]

@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use integration_tests::{TempDir, release_tarball, repo_root};
+use integration_tests::{TempDir, exit_and_output, release_tarball, repo_root};
 
 fn run(program: &str, args: &[&str]) -> String {
     let out = Command::new(program)
@@ -53,26 +53,10 @@ fn in_container(root: &Path, entrypoint: &str, args: &str) -> (i32, String) {
          chroot $m {entrypoint} {args}\n",
         root = root.display()
     );
-    let out = Command::new("unshare")
-        .args([
-            "--mount",
-            "--pid",
-            "--net",
-            "--fork",
-            "--mount-proc",
-            "--kill-child=SIGKILL",
-            "sh",
-            "-c",
-            &script,
-        ])
+    let out = orchestrator::remote::in_namespaces(&script, true)
         .output()
         .expect("unshare");
-    let text = format!(
-        "{}\n--- stderr:\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.code().unwrap_or(-1), text)
+    exit_and_output(&out)
 }
 
 #[test]

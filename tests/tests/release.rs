@@ -12,7 +12,9 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Guarded, Hosts, Run, TempDir, WATCHDOG, bin, release_tarball, repo_root};
+use integration_tests::{
+    Guarded, Hosts, Run, TempDir, WATCHDOG, bin, exit_and_output, release_tarball, repo_root,
+};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
@@ -45,30 +47,13 @@ fn bare_host(files: &[&Path], then: &str) -> Command {
         checkout = quote(&repo_root()),
         home = quote(Path::new(&home)),
     );
-    let mut cmd = Command::new("unshare");
-    cmd.args([
-        "--mount",
-        "--pid",
-        "--fork",
-        "--mount-proc",
-        "--kill-child=SIGKILL",
-        "sh",
-        "-c",
-    ])
-    .arg(script + then)
-    .env_remove("PPO_ASSETS_DIR")
-    .stdin(Stdio::null());
+    let mut cmd = orchestrator::remote::in_namespaces(&(script + then), false);
+    cmd.env_remove("PPO_ASSETS_DIR").stdin(Stdio::null());
     cmd
 }
 
 fn output_of(mut cmd: Command) -> (i32, String) {
-    let out = cmd.output().expect("unshare (the release tests need root)");
-    let text = format!(
-        "{}\n--- stderr:\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.code().unwrap_or(-1), text)
+    exit_and_output(&cmd.output().expect("unshare (the release tests need root)"))
 }
 
 #[test]

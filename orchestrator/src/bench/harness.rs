@@ -13,9 +13,28 @@ use protocol::run_dir::RunDir;
 /// `--config`: the config file every run of a benchmark trains with.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ConfigFile {
-    /// Config of the runs.
-    #[arg(long = "config", default_value = "configs/default.toml")]
-    pub path: std::path::PathBuf,
+    /// Config of the runs [default: configs/default.toml, built in].
+    #[arg(long = "config", value_name = "PATH")]
+    pub path: Option<std::path::PathBuf>,
+}
+
+impl ConfigFile {
+    /// How the figures name the config.
+    pub fn label(&self) -> String {
+        self.path.as_ref().map_or_else(
+            || "configs/default.toml (built in)".to_string(),
+            |p| p.display().to_string(),
+        )
+    }
+
+    /// `up`'s `--config FILE`, or nothing for the built-in default (so a release, whose working
+    /// directory has no configs/, benchmarks too).
+    pub fn up_args(&self) -> Vec<String> {
+        match &self.path {
+            Some(p) => vec!["--config".to_string(), p.display().to_string()],
+            None => Vec::new(),
+        }
+    }
 }
 
 /// The config and task a benchmark trains with.
@@ -31,14 +50,14 @@ pub struct Workload {
 impl Workload {
     /// `up`'s arguments for `steps` steps of this workload.
     pub fn up_args(&self, steps: u64) -> Vec<String> {
-        vec![
-            "--config".to_string(),
-            self.config.path.display().to_string(),
+        let mut args = self.config.up_args();
+        args.extend([
             "--task".into(),
             self.task.clone(),
             "--total-steps".into(),
             steps.to_string(),
-        ]
+        ]);
+        args
     }
 }
 

@@ -290,7 +290,7 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
 pub fn run(args: &RemoteArgs) -> anyhow::Result<()> {
     let scratch = ScratchDir::new("ppo-bench-remote")?;
     let tmp = scratch.0.clone();
-    let config = args.workload.config.path.display().to_string();
+    let config = args.workload.config.label();
     let mut common = args.workload.up_args(args.steps);
     common.extend(["--seed".into(), "1".into()]);
     let mut local_args = common.clone();

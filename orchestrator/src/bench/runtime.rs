@@ -88,7 +88,7 @@ pub fn run(args: &RuntimeArgs) -> anyhow::Result<()> {
 
 fn print(args: &RuntimeArgs, serial_sps: f64, dist: [Figures; 3], chunk: (f64, f64, f64, f64)) {
     let (p50, p99, chunks_per_s, mb_per_s) = chunk;
-    let config = args.workload.config.path.display().to_string();
+    let config = args.workload.config.label();
     println!(
         "{}, {config}:\n  serial runner:          {serial_sps:.0} env-steps/s ({} steps)",
         args.workload.task, args.serial_steps

@@ -63,7 +63,7 @@ pub struct ScalingArgs {
 
 /// Settings of a scaling run, parsed.
 pub struct Scaling<'a> {
-    pub config: &'a Path,
+    pub config: &'a super::harness::ConfigFile,
     pub tasks: &'a [String],
     pub widths: &'a [usize],
     pub actors: &'a [u32],
@@ -125,7 +125,7 @@ fn sums(dir: &Path, columns: &[&str]) -> anyhow::Result<Vec<f64>> {
 pub fn run(args: &ScalingArgs) -> anyhow::Result<()> {
     let list = crate::args::list::<String>;
     let s = Scaling {
-        config: &args.config.path,
+        config: &args.config,
         tasks: &list(&args.tasks, "--tasks")?,
         widths: &crate::args::list(&args.widths, "--widths")?,
         actors: &crate::args::list(&args.actors, "--actors")?,
@@ -199,24 +199,24 @@ fn measure(
     cores: f64,
 ) -> anyhow::Result<Point> {
     let dir = tmp.join(format!("{task}-{hidden}-{actors}-{pipelined}"));
-    let mut args: Vec<String> = [
-        "--config",
-        &s.config.display().to_string(),
-        "--task",
-        task,
-        "--actors",
-        &actors.to_string(),
-        "--total-steps",
-        &s.steps.to_string(),
-        "--name",
-        &format!(
-            "scaling-{}-{task}-{hidden}-{actors}-{pipelined}",
-            std::process::id()
-        ),
-    ]
-    .iter()
-    .map(|a| a.to_string())
-    .collect();
+    let mut args: Vec<String> = s.config.up_args();
+    args.extend(
+        [
+            "--task",
+            task,
+            "--actors",
+            &actors.to_string(),
+            "--total-steps",
+            &s.steps.to_string(),
+            "--name",
+            &format!(
+                "scaling-{}-{task}-{hidden}-{actors}-{pipelined}",
+                std::process::id()
+            ),
+        ]
+        .iter()
+        .map(|a| a.to_string()),
+    );
     let widths = format!("[{hidden}, {hidden}]");
     for set in [
         format!("policy_hidden={widths}"),

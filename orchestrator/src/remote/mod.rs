@@ -402,16 +402,22 @@ pub fn other_host(bins: &Path, credentials: &str, then: &str) -> std::process::C
         );
     }
     script += "set +e\numask 077; printf '%s' \"$CREDS\" > /tmp/credentials.toml\n";
+    let mut cmd = in_namespaces(&(script + then), false);
+    cmd.env("CREDS", credentials);
+    cmd
+}
+
+/// `sh -c SCRIPT` in fresh mount and PID namespaces (root only; `net`: a fresh network namespace
+/// too, with nothing but a loopback that SCRIPT may bring up). Every process in them is killed
+/// when the returned command's process dies.
+pub fn in_namespaces(script: &str, net: bool) -> std::process::Command {
     let mut cmd = std::process::Command::new("unshare");
-    cmd.args([
-        "--mount",
-        "--pid",
-        "--fork",
-        "--mount-proc",
-        "--kill-child=SIGKILL",
-    ])
-    .args(["sh", "-c", &(script + then)])
-    .env("CREDS", credentials);
+    cmd.args(["--mount", "--pid"]);
+    if net {
+        cmd.arg("--net");
+    }
+    cmd.args(["--fork", "--mount-proc", "--kill-child=SIGKILL"])
+        .args(["sh", "-c", script]);
     cmd
 }
 
