@@ -34,8 +34,7 @@ fn bare_host(files: &[&Path], then: &str) -> Command {
     }
     script += &format!(
         "mount -t tmpfs tmpfs /dev/shm\nmount -t tmpfs tmpfs /tmp\n\
-         mount -t tmpfs tmpfs {checkout}\n\
-         mount -t tmpfs tmpfs {home}\n\
+         for d in {checkout} {home}; do [ -d \"$d\" ] && mount -t tmpfs tmpfs \"$d\"; done\n\
          for d in /usr/lib/python3* /usr/local/lib/python3*; do [ -d \"$d\" ] && mount -t tmpfs tmpfs \"$d\"; done\n\
          for f in /usr/bin/python3* /usr/local/bin/python3*; do [ -e \"$f\" ] && mount --bind /dev/null \"$f\"; done\n\
          export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin\n\
@@ -255,4 +254,80 @@ fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
         kept,
         std::fs::read(creds.join("credentials.toml")).expect("made")
     );
+}
+
+#[test]
+fn credentials_made_before_a_run_are_checked_before_anything_starts() {
+    let tmp = TempDir::new("dist-creds");
+    let make = |dir: &str, run: &str, extra: &[&str]| {
+        let out = Command::new(bin("orchestrator"))
+            .args(["credentials", "--run", run, "--out"])
+            .arg(tmp.path().join(dir))
+            .args(extra)
+            .output()
+            .expect("orchestrator credentials");
+        exit_and_output(&out)
+    };
+    assert_eq!(make("a", "run-a", &[]).0, 0);
+    assert_eq!(make("b", "run-b", &[]).0, 0);
+    assert_eq!(make("t", "run-t", &["--tcp"]).0, 0);
+    let (code, out) = make("a", "run-a", &[]);
+    assert!(code == 2 && out.contains("already exists"), "{out}");
+    // Mixed files: the listener's of run b beside run a's joiners' file.
+    let mixed = tmp.path().join("mixed");
+    std::fs::create_dir_all(&mixed).expect("dir");
+    for (from, name) in [("a", "credentials.toml"), ("b", "listener.toml")] {
+        std::fs::copy(tmp.path().join(from).join(name), mixed.join(name)).expect("copy");
+    }
+    let unreadable = tmp.path().join("unreadable");
+    std::fs::create_dir_all(unreadable.join("credentials.toml")).expect("a folder for a file");
+    let run_dir = tmp.path().join("run");
+    let cases: [(&Path, &str, &[&str], &str); 5] = [
+        (&mixed, "tls", &[], "listener.toml was signed by another CA"),
+        (
+            &tmp.path().join("t"),
+            "tls",
+            &[],
+            "made for a tcp/ listener",
+        ),
+        (
+            &tmp.path().join("nowhere"),
+            "tls",
+            &[],
+            "credentials.toml is missing",
+        ),
+        (&unreadable, "tls", &[], "credentials.toml cannot be read"),
+        (
+            &tmp.path().join("a"),
+            "tls",
+            &["--name", "other"],
+            "are run 'run-a's, not run 'other's",
+        ),
+    ];
+    for (dir, proto, extra, needle) in cases {
+        let out = Command::new(bin("orchestrator"))
+            .args([
+                "up",
+                "--task",
+                "Hopper",
+                "--total-steps",
+                "2048",
+                "--listen",
+            ])
+            .arg(format!("{proto}/127.0.0.1:{}", free_port()))
+            .arg("--credentials")
+            .arg(dir)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args(extra)
+            .output()
+            .expect("up");
+        let (code, out) = exit_and_output(&out);
+        assert!(code == 2 && out.contains(needle), "{needle}: {out}");
+        assert!(
+            out.contains(&*dir.to_string_lossy()),
+            "names the folder: {out}"
+        );
+        assert!(!run_dir.exists(), "a refused up writes nothing");
+    }
 }

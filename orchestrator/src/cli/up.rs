@@ -364,6 +364,15 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
             run_dir.display()
         )));
     }
+    if let (Some(p), Some(dir)) = (premade.as_ref(), args.credentials.as_ref())
+        && p.joiners.run != run
+    {
+        return Err(usage(anyhow::anyhow!(
+            "--credentials {} are run '{}'s, not run '{run}'s; leave --name out (the run takes the credentials' id), or make credentials for '{run}'",
+            dir.display(),
+            p.joiners.run
+        )));
+    }
     if actors == 0 || actors as usize > config.max_actors {
         return Err(usage(anyhow::anyhow!(
             "--actors {actors}: must be in [1, max_actors = {}] (raise max_actors with --set)",
