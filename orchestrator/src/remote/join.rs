@@ -599,9 +599,14 @@ impl Join<'_> {
                     .dir
                     .as_ref()
                     .map(|p| p.display().to_string());
-                if let Some(dir) = &self.task_run_dir {
-                    spec.run_dir = dir.display().to_string();
-                }
+                // The actors' run dir is this host's (a task file's bundle, else none): the
+                // learner's path names nothing here, or on a shared filesystem the learner's own
+                // files, where a joined actor must not keep episodes no resumed run continues.
+                let dir = self.task_run_dir.clone();
+                spec.run_dir = dir
+                    .unwrap_or_else(|| self.logs.join("run"))
+                    .display()
+                    .to_string();
             }
             Response::Refused { reason } => {
                 if let Some(k) = k {
