@@ -12,12 +12,28 @@ dir=$(cd "$dir" && pwd)
 export SLURM_CONF="$dir/slurm.conf"
 
 stop_pid() { [ -f "$1" ] && kill "$(cat "$1")" 2>/dev/null || true; }
+# munged answers (a process alone may be exiting, or a zombie).
+munge_up() { munge -n </dev/null >/dev/null 2>&1; }
 
 case "$cmd" in
 stop)
+  # The jobs first, as Slurm ends them (SIGTERM, KillWait, SIGKILL), so no step outlives the
+  # cluster.
+  if [ -f "$dir/ctld.pid" ] && kill -0 "$(cat "$dir/ctld.pid")" 2>/dev/null; then
+    scancel --user="$(id -un)" 2>/dev/null || true
+    for _ in $(seq 400); do
+      [ -z "$(squeue -h -o %i 2>/dev/null)" ] && break
+      sleep 0.1
+    done
+  fi
   stop_pid "$dir/d.pid"
   stop_pid "$dir/ctld.pid"
-  [ -f "$dir/munged.started" ] && stop_pid /run/munge/munged.pid
+  if [ -f "$dir/munged.started" ]; then
+    pid=$(cat "$dir/munged.started")
+    kill "$pid" 2>/dev/null || true
+    for _ in $(seq 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
+    rm -f "$dir/munged.started"
+  fi
   for _ in $(seq 50); do
     pgrep -f "slurm(ctl)?d.*$dir" >/dev/null || break
     sleep 0.1
@@ -29,7 +45,7 @@ start) ;;
 *) echo "cluster.sh: unknown command $cmd" >&2; exit 2 ;;
 esac
 
-for b in slurmctld slurmd munged sbatch; do
+for b in slurmctld slurmd munged munge sbatch; do
   command -v "$b" >/dev/null || { echo "cluster.sh: $b not found: apt-get install slurm-wlm munge" >&2; exit 2; }
 done
 host=$(hostname -s)
@@ -60,7 +76,7 @@ PartitionName=main Nodes=$host Default=YES MaxTime=INFINITE State=UP OverSubscri
 JobAcctGatherType=jobacct_gather/none
 CONF
 
-if ! pgrep -x munged >/dev/null; then
+if ! munge_up; then
   mkdir -p /run/munge /var/log/munge /var/lib/munge /etc/munge
   chown munge:munge /run/munge /var/log/munge /var/lib/munge 2>/dev/null || true
   if [ ! -s /etc/munge/munge.key ]; then
@@ -69,7 +85,9 @@ if ! pgrep -x munged >/dev/null; then
     chmod 400 /etc/munge/munge.key
   fi
   runuser -u munge -- munged --force 2>/dev/null || munged --force
-  touch "$dir/munged.started"
+  for _ in $(seq 100); do munge_up && break; sleep 0.1; done
+  munge_up || { echo "cluster.sh: munged did not start" >&2; exit 1; }
+  cat /run/munge/munged.pid >"$dir/munged.started"
 fi
 slurmctld -f "$SLURM_CONF"
 slurmd -f "$SLURM_CONF"

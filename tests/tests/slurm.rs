@@ -53,6 +53,17 @@ impl Cluster {
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
+    /// The daemons' logs' last lines, for a failure's message.
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        for name in ["ctld.log", "d.log"] {
+            let text = std::fs::read_to_string(self.dir.join("log").join(name)).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            out += &format!("--- {name}:\n{}\n", lines[lines.len().saturating_sub(30)..].join("\n"));
+        }
+        out
+    }
+
     /// The job's state (`scontrol show job`), "" once Slurm forgot it.
     fn state(&self, job: &str) -> String {
         let out = self
@@ -170,7 +181,7 @@ fn a_slurm_job_runs_learner_and_join_steps_and_a_requeue_resumes_it() {
         &log,
     );
     let text = std::fs::read_to_string(&log).unwrap_or_default();
-    assert_eq!(state, "COMPLETED", "{text}");
+    assert_eq!(state, "COMPLETED", "{text}\n{}", cluster.logs());
     assert!(text.contains(&format!("job {job} (restart 1)")), "{text}");
     assert!(text.contains("holds this run: resuming it"), "{text}");
     assert!(
