@@ -226,7 +226,7 @@ impl<L: Control> Evaluator<'_, L> {
             return Ok(());
         }
         self.last_beat = Instant::now();
-        let lease = Duration::from_secs_f64(self.config.lease_s);
+        let lease = self.config.lease();
         match self.link.heartbeat(self.instance, lease) {
             Ok(Beat::Lease { stop, .. }) => {
                 self.stopping |= stop;
@@ -294,7 +294,7 @@ impl<L: Control> Evaluator<'_, L> {
             instance: self.instance,
             report,
         };
-        let lease = Duration::from_secs_f64(self.config.lease_s);
+        let lease = self.config.lease();
         match self.link.request(&req, lease) {
             Ok(Response::Lease { stop, .. }) => {
                 self.stopping |= stop;

@@ -190,7 +190,7 @@ fn collect(
     collector: &mut Collector,
     kept: &mut Kept,
 ) -> anyhow::Result<()> {
-    let lease = Duration::from_secs_f64(config.lease_s);
+    let lease = config.lease();
     let beat_every = config.heartbeat_every();
     let layout = transport::run_layout(config, spec.obs_dim as usize, spec.act_dim as usize)
         .map_err(anyhow::Error::msg)?;

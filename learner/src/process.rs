@@ -354,7 +354,7 @@ fn serve(
     actors: u32,
     ckpt: &checkpoint::Writer,
 ) -> anyhow::Result<()> {
-    let lease = Duration::from_secs_f64(config.lease_s);
+    let lease = config.lease();
     let iterations = config.iterations();
     let mut gather = Gather::new(config, instance, &learner, actors as usize);
     let mut published = Published::default();
@@ -586,7 +586,7 @@ impl Gather {
             rollout_len: config.rollout_len,
             lag: config.max_policy_lag,
             instance,
-            lease: Duration::from_secs_f64(config.lease_s),
+            lease: config.lease(),
             beat_every: config.heartbeat_every(),
             round: learner.iteration,
             share: quota(config.rollout_len, actors),
@@ -837,7 +837,7 @@ fn finish(
         instance,
         global_step: learner.global_step,
     };
-    let timeout = Duration::from_secs_f64(learner.config.lease_s);
+    let timeout = learner.config.lease();
     if let Err(e) = link.request(&req, timeout) {
         tracing::warn!("could not tell the orchestrator the run is finished: {e}");
     }

@@ -479,6 +479,16 @@ impl PpoConfig {
         toml::to_string(self).expect("PpoConfig serializes to TOML")
     }
 
+    /// A member's lease (`lease_s`): how long it may show no sign of life before it is evicted.
+    pub fn lease(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.lease_s)
+    }
+
+    /// How often a host's bridge is checked and its weights asked for again: twice per lease.
+    pub fn relay_every(&self) -> std::time::Duration {
+        self.lease() / 2
+    }
+
     /// How often a peer shows a sign of life: four times per lease, at least once a second.
     pub fn heartbeat_every(&self) -> std::time::Duration {
         std::time::Duration::from_secs_f64((self.lease_s / 4.0).min(1.0))

@@ -59,7 +59,10 @@ impl Cluster {
         for name in ["ctld.log", "d.log"] {
             let text = std::fs::read_to_string(self.dir.join("log").join(name)).unwrap_or_default();
             let lines: Vec<&str> = text.lines().collect();
-            out += &format!("--- {name}:\n{}\n", lines[lines.len().saturating_sub(30)..].join("\n"));
+            out += &format!(
+                "--- {name}:\n{}\n",
+                lines[lines.len().saturating_sub(30)..].join("\n")
+            );
         }
         out
     }

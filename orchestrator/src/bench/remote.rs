@@ -167,7 +167,7 @@ pub fn peer(connect: &str, chunks: usize) -> anyhow::Result<()> {
         &credentials.run,
         &transport::Limits::of(&config, &layout),
     )?;
-    let _relay = uplink.relay(Duration::from_secs_f64(config.lease_s / 2.0))?;
+    let _relay = uplink.relay(config.relay_every())?;
     let ports = ActorPorts::join(ClientPorts::open(&credentials.run, Side::Actor)?)?;
     let chunk = synthetic_chunk(2048, layout.obs_dim, layout.act_dim);
     let mut round = 0;

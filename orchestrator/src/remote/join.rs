@@ -153,9 +153,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
             )),
             e => failed(e),
         })?;
-    let relay = uplink
-        .relay(Duration::from_secs_f64(config.lease_s / 2.0))
-        .map_err(failed)?;
+    let relay = uplink.relay(config.relay_every()).map_err(failed)?;
     let logs = args
         .logs
         .clone()
@@ -177,7 +175,7 @@ pub fn run(args: &JoinArgs) -> Result<(), Failure> {
         children: Supervisor::new(bins, &credentials.run, &credentials.token),
         uplink,
         host,
-        lease: Duration::from_secs_f64(config.lease_s),
+        lease: config.lease(),
         seats: Vec::new(),
         logs,
         run_stopping: false,

@@ -138,7 +138,7 @@ impl<P: ControlServer> Runtime<P> {
         };
         Ok(Runtime {
             next_index: plan.actors,
-            members: Membership::new(Duration::from_secs_f64(plan.config.lease_s)),
+            members: Membership::new(plan.config.lease()),
             children: Supervisor::new(super::supervise::bins()?, &plan.run, &plan.token),
             report: Reporter::new(&plan)?,
             run_dir: RunDir::new(&plan.run_dir),
