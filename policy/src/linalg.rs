@@ -295,6 +295,12 @@ mod small {
     #[test]
     fn the_tiled_transpose_is_the_transpose() {
         if !std::arch::is_x86_feature_detected!("avx") {
+            // Under CI a CPU whose flags list AVX must run this test, not skip it.
+            let listed = super::tests::cpu_flags().contains(&"avx".to_string());
+            assert!(
+                !(listed && std::env::var_os("CI").is_some()),
+                "/proc/cpuinfo lists avx, but the transpose was not checked"
+            );
             eprintln!("no AVX here: the kernel (and its transpose) never runs");
             return;
         }
@@ -609,13 +615,44 @@ mod tests {
     /// Every kernel this CPU can run (AVX-512 CPUs have AVX2 and FMA too), each compared with
     /// matrixmultiply, whose own kernel for the CPU sums in the same order.
     fn kernels() -> Vec<super::small::Kernel> {
-        let kernels: Vec<_> = (super::small::Kernel::ALL.into_iter())
+        use super::small::Kernel;
+        let kernels: Vec<_> = (Kernel::ALL.into_iter())
             .filter(|k| k.runs_here())
             .collect();
-        if kernels.is_empty() {
+        eprintln!("kernels checked against sgemm: {kernels:?}");
+        // Under CI, the CPU's own flags (read apart from the detection the kernels use) must
+        // find each kernel they allow among those checked: a test that checks nothing fails.
+        if std::env::var_os("CI").is_some() {
+            let flags = cpu_flags();
+            let wanted = [
+                (Kernel::Avx512, flags.contains(&"avx512f".to_string())),
+                (
+                    Kernel::Avx2Fma,
+                    ["avx2", "fma"]
+                        .iter()
+                        .all(|f| flags.contains(&f.to_string())),
+                ),
+            ];
+            for (kernel, has) in wanted {
+                assert!(
+                    !has || kernels.contains(&kernel),
+                    "/proc/cpuinfo allows {kernel:?}, but it was not checked (checked: {kernels:?})"
+                );
+            }
+        } else if kernels.is_empty() {
             eprintln!("neither AVX-512 nor AVX2 with FMA here: gemm is sgemm alone");
         }
         kernels
+    }
+
+    /// The first CPU's flags in /proc/cpuinfo (none where it cannot be read).
+    pub(super) fn cpu_flags() -> Vec<String> {
+        let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        text.lines()
+            .find(|l| l.starts_with("flags"))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, f)| f.split_whitespace().map(str::to_string).collect())
+            .unwrap_or_default()
     }
 
     /// The networks' kernels give matrixmultiply's bits, whatever the shape, transposes and β.
