@@ -139,10 +139,8 @@ impl Kept {
             if let Some(dir) = path.parent() {
                 std::fs::create_dir_all(dir)?;
             }
-            let tmp = path.with_extension("tmp");
             let text = serde_json::to_string(&self.rounds).map_err(std::io::Error::other)?;
-            std::fs::write(&tmp, text)?;
-            std::fs::rename(&tmp, path)
+            protocol::file::write_atomic(path, text.as_bytes())
         };
         if let Err(e) = write() {
             tracing::warn!("keeping this actor's episodes in {}: {e}", path.display());

@@ -872,6 +872,12 @@ pub fn release_tarball(out: &Path) -> PathBuf {
     tarballs[0].clone()
 }
 
+/// A free port on 127.0.0.1.
+pub fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
+    l.local_addr().expect("local addr").port()
+}
+
 /// A finished command's exit code, and its stdout and stderr for an assertion's message.
 pub fn exit_and_output(out: &std::process::Output) -> (i32, String) {
     let text = format!(

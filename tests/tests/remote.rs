@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, Hosts, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field,
+    Guarded, Hosts, PLACEMENT_COLUMNS, Run, WALL_CLOCK_COLUMNS, WATCHDOG, bin, field, free_port,
     iceoryx_files, iceoryx_files_since, pgrep, read_metrics,
 };
 
@@ -16,12 +16,6 @@ static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn lock() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// A free port on 127.0.0.1.
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
-    l.local_addr().expect("local addr").port()
 }
 
 /// One joined "host": `orchestrator join` as PID 1's child in fresh namespaces. Its stdout (a

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use integration_tests::{TempDir, bin, repo_root};
+use integration_tests::{TempDir, bin, free_port, repo_root};
 
 /// One cluster at a time: they share this host's name and munged.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -105,11 +105,6 @@ impl Drop for Cluster {
             .arg(&self.dir)
             .status();
     }
-}
-
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
-    l.local_addr().expect("local addr").port()
 }
 
 #[test]

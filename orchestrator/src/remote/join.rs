@@ -687,16 +687,16 @@ impl Join<'_> {
         };
         let result = if ready {
             let text = format!("joined run {} as host {}\n", self.run, self.host);
-            let tmp = path.with_extension("tmp");
-            std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path))
+            protocol::file::write_atomic(path, text.as_bytes())
+                .with_context(|| format!("writing {}", path.display()))
         } else {
             match std::fs::remove_file(path) {
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-                r => r,
+                r => r.with_context(|| format!("removing {}", path.display())),
             }
         };
         if let Err(e) = result {
-            tracing::warn!("--ready-file {}: {e}", path.display());
+            tracing::warn!("--ready-file: {e:#}");
         }
     }
 
