@@ -13,7 +13,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{
-    Guarded, Hosts, Run, TempDir, WATCHDOG, bin, exit_and_output, release_tarball, repo_root,
+    Guarded, Hosts, Run, TempDir, WATCHDOG, bin, exit_and_output, free_port, release_tarball,
+    repo_root,
 };
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -156,12 +157,6 @@ fn an_unpacked_release_trains_on_a_bare_host() {
     assert!(out.contains("up exit 0") && out.contains("rows 2"), "{out}");
 }
 
-/// A free port on 127.0.0.1.
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
-    l.local_addr().expect("local addr").port()
-}
-
 #[test]
 fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
     let _one = lock();
@@ -195,10 +190,18 @@ fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
             "1",
         ],
     );
+    // The readiness check a Kubernetes probe makes: ready while in the run, not after.
     let then = format!(
         "$R/bin/orchestrator join --connect {endpoint} --credentials /mnt/credentials.toml \
-           --actors 1 --index-base 1 --host bare --logs /mnt/logs\n\
-         rc=$?\necho \"join exit $rc\"\ncat /mnt/logs/*.log >&2\nexit $rc\n"
+           --actors 1 --index-base 1 --host bare --logs /mnt/logs --ready-file /mnt/joined &\n\
+         j=$!\n\
+         for i in $(seq 1200); do\n\
+           $R/bin/orchestrator ready /mnt/joined 2>/dev/null && {{ echo 'was ready'; break; }}\n\
+           kill -0 $j 2>/dev/null || break; sleep 0.05\n\
+         done\n\
+         wait $j; rc=$?\n\
+         $R/bin/orchestrator ready /mnt/joined 2>/dev/null && echo 'still ready after join'\n\
+         echo \"join exit $rc\"\ncat /mnt/logs/*.log >&2\nexit $rc\n"
     );
     let started = Instant::now();
     let join_out = tmp.path().join("join.out");
@@ -245,6 +248,10 @@ fn a_bare_host_joins_a_run_on_another_host_with_credentials_made_before_it() {
     );
     assert!(done.success(), "{}", run.log());
     assert!(join_status.success(), "{join_text}");
+    assert!(
+        join_text.contains("was ready") && !join_text.contains("still ready after join"),
+        "join --ready-file while in the run, removed after: {join_text}"
+    );
     let s = run.summary();
     assert_eq!(s["completed"], true, "{s}");
     assert!(s["chunks_per_actor"]["1"].as_u64().unwrap_or(0) > 0, "{s}");
