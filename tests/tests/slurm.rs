@@ -124,6 +124,8 @@ fn a_slurm_job_runs_learner_and_join_steps_and_a_requeue_resumes_it() {
         .args(["--remote-actors", "1", "--set", "rollout_len=1024"])
         .args(["--set", "chunk_len=256", "--set", "batch_size=256"])
         .env("PPO_BIN", &bins)
+        // The jobs' temp files (join's logs) in the test's folder, removed with it.
+        .env("TMPDIR", tmp.path())
         .env("PPO_SHARED", &shared)
         .env("PPO_PORT", free_port().to_string())
         .env("PPO_LISTEN_HOST", "127.0.0.1")
@@ -225,6 +227,8 @@ fn a_slurm_job_array_runs_a_suite_and_tabulates_it() {
         .args(["Hopper InvertedPendulum", "1 2", "--"])
         .args(["--total-steps", "2048", "--set", "rollout_len=1024"])
         .env("PPO_BIN", &bins)
+        // The jobs' temp files (join's logs) in the test's folder, removed with it.
+        .env("TMPDIR", tmp.path())
         .output()
         .expect("submit-suite.sh");
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
