@@ -51,21 +51,23 @@ if [ ! -f "$shared/credentials/credentials.toml" ]; then
 fi
 echo "ppo.sbatch: job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}) on ${nodes[*]}; run dir $shared/run"
 
-# The learner's node first; the others join once it listens (join retries until it answers).
+# The learner's node first; the others join once it listens. The steps start together, so a
+# join that finds no run yet (exit 2) tries again, every 2 s for a minute at most.
 srun --overlap --nodes=1 --ntasks=1 --relative=0 \
   "$bin/orchestrator" up --listen "tls/$listen:$port" --credentials "$shared/credentials" \
   --run-dir "$shared/run" --actors "$local_actors" "$@" &
 up=$!
 joins=()
-join=(orchestrator join --connect "tls/$connect:$port" --credentials "$shared/credentials/credentials.toml"
-  --actors "$node_actors" --patience 120)
+retry='for _ in $(seq 30); do "$@"; rc=$?; [ "$rc" -eq 2 ] || exit "$rc"; sleep 2; done; exit "$rc"'
+join=(bash -c "$retry" join "$bin/orchestrator" join --connect "tls/$connect:$port"
+  --credentials "$shared/credentials/credentials.toml" --actors "$node_actors" --patience 120)
 if [ "${#nodes[@]}" -gt 1 ]; then
   srun --overlap --nodes=$((${#nodes[@]} - 1)) --ntasks-per-node=1 --relative=1 \
-    "$bin/${join[0]}" "${join[@]:1}" &
+    "${join[@]}" &
   joins+=($!)
 elif [ -n "${PPO_HOST_WRAPPER:-}" ]; then
   read -r -a wrapper <<<"$PPO_HOST_WRAPPER"
-  srun --overlap --nodes=1 --ntasks=1 "${wrapper[@]}" "$bin/${join[0]}" "${join[@]:1}" --host "${nodes[0]}-b" &
+  srun --overlap --nodes=1 --ntasks=1 "${wrapper[@]}" "${join[@]}" --host "${nodes[0]}-b" &
   joins+=($!)
 fi
 code=0
