@@ -152,7 +152,8 @@ impl From<anyhow::Error> for Failure {
 
 /// Runs the parsed command line and reports a failure on stderr.
 pub fn main_with(cli: Cli) -> ExitCode {
-    transport::init_process();
+    transport::stop::install();
+    stdio::init_logging();
     // SAFETY: first thing in main; no thread and no model exist yet.
     unsafe { crate::task::route_mujoco_log() };
     let result = match (cli.command, cli.run) {
@@ -200,7 +201,7 @@ fn env_failure(e: crate::task::EnvError) -> Failure {
 
 fn tasks(args: &TasksArgs) -> Result<(), Failure> {
     if let Some(name) = &args.show {
-        transport::print_stdout(builtin::text(name).map_err(Failure::usage)?);
+        stdio::print_stdout(builtin::text(name).map_err(Failure::usage)?);
         return Ok(());
     }
     let specs = match &args.file {
@@ -228,7 +229,7 @@ fn tasks(args: &TasksArgs) -> Result<(), Failure> {
             summary_line(&spec, &env)
         };
     }
-    transport::print_stdout(&out);
+    stdio::print_stdout(&out);
     Ok(())
 }
 
@@ -467,7 +468,7 @@ fn bench(args: &BenchArgs) -> Result<(), Failure> {
         args.steps,
         resets.len()
     );
-    transport::print_stdout(&format!(
+    stdio::print_stdout(&format!(
         "{line}\n{}\n",
         json!({
             "task": task,

@@ -45,7 +45,8 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         (None, Some(run)) => {
-            transport::init_process();
+            transport::stop::install();
+            stdio::init_logging();
             match learner::process::run(&run, cli.resume, cli.token_file.as_deref()) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {

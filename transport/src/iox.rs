@@ -27,7 +27,7 @@ use protocol::wire::{
 };
 
 use crate::codec::{self, ChunkRejection, ChunkRules, ReceivedChunk, ReceivedWeights};
-use crate::{ActorLink, Control, LearnerLink, Limits, TransportError, Wake};
+use crate::link::{ActorLink, Control, LearnerLink, Limits, TransportError, Wake};
 
 type Svc = ipc::Service;
 
@@ -611,19 +611,19 @@ pub struct IncomingRequest<'a> {
     ports: &'a OrchestratorPorts,
 }
 
-impl crate::Incoming for IncomingRequest<'_> {
+impl crate::link::Incoming for IncomingRequest<'_> {
     fn request(&self) -> Option<Request> {
         decode(self.active.payload())
     }
 
-    fn respond(self, response: &Response, wake: crate::Notify) -> Result<(), TransportError> {
+    fn respond(self, response: &Response, wake: crate::link::Notify) -> Result<(), TransportError> {
         let bytes = encode(response);
         let sample = self.active.loan_slice_uninit(bytes.len()).map_err(iox)?;
         sample.write_from_slice(&bytes).send().map_err(iox)?;
-        if wake != crate::Notify::Actors {
+        if wake != crate::link::Notify::Actors {
             self.ports.notify_learner.notify().map_err(iox)?;
         }
-        if wake != crate::Notify::Learner {
+        if wake != crate::link::Notify::Learner {
             self.ports.notify_actors.notify().map_err(iox)?;
         }
         Ok(())
@@ -680,7 +680,7 @@ impl OrchestratorPorts {
     }
 }
 
-impl crate::ControlServer for OrchestratorPorts {
+impl crate::link::ControlServer for OrchestratorPorts {
     type Incoming<'a> = IncomingRequest<'a>;
 
     fn next_request(&self) -> Result<Option<IncomingRequest<'_>>, TransportError> {

@@ -31,7 +31,8 @@ use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 
 use crate::iox::{ChunkSink, ChunkTap, WeightsTap};
-use crate::{ClientPorts, Control, Side, TransportError};
+use crate::iox::{ClientPorts, Side};
+use crate::link::{Control, TransportError};
 
 /// Key expressions of run `run` on the network.
 pub mod keys {
@@ -739,7 +740,7 @@ fn control_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
         };
         let timeout = match req {
             Request::Heartbeat { .. } => Duration::from_secs(10),
-            _ => crate::CONTROL_TIMEOUT,
+            _ => crate::link::CONTROL_TIMEOUT,
         };
         match client.request(&req, timeout) {
             Ok(resp) => {

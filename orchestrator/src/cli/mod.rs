@@ -65,7 +65,8 @@ pub enum Command {
 }
 
 pub fn main_with(cli: Cli) -> ExitCode {
-    transport::init_process();
+    transport::stop::install();
+    stdio::init_logging();
     // SAFETY: first thing in main; no thread and no model exist yet.
     unsafe { actor::task::route_mujoco_log() };
     match dispatch(cli.command) {
@@ -93,12 +94,12 @@ fn dispatch(command: Command) -> Result<(), Failure> {
         Command::Eval(args) if args.curve => eval::run_curve(&args)
             .map(|(path, n)| {
                 let json = serde_json::json!({ "curve": path, "policies": n });
-                transport::print_stdout(&format!("{json}\n"));
+                stdio::print_stdout(&format!("{json}\n"));
             })
             .map_err(usage),
         Command::Eval(args) => eval::run(&args).map(|r| eval::print(&r)).map_err(usage),
         Command::Export(args) => crate::replay::export::run(&args)
-            .map(|j| transport::print_stdout(&format!("{j}\n")))
+            .map(|j| stdio::print_stdout(&format!("{j}\n")))
             .map_err(usage),
         Command::Render(args) => {
             let runner = render::prepare(&args).map_err(usage)?;

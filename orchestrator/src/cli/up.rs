@@ -151,7 +151,7 @@ pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
 {}",
         config.to_toml()
     ));
-    transport::print_stdout(&out);
+    stdio::print_stdout(&out);
     Ok(())
 }
 

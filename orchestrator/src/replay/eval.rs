@@ -206,7 +206,7 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
     for path in &policies {
         let (r, info) = evaluate(args, Some(path))?;
         let (version, step) = (info.policy_version, info.global_step);
-        transport::print_stdout(&format!(
+        stdio::print_stdout(&format!(
             "iteration {version} (step {step}): return {:.1} ± {:.1}, length {:.1}\n",
             r.return_mean, r.return_std, r.length_mean
         ));
@@ -263,5 +263,5 @@ pub fn print(r: &EvalResult) {
         r.return_std,
         r.length_mean
     );
-    transport::print_stdout(&format!("{line}\n{}\n", json!(r)));
+    stdio::print_stdout(&format!("{line}\n{}\n", json!(r)));
 }

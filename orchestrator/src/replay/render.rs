@@ -494,7 +494,7 @@ pub fn print(r: &RenderResult) {
         r.height,
         r.out.display()
     );
-    transport::print_stdout(&format!("{line}\n{}\n", json!(r)));
+    stdio::print_stdout(&format!("{line}\n{}\n", json!(r)));
 }
 
 #[cfg(test)]
