@@ -9,28 +9,28 @@
 //!
 //! The KL pass after each epoch is split the same way. The sums' order depends on the thread
 //! count, so a run is reproducible for a given count; with one thread this is
-//! [`EpochPlan::one_thread`], bit for bit.
+//! [`super::one_thread::OneThread`], bit for bit.
 
-use std::marker::PhantomData;
 use std::ops::Range;
 use std::sync::{Arc, RwLock};
 
 use policy::gaussian;
 use policy::mlp::ForwardCache;
 
-use super::{
-    EpochGate, EpochPlan, EpochSums, Minibatch, Net, Targets, UpdateStats, ValueBatch,
-    add_entropy_bonus, checked_part, clip_scale, gather, policy_shard, scale_grad, value_shard,
-    value_targets,
+use protocol::wire::UpdateStats;
+
+use super::plan::{
+    EpochPlan, EpochStrategy, EpochSums, Net, POLICY, VALUE, checked_part, clip_scale, scale_grad,
 };
+use super::shared::Phased;
 use crate::crew::{Crew, share};
+use crate::ppo::batch::{Targets, gather, value_targets};
+use crate::ppo::gate::EpochGate;
+use crate::ppo::loss::{Minibatch, ValueBatch, add_entropy_bonus, policy_shard, value_shard};
 
 /// Fewest columns of a minibatch a thread takes: a thinner shard costs more in meeting than it
 /// saves (the products' kernel works 4 columns at a time).
 pub const MIN_SHARD: usize = 8;
-
-const POLICY: usize = 0;
-const VALUE: usize = 1;
 
 /// What a crew member does next.
 enum Task {
@@ -67,49 +67,6 @@ struct Own<'a> {
     reduced: [Vec<f32>; 2],
     /// The policy's and the value network's for the minibatches, and the KL pass's.
     caches: [ForwardCache; 3],
-}
-
-/// A network's parameters, shared by the crew in phases its meetings keep apart: every thread
-/// reads them while it computes (steps 1 and the KL pass), each writes only its own range while
-/// it takes Adam's step (3), and nobody touches them while they reduce (2).
-struct Phased<'a> {
-    ptr: *mut f32,
-    len: usize,
-    _borrow: PhantomData<&'a mut [f32]>,
-}
-
-// SAFETY: the pointer comes from a `&mut [f32]` the struct borrows for its lifetime; access
-// across threads follows the phases above, each phase's accesses ordered after the last's by the
-// crew's meeting (a release by each member, an acquire by the leader, a release in the next
-// hand-out and an acquire by each member).
-unsafe impl Send for Phased<'_> {}
-unsafe impl Sync for Phased<'_> {}
-
-impl<'a> Phased<'a> {
-    fn new(params: &'a mut [f32]) -> Phased<'a> {
-        Phased {
-            ptr: params.as_mut_ptr(),
-            len: params.len(),
-            _borrow: PhantomData,
-        }
-    }
-
-    /// # Safety
-    /// Only in a reading phase: no thread writes any of it until the next meeting.
-    unsafe fn read(&self) -> &[f32] {
-        // SAFETY: valid for `len` floats (borrowed); nobody writes it now (the caller's promise).
-        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
-    }
-
-    /// # Safety
-    /// Only in the writing phase, for the caller's own range: no other thread reads or writes
-    /// `range` until the next meeting (the members' ranges do not overlap).
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn range_mut(&self, range: Range<usize>) -> &mut [f32] {
-        assert!(range.end <= self.len, "a range of the parameters");
-        // SAFETY: in bounds; this range is the caller's alone now (the caller's promise).
-        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(range.start), range.len()) }
-    }
 }
 
 /// Threads a minibatch of `batch_size` columns is shared among with `threads` asked for.
@@ -150,22 +107,26 @@ struct Board<'a> {
     params: [Phased<'a>; 2],
 }
 
-impl EpochPlan<'_> {
+/// [`EpochStrategy`] on a crew of this many threads (at most one per [`MIN_SHARD`] columns).
+pub(in crate::ppo) struct DataParallel(pub usize);
+
+impl EpochStrategy for DataParallel {
     /// The epochs on `threads` threads (see the module's documentation); returns the figures and
     /// the minibatch steps taken.
-    pub(super) fn data_parallel(
+    fn run(
         &self,
+        plan: &EpochPlan,
         policy: Net,
         value: Net,
         joint: bool,
-        threads: usize,
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
-        let n = crew_size(threads, self.batch_size);
+        let DataParallel(threads) = *self;
+        let n = crew_size(threads, plan.batch_size);
         let lens = [policy.params.len(), value.params.len()];
         let (mut pm, mut pv) = (cut_into(policy.m, n), cut_into(policy.v, n));
         let (mut vm, mut vv) = (cut_into(value.m, n), cut_into(value.v, n));
-        let obs_dim = self.layout.obs_dim;
+        let obs_dim = plan.layout.obs_dim;
         let owns = (0..n).map(|i| Own {
             ranges: lens.map(|len| share(len, n, i)),
             m: [pm.next(), vm.next()].map(|m| m.expect("a part per member")),
@@ -186,17 +147,19 @@ impl EpochPlan<'_> {
                 s.spawn(move || {
                     let mut me = board.crew.join();
                     while let Some(task) = me.next_task() {
-                        self.do_share((i, n), &task, board, &mut own);
+                        plan.do_share((i, n), &task, board, &mut own);
                         me.done();
                     }
                 });
             }
             let _dismiss = board.crew.lead();
-            self.lead(&board, &mut leader, joint, gate)
+            plan.lead(&board, &mut leader, joint, gate)
         })
     }
+}
 
-    /// The leader's side of [`EpochPlan::data_parallel`]: it gathers each minibatch, hands out
+impl EpochPlan<'_> {
+    /// The leader's side of [`DataParallel`]: it gathers each minibatch, hands out
     /// each task and does share 0 of it, and decides each step. A member that panicked ends the
     /// epochs (its panic surfaces when the scope joins it).
     fn lead(
