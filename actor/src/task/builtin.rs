@@ -4,7 +4,8 @@
 
 use std::sync::{Arc, LazyLock};
 
-use super::{EnvError, Origin, TaskSpec};
+use super::error::EnvError;
+use super::spec::{Origin, TaskSpec};
 
 /// (file name, text), in the order `actor tasks` lists them.
 pub const FILES: [(&str, &str); 11] = [

@@ -7,7 +7,10 @@ use std::path::{Component, Path, PathBuf};
 
 use protocol::task_bundle::{BundleFile, TaskManifest, bundle_hash, sha256_hex};
 
-use super::{EnvError, Origin, TaskParams, TaskSpec, assets_dir};
+use super::assets::assets_dir;
+use super::error::EnvError;
+use super::spec::{Origin, TaskSpec};
+use protocol::config::TaskParams;
 
 /// A task's files on disk and its manifest.
 #[derive(Debug, Clone)]

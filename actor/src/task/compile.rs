@@ -6,7 +6,7 @@ use std::ops::Range;
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtJoint;
 
-use super::EnvError;
+use super::error::EnvError;
 use super::spec::*;
 
 /// A state array an observation part copies from.

@@ -2,7 +2,8 @@
 //! health conditions, each by the indices [`super::compile`] resolved.
 
 use super::compile::{self, Array, Cond, Meas, Part, Pt, Rows, Scalar, Term};
-use super::{Env, spec};
+use super::env::Env;
+use super::spec;
 
 impl Env {
     /// The mass-weighted mean of `xipos` over all bodies, one coordinate (Humanoid's

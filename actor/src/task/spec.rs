@@ -11,7 +11,7 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 
 pub use protocol::config::{ParamValue, TaskParams};
 
-use super::EnvError;
+use super::error::EnvError;
 
 /// A task, as its file declares it.
 #[derive(Debug, Clone, Deserialize)]

@@ -9,7 +9,9 @@
 use mujoco_rs::prelude::*;
 use rand_pcg::Pcg64;
 
-use super::{Env, EnvError, spec};
+use super::env::Env;
+use super::error::EnvError;
+use super::spec;
 
 /// What [`Env::save_state`] keeps.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
