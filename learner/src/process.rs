@@ -30,7 +30,7 @@ use transport::{
 };
 
 use crate::checkpoint;
-use crate::ppo::{Behaviour, EpochGate, EpochReport, Learner};
+use crate::ppo::{Behaviour, EpochGate, EpochReport, Learner, UpdateStats};
 
 /// Why the epochs stopped other than by the orchestrator's decision.
 enum GateFailure {
@@ -345,7 +345,7 @@ enum Gathered {
     Terminate,
 }
 
-/// The learner's loop over any transport.
+/// The learner's loop over any transport: gather a round, update, report (and checkpoint).
 fn serve(
     link: &impl LearnerLink,
     instance: u64,
@@ -354,7 +354,6 @@ fn serve(
     actors: u32,
     ckpt: &checkpoint::Writer,
 ) -> anyhow::Result<()> {
-    let lease = config.lease();
     let iterations = config.iterations();
     let mut gather = Gather::new(config, instance, &learner, actors as usize);
     let mut published = Published::default();
@@ -376,58 +375,15 @@ fn serve(
         if config.max_policy_lag > 0 {
             published.publish(link, &learner, gather.round + 1, gather.share)?;
         }
-        let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
-        let mut policy_lag = 0;
-        let mut actor_time = ActorTime::default();
-        for c in &chunks {
-            actor_time.add(&c.header);
-            *per_actor.entry(c.header.actor).or_default() += 1;
-            policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
-        }
-        let chunks_received = chunks.len() as u64;
-        let steps_collected: usize = chunks.iter().map(ReceivedChunk::len).sum();
-        let mut chunks = chunks;
-        let replaced = keys.assign(&mut chunks);
-        let streams = trim(assemble(chunks), config.rollout_len);
-        let behaviour: Vec<Behaviour> = streams
-            .iter()
-            .map(|s| {
-                let version = s.policy_version();
-                Behaviour {
-                    version,
-                    obs: published.stats(version, &learner),
-                }
-            })
-            .collect();
-        // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
-        let (returns, lengths): (Vec<f64>, Vec<u32>) =
-            streams.iter().flat_map(StreamChunks::episodes).unzip();
+        let round = Round::of(chunks, &mut keys, &published, &learner);
 
-        // 2. Update; the orchestrator decides after each epoch. A signal mid-update discards it:
-        // the checkpoint is of the last completed iteration.
+        // 2. Update; the orchestrator decides after each epoch.
         let update_start = Instant::now();
-        let before = learner.clone();
-        let mut gate = RemoteGate {
-            link,
-            instance,
-            timeout: lease,
-            ask: config.max_kl_divergence.is_finite(),
-            beat_every: config.heartbeat_every(),
-            last_sign: Instant::now(),
-            failure: None,
+        let Some(stats) = update(link, instance, &mut learner, &round, ckpt)? else {
+            return Ok(());
         };
-        let stats = learner.update_with(&streams, &behaviour, &mut gate);
-        match gate.failure {
-            None => {}
-            Some(GateFailure::Terminated) => return shutdown(&before, ckpt),
-            Some(GateFailure::Evicted(reason)) => bail!(Evicted(reason)),
-            Some(GateFailure::Transport(e)) => {
-                shutdown(&before, ckpt)?;
-                return Err(e).context("asking the orchestrator after an epoch");
-            }
-        }
         let update_s = update_start.elapsed().as_secs_f64();
-        for key in replaced {
+        for &key in &round.replaced {
             learner.reward_scaler.reset_stream(key);
         }
 
@@ -437,25 +393,8 @@ fn serve(
             ckpt.submit(&learner)?;
         }
         checkpoint::save_policies_if_due(&learner, run_dir_of(ckpt));
-        let (chunks_stale, chunks_invalid) = gather.take_counts();
-        let report = IterationReport {
-            iteration: learner.iteration,
-            global_step: learner.global_step,
-            episode_returns: returns,
-            episode_lengths: lengths,
-            update: stats,
-            chunks_received,
-            chunks_stale,
-            chunks_invalid,
-            chunks_per_actor: per_actor.into_iter().collect(),
-            policy_lag,
-            steps_collected: steps_collected as u64,
-            update_s,
-            iteration_s: iteration_start.elapsed().as_secs_f64(),
-            actor_time,
-        };
-        let req = Request::Iteration { instance, report };
-        let stop = match link.request(&req, lease) {
+        let report = round.report(&learner, &mut gather, stats, update_s, iteration_start);
+        let stop = match link.request(&Request::Iteration { instance, report }, config.lease()) {
             Ok(Response::Ack { actors: n, stop }) => {
                 gather.next_round(n as usize);
                 stop
@@ -477,6 +416,126 @@ fn serve(
         }
     }
     finish(link, instance, &learner, ckpt)
+}
+
+/// One gathered round, assembled into streams, with the figures its report needs.
+struct Round {
+    streams: Vec<StreamChunks>,
+    behaviour: Vec<Behaviour>,
+    /// Streams whose actor was replaced: their reward scaling restarts after the update.
+    replaced: Vec<u32>,
+    returns: Vec<f64>,
+    lengths: Vec<u32>,
+    per_actor: BTreeMap<u32, u64>,
+    policy_lag: u64,
+    actor_time: ActorTime,
+    chunks_received: u64,
+    steps_collected: u64,
+}
+
+impl Round {
+    fn of(
+        mut chunks: Vec<ReceivedChunk>,
+        keys: &mut StreamKeys,
+        published: &Published,
+        learner: &Learner,
+    ) -> Round {
+        let mut per_actor: BTreeMap<u32, u64> = BTreeMap::new();
+        let mut policy_lag = 0;
+        let mut actor_time = ActorTime::default();
+        for c in &chunks {
+            actor_time.add(&c.header);
+            *per_actor.entry(c.header.actor).or_default() += 1;
+            policy_lag = policy_lag.max(learner.iteration.saturating_sub(c.header.policy_version));
+        }
+        let chunks_received = chunks.len() as u64;
+        let steps_collected = chunks.iter().map(ReceivedChunk::len).sum::<usize>() as u64;
+        let replaced = keys.assign(&mut chunks);
+        let streams = trim(assemble(chunks), learner.config.rollout_len);
+        let behaviour = streams
+            .iter()
+            .map(|s| {
+                let version = s.policy_version();
+                Behaviour {
+                    version,
+                    obs: published.stats(version, learner),
+                }
+            })
+            .collect();
+        // Episodes in stream (actor-index) order, not arrival order: deterministic metrics.
+        let (returns, lengths) = streams.iter().flat_map(StreamChunks::episodes).unzip();
+        Round {
+            streams,
+            behaviour,
+            replaced,
+            returns,
+            lengths,
+            per_actor,
+            policy_lag,
+            actor_time,
+            chunks_received,
+            steps_collected,
+        }
+    }
+
+    fn report(
+        self,
+        learner: &Learner,
+        gather: &mut Gather,
+        update: UpdateStats,
+        update_s: f64,
+        iteration_start: Instant,
+    ) -> IterationReport {
+        let (chunks_stale, chunks_invalid) = gather.take_counts();
+        IterationReport {
+            iteration: learner.iteration,
+            global_step: learner.global_step,
+            episode_returns: self.returns,
+            episode_lengths: self.lengths,
+            update,
+            chunks_received: self.chunks_received,
+            chunks_stale,
+            chunks_invalid,
+            chunks_per_actor: self.per_actor.into_iter().collect(),
+            policy_lag: self.policy_lag,
+            steps_collected: self.steps_collected,
+            update_s,
+            iteration_s: iteration_start.elapsed().as_secs_f64(),
+            actor_time: self.actor_time,
+        }
+    }
+}
+
+/// One update of `learner` on `round`, asking the orchestrator after each epoch. `None`: a signal
+/// came mid-update, which discards it (the checkpoint written is of the last completed iteration).
+fn update(
+    link: &impl LearnerLink,
+    instance: u64,
+    learner: &mut Learner,
+    round: &Round,
+    ckpt: &checkpoint::Writer,
+) -> anyhow::Result<Option<UpdateStats>> {
+    let before = learner.clone();
+    let config = &before.config;
+    let mut gate = RemoteGate {
+        link,
+        instance,
+        timeout: config.lease(),
+        ask: config.max_kl_divergence.is_finite(),
+        beat_every: config.heartbeat_every(),
+        last_sign: Instant::now(),
+        failure: None,
+    };
+    let stats = learner.update_with(&round.streams, &round.behaviour, &mut gate);
+    match gate.failure {
+        None => Ok(Some(stats)),
+        Some(GateFailure::Terminated) => shutdown(&before, ckpt).map(|()| None),
+        Some(GateFailure::Evicted(reason)) => bail!(Evicted(reason)),
+        Some(GateFailure::Transport(e)) => {
+            shutdown(&before, ckpt)?;
+            Err(e).context("asking the orchestrator after an epoch")
+        }
+    }
 }
 
 /// The observation statistics of the snapshots this learner published, by policy version: a
