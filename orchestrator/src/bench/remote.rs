@@ -303,10 +303,7 @@ pub fn run(args: &RemoteArgs) -> anyhow::Result<()> {
     let local = run_up(&local_args, &tmp.join("local"))?;
     let split = split_run(&tmp.join("split"), &common)?;
     let (local_sps, split_sps) = (steps_per_s(&local), steps_per_s(&split));
-    let metrics = |run: &str| {
-        let text = std::fs::read_to_string(RunDir::new(tmp.join(run)).metrics());
-        text.ok().map(|t| strip(&t))
-    };
+    let metrics = |run: &str| strip(&RunDir::new(tmp.join(run)).metrics());
     let same = metrics("local") == metrics("split");
     let bridged = bridged_latency(args.chunks, &tmp)?;
     let (p50, p99, _, _) = super::chunks::chunk_topic(args.chunks)?;
@@ -343,21 +340,10 @@ pub fn run(args: &RemoteArgs) -> anyhow::Result<()> {
 }
 
 /// metrics.csv without its wall-clock and placement columns.
-fn strip(text: &str) -> Vec<Vec<String>> {
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let skip = |c: &str| {
+fn strip(path: &Path) -> Option<Vec<Vec<String>>> {
+    let table = crate::run::table::Table::read(path).ok()?;
+    Some(table.without(|c| {
         crate::run::metrics::WALL_CLOCK_COLUMNS.contains(&c)
             || crate::run::metrics::PLACEMENT_COLUMNS.contains(&c)
-    };
-    std::iter::once(header.join(","))
-        .chain(lines.map(str::to_string))
-        .map(|l| {
-            l.split(',')
-                .zip(&header)
-                .filter(|(_, c)| !skip(c))
-                .map(|(v, _)| v.to_string())
-                .collect()
-        })
-        .collect()
+    }))
 }

@@ -13,6 +13,7 @@ use plotters::prelude::*;
 use serde_json::json;
 
 use super::harness::{ScratchDir, run_up};
+use crate::run::table::Table;
 
 /// One configuration's figures.
 #[derive(Debug, Clone)]
@@ -95,31 +96,10 @@ fn bare_steps_per_s(task: &str) -> anyhow::Result<f64> {
 
 /// Column sums of a run's metrics.csv.
 fn sums(dir: &Path, columns: &[&str]) -> anyhow::Result<Vec<f64>> {
-    let path = protocol::run_dir::RunDir::new(dir).metrics();
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let at: Vec<usize> = columns
-        .iter()
-        .map(|c| {
-            header
-                .iter()
-                .position(|h| h == c)
-                .ok_or_else(|| anyhow!("{} has no column {c}", path.display()))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let mut out = vec![0.0; columns.len()];
-    for line in lines {
-        let fields: Vec<&str> = line.split(',').collect();
-        for (o, &i) in out.iter_mut().zip(&at) {
-            *o += fields
-                .get(i)
-                .and_then(|f| f.parse::<f64>().ok())
-                .unwrap_or(0.0);
-        }
-    }
-    Ok(out)
+    let table = Table::read(&protocol::run_dir::RunDir::new(dir).metrics())?;
+    (columns.iter())
+        .map(|c| Ok(table.numbers(c)?.iter().sum()))
+        .collect()
 }
 
 pub fn run(args: &ScalingArgs) -> anyhow::Result<()> {

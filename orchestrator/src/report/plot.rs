@@ -11,6 +11,7 @@ use protocol::config::PpoConfig;
 use protocol::run_dir::RunDir;
 
 use crate::report::stats;
+use crate::run::table::Table;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlotArgs {
@@ -105,33 +106,7 @@ pub fn read_curve(dir: &Path, label: String, metric: &str) -> anyhow::Result<Cur
 /// The (x, y) rows of two columns of a CSV file with a header (metrics.csv, eval_curve.csv),
 /// rows whose y is not finite left out.
 pub fn read_points(path: &Path, x_column: &str, y_column: &str) -> anyhow::Result<Vec<(f64, f64)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |name: &str| {
-        header.iter().position(|h| *h == name).ok_or_else(|| {
-            anyhow!(
-                "{} has no column {name}; columns: {}",
-                path.display(),
-                header.join(", ")
-            )
-        })
-    };
-    let (x_col, y_col) = (column(x_column)?, column(y_column)?);
-    let mut points = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let fields: Vec<&str> = line.split(',').collect();
-        let parse = |c: usize| -> anyhow::Result<f64> {
-            fields.get(c).and_then(|f| f.parse().ok()).with_context(|| {
-                format!("{} line {}: unreadable row {line:?}", path.display(), i + 2)
-            })
-        };
-        let (x, y) = (parse(x_col)?, parse(y_col)?);
-        if y.is_finite() {
-            points.push((x, y));
-        }
-    }
+    let points = Table::read(path)?.points(x_column, y_column)?;
     if points.is_empty() {
         bail!("{} has no finite {y_column} yet", path.display());
     }

@@ -12,6 +12,7 @@ use protocol::run_dir::RunDir;
 
 use crate::report::plot::{Band, Curve, mean_band, read_points};
 use crate::report::stats::{bootstrap_ci, iqm, mean, median, std};
+use crate::run::table::{self, Table};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ResultsArgs {
@@ -88,7 +89,7 @@ pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     for path in &args.merge {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        earlier.extend(parse_csv(&text).with_context(|| format!("{}", path.display()))?);
+        earlier.extend(parse_csv(path, &text).with_context(|| format!("{}", path.display()))?);
     }
     let mut results = Vec::new();
     for task in &tasks {
@@ -180,51 +181,56 @@ fn read_seed(out: &Path, task: &str, seed: u64) -> SeedResult {
     r
 }
 
+/// The per-seed CSV's columns.
+const CSV_HEADER: [&str; 7] = ["task", "seed", "final", "eval", "wall_s", "steps", "status"];
+
 pub fn csv(results: &[SeedResult]) -> String {
-    let mut text = String::from("task,seed,final,eval,wall_s,steps,status\n");
-    for r in results {
-        let status = r.status.replace([',', '\n'], ";");
-        let _ = writeln!(
-            text,
-            "{},{},{:.3},{:.3},{:.1},{},{}",
-            r.task, r.seed, r.final_return, r.eval, r.wall_s, r.steps, status
-        );
-    }
-    text
+    let rows = results.iter().map(|r| {
+        [
+            r.task.clone(),
+            r.seed.to_string(),
+            format!("{:.3}", r.final_return),
+            format!("{:.3}", r.eval),
+            format!("{:.1}", r.wall_s),
+            r.steps.to_string(),
+            r.status.clone(),
+        ]
+    });
+    table::text(&CSV_HEADER, rows)
 }
 
 /// Reads a CSV [`csv`] wrote.
-pub fn parse_csv(text: &str) -> anyhow::Result<Vec<SeedResult>> {
-    let mut lines = text.lines();
-    if lines.next() != Some("task,seed,final,eval,wall_s,steps,status") {
+pub fn parse_csv(path: &Path, text: &str) -> anyhow::Result<Vec<SeedResult>> {
+    let table = Table::parse(path, text)?;
+    if table.header != CSV_HEADER {
         bail!(
-            "not a per-seed results CSV (its header must be task,seed,final,eval,wall_s,steps,status)"
+            "not a per-seed results CSV (its header must be {})",
+            CSV_HEADER.join(",")
         );
     }
-    let mut out = Vec::new();
-    for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let f: Vec<&str> = line.splitn(7, ',').collect();
-        let bad = || {
-            anyhow::anyhow!(
-                "line {}: {line:?} is not task,seed,final,eval,wall_s,steps,status",
-                i + 2
-            )
-        };
-        if f.len() != 7 {
-            return Err(bad());
-        }
-        let num = |s: &str| s.parse::<f64>().map_err(|_| bad());
-        out.push(SeedResult {
-            task: f[0].to_string(),
-            seed: f[1].parse().map_err(|_| bad())?,
-            final_return: num(f[2])?,
-            eval: num(f[3])?,
-            wall_s: num(f[4])?,
-            steps: f[5].parse().map_err(|_| bad())?,
-            status: f[6].to_string(),
-        });
+    #[derive(serde::Deserialize)]
+    struct Row {
+        task: String,
+        seed: u64,
+        r#final: f64,
+        eval: f64,
+        wall_s: f64,
+        steps: u64,
+        status: String,
     }
-    Ok(out)
+    let rows: Vec<Row> = table.records()?;
+    Ok(rows
+        .into_iter()
+        .map(|r| SeedResult {
+            task: r.task,
+            seed: r.seed,
+            final_return: r.r#final,
+            eval: r.eval,
+            wall_s: r.wall_s,
+            steps: r.steps,
+            status: r.status,
+        })
+        .collect())
 }
 
 fn interval((lo, hi): (f64, f64)) -> String {
@@ -490,13 +496,25 @@ mod tests {
     fn a_csv_reads_back_as_written_and_bad_lines_are_named() {
         let results = vec![
             seed("Ant", 101, 1490.689, "completed"),
-            seed("Ant", 102, f64::NAN, "stopped: signal"),
+            seed(
+                "Ant",
+                102,
+                f64::NAN,
+                "stopped: learner exited, \"code 1\"\n(see log)",
+            ),
         ];
-        let back = parse_csv(&csv(&results)).expect("parses");
+        let p = Path::new("seeds.csv");
+        let back = parse_csv(p, &csv(&results)).expect("parses");
         assert_eq!(back[0].final_return, 1490.689);
-        assert!(back[1].final_return.is_nan() && back[1].status == "stopped: signal");
-        let bad = parse_csv("task,seed,final,eval,wall_s,steps,status\nAnt,x,1,1,1,1,completed\n");
-        assert!(bad.unwrap_err().to_string().contains("line 2"));
-        assert!(parse_csv("a,b\n").is_err());
+        assert!(back[1].final_return.is_nan());
+        assert_eq!(back[1].status, results[1].status, "quoted, not rewritten");
+        let bad = "task,seed,final,eval,wall_s,steps,status\nAnt,x,1,1,1,1,completed\n";
+        assert!(
+            parse_csv(p, bad)
+                .unwrap_err()
+                .to_string()
+                .contains("line 2")
+        );
+        assert!(parse_csv(p, "a,b\n").is_err());
     }
 }

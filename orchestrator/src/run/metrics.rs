@@ -10,6 +10,7 @@ use anyhow::Context;
 use protocol::run_dir::RunDir;
 use protocol::wire::{EvalReport, UpdateFigures};
 
+use crate::run::table::{self, Table};
 use crate::run::tensorboard::EventWriter;
 
 /// Episode figures are means over this many most recent finished episodes (as CleanRL reports).
@@ -113,55 +114,61 @@ impl MetricsRow {
     pub const EVAL_HEADER: &'static str =
         ",eval_return_mean,eval_return_std,eval_length_mean,eval_global_step";
 
-    fn eval_csv(&self) -> String {
+    /// The eval_* fields: nan in rows no evaluation arrived before.
+    fn eval_fields(&self) -> Vec<String> {
         match &self.eval {
-            Some(e) => format!(
-                ",{},{},{},{}",
-                e.return_mean, e.return_std, e.length_mean, e.global_step
-            ),
-            None => ",nan,nan,nan,nan".into(),
+            Some(e) => [e.return_mean, e.return_std, e.length_mean]
+                .iter()
+                .map(f64::to_string)
+                .chain([e.global_step.to_string()])
+                .collect(),
+            None => vec!["nan".into(); 4],
         }
     }
 
-    fn csv(&self) -> String {
+    /// The fields of [`MetricsRow::HEADER`] (and [`MetricsRow::RUNTIME_HEADER`]'s when present).
+    fn fields(&self) -> Vec<String> {
         let (r, u) = (self, &self.update);
-        let runtime = match &r.runtime {
-            Some(c) => format!(
-                ",{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
-                c.actors_alive,
-                c.chunks_received,
-                c.chunks_stale,
-                c.chunks_invalid,
-                c.policy_lag,
-                c.update_s,
-                c.actor_physics_s,
-                c.actor_inference_s,
-                c.actor_publish_s,
-                c.actor_wait_s,
-                c.actors_per_host
-            ),
-            None => String::new(),
-        };
-        let base = format!(
-            "{},{},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{:.1}",
-            r.iteration,
-            r.global_step,
-            r.wall_s,
-            r.episode_return_mean,
-            r.episode_length_mean,
-            r.recent_return_mean,
-            r.episodes,
-            u.approx_kl,
-            u.epochs_run,
-            u.clip_frac,
-            u.policy_loss,
-            u.value_loss,
-            u.entropy,
-            u.lr,
-            u.std,
-            r.steps_per_s
-        );
-        base + &runtime
+        let mut fields = vec![
+            r.iteration.to_string(),
+            r.global_step.to_string(),
+            format!("{:.3}", r.wall_s),
+            r.episode_return_mean.to_string(),
+            r.episode_length_mean.to_string(),
+            r.recent_return_mean.to_string(),
+            r.episodes.to_string(),
+            u.approx_kl.to_string(),
+            u.epochs_run.to_string(),
+            u.clip_frac.to_string(),
+            u.policy_loss.to_string(),
+            u.value_loss.to_string(),
+            u.entropy.to_string(),
+            u.lr.to_string(),
+            u.std.to_string(),
+            format!("{:.1}", r.steps_per_s),
+        ];
+        if let Some(c) = &r.runtime {
+            fields.extend([
+                c.actors_alive.to_string(),
+                c.chunks_received.to_string(),
+                c.chunks_stale.to_string(),
+                c.chunks_invalid.to_string(),
+                c.policy_lag.to_string(),
+            ]);
+            fields.extend(
+                [
+                    c.update_s,
+                    c.actor_physics_s,
+                    c.actor_inference_s,
+                    c.actor_publish_s,
+                    c.actor_wait_s,
+                ]
+                .iter()
+                .map(|s| format!("{s:.4}")),
+            );
+            fields.push(c.actors_per_host.clone());
+        }
+        fields
     }
 }
 
@@ -200,7 +207,8 @@ impl MetricsWriter {
         let path = RunDir::new(run_dir).metrics();
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
-        writeln!(out, "{}", columns.header()).context("writing metrics.csv")?;
+        writeln!(out, "{}", table::line(columns.header().split(',')))
+            .context("writing metrics.csv")?;
         out.flush().context("writing metrics.csv")?;
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
@@ -236,12 +244,11 @@ impl MetricsWriter {
     }
 
     pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
-        let eval = if self.eval {
-            row.eval_csv()
-        } else {
-            String::new()
-        };
-        writeln!(self.out, "{}{eval}", row.csv())
+        let mut fields = row.fields();
+        if self.eval {
+            fields.extend(row.eval_fields());
+        }
+        writeln!(self.out, "{}", table::line(&fields))
             .and_then(|_| self.out.flush())
             .context("writing metrics.csv")?;
         let columns = serde_json::to_value(row).context("metrics row")?;
@@ -275,34 +282,33 @@ impl MetricsWriter {
 /// ones it lacks as `nan` (no figure), atomically. A column this build no longer writes is an
 /// error: nothing is dropped.
 fn migrate(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
-    let mut lines = text.lines();
-    let old: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let table = Table::parse(path, text)?;
+    let old = &table.header;
     let new: Vec<&str> = header.split(',').collect();
-    if let Some(gone) = old.iter().find(|c| !new.contains(c)) {
+    if let Some(gone) = old.iter().find(|c| !new.contains(&c.as_str())) {
         anyhow::bail!(
-            "{} has a column {gone} this build does not write; resume the run with the build that              started it",
+            "{} has a column {gone} this build does not write; resume the run with the build that \
+             started it",
             path.display()
         );
     }
-    let mut out = format!("{header}\n");
-    for line in lines.filter(|l| !l.trim().is_empty()) {
-        let fields: Vec<&str> = line.split(',').collect();
-        let row: Vec<&str> = new
-            .iter()
+    let rows = table.rows.iter().map(|fields| {
+        new.iter()
             .map(|c| {
                 old.iter()
                     .position(|o| o == c)
-                    .and_then(|i| fields.get(i).copied())
+                    .and_then(|i| fields.get(i))
                     .unwrap_or("nan")
             })
-            .collect();
-        out.push_str(&row.join(","));
-        out.push('\n');
-    }
+            .collect::<Vec<&str>>()
+    });
+    let out = table::text(&new, rows);
     let tmp = path.with_extension("csv.tmp");
     std::fs::write(&tmp, out).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    let added: Vec<&&str> = new.iter().filter(|c| !old.contains(c)).collect();
+    let added: Vec<&&str> = (new.iter())
+        .filter(|c| !old.iter().any(|o| o == *c))
+        .collect();
     tracing::info!(
         "{} was written by an older build: its rows now have this build's columns ({added:?} as nan)",
         path.display()

@@ -19,6 +19,7 @@ pub mod reporter;
 pub mod runtime;
 pub mod serial;
 pub mod supervise;
+pub mod table;
 pub mod task;
 pub mod tensorboard;
 pub mod video;

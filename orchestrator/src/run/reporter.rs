@@ -20,6 +20,7 @@ use super::metrics::{
     write_json_atomic,
 };
 use super::progress::Progress;
+use super::table::Table;
 use super::video::VideoRecorder;
 use super::{RunPlan, StopReason};
 
@@ -312,14 +313,14 @@ fn kept_episodes(run_dir: &RunDir, last_iteration: u64) -> EpisodeWindow {
 
 /// (iteration, global_step, wall_s) of the last row of an existing metrics.csv.
 fn last_row(path: &Path) -> anyhow::Result<(u64, u64, f64)> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let Some(last) = text.lines().skip(1).filter(|l| !l.trim().is_empty()).last() else {
-        return Ok((0, 0, 0.0));
-    };
-    let f: Vec<&str> = last.split(',').collect();
-    let parse = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    Ok((parse(0) as u64, parse(1) as u64, parse(2)))
+    #[derive(serde::Deserialize)]
+    struct Last {
+        iteration: u64,
+        global_step: u64,
+        wall_s: f64,
+    }
+    let last: Option<Last> = Table::read(path)?.last()?;
+    Ok(last.map_or((0, 0, 0.0), |l| (l.iteration, l.global_step, l.wall_s)))
 }
 
 /// The task as summary.json names it: as the config does for a built-in, by its name for a task
