@@ -21,3 +21,4 @@ pub mod remote;
 pub mod replay;
 pub mod report;
 pub mod run;
+pub mod zoo;

@@ -4,7 +4,6 @@
 
 pub mod attach;
 pub mod up;
-pub mod zoo;
 
 use std::process::ExitCode;
 

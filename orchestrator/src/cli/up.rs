@@ -108,9 +108,9 @@ fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
 }
 
 /// [`resolve_config`], with the zoo entry's mapping when `--zoo` gives one.
-fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<super::zoo::ZooMapping>)> {
+fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<crate::zoo::ZooMapping>)> {
     let zoo = match (&args.zoo, &args.task) {
-        (Some(file), Some(task)) => Some(super::zoo::read(file, task)?),
+        (Some(file), Some(task)) => Some(crate::zoo::read(file, task)?),
         _ => None,
     };
     let mut sets = zoo.as_ref().map(|z| z.sets.clone()).unwrap_or_default();
@@ -144,7 +144,7 @@ pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
     };
     let mut out = String::new();
     if let Some(z) = &zoo {
-        out.push_str(&super::zoo::describe(z));
+        out.push_str(&crate::zoo::describe(z));
     }
     out.push_str(&format!(
         "# actors = {actors}

@@ -12,6 +12,8 @@ use std::path::Path;
 
 use anyhow::{Context, bail};
 
+pub mod python;
+
 /// What the mapping resolved: the overrides (TOML `key=value`, in order), the actors (SB3's
 /// n_envs) and one line per zoo key of what it became.
 #[derive(Debug, Clone, PartialEq)]
@@ -256,30 +258,62 @@ fn policy_kwargs(s: &mut Sb3, v: &python::Value) -> anyhow::Result<()> {
 }
 
 /// One zoo setting: its key, its value as the file has it, our keys (TOML values) and a note.
-type Row<'a> = (&'a str, String, Vec<(&'a str, String)>, &'a str);
+/// One zoo key: its name, its value as the zoo wrote it, our keys it became, and a note.
+type Row = (
+    &'static str,
+    String,
+    Vec<(&'static str, String)>,
+    &'static str,
+);
 
 /// The entry as our keys, with the table of what each zoo setting became.
 fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMapping> {
     let s = read_entry(keys)?;
+    let actors = format!("actors = {} (--actors wins)", s.n_envs);
+    let mut rows: Vec<(&str, String, Vec<(&str, String)>, &str)> =
+        vec![("n_envs", s.n_envs.to_string(), vec![], &actors)];
+    rows.extend(sampling_rows(&s));
+    rows.extend(optimizer_rows(&s));
+    rows.extend(model_rows(&s));
+    rows.extend(sb3_rows());
+    if let Some(n) = s.n_timesteps {
+        rows.push((
+            "n_timesteps",
+            n.to_string(),
+            vec![("total_timesteps", (n as u64).to_string())],
+            "",
+        ));
+    }
+    let sets = (rows.iter())
+        .flat_map(|(_, _, ours, _)| ours.iter().map(|(k, v)| format!("{k}={v}")))
+        .collect();
+    let table = rows
+        .into_iter()
+        .map(|(key, zoo, ours, note)| {
+            let text: Vec<String> = ours.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+            let ours = match (text.join(", "), note) {
+                (text, "") => text,
+                (text, note) if text.is_empty() => note.to_string(),
+                (text, note) => format!("{text} ({note})"),
+            };
+            (key.to_string(), zoo, ours)
+        })
+        .collect();
+    Ok(ZooMapping {
+        entry: entry.to_string(),
+        sets,
+        actors: u32::try_from(s.n_envs).context("n_envs is too large")?,
+        table,
+    })
+}
+
+/// What is collected and how it is cut into minibatches and advantages.
+fn sampling_rows(s: &Sb3) -> Vec<Row> {
     let rollout = s.n_steps * s.n_envs;
     // SB3 takes minibatches of batch_size from the rollout; a larger batch is the rollout.
     let batch = s.batch_size.min(rollout);
-    let list = |w: &[u64]| {
-        let items: Vec<String> = w.iter().map(u64::to_string).collect();
-        format!("[{}]", items.join(", "))
-    };
-    let schedule = |v: Schedule| match v {
-        Schedule::Constant(x) => (x.to_string(), x, false),
-        Schedule::Linear(x) => (format!("lin_{x}"), x, true),
-    };
-    let (lr_text, lr, lr_linear) = schedule(s.learning_rate);
-    let (clip_text, clip, anneal_clip) = schedule(s.clip_range);
-    let min_lr = if lr_linear { 0.0 } else { lr };
-    let f = toml_f64;
-    let int = |x: u64| x.to_string();
-    let actors = format!("actors = {} (--actors wins)", s.n_envs);
-    let mut rows: Vec<Row> = vec![
-        ("n_envs", int(s.n_envs), vec![], &actors),
+    let (f, int) = (toml_f64, |x: u64| x.to_string());
+    vec![
         (
             "n_steps",
             int(s.n_steps),
@@ -313,6 +347,24 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
             ],
             "",
         ),
+    ]
+}
+
+/// SB3's schedule as ours: its text, the starting value, whether it decays linearly to 0.
+fn as_ours(v: Schedule) -> (String, f64, bool) {
+    match v {
+        Schedule::Constant(x) => (x.to_string(), x, false),
+        Schedule::Linear(x) => (format!("lin_{x}"), x, true),
+    }
+}
+
+/// The optimizer and the loss.
+fn optimizer_rows(s: &Sb3) -> Vec<Row> {
+    let (lr_text, lr, lr_linear) = as_ours(s.learning_rate);
+    let (clip_text, clip, anneal_clip) = as_ours(s.clip_range);
+    let min_lr = if lr_linear { 0.0 } else { lr };
+    let f = toml_f64;
+    vec![
         (
             "learning_rate",
             lr_text,
@@ -347,6 +399,17 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
             ],
             "",
         ),
+    ]
+}
+
+/// Normalization and the networks.
+fn model_rows(s: &Sb3) -> Vec<Row> {
+    let list = |w: &[u64]| {
+        let items: Vec<String> = w.iter().map(u64::to_string).collect();
+        format!("[{}]", items.join(", "))
+    };
+    let f = toml_f64;
+    vec![
         (
             "normalize",
             format!("norm_obs {}, norm_reward {}", s.norm_obs, s.norm_reward),
@@ -388,53 +451,28 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
             vec![("ortho_init", s.ortho_init.to_string())],
             "",
         ),
-        (
-            "(SB3's PPO)",
-            String::new(),
-            vec![
-                ("clip_vloss", "false".into()),
-                ("max_kl_divergence", "inf".into()),
-                ("normalize_advantages", "true".into()),
-                // PyTorch's std(): Bessel-corrected.
-                ("advantage_std", "\"sample\"".into()),
-                ("recompute_advantages", "false".into()),
-                ("normalize_value", "false".into()),
-                // SB3 collects and updates in turn; --set max_policy_lag=1 pipelined=true after.
-                ("max_policy_lag", "0".into()),
-                ("pipelined", "false".into()),
-            ],
-            "always",
-        ),
-    ];
-    if let Some(n) = s.n_timesteps {
-        rows.push((
-            "n_timesteps",
-            n.to_string(),
-            vec![("total_timesteps", int(n as u64))],
-            "",
-        ));
-    }
-    let sets = (rows.iter())
-        .flat_map(|(_, _, ours, _)| ours.iter().map(|(k, v)| format!("{k}={v}")))
-        .collect();
-    let table = rows
-        .into_iter()
-        .map(|(key, zoo, ours, note)| {
-            let text: Vec<String> = ours.iter().map(|(k, v)| format!("{k} = {v}")).collect();
-            let ours = match (text.join(", "), note) {
-                (text, "") => text,
-                (text, note) if text.is_empty() => note.to_string(),
-                (text, note) => format!("{text} ({note})"),
-            };
-            (key.to_string(), zoo, ours)
-        })
-        .collect();
-    Ok(ZooMapping {
-        entry: entry.to_string(),
-        sets,
-        actors: u32::try_from(s.n_envs).context("n_envs is too large")?,
-        table,
-    })
+    ]
+}
+
+/// What SB3's PPO always does, whatever the entry says.
+fn sb3_rows() -> Vec<Row> {
+    vec![(
+        "(SB3's PPO)",
+        String::new(),
+        vec![
+            ("clip_vloss", "false".into()),
+            ("max_kl_divergence", "inf".into()),
+            ("normalize_advantages", "true".into()),
+            // PyTorch's std(): Bessel-corrected.
+            ("advantage_std", "\"sample\"".into()),
+            ("recompute_advantages", "false".into()),
+            ("normalize_value", "false".into()),
+            // SB3 collects and updates in turn; --set max_policy_lag=1 pipelined=true after.
+            ("max_policy_lag", "0".into()),
+            ("pipelined", "false".into()),
+        ],
+        "always",
+    )]
 }
 
 /// A float as TOML writes it (always with a point or an exponent).
@@ -449,187 +487,4 @@ pub fn describe(m: &ZooMapping) -> String {
         out.push_str(&format!("# {k:<14} {zoo:<28} → {ours}\n"));
     }
     out
-}
-
-/// The Python expressions rl-zoo writes in its YAML strings, as far as its entries use them.
-pub mod python {
-    use anyhow::bail;
-
-    #[derive(Debug, Clone, PartialEq)]
-    pub enum Value {
-        Number(f64),
-        Bool(bool),
-        /// A dotted name such as `nn.ReLU`.
-        Name(String),
-        List(Vec<Value>),
-        /// `name(key=value, …)`, e.g. `dict(...)`.
-        Call(String, Vec<(String, Value)>),
-    }
-
-    impl Value {
-        pub fn as_bool(&self) -> Option<bool> {
-            match self {
-                Value::Bool(b) => Some(*b),
-                _ => None,
-            }
-        }
-    }
-
-    pub fn parse(text: &str) -> anyhow::Result<Value> {
-        let mut p = Parser {
-            s: text.as_bytes(),
-            at: 0,
-            text,
-        };
-        let v = p.value()?;
-        p.blank();
-        if p.at != p.s.len() {
-            bail!("{text:?}: unexpected {:?} at {}", &text[p.at..], p.at);
-        }
-        Ok(v)
-    }
-
-    struct Parser<'a> {
-        s: &'a [u8],
-        at: usize,
-        text: &'a str,
-    }
-
-    impl Parser<'_> {
-        fn blank(&mut self) {
-            while self.at < self.s.len() && self.s[self.at].is_ascii_whitespace() {
-                self.at += 1;
-            }
-        }
-
-        fn eat(&mut self, c: u8) -> bool {
-            self.blank();
-            if self.s.get(self.at) == Some(&c) {
-                self.at += 1;
-                true
-            } else {
-                false
-            }
-        }
-
-        fn fail<T>(&self, what: &str) -> anyhow::Result<T> {
-            bail!("{:?}: expected {what} at {}", self.text, self.at)
-        }
-
-        fn word(&mut self) -> String {
-            self.blank();
-            let start = self.at;
-            while self.at < self.s.len()
-                && (self.s[self.at].is_ascii_alphanumeric() || b"_.".contains(&self.s[self.at]))
-            {
-                self.at += 1;
-            }
-            self.text[start..self.at].to_string()
-        }
-
-        /// `item`s separated by commas (a trailing one allowed) up to and including `close`.
-        fn items<T>(
-            &mut self,
-            close: u8,
-            mut item: impl FnMut(&mut Self) -> anyhow::Result<T>,
-        ) -> anyhow::Result<Vec<T>> {
-            let mut out = Vec::new();
-            loop {
-                if self.eat(close) {
-                    return Ok(out);
-                }
-                out.push(item(self)?);
-                if self.eat(b',') {
-                    continue;
-                }
-                if self.eat(close) {
-                    return Ok(out);
-                }
-                return self.fail(&format!("',' or '{}'", close as char));
-            }
-        }
-
-        fn value(&mut self) -> anyhow::Result<Value> {
-            self.blank();
-            match self.s.get(self.at) {
-                Some(b'[') => {
-                    self.at += 1;
-                    Ok(Value::List(self.items(b']', Self::value)?))
-                }
-                Some(c) if c.is_ascii_digit() || *c == b'-' || *c == b'+' || *c == b'.' => {
-                    let start = self.at;
-                    self.at += 1;
-                    while self.at < self.s.len()
-                        && (self.s[self.at].is_ascii_alphanumeric()
-                            || b".+-".contains(&self.s[self.at]))
-                    {
-                        self.at += 1;
-                    }
-                    match self.text[start..self.at].parse() {
-                        Ok(x) => Ok(Value::Number(x)),
-                        Err(_) => self.fail("a number"),
-                    }
-                }
-                Some(c) if c.is_ascii_alphabetic() || *c == b'_' => {
-                    let name = self.word();
-                    match name.as_str() {
-                        "True" => return Ok(Value::Bool(true)),
-                        "False" => return Ok(Value::Bool(false)),
-                        _ => {}
-                    }
-                    if !self.eat(b'(') {
-                        return Ok(Value::Name(name));
-                    }
-                    let args = self.items(b')', |p| {
-                        let key = p.word();
-                        if key.is_empty() || !p.eat(b'=') {
-                            return p.fail("key=value");
-                        }
-                        Ok((key, p.value()?))
-                    })?;
-                    Ok(Value::Call(name, args))
-                }
-                _ => self.fail("a value"),
-            }
-        }
-    }
-
-    #[cfg(test)]
-    mod tests {
-        use super::*;
-
-        #[test]
-        fn the_zoo_policy_kwargs_parse() {
-            let v = parse(
-                "dict(\n  log_std_init=-2,\n  ortho_init=False,\n  activation_fn=nn.ReLU,\n  \
-                 net_arch=dict(pi=[256, 256], vf=[256, 256])\n )",
-            )
-            .unwrap();
-            let Value::Call(name, args) = v else {
-                panic!("{v:?}")
-            };
-            assert_eq!(name, "dict");
-            assert_eq!(args[0], ("log_std_init".into(), Value::Number(-2.0)));
-            assert_eq!(args[1], ("ortho_init".into(), Value::Bool(false)));
-            assert_eq!(
-                args[2],
-                ("activation_fn".into(), Value::Name("nn.ReLU".into()))
-            );
-            let pi = Value::List(vec![Value::Number(256.0), Value::Number(256.0)]);
-            assert_eq!(
-                args[3],
-                (
-                    "net_arch".into(),
-                    Value::Call(
-                        "dict".into(),
-                        vec![("pi".into(), pi.clone()), ("vf".into(), pi)]
-                    )
-                )
-            );
-            // Trailing commas, as some entries write them.
-            assert!(parse("dict(a=[1, 2,], b=1e-3,)").is_ok());
-            assert!(parse("dict(a=[1, 2)").is_err());
-            assert!(parse("dict(a=1) extra").is_err());
-        }
-    }
 }
