@@ -259,19 +259,13 @@ fn policy_kwargs(s: &mut Sb3, v: &python::Value) -> anyhow::Result<()> {
 
 /// One zoo setting: its key, its value as the file has it, our keys (TOML values) and a note.
 /// One zoo key: its name, its value as the zoo wrote it, our keys it became, and a note.
-type Row = (
-    &'static str,
-    String,
-    Vec<(&'static str, String)>,
-    &'static str,
-);
+type Row<'a> = (&'a str, String, Vec<(&'a str, String)>, &'a str);
 
 /// The entry as our keys, with the table of what each zoo setting became.
 fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMapping> {
     let s = read_entry(keys)?;
     let actors = format!("actors = {} (--actors wins)", s.n_envs);
-    let mut rows: Vec<(&str, String, Vec<(&str, String)>, &str)> =
-        vec![("n_envs", s.n_envs.to_string(), vec![], &actors)];
+    let mut rows: Vec<Row> = vec![("n_envs", s.n_envs.to_string(), vec![], &actors)];
     rows.extend(sampling_rows(&s));
     rows.extend(optimizer_rows(&s));
     rows.extend(model_rows(&s));
@@ -308,7 +302,7 @@ fn map_entry(entry: &str, keys: &serde_yaml::Mapping) -> anyhow::Result<ZooMappi
 }
 
 /// What is collected and how it is cut into minibatches and advantages.
-fn sampling_rows(s: &Sb3) -> Vec<Row> {
+fn sampling_rows(s: &Sb3) -> Vec<Row<'static>> {
     let rollout = s.n_steps * s.n_envs;
     // SB3 takes minibatches of batch_size from the rollout; a larger batch is the rollout.
     let batch = s.batch_size.min(rollout);
@@ -359,7 +353,7 @@ fn as_ours(v: Schedule) -> (String, f64, bool) {
 }
 
 /// The optimizer and the loss.
-fn optimizer_rows(s: &Sb3) -> Vec<Row> {
+fn optimizer_rows(s: &Sb3) -> Vec<Row<'static>> {
     let (lr_text, lr, lr_linear) = as_ours(s.learning_rate);
     let (clip_text, clip, anneal_clip) = as_ours(s.clip_range);
     let min_lr = if lr_linear { 0.0 } else { lr };
@@ -403,7 +397,7 @@ fn optimizer_rows(s: &Sb3) -> Vec<Row> {
 }
 
 /// Normalization and the networks.
-fn model_rows(s: &Sb3) -> Vec<Row> {
+fn model_rows(s: &Sb3) -> Vec<Row<'static>> {
     let list = |w: &[u64]| {
         let items: Vec<String> = w.iter().map(u64::to_string).collect();
         format!("[{}]", items.join(", "))
@@ -455,7 +449,7 @@ fn model_rows(s: &Sb3) -> Vec<Row> {
 }
 
 /// What SB3's PPO always does, whatever the entry says.
-fn sb3_rows() -> Vec<Row> {
+fn sb3_rows() -> Vec<Row<'static>> {
     vec![(
         "(SB3's PPO)",
         String::new(),
