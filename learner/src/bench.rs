@@ -145,31 +145,7 @@ pub fn peak_gflops(n: usize, reps: usize, threads: usize) -> f64 {
 pub fn run(reps: usize) {
     let (obs_dim, act_dim, rollout_len) = (11, 3, 2048);
     let rollout = synthetic_rollout(rollout_len, obs_dim, act_dim, 7);
-    let base = PpoConfig {
-        rollout_len,
-        n_updates_per_iteration: 10,
-        tanh_acts: std::env::var("BENCH_RELU").is_err(),
-        ..PpoConfig::default()
-    };
-    let batch64 = PpoConfig {
-        batchify: true,
-        batch_size: 64,
-        ..base.clone()
-    };
-    let wide = PpoConfig {
-        policy_hidden: vec![256, 256],
-        value_hidden: vec![256, 256],
-        ..batch64.clone()
-    };
-    // rl-zoo's tuned recipes: one norm over both networks' gradients.
-    let joint = PpoConfig {
-        grad_clip: protocol::config::GradClip::Joint,
-        ..wide.clone()
-    };
-    let full = PpoConfig {
-        batchify: false,
-        ..base
-    };
+    let [batch64, full, wide, joint] = bench_configs(rollout_len);
     let peak_one = peak_gflops(512, 5, 1);
     let peak = peak_gflops(512, 5, 2);
     let mb = time_update(&batch64, &rollout, reps);
@@ -200,40 +176,7 @@ pub fn run(reps: usize) {
         peak,
         peak_one
     );
-    let modes = thread_modes(&[&batch64, &joint], &rollout, reps);
-    println!("  threads (learner_threads), ms/update: 2×64 batch 64 | 2×256 joint, batch 64");
-    for (name, cases) in &modes {
-        println!(
-            "    {name:<20} {:>7.1} | {:>7.1}",
-            cases[0].update_ms, cases[1].update_ms
-        );
-    }
-    let per_thread = per_thread_figures(&[&batch64, &joint], &rollout, reps);
-    let meeting = meeting_us(20_000);
-    println!(
-        "  one thread per minibatch step (KL pass included), µs: 2×64 | 2×256 joint; \
-         a crew meeting of 2 threads: {meeting:.2} µs"
-    );
-    for (b, us) in &per_thread {
-        println!(
-            "    minibatch {b:>3}            {:>7.1} | {:>7.1}",
-            us[0], us[1]
-        );
-    }
-    let per_thread: Vec<_> = per_thread
-        .iter()
-        .map(|(b, us)| json!({"minibatch": b, "step_us": us[0], "wide_2x256_joint_step_us": us[1]}))
-        .collect();
-    let modes: Vec<_> = modes
-        .iter()
-        .map(|(name, c)| {
-            json!({
-                "threads": name,
-                "update_ms": c[0].update_ms,
-                "wide_2x256_joint_update_ms": c[1].update_ms,
-            })
-        })
-        .collect();
+    let (modes, per_thread, meeting) = thread_figures(&[&batch64, &joint], &rollout, reps);
     println!(
         "{}",
         json!({
@@ -254,6 +197,81 @@ pub fn run(reps: usize) {
             "crew_meeting_us": meeting,
         })
     );
+}
+
+/// The benchmark's updates: 2×64 with minibatches of 64, full batch, 2×256, and 2×256 with joint
+/// clipping (rl-zoo's).
+fn bench_configs(rollout_len: usize) -> [PpoConfig; 4] {
+    let base = PpoConfig {
+        rollout_len,
+        n_updates_per_iteration: 10,
+        tanh_acts: std::env::var("BENCH_RELU").is_err(),
+        ..PpoConfig::default()
+    };
+    let batch64 = PpoConfig {
+        batchify: true,
+        batch_size: 64,
+        ..base.clone()
+    };
+    let wide = PpoConfig {
+        policy_hidden: vec![256, 256],
+        value_hidden: vec![256, 256],
+        ..batch64.clone()
+    };
+    // rl-zoo's tuned recipes: one norm over both networks' gradients.
+    let joint = PpoConfig {
+        grad_clip: protocol::config::GradClip::Joint,
+        ..wide.clone()
+    };
+    let full = PpoConfig {
+        batchify: false,
+        ..base
+    };
+    [batch64, full, wide, joint]
+}
+
+/// The learner_threads modes and the one-thread minibatch steps, printed; returned as the JSON
+/// line's `threads` and `one_thread_step_us`, with a crew meeting's µs.
+fn thread_figures(
+    configs: &[&PpoConfig],
+    rollout: &Rollout,
+    reps: usize,
+) -> (Vec<serde_json::Value>, Vec<serde_json::Value>, f64) {
+    let modes = thread_modes(configs, rollout, reps);
+    println!("  threads (learner_threads), ms/update: 2×64 batch 64 | 2×256 joint, batch 64");
+    for (name, cases) in &modes {
+        println!(
+            "    {name:<20} {:>7.1} | {:>7.1}",
+            cases[0].update_ms, cases[1].update_ms
+        );
+    }
+    let per_thread = per_thread_figures(configs, rollout, reps);
+    let meeting = meeting_us(20_000);
+    println!(
+        "  one thread per minibatch step (KL pass included), µs: 2×64 | 2×256 joint; \
+         a crew meeting of 2 threads: {meeting:.2} µs"
+    );
+    for (b, us) in &per_thread {
+        println!(
+            "    minibatch {b:>3}            {:>7.1} | {:>7.1}",
+            us[0], us[1]
+        );
+    }
+    let per_thread = per_thread
+        .iter()
+        .map(|(b, us)| json!({"minibatch": b, "step_us": us[0], "wide_2x256_joint_step_us": us[1]}))
+        .collect();
+    let modes = modes
+        .iter()
+        .map(|(name, c)| {
+            json!({
+                "threads": name,
+                "update_ms": c[0].update_ms,
+                "wide_2x256_joint_update_ms": c[1].update_ms,
+            })
+        })
+        .collect();
+    (modes, per_thread, meeting)
 }
 
 /// Each way the epochs can use this machine's cores, timed on each of `configs`: one thread, the

@@ -32,8 +32,12 @@ fn train(tmp: &TempDir, task: &str, sets: &[&str]) -> PathBuf {
 
 /// `n` observations the run's own policy visits (deterministic episodes from seed 7), as f32 rows.
 fn record_observations(run: &Path, n: usize) -> Vec<Vec<f32>> {
-    let mut runner =
-        PolicyRunner::load(Some(run), None, None, 7, false, None, None).expect("load the run");
+    let source = orchestrator::replay::source::PolicySource {
+        run: Some(run.to_path_buf()),
+        model: None,
+        task: None,
+    };
+    let mut runner = PolicyRunner::load(&source, None, 7, false, None, None).expect("load the run");
     let mut rows = Vec::new();
     while rows.len() < n {
         runner

@@ -5,6 +5,9 @@
 //! Must not touch: what a run does once it started (the run's modules).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use actor::task::TaskSpec;
 
 use clap::Args;
 use protocol::config::PpoConfig;
@@ -102,13 +105,21 @@ fn check_task(name: &str, config: &PpoConfig) -> Result<(), String> {
         .map_err(|e| e.to_string())
 }
 
-/// The resolved configuration of `up`: file, then --set, then the flag shorthands.
-fn resolve_config(args: &UpArgs) -> anyhow::Result<PpoConfig> {
-    resolve_with_zoo(args).map(|(config, _)| config)
+/// What `up`'s config file, `--zoo`, `--set` and flags resolve to, once: what launch, `--serial`
+/// and `--dry-run` all use (nothing started, nothing written).
+pub struct Settings {
+    /// learner_threads as the run records it ([`learner_threads`]).
+    pub config: PpoConfig,
+    /// The config's task, found and its parameters checked.
+    pub task: Arc<TaskSpec>,
+    /// Actor processes (`--serial`: the one in-process collector).
+    pub actors: u32,
+    pub zoo: Option<crate::zoo::ZooMapping>,
 }
 
-/// [`resolve_config`], with the zoo entry's mapping when `--zoo` gives one.
-fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<crate::zoo::ZooMapping>)> {
+/// [`Settings`] of `args`: the config file, then the zoo entry, then --set, then the flag
+/// shorthands.
+pub fn settings(args: &UpArgs) -> anyhow::Result<Settings> {
     let zoo = match (&args.zoo, &args.task) {
         (Some(file), Some(task)) => Some(crate::zoo::read(file, task)?),
         _ => None,
@@ -128,28 +139,37 @@ fn resolve_with_zoo(args: &UpArgs) -> anyhow::Result<(PpoConfig, Option<crate::z
         sets.push(format!("video_every={n}"));
     }
     let config = PpoConfig::load_checking_tasks(args.config.as_deref(), &sets, &check_task)?;
-    let spec = actor::task::find_task(&config.task)?;
-    spec.resolve_params(&config.task_params)?;
+    let task = actor::task::find_task(&config.task)?;
+    task.resolve_params(&config.task_params)?;
     check_video(&config)?;
-    Ok((config, zoo))
-}
-
-/// `up --dry-run`: the resolved configuration (and the zoo mapping) on stdout; nothing started.
-pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
-    let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
-    let actors = args.actors.or(zoo.as_ref().map(|z| z.actors)).unwrap_or(2);
+    // As the one-actor distributed run it equals, a serial run resolves with one actor.
+    let actors = match args.serial {
+        true => 1,
+        false => args.actors.or(zoo.as_ref().map(|z| z.actors)).unwrap_or(2),
+    };
     let config = PpoConfig {
         learner_threads: learner_threads(&config, actors),
         ..config
     };
+    Ok(Settings {
+        config,
+        task,
+        actors,
+        zoo,
+    })
+}
+
+/// `up --dry-run`: the resolved settings (and the zoo mapping) on stdout; nothing started.
+pub fn dry_run(args: &UpArgs) -> Result<(), Failure> {
+    let settings = settings(args).map_err(usage)?;
     let mut out = String::new();
-    if let Some(z) = &zoo {
+    if let Some(z) = &settings.zoo {
         out.push_str(&crate::zoo::describe(z));
     }
     out.push_str(&format!(
-        "# actors = {actors}
-{}",
-        config.to_toml()
+        "# actors = {}\n{}",
+        settings.actors,
+        settings.config.to_toml()
     ));
     stdio::print_stdout(&out);
     Ok(())
@@ -167,38 +187,32 @@ fn check_video(config: &PpoConfig) -> anyhow::Result<()> {
 /// The run's task built once, as its actors will: the model loads, every name resolves and the
 /// parameters fit, or the error, before anything is written.
 fn probe(
+    task: &Arc<TaskSpec>,
     config: &PpoConfig,
-    base: Option<&Path>,
     assets: Option<PathBuf>,
 ) -> anyhow::Result<actor::task::Env> {
-    let spec = actor::task::find_task_in(&config.task, base)?;
     let options = actor::task::EnvOptions {
         assets,
         params: config.task_params.clone(),
         ..Default::default()
     };
-    Ok(actor::task::Env::new(spec, &options)?)
+    Ok(actor::task::Env::new(task.clone(), &options)?)
 }
 
 /// `up --serial`: the whole run in this process.
 pub fn serial(args: &UpArgs) -> Result<(), Failure> {
-    let config = resolve_config(args).map_err(usage)?;
-    // As the one-actor distributed run it equals resolves it.
-    let config = PpoConfig {
-        learner_threads: learner_threads(&config, 1),
-        ..config
-    };
+    let Settings { config, task, .. } = settings(args).map_err(usage)?;
     crate::run::serial::check(&config).map_err(usage)?;
     // The model loads and every name resolves before the run dir is made.
-    probe(&config, None, args.assets.dir.clone()).map_err(usage)?;
+    probe(&task, &config, args.assets.dir.clone()).map_err(usage)?;
     let run_dir = args
         .run_dir
         .clone()
-        .unwrap_or_else(|| default_run_dir(&config));
+        .unwrap_or_else(|| PathBuf::from("runs").join(default_run_id(&config, &task)));
     prepare_run_dir(&run_dir).map_err(usage)?;
     println!("run dir: {}", run_dir.display());
-    let outcome =
-        crate::run::serial::run(&config, &run_dir, args.assets.dir.as_deref()).map_err(error)?;
+    let outcome = crate::run::serial::run(&config, &task, &run_dir, args.assets.dir.as_deref())
+        .map_err(error)?;
     let s = &outcome.summary;
     println!(
         "{}: {} steps in {:.1} s, final episode_return_mean {:.1} (last {} episodes), {} KL early stops",
@@ -213,31 +227,27 @@ pub fn serial(args: &UpArgs) -> Result<(), Failure> {
 }
 
 /// `<task>-s<seed>-<unix seconds>`, the task by its name (a task file's `name`).
-fn default_run_id(config: &PpoConfig) -> String {
+fn default_run_id(config: &PpoConfig, task: &TaskSpec) -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let name = actor::task::find_task(&config.task).map_or_else(
-        |_| "run".to_string(),
-        |t| {
-            t.name
-                .chars()
-                .map(|c| {
-                    if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                        c
-                    } else {
-                        '_'
-                    }
-                })
-                .collect()
-        },
-    );
+    let name: String = (task.name.chars())
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
     format!("{name}-s{}-{secs}", config.seed)
 }
 
-fn default_run_dir(config: &PpoConfig) -> PathBuf {
-    PathBuf::from("runs").join(default_run_id(config))
+/// Where a run starts from: a run dir to continue, or new settings.
+enum Start {
+    Resume(PathBuf),
+    New(Box<Settings>),
 }
 
 /// What `up` decided before anything starts.
@@ -250,8 +260,12 @@ pub struct Resolved {
 }
 
 /// A stopped run to continue: its config.toml (with a new total), run.json and checkpoint, and
-/// whether that checkpoint is already the run's last iteration (nothing is left to do).
-fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo, bool), Failure> {
+/// the task its copy holds, and whether that checkpoint is already the run's last iteration
+/// (nothing is left to do).
+fn resume_run(
+    args: &UpArgs,
+    dir: &Path,
+) -> Result<(PpoConfig, Arc<TaskSpec>, RunInfo, bool), Failure> {
     let files = RunDir::new(dir);
     let info_path = files.run_info();
     let text = std::fs::read_to_string(&info_path).map_err(|e| {
@@ -286,7 +300,7 @@ fn resume(args: &UpArgs, dir: &Path) -> Result<(PpoConfig, RunInfo, bool), Failu
         crate::run::task::check_hash(&ckpt, &config.task, hash, &spec, now).map_err(usage)?;
     }
     let complete = learner.iteration >= config.iterations();
-    Ok((config, info, complete))
+    Ok((config, spec, info, complete))
 }
 
 /// learner_threads as the run records it (a resumed run keeps it, and with it its numbers):
@@ -324,64 +338,53 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         .name
         .clone()
         .or_else(|| premade.as_ref().map(|p| p.joiners.run.clone()));
-    let resume_dir = match &args.resume {
-        Some(dir) => Some(dir.clone()),
-        None => requeued(args, named.as_deref())?,
+    // A new run's settings; a resumed run's (--resume, or a requeued job's) come from its run dir.
+    let start = match &args.resume {
+        Some(dir) => Start::Resume(dir.clone()),
+        None => {
+            let fresh = settings(args).map_err(usage)?;
+            match requeued(args, named.as_deref(), &fresh)? {
+                Some(dir) => Start::Resume(dir),
+                None => Start::New(Box::new(fresh)),
+            }
+        }
     };
+    let resume = matches!(start, Start::Resume(_));
     let mut complete = false;
-    let (config, run, run_dir, actors, assets) = match &resume_dir {
-        Some(dir) => {
-            let (config, info, done) = resume(args, dir)?;
+    let (config, task, run, run_dir, actors, assets) = match start {
+        Start::Resume(dir) => {
+            let (config, task, info, done) = resume_run(args, &dir)?;
             complete = done;
             let actors = args.actors.unwrap_or(info.actors);
             let assets = args.assets.dir.clone().or(info.assets);
-            (config, info.run, dir.clone(), actors, assets)
+            (config, task, info.run, dir, actors, assets)
         }
-        None => {
-            let (config, zoo) = resolve_with_zoo(args).map_err(usage)?;
-            let run = named.clone().unwrap_or_else(|| default_run_id(&config));
+        Start::New(fresh) => {
+            let Settings {
+                config,
+                task,
+                actors,
+                ..
+            } = *fresh;
+            let run = named
+                .clone()
+                .unwrap_or_else(|| default_run_id(&config, &task));
             let run_dir = args
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs").join(&run));
-            let actors = args.actors.or(zoo.map(|z| z.actors)).unwrap_or(2);
-            let config = PpoConfig {
-                learner_threads: learner_threads(&config, actors),
-                ..config
-            };
-            (config, run, run_dir, actors, args.assets.dir.clone())
+            let assets = args.assets.dir.clone();
+            (config, task, run, run_dir, actors, assets)
         }
     };
-    let resume = resume_dir.is_some();
-    if !protocol::wire::valid_run_id(&run) {
-        return Err(usage(anyhow::anyhow!(
-            "run id '{run}': use 1–64 letters, digits, '-' or '_'"
-        )));
-    }
-    if let Some(name) = named.as_ref().filter(|n| **n != run) {
-        return Err(usage(anyhow::anyhow!(
-            "{} holds run '{run}', not '{name}' (--name or the credentials' run); choose another --run-dir",
-            run_dir.display()
-        )));
-    }
-    if let (Some(p), Some(dir)) = (premade.as_ref(), args.credentials.as_ref())
-        && p.joiners.run != run
-    {
-        return Err(usage(anyhow::anyhow!(
-            "--credentials {} are run '{}'s, not run '{run}'s; leave --name out (the run takes the credentials' id), or make credentials for '{run}'",
-            dir.display(),
-            p.joiners.run
-        )));
-    }
+    check_identity(&run, named.as_deref(), &run_dir, args, premade.as_ref())?;
     if actors == 0 || actors as usize > config.max_actors {
         return Err(usage(anyhow::anyhow!(
             "--actors {actors}: must be in [1, max_actors = {}] (raise max_actors with --set)",
             config.max_actors
         )));
     }
-    // A resumed run's task file is its copy, named relative to the run dir.
-    let base = resume.then_some(run_dir.as_path());
-    let probe = probe(&config, base, assets.clone()).map_err(usage)?;
+    let probe = probe(&task, &config, assets.clone()).map_err(usage)?;
     if !resume {
         check_run_dir_free(&run_dir).map_err(usage)?;
     }
@@ -390,6 +393,7 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         run,
         run_dir,
         config,
+        task,
         actors,
         assets,
         obs_dim: probe.obs_dim(),
@@ -405,6 +409,37 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         credentials: premade,
         complete,
     })
+}
+
+/// The run's id is valid, and the one `--name` or the credentials name.
+fn check_identity(
+    run: &str,
+    named: Option<&str>,
+    run_dir: &Path,
+    args: &UpArgs,
+    premade: Option<&crate::remote::CredentialFiles>,
+) -> Result<(), Failure> {
+    if !protocol::wire::valid_run_id(run) {
+        return Err(usage(anyhow::anyhow!(
+            "run id '{run}': use 1–64 letters, digits, '-' or '_'"
+        )));
+    }
+    if let Some(name) = named.filter(|n| *n != run) {
+        return Err(usage(anyhow::anyhow!(
+            "{} holds run '{run}', not '{name}' (--name or the credentials' run); choose another --run-dir",
+            run_dir.display()
+        )));
+    }
+    if let (Some(p), Some(dir)) = (premade, args.credentials.as_ref())
+        && p.joiners.run != run
+    {
+        return Err(usage(anyhow::anyhow!(
+            "--credentials {} are run '{}'s, not run '{run}'s; leave --name out (the run takes the credentials' id), or make credentials for '{run}'",
+            dir.display(),
+            p.joiners.run
+        )));
+    }
+    Ok(())
 }
 
 /// The run token: premade credentials' (a resumed run's must be the same), else a resumed
@@ -438,7 +473,11 @@ fn run_token(
 /// holding a run: that run is continued when its config.toml is this command's configuration
 /// (learner_threads = 0 takes the run's), refused when it differs. `None`: the run dir is new
 /// (or empty), or none was named (the default's name holds the time, so it is always new).
-fn requeued(args: &UpArgs, name: Option<&str>) -> Result<Option<PathBuf>, Failure> {
+fn requeued(
+    args: &UpArgs,
+    name: Option<&str>,
+    fresh: &Settings,
+) -> Result<Option<PathBuf>, Failure> {
     let dir = match (&args.run_dir, name) {
         (Some(dir), _) => dir.clone(),
         (None, Some(name)) => PathBuf::from("runs").join(name),
@@ -448,7 +487,7 @@ fn requeued(args: &UpArgs, name: Option<&str>) -> Result<Option<PathBuf>, Failur
     if !files.config().exists() || !files.run_info().exists() {
         return Ok(None);
     }
-    let (wanted, _) = resolve_with_zoo(args).map_err(usage)?;
+    let wanted = &fresh.config;
     let stored = PpoConfig::load(Some(&files.config()), &[]).map_err(|e| {
         usage(anyhow::anyhow!(
             "{} holds a run whose config.toml does not load ({e}); choose another --run-dir",
@@ -460,7 +499,7 @@ fn requeued(args: &UpArgs, name: Option<&str>) -> Result<Option<PathBuf>, Failur
             0 => stored.learner_threads,
             n => n,
         },
-        task: same_task(&wanted, &stored, &dir, args.assets.dir.as_deref())
+        task: same_task(fresh, &stored, &dir, args.assets.dir.as_deref())
             .map_err(usage)?
             .unwrap_or(wanted.task.clone()),
         ..wanted.clone()
@@ -479,19 +518,18 @@ fn requeued(args: &UpArgs, name: Option<&str>) -> Result<Option<PathBuf>, Failur
 /// A task file's run names its copy (`task/…`): `stored.task` when `wanted`'s task file and
 /// its model files hash as that copy does, so the same command finds the same task.
 fn same_task(
-    wanted: &PpoConfig,
+    wanted: &Settings,
     stored: &PpoConfig,
     run_dir: &Path,
     assets: Option<&Path>,
 ) -> anyhow::Result<Option<String>> {
-    if wanted.task == stored.task {
+    if wanted.config.task == stored.task {
         return Ok(None);
     }
     let (_, Some(recorded)) = crate::run::task::of_run(&stored.task, run_dir)? else {
         return Ok(None);
     };
-    let spec = actor::task::find_task(&wanted.task)?;
-    let bundle = actor::task::bundle::collect(&spec, &wanted.task_params, assets)?;
+    let bundle = actor::task::bundle::collect(&wanted.task, &wanted.config.task_params, assets)?;
     Ok((bundle.hash() == recorded).then(|| stored.task.clone()))
 }
 
@@ -590,7 +628,7 @@ fn write_run_dir(plan: &mut RunPlan) -> anyhow::Result<()> {
     let mut write = || -> anyhow::Result<()> {
         if !plan.resume {
             prepare_run_dir(dir)?;
-            crate::run::task::install(&mut plan.config, dir, plan.assets.as_deref())?;
+            crate::run::task::install(&mut plan.config, &plan.task, dir, plan.assets.as_deref())?;
         }
         std::fs::write(files.config(), plan.config.to_toml())
             .map_err(|e| anyhow::anyhow!("writing {}: {e}", files.config().display()))?;

@@ -4,27 +4,16 @@ use std::path::{Path, PathBuf};
 
 use actor::evaluate::{PolicyDriver, Score};
 use actor::task::{Env, EnvOptions, find_task};
+
+use super::source::PolicySource;
 use anyhow::{Context, bail};
 use protocol::run_dir::RunDir;
 use serde_json::json;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
-    /// A run directory: its model.safetensors, on its config's task.
-    #[arg(
-        long,
-        value_name = "DIR",
-        conflicts_with = "model",
-        required_unless_present = "model"
-    )]
-    pub run: Option<PathBuf>,
-    /// A model file (with --task).
-    #[arg(long, value_name = "FILE", requires = "task")]
-    pub model: Option<PathBuf>,
-    /// The task to evaluate on: a built-in's name or a task file's path [with --run: the run's,
-    /// its copy in the run dir].
-    #[arg(long)]
-    pub task: Option<String>,
+    #[command(flatten)]
+    pub source: PolicySource,
     /// Episodes to run.
     #[arg(long, default_value_t = 10)]
     pub episodes: usize,
@@ -63,61 +52,29 @@ pub struct PolicyRunner {
 }
 
 impl PolicyRunner {
-    /// The policy of `--run DIR` (on its config's task, time limit and parameters) or of
-    /// `--model FILE` on `--task`; a model of another task or of other sizes is refused.
+    /// The policy `source` names (`model` instead of its model file, where given); a model of
+    /// another task or of other sizes is refused.
     pub fn load(
-        run: Option<&Path>,
+        source: &PolicySource,
         model: Option<&Path>,
-        task: Option<&str>,
         seed: u64,
         stochastic: bool,
         assets: Option<&Path>,
         max_episode_len: Option<usize>,
     ) -> anyhow::Result<PolicyRunner> {
-        let (model, config_task, max_len, params) = match run {
-            Some(dir) => {
-                let config =
-                    protocol::config::PpoConfig::load(Some(&RunDir::new(dir).config()), &[])
-                        .with_context(|| format!("{} is not a run dir", dir.display()))?;
-                (
-                    model.map_or_else(|| RunDir::new(dir).model(), Path::to_path_buf),
-                    Some(config.task.clone()),
-                    config.max_episode_len,
-                    config.task_params,
-                )
-            }
-            None => (
-                model.context("--model or --run")?.to_path_buf(),
-                None,
-                None,
-                Default::default(),
-            ),
-        };
-        let task_name = task
-            .map(str::to_string)
-            .or(config_task)
-            .context("pass --task with --model (or --run DIR for a run's task)")?;
-        // A run's task is its copy in the run dir (checked against its manifest); --task names
-        // a built-in or a task file as given.
-        let spec = match (run, task) {
-            (Some(dir), None) => crate::run::task::of_run(&task_name, dir)?.0,
-            _ => find_task(&task_name)?,
-        };
-        let (snapshot, _, info) = policy::export::load_model(&model)?;
-        if info.task_hash.is_some() {
-            let now = actor::task::bundle::collect(&spec, &params, assets)?;
-            let hash = info.task_hash.as_deref();
-            crate::run::task::check_hash(&model, &info.task, hash, &spec, now.hash())?;
-        }
+        let resolved = source.resolve(model)?;
+        let (model, spec) = (&resolved.model, resolved.task()?);
+        let (snapshot, _, info) = policy::export::load_model(model)?;
+        check_trained_on(model, &info, spec, &resolved.params, assets)?;
         let options = EnvOptions {
             assets: assets.map(Path::to_path_buf),
             seed,
-            max_episode_len: max_episode_len.or(max_len),
-            params,
+            max_episode_len: max_episode_len.or(resolved.max_episode_len),
+            params: resolved.params.clone(),
             ..EnvOptions::default()
         };
         let env = Env::new(spec.clone(), &options)?;
-        check_fits(&model, &info, &snapshot.layout, &env, &spec)?;
+        check_fits(model, &info, &snapshot.layout, &env, spec)?;
         Ok(PolicyRunner {
             driver: PolicyDriver::new(env, snapshot, seed ^ 0x5eed, stochastic),
             info,
@@ -143,19 +100,18 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<EvalResult> {
     if args.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
-    evaluate(args, args.model.as_deref()).map(|(r, _)| r)
+    evaluate(args, None).map(|(r, _)| r)
 }
 
-/// The episodes of `model` (None: the run's model.safetensors), and what the model file says of
-/// its training.
+/// The episodes of `model` (None: the source's model file), and what the model file says of its
+/// training.
 fn evaluate(
     args: &EvalArgs,
     model: Option<&Path>,
 ) -> anyhow::Result<(EvalResult, policy::export::ModelInfo)> {
     let mut runner = PolicyRunner::load(
-        args.run.as_deref(),
+        &args.source,
         model,
-        args.task.as_deref(),
         args.seed.seed,
         args.stochastic,
         args.assets.dir.as_deref(),
@@ -182,7 +138,11 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
     if args.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
-    let run = args.run.as_deref().context("--curve needs --run DIR")?;
+    let run = args
+        .source
+        .run
+        .as_deref()
+        .context("--curve needs --run DIR")?;
     let dir = RunDir::new(run).policies();
     let mut policies: Vec<PathBuf> = std::fs::read_dir(&dir)
         .map(|entries| {
@@ -218,6 +178,23 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
     let out = RunDir::new(run).eval_curve();
     std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
     Ok((out, policies.len()))
+}
+
+/// A model that records its task's hash must be run on that task (the same task file and model
+/// files).
+pub fn check_trained_on(
+    model: &Path,
+    info: &policy::export::ModelInfo,
+    spec: &actor::task::TaskSpec,
+    params: &actor::task::TaskParams,
+    assets: Option<&Path>,
+) -> anyhow::Result<()> {
+    if info.task_hash.is_some() {
+        let now = actor::task::bundle::collect(spec, params, assets)?;
+        let hash = info.task_hash.as_deref();
+        crate::run::task::check_hash(model, &info.task, hash, spec, now.hash())?;
+    }
+    Ok(())
 }
 
 /// A model trained on another task, or of other dimensions, is refused. A model that records

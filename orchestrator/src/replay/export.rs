@@ -4,22 +4,15 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use protocol::run_dir::RunDir;
 use serde_json::json;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ExportArgs {
-    /// A run directory: its model.safetensors (use --model DIR/best.safetensors for its best).
-    #[arg(
-        long,
-        value_name = "DIR",
-        conflicts_with = "model",
-        required_unless_present = "model"
-    )]
-    pub run: Option<PathBuf>,
-    /// A model file (model.safetensors, best.safetensors, a kept policy).
-    #[arg(long, value_name = "FILE")]
-    pub model: Option<PathBuf>,
+    /// With --task (or --run), a model trained on another task is refused.
+    #[command(flatten)]
+    pub source: super::source::PolicySource,
+    #[command(flatten)]
+    pub assets: actor::cli::Assets,
     /// The ONNX file to write: input `obs` [batch, obs_dim] (raw observations), output `action`
     /// [batch, act_dim] (the mean action).
     #[arg(long, value_name = "OUT")]
@@ -31,12 +24,13 @@ pub struct ExportArgs {
 
 /// Writes the ONNX file; returns the JSON line `export` prints.
 pub fn run(args: &ExportArgs) -> anyhow::Result<serde_json::Value> {
-    let model = match (&args.run, &args.model) {
-        (_, Some(m)) => m.clone(),
-        (Some(dir), None) => RunDir::new(dir).model(),
-        (None, None) => anyhow::bail!("pass --run DIR or --model FILE"),
-    };
+    let resolved = args.source.resolve(None)?;
+    let model = resolved.model.clone();
     let (snapshot, _, info) = policy::export::load_model(&model)?;
+    if let Some(spec) = &resolved.task {
+        let assets = args.assets.dir.as_deref();
+        super::eval::check_trained_on(&model, &info, spec, &resolved.params, assets)?;
+    }
     if args.onnx.is_dir() {
         anyhow::bail!(
             "--onnx {} is a directory; name the file to write (e.g. policy.onnx)",

@@ -54,17 +54,8 @@ pub fn check_system(mp4: bool) -> anyhow::Result<()> {
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RenderArgs {
-    /// A run directory: its model.safetensors, on its config's task, parameters and time limit.
-    #[arg(long, value_name = "DIR", required_unless_present = "model")]
-    pub run: Option<PathBuf>,
-    /// A model file: with --task, or with --run instead of the run's model (e.g. a policy in
-    /// its videos/).
-    #[arg(long, value_name = "FILE", required_unless_present = "run")]
-    pub model: Option<PathBuf>,
-    /// The task: a built-in's name or a task file's path [with --run: the run's, its copy in the
-    /// run dir].
-    #[arg(long)]
-    pub task: Option<String>,
+    #[command(flatten)]
+    pub source: super::source::PolicySource,
     /// Episodes to record, one after the other.
     #[arg(long, default_value_t = 1)]
     pub episodes: usize,
@@ -149,9 +140,8 @@ pub fn prepare(args: &RenderArgs) -> anyhow::Result<(PolicyRunner, Format)> {
     let format = check(args)?;
     check_system(format == Format::Mp4)?;
     let mut runner = PolicyRunner::load(
-        args.run.as_deref(),
-        args.model.as_deref(),
-        args.task.as_deref(),
+        &args.source,
+        None,
         args.seed.seed,
         false,
         args.assets.dir.as_deref(),

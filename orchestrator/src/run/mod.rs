@@ -35,6 +35,8 @@ pub struct RunPlan {
     pub run: String,
     pub run_dir: PathBuf,
     pub config: PpoConfig,
+    /// The config's task, found once (a resumed run's: its run dir's copy, checked).
+    pub task: std::sync::Arc<actor::task::TaskSpec>,
     pub actors: u32,
     pub assets: Option<PathBuf>,
     pub obs_dim: usize,

@@ -124,7 +124,7 @@ impl Reporter {
             summary: RuntimeSummary {
                 run: plan.run.clone(),
                 base: Summary {
-                    task: task_name(config, &plan.run_dir),
+                    task: task_name(plan),
                     seed: config.seed,
                     total_steps: last_global_step,
                     iterations: last_iteration,
@@ -325,10 +325,10 @@ fn last_row(path: &Path) -> anyhow::Result<(u64, u64, f64)> {
 
 /// The task as summary.json names it: as the config does for a built-in, by its name for a task
 /// file (whose config names its copy in the run dir).
-fn task_name(config: &protocol::config::PpoConfig, run_dir: &std::path::Path) -> String {
-    if !actor::task::is_task_file(&config.task) {
-        return config.task.clone();
+fn task_name(plan: &RunPlan) -> String {
+    if actor::task::is_task_file(&plan.config.task) {
+        plan.task.name.clone()
+    } else {
+        plan.config.task.clone()
     }
-    actor::task::find_task_in(&config.task, Some(run_dir))
-        .map_or_else(|_| config.task.clone(), |t| t.name.clone())
 }

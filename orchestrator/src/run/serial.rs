@@ -6,9 +6,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use actor::rollout::{Collector, actor_seeds};
-use actor::task::{Env, EnvOptions, find_task_in};
+use std::sync::Arc;
+
+use actor::task::{Env, EnvOptions, TaskSpec};
 use anyhow::Context;
 use learner::{Behaviour, KlLimit, Learner};
+use policy::snapshot::PolicySnapshot;
 use protocol::config::PpoConfig;
 use protocol::run_dir::RunDir;
 
@@ -36,18 +39,18 @@ pub fn check(config: &PpoConfig) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Trains `config` in one process, writing config.toml, metrics.csv and summary.json to `run_dir`
+/// Trains `config` on its task `spec` in one process, writing config.toml, metrics.csv and summary.json to `run_dir`
 /// (which must not hold a run already).
 pub fn run(
     config: &PpoConfig,
+    spec: &Arc<TaskSpec>,
     run_dir: &Path,
     assets: Option<&Path>,
 ) -> anyhow::Result<SerialOutcome> {
     check(config)?;
     let mut config = config.clone();
-    let task_hash = crate::run::task::install(&mut config, run_dir, assets)?;
+    let task_hash = crate::run::task::install(&mut config, spec, run_dir, assets)?;
     let config = &config;
-    let spec = find_task_in(&config.task, Some(run_dir))?;
     let (env_seed, sampling_seed) = actor_seeds(config.seed, 0, (0, 0));
     let options = EnvOptions {
         assets: assets.map(Path::to_path_buf),
@@ -73,58 +76,19 @@ pub fn run(
 
     let iterations = config.iterations();
     let progress = Progress::new(iterations, 0);
-    let mut episodes = EpisodeWindow::default();
-    let mut gate = KlLimit(config.max_kl_divergence);
     let mut video = crate::run::video::VideoRecorder::new(config.video_every, run_dir, config.seed);
-    let (mut kl_early_stops, mut skipped_updates) = (0u64, 0u64);
-    let start = Instant::now();
-    // Each rollout is collected with the newest policy, or pipelined with the one before it (round
-    // k with version k − 1, rounds 0 and 1 with version 0): `next` holds that one.
-    let mut next = learner.snapshot();
+    let mut state = Training {
+        episodes: EpisodeWindow::default(),
+        gate: KlLimit(config.max_kl_divergence),
+        kl_early_stops: 0,
+        skipped_updates: 0,
+        start: Instant::now(),
+        // Each rollout is collected with the newest policy, or pipelined with the one before it
+        // (round k with version k − 1, rounds 0 and 1 with version 0): `next` holds that one.
+        next: learner.snapshot(),
+    };
     for iteration in 1..=iterations {
-        let iteration_start = Instant::now();
-        let behaviour = if config.pipelined {
-            std::mem::replace(&mut next, learner.snapshot())
-        } else {
-            learner.snapshot()
-        };
-        let rollout = collector.collect(&behaviour, config.rollout_len)?;
-        for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
-            episodes.push(ret, len);
-        }
-        let collected_with = Behaviour {
-            version: behaviour.version,
-            obs: behaviour.obs.clone(),
-        };
-        let stats = learner.update_with(
-            std::slice::from_ref(&rollout),
-            std::slice::from_ref(&collected_with),
-            &mut gate,
-        );
-        kl_early_stops += stats.kl_early_stop as u64;
-        skipped_updates += stats.skipped_steps as u64;
-        if stats.kl_early_stop {
-            tracing::debug!(
-                iteration,
-                epoch = stats.figures.epochs_run,
-                kl = stats.figures.approx_kl,
-                "KL early stop"
-            );
-        }
-        let (ret, len) = episodes.means();
-        let row = MetricsRow {
-            iteration,
-            global_step: learner.global_step,
-            wall_s: start.elapsed().as_secs_f64(),
-            episode_return_mean: ret,
-            episode_length_mean: len,
-            recent_return_mean: episodes.recent_return(crate::run::metrics::RECENT_WINDOW),
-            episodes: episodes.total,
-            update: stats.figures,
-            steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
-            runtime: None,
-            eval: None,
-        };
+        let row = state.iteration(iteration, config, &mut collector, &mut learner)?;
         metrics.write(&row)?;
         progress.update(&row, None);
         learner::checkpoint::save_policies_if_due(&learner, run_dir);
@@ -132,6 +96,13 @@ pub fn run(
     }
     progress.finish();
     video.finish();
+    let Training {
+        episodes,
+        kl_early_stops,
+        skipped_updates,
+        start,
+        ..
+    } = state;
     let (ret, len) = episodes.means();
     let summary = Summary {
         task: spec.gym_id(),
@@ -151,4 +122,71 @@ pub fn run(
         run_dir: run_dir.to_path_buf(),
         summary,
     })
+}
+
+/// What the serial loop carries from one iteration to the next.
+struct Training {
+    episodes: EpisodeWindow,
+    gate: KlLimit,
+    kl_early_stops: u64,
+    skipped_updates: u64,
+    start: Instant,
+    next: PolicySnapshot,
+}
+
+impl Training {
+    /// One rollout and one update; returns the iteration's metrics row.
+    fn iteration(
+        &mut self,
+        iteration: u64,
+        config: &PpoConfig,
+        collector: &mut Collector,
+        learner: &mut Learner,
+    ) -> anyhow::Result<MetricsRow> {
+        let iteration_start = Instant::now();
+        let behaviour = if config.pipelined {
+            std::mem::replace(&mut self.next, learner.snapshot())
+        } else {
+            learner.snapshot()
+        };
+        let rollout = collector.collect(&behaviour, config.rollout_len)?;
+        for (&ret, &len) in rollout.episode_returns.iter().zip(&rollout.episode_lengths) {
+            self.episodes.push(ret, len);
+        }
+        let collected_with = Behaviour {
+            version: behaviour.version,
+            obs: behaviour.obs.clone(),
+        };
+        let stats = learner.update_with(
+            std::slice::from_ref(&rollout),
+            std::slice::from_ref(&collected_with),
+            &mut self.gate,
+        );
+        self.kl_early_stops += stats.kl_early_stop as u64;
+        self.skipped_updates += stats.skipped_steps as u64;
+        if stats.kl_early_stop {
+            tracing::debug!(
+                iteration,
+                epoch = stats.figures.epochs_run,
+                kl = stats.figures.approx_kl,
+                "KL early stop"
+            );
+        }
+        let (ret, len) = self.episodes.means();
+        Ok(MetricsRow {
+            iteration,
+            global_step: learner.global_step,
+            wall_s: self.start.elapsed().as_secs_f64(),
+            episode_return_mean: ret,
+            episode_length_mean: len,
+            recent_return_mean: self
+                .episodes
+                .recent_return(crate::run::metrics::RECENT_WINDOW),
+            episodes: self.episodes.total,
+            update: stats.figures,
+            steps_per_s: rollout.len() as f64 / iteration_start.elapsed().as_secs_f64(),
+            runtime: None,
+            eval: None,
+        })
+    }
 }

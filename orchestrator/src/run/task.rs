@@ -10,16 +10,16 @@ use protocol::config::PpoConfig;
 use protocol::run_dir::RunDir;
 use protocol::task_bundle::short;
 
-/// Writes `config`'s task bundle into `run_dir` (a task file's copy with its model's files, and
+/// Writes `config`'s task bundle (`spec`, found from `config.task`) into `run_dir` (a task file's copy with its model's files, and
 /// task/manifest.json; a built-in's manifest alone) and points `config.task` at the copy, named
 /// relative to the run dir. Returns the task's hash.
 pub fn install(
     config: &mut PpoConfig,
+    spec: &TaskSpec,
     run_dir: &Path,
     assets: Option<&Path>,
 ) -> anyhow::Result<String> {
-    let spec = actor::task::find_task(&config.task)?;
-    let bundle = bundle::collect(&spec, &config.task_params, assets)?;
+    let bundle = bundle::collect(spec, &config.task_params, assets)?;
     let files = RunDir::new(run_dir);
     bundle
         .write(&files.task(), &files.task_manifest())

@@ -83,7 +83,7 @@ impl EpochStrategy for TwoThreads {
         &self,
         plan: &EpochPlan,
         mut policy: Net,
-        mut value: Net,
+        value: Net,
         joint: bool,
         gate: &mut dyn EpochGate,
     ) -> (UpdateStats, u64) {
@@ -98,50 +98,12 @@ impl EpochStrategy for TwoThreads {
         let (to_policy, policy_inbox) = std::sync::mpsc::channel::<Vec<f32>>();
         let (targets_out, targets_in) = std::sync::mpsc::channel::<Arc<Targets>>();
         std::thread::scope(|s| {
-            let value_thread = s.spawn(move || {
-                let (mut cache, mut kl_cache) =
-                    (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
-                let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
-                let mut targets = plan.batch.targets.clone();
-                let _gone = meeting.leave_on_drop(VALUE);
-                for ord in plan.orders {
-                    let mut sums = EpochSums::default();
-                    for idx in ord.chunks(plan.batch_size) {
-                        k += 1;
-                        let loss = plan.value_step(&mut value, idx, &targets, &mut cache);
-                        let mut sq = value.checked(loss, norm);
-                        if joint {
-                            let Ok(policy_sq) = meeting.swap(VALUE, k, sq) else {
-                                return (last_loss, skipped);
-                            };
-                            sq = joint_norm(policy_sq, sq);
-                        }
-                        let Some(sq) = sq else {
-                            skipped += 1;
-                            continue;
-                        };
-                        value.apply(&plan.adam, k, plan.max_grad, sq);
-                        sums.value += loss;
-                        sums.value_steps += 1;
-                    }
-                    last_loss = sums.value / sums.value_steps.max(1) as f64;
-                    // The policy thread's message after the same epoch: our share of the KL pass,
-                    // then whether to go on. A closed channel means it is gone: stop.
-                    let Ok(ToValue::KlPass(params)) = value_inbox.recv() else {
-                        break;
-                    };
-                    let _ = to_policy.send(plan.log_probs(&params, split..total, &mut kl_cache));
-                    if !matches!(value_inbox.recv(), Ok(ToValue::Go(true))) {
-                        break;
-                    }
-                    // The value network is where the next epoch's estimate comes from.
-                    if recompute {
-                        targets = Arc::new(plan.reestimate(value.params));
-                        let _ = targets_out.send(targets.clone());
-                    }
-                }
-                (last_loss, skipped)
-            });
+            let ends = ValueEnds {
+                inbox: value_inbox,
+                to_policy,
+                targets_out,
+            };
+            let value_thread = s.spawn(move || value_side(plan, value, meeting, joint, ends));
             let _gone = meeting.leave_on_drop(POLICY);
             let (mut cache, mut kl_cache) =
                 (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
@@ -197,4 +159,74 @@ impl EpochStrategy for TwoThreads {
             (stats, k)
         })
     }
+}
+
+/// The value thread's ends of the channels to the policy thread.
+struct ValueEnds {
+    inbox: std::sync::mpsc::Receiver<ToValue>,
+    to_policy: std::sync::mpsc::Sender<Vec<f32>>,
+    targets_out: std::sync::mpsc::Sender<Arc<Targets>>,
+}
+
+/// The value network's epochs on its own thread: its minibatch steps, its share of each epoch's
+/// KL pass, and the advantages re-estimated for the next epoch. Returns the last epoch's value
+/// loss and the steps skipped.
+fn value_side(
+    plan: &EpochPlan,
+    mut value: Net,
+    meeting: &Meeting,
+    joint: bool,
+    ends: ValueEnds,
+) -> (f64, u32) {
+    let ValueEnds {
+        inbox: value_inbox,
+        to_policy,
+        targets_out,
+    } = ends;
+    let obs_dim = plan.layout.obs_dim;
+    let norm = plan.max_grad.is_some();
+    let total = plan.batch.len();
+    let split = kl_split(total);
+    let recompute = plan.config.recompute_advantages;
+    let (mut cache, mut kl_cache) = (ForwardCache::new(obs_dim, 0), ForwardCache::new(obs_dim, 0));
+    let (mut k, mut last_loss, mut skipped) = (0u64, 0.0, 0u32);
+    let mut targets = plan.batch.targets.clone();
+    let _gone = meeting.leave_on_drop(VALUE);
+    for ord in plan.orders {
+        let mut sums = EpochSums::default();
+        for idx in ord.chunks(plan.batch_size) {
+            k += 1;
+            let loss = plan.value_step(&mut value, idx, &targets, &mut cache);
+            let mut sq = value.checked(loss, norm);
+            if joint {
+                let Ok(policy_sq) = meeting.swap(VALUE, k, sq) else {
+                    return (last_loss, skipped);
+                };
+                sq = joint_norm(policy_sq, sq);
+            }
+            let Some(sq) = sq else {
+                skipped += 1;
+                continue;
+            };
+            value.apply(&plan.adam, k, plan.max_grad, sq);
+            sums.value += loss;
+            sums.value_steps += 1;
+        }
+        last_loss = sums.value / sums.value_steps.max(1) as f64;
+        // The policy thread's message after the same epoch: our share of the KL pass,
+        // then whether to go on. A closed channel means it is gone: stop.
+        let Ok(ToValue::KlPass(params)) = value_inbox.recv() else {
+            break;
+        };
+        let _ = to_policy.send(plan.log_probs(&params, split..total, &mut kl_cache));
+        if !matches!(value_inbox.recv(), Ok(ToValue::Go(true))) {
+            break;
+        }
+        // The value network is where the next epoch's estimate comes from.
+        if recompute {
+            targets = Arc::new(plan.reestimate(value.params));
+            let _ = targets_out.send(targets.clone());
+        }
+    }
+    (last_loss, skipped)
 }
