@@ -1,74 +1,13 @@
 //! A [`TaskSpec`] resolved against its model: names become ids and addresses, parameters
 //! become numbers, so a step reads arrays by index and nothing by name.
 
-use std::ops::Range;
-
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtJoint;
 
 use super::error::EnvError;
+use super::observation::Part;
+use super::resolve::{Pt, Resolver, Scalar};
 use super::spec::*;
-
-/// A state array an observation part copies from.
-#[derive(Debug, Clone, Copy)]
-pub(super) enum Array {
-    Qpos,
-    Qvel,
-    QfrcConstraint,
-    QfrcActuator,
-    Sensordata,
-    ActuatorForce,
-}
-
-/// A per-body array, read row by row.
-#[derive(Debug, Clone, Copy)]
-pub(super) enum Rows {
-    Cinert,
-    Cvel,
-    CfrcExt,
-}
-
-/// A point, by address.
-#[derive(Debug, Clone, Copy)]
-pub(super) enum Pt {
-    /// A one-number joint's qpos address.
-    Qpos(usize),
-    /// A free joint's qpos address (x, y, z, then the quaternion).
-    Free(usize),
-    Body(usize),
-    Site(usize),
-    Com,
-}
-
-/// A point read as one coordinate.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Scalar {
-    pub pt: Pt,
-    pub axis: usize,
-}
-
-#[derive(Debug, Clone)]
-pub(super) enum Part {
-    Array {
-        array: Array,
-        ranges: Vec<Range<usize>>,
-        apply: Option<Apply>,
-        clip: Option<(f64, f64)>,
-    },
-    Rows {
-        field: Rows,
-        rows: Vec<Range<usize>>,
-        clip: (f64, f64),
-    },
-    Quat(usize),
-    Command,
-    Position {
-        of: Pt,
-        minus: Option<Pt>,
-        dims: usize,
-        clip: Option<(f64, f64)>,
-    },
-}
 
 /// A measure of a shaped term; `Velocity` reads its value before the step from `befores`.
 #[derive(Debug, Clone, Copy)]
@@ -201,28 +140,34 @@ pub(super) struct Compiled {
     pub reads_contact_forces: bool,
 }
 
-/// The model's names of one kind, for lookups and for messages that list them.
-struct Kind {
-    obj: MjtObjBase,
-    word: &'static str,
-    plural: &'static str,
-    count: usize,
-}
-
-/// Resolves names and parameters of `spec` against `model`.
-pub(super) struct Resolver<'a> {
+/// Compiles `spec`: each entry resolved (by the kind's own module, through [`Resolver`]), errors
+/// named by the entry's place in the file.
+pub(super) struct Compiler<'a> {
     pub spec: &'a TaskSpec,
-    pub model: &'a MjModel,
-    pub params: &'a TaskParams,
+    pub resolver: Resolver<'a>,
 }
 
-impl Resolver<'_> {
+impl<'a> std::ops::Deref for Compiler<'a> {
+    type Target = Resolver<'a>;
+    fn deref(&self) -> &Resolver<'a> {
+        &self.resolver
+    }
+}
+
+impl Compiler<'_> {
+    fn error(&self, place: &str, message: String) -> EnvError {
+        EnvError::TaskFile {
+            file: self.spec.origin.label(),
+            message: format!("{place}: {message}"),
+        }
+    }
+
     pub fn compile(&self) -> Result<Compiled, EnvError> {
         let mut befores = Vec::new();
         let (mut parts, mut part_kinds) = (Vec::new(), Vec::new());
         for (i, part) in self.spec.observation.iter().enumerate() {
             let place = format!("observation[{i}] ({})", part.kind());
-            if let Some(when) = part.when()
+            if let Some(when) = &part.shared.when
                 && !self.on(when).map_err(EnvError::Param)?
             {
                 continue;
@@ -251,16 +196,8 @@ impl Resolver<'_> {
         let camera = self
             .camera()
             .map_err(|m| self.error("camera.track_body", m))?;
-        let reads_contact_forces =
-            parts.iter().any(|p| {
-                matches!(
-                    p,
-                    Part::Rows {
-                        field: Rows::CfrcExt,
-                        ..
-                    }
-                )
-            }) || terms.iter().any(|t| matches!(t, Term::ContactCost { .. }));
+        let reads_contact_forces = parts.iter().any(Part::reads_contact_forces)
+            || terms.iter().any(|t| matches!(t, Term::ContactCost { .. }));
         Ok(Compiled {
             reads_contact_forces,
             parts,
@@ -272,332 +209,6 @@ impl Resolver<'_> {
             reset,
             camera,
         })
-    }
-
-    fn error(&self, place: &str, message: String) -> EnvError {
-        EnvError::TaskFile {
-            file: self.spec.origin.label(),
-            message: format!("{place}: {message}"),
-        }
-    }
-
-    fn value(&self, name: &str) -> Result<ParamValue, String> {
-        // The file's check made sure every name is declared; resolve_params gave each a value.
-        self.params
-            .get(name)
-            .ok_or_else(|| format!("the parameter {name} has no value"))
-    }
-
-    fn number(&self, v: &Value) -> Result<f64, String> {
-        match v {
-            Value::Number(x) => Ok(*x),
-            Value::Param(name) => match self.value(name)? {
-                ParamValue::Number(x) => Ok(x),
-                other => Err(format!("{name} = {other} is not a number")),
-            },
-        }
-    }
-
-    fn bound(&self, b: &Bound) -> Result<(f64, f64), String> {
-        match b {
-            Bound::Range(lo, hi) if lo <= hi => Ok((*lo, *hi)),
-            Bound::Range(lo, hi) => Err(format!("the range [{lo}, {hi}] has low > high")),
-            Bound::Param(name) => match self.value(name)? {
-                ParamValue::Range(lo, hi) => Ok((lo, hi)),
-                other => Err(format!("{name} = {other} is not a range")),
-            },
-        }
-    }
-
-    fn switch(&self, s: &Switch) -> Result<bool, EnvError> {
-        match s {
-            Switch::Fixed(b) => Ok(*b),
-            Switch::Param(name) => self.on(name).map_err(EnvError::Param),
-        }
-    }
-
-    /// A switch parameter's value.
-    fn on(&self, name: &str) -> Result<bool, String> {
-        match self.value(name)? {
-            ParamValue::Bool(b) => Ok(b),
-            other => Err(format!("{name} = {other} is not true/false")),
-        }
-    }
-
-    fn kind(&self, obj: MjtObjBase) -> Kind {
-        let m = self.model.ffi();
-        let (word, plural, count) = match obj {
-            MjtObjBase::mjOBJ_BODY => ("body", "bodies", m.nbody),
-            MjtObjBase::mjOBJ_JOINT => ("joint", "joints", m.njnt),
-            MjtObjBase::mjOBJ_SITE => ("site", "sites", m.nsite),
-            MjtObjBase::mjOBJ_GEOM => ("geom", "geoms", m.ngeom),
-            MjtObjBase::mjOBJ_SENSOR => ("sensor", "sensors", m.nsensor),
-            MjtObjBase::mjOBJ_ACTUATOR => ("actuator", "actuators", m.nu),
-            _ => ("element", "elements", 0),
-        };
-        Kind {
-            obj,
-            word,
-            plural,
-            count: count as usize,
-        }
-    }
-
-    /// The id of a named element; a name the model lacks is an error listing its names.
-    fn id(&self, obj: MjtObjBase, name: &str) -> Result<usize, String> {
-        if let Some(id) = self.model.name_to_id(obj, name) {
-            return Ok(id);
-        }
-        let kind = self.kind(obj);
-        let names: Vec<&str> = (0..kind.count)
-            .filter_map(|i| self.model.id_to_name(kind.obj, i))
-            .filter(|n| !n.is_empty())
-            .collect();
-        Err(format!(
-            "the model has no {} named '{name}'; its {} are: {}",
-            kind.word,
-            kind.plural,
-            if names.is_empty() {
-                "(none named)".to_string()
-            } else {
-                names.join(", ")
-            }
-        ))
-    }
-
-    fn ids(&self, obj: MjtObjBase, names: &[String]) -> Result<Vec<usize>, String> {
-        names.iter().map(|n| self.id(obj, n)).collect()
-    }
-
-    /// A joint's (qpos address, qpos width, dof address, dof width).
-    fn joint(&self, name: &str) -> Result<(usize, usize, usize, usize), String> {
-        let j = self.id(MjtObjBase::mjOBJ_JOINT, name)?;
-        let (nq, nv) = match self.model.jnt_type()[j] {
-            MjtJoint::mjJNT_FREE => (7, 6),
-            MjtJoint::mjJNT_BALL => (4, 3),
-            _ => (1, 1),
-        };
-        Ok((
-            self.model.jnt_qposadr()[j] as usize,
-            nq,
-            self.model.jnt_dofadr()[j] as usize,
-            nv,
-        ))
-    }
-
-    /// A one-number joint's (qpos address, dof address).
-    fn scalar_joint(&self, name: &str) -> Result<(usize, usize), String> {
-        match self.joint(name)? {
-            (q, 1, v, 1) => Ok((q, v)),
-            _ => Err(format!(
-                "joint '{name}' is a free or ball joint; name a hinge or slide joint here"
-            )),
-        }
-    }
-
-    /// The ranges of an array that a part selects by names or by `start..end`.
-    fn select(
-        &self,
-        names: Option<&[String]>,
-        (start, end): (Option<usize>, Option<usize>),
-        len: usize,
-        one: &dyn Fn(&str) -> Result<Range<usize>, String>,
-    ) -> Result<Vec<Range<usize>>, String> {
-        let ranges = match names {
-            Some(names) => {
-                if start.is_some() || end.is_some() {
-                    return Err("give names or start/end, not both".into());
-                }
-                names
-                    .iter()
-                    .map(|n| one(n))
-                    .collect::<Result<Vec<_>, _>>()?
-            }
-            None => {
-                let (s, e) = (start.unwrap_or(0), end.unwrap_or(len));
-                if s > e || e > len {
-                    return Err(format!(
-                        "start..end = {s}..{e} is outside the array's {len} numbers"
-                    ));
-                }
-                std::iter::once(s..e).collect()
-            }
-        };
-        // Adjacent ranges merge, so a step copies whole runs.
-        let mut merged: Vec<Range<usize>> = Vec::new();
-        for r in ranges {
-            match merged.last_mut() {
-                Some(last) if last.end == r.start => last.end = r.end,
-                _ => merged.push(r),
-            }
-        }
-        Ok(merged)
-    }
-
-    fn part(&self, part: &ObsPart) -> Result<Part, String> {
-        let m = self.model.ffi();
-        let (nq, nv, nbody) = (m.nq as usize, m.nv as usize, m.nbody as usize);
-        let clip = part.clip().map(|b| self.bound(b)).transpose()?;
-        let qpos_of = |n: &str| self.joint(n).map(|(q, w, _, _)| q..q + w);
-        let dofs_of = |n: &str| self.joint(n).map(|(_, _, v, w)| v..v + w);
-        let body_of = |n: &str| self.id(MjtObjBase::mjOBJ_BODY, n).map(|b| b..b + 1);
-        let array = |array, ranges, apply| Part::Array {
-            array,
-            ranges,
-            apply,
-            clip,
-        };
-        let rows = |field, rows| Part::Rows {
-            field,
-            rows,
-            clip: clip.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)),
-        };
-        Ok(match part {
-            ObsPart::Qpos {
-                joints,
-                start,
-                start_when,
-                end,
-                apply,
-                ..
-            } => {
-                let start = match start_when {
-                    Some(switch) if !self.on(switch)? => start.map(|_| 0),
-                    _ => *start,
-                };
-                array(
-                    Array::Qpos,
-                    self.select(joints.as_deref(), (start, *end), nq, &qpos_of)?,
-                    *apply,
-                )
-            }
-            ObsPart::Qvel {
-                joints, start, end, ..
-            }
-            | ObsPart::QfrcConstraint {
-                joints, start, end, ..
-            }
-            | ObsPart::QfrcActuator {
-                joints, start, end, ..
-            } => {
-                let which = match part {
-                    ObsPart::Qvel { .. } => Array::Qvel,
-                    ObsPart::QfrcConstraint { .. } => Array::QfrcConstraint,
-                    _ => Array::QfrcActuator,
-                };
-                let r = self.select(joints.as_deref(), (*start, *end), nv, &dofs_of)?;
-                array(which, r, None)
-            }
-            ObsPart::Cinert {
-                bodies, start, end, ..
-            }
-            | ObsPart::Cvel {
-                bodies, start, end, ..
-            }
-            | ObsPart::CfrcExt {
-                bodies, start, end, ..
-            } => {
-                let field = match part {
-                    ObsPart::Cinert { .. } => Rows::Cinert,
-                    ObsPart::Cvel { .. } => Rows::Cvel,
-                    _ => Rows::CfrcExt,
-                };
-                rows(
-                    field,
-                    self.select(bodies.as_deref(), (*start, *end), nbody, &body_of)?,
-                )
-            }
-            ObsPart::BodyQuat { body, .. } => Part::Quat(self.id(MjtObjBase::mjOBJ_BODY, body)?),
-            ObsPart::Command { .. } => Part::Command,
-            ObsPart::Position {
-                of, minus, dims, ..
-            } => {
-                let dims = dims.unwrap_or(3);
-                if !(1..=3).contains(&dims) {
-                    return Err(format!("dims = {dims} must be 1, 2 or 3"));
-                }
-                Part::Position {
-                    of: self.vector(of)?,
-                    minus: minus.as_ref().map(|p| self.vector(p)).transpose()?,
-                    dims,
-                    clip,
-                }
-            }
-            ObsPart::Sensor { sensors, .. } => {
-                array(Array::Sensordata, self.sensors(sensors)?, None)
-            }
-            ObsPart::ActuatorForce { actuators, .. } => {
-                let one = |n: &str| self.id(MjtObjBase::mjOBJ_ACTUATOR, n).map(|a| a..a + 1);
-                let r = self.select(actuators.as_deref(), (None, None), m.nu as usize, &one)?;
-                array(Array::ActuatorForce, r, None)
-            }
-        })
-    }
-
-    fn sensors(&self, names: &[String]) -> Result<Vec<Range<usize>>, String> {
-        names.iter().map(|n| self.sensor(n)).collect()
-    }
-
-    fn sensor(&self, name: &str) -> Result<Range<usize>, String> {
-        let s = self.id(MjtObjBase::mjOBJ_SENSOR, name)?;
-        let adr = self.model.sensor_adr()[s] as usize;
-        Ok(adr..adr + self.model.sensor_dim()[s] as usize)
-    }
-
-    /// A point read as a 3-vector.
-    fn vector(&self, p: &Point) -> Result<Pt, String> {
-        if p.axis.is_some() {
-            return Err("a position here is a vector: leave out axis (use dims)".into());
-        }
-        match self.point(p)? {
-            Pt::Qpos(_) => Err(
-                "a hinge or slide joint's qpos is one number, not a position; \
-                 name a body, a site, com, or a free joint"
-                    .into(),
-            ),
-            pt => Ok(pt),
-        }
-    }
-
-    fn point(&self, p: &Point) -> Result<Pt, String> {
-        Ok(if let Some(j) = &p.joint {
-            match self.joint(j)? {
-                (q, 1, _, _) => Pt::Qpos(q),
-                (q, 7, _, _) => Pt::Free(q),
-                _ => {
-                    return Err(format!(
-                        "joint '{j}' is a ball joint, which has no position"
-                    ));
-                }
-            }
-        } else if let Some(b) = &p.body {
-            Pt::Body(self.id(MjtObjBase::mjOBJ_BODY, b)?)
-        } else if let Some(name) = &p.body_param {
-            match self.value(name)? {
-                ParamValue::Text(b) => Pt::Body(self.id(MjtObjBase::mjOBJ_BODY, &b)?),
-                other => return Err(format!("{name} = {other} must name a body")),
-            }
-        } else if let Some(s) = &p.site {
-            Pt::Site(self.id(MjtObjBase::mjOBJ_SITE, s)?)
-        } else {
-            Pt::Com
-        })
-    }
-
-    /// A point read as one number: its `axis`, or a one-number joint's qpos.
-    fn scalar(&self, p: &Point) -> Result<Scalar, String> {
-        let pt = self.point(p)?;
-        match (pt, p.axis) {
-            (Pt::Qpos(_), Some(_)) => {
-                Err("a hinge or slide joint's qpos is one number: leave out axis".into())
-            }
-            (Pt::Qpos(_), None) => Ok(Scalar { pt, axis: 0 }),
-            (_, Some(axis)) => Ok(Scalar {
-                pt,
-                axis: axis.index(),
-            }),
-            (_, None) => Err("this point is a position: give axis = \"x\", \"y\" or \"z\"".into()),
-        }
     }
 
     fn term(&self, term: &RewardTerm, befores: &mut Vec<Scalar>) -> Result<Term, String> {

@@ -10,8 +10,9 @@ use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
 use super::assets::assets_dir;
-use super::compile::{self, CameraView, Reset, Resolver};
+use super::compile::{self, CameraView, Compiler, Reset};
 use super::error::EnvError;
+use super::resolve::Resolver;
 use super::spec::{self, Origin, TaskSpec};
 
 /// How to build an [`Env`].
@@ -86,10 +87,12 @@ impl Env {
         }
         let frame_skip = spec.frame_skip(&params)?;
         let model = load_model(&spec, &params, options.assets.as_deref())?;
-        let task = Resolver {
+        let task = Compiler {
             spec: &spec,
-            model: &model,
-            params: &params,
+            resolver: Resolver {
+                model: &model,
+                params: &params,
+            },
         }
         .compile()?;
         let dt = model.opt().timestep * frame_skip as f64;
@@ -202,7 +205,7 @@ impl Env {
             .zip(&self.task.part_kinds)
             .map(|(p, kind)| {
                 obs.clear();
-                self.write_part(p, &mut obs);
+                p.write(&self.data, &self.command, &|pt| self.vector(pt), &mut obs);
                 (*kind, obs.len())
             })
             .collect()

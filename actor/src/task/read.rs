@@ -1,9 +1,9 @@
 //! What a step reads from the simulation: the observation's parts, the reward's terms and the
 //! health conditions, each by the indices [`super::compile`] resolved.
 
-use super::compile::{self, Array, Cond, Meas, Part, Pt, Rows, Scalar, Term};
+use super::compile::{self, Cond, Meas, Term};
 use super::env::Env;
-use super::spec;
+use super::resolve::{Pt, Scalar};
 
 impl Env {
     /// The mass-weighted mean of `xipos` over all bodies, one coordinate (Humanoid's
@@ -197,81 +197,10 @@ impl Env {
         // Taken out and put back, so the parts can be read while it is written.
         let mut obs = std::mem::take(&mut self.obs);
         obs.clear();
+        let vector = |p| self.vector(p);
         for part in &self.task.parts {
-            self.write_part(part, &mut obs);
+            part.write(&self.data, &self.command, &vector, &mut obs);
         }
         self.obs = obs;
-    }
-
-    pub(super) fn write_part(&self, part: &Part, obs: &mut Vec<f64>) {
-        let data = &self.data;
-        let clip = |x: f64, c: Option<(f64, f64)>| match c {
-            Some((lo, hi)) => x.clamp(lo, hi),
-            None => x,
-        };
-        match part {
-            Part::Array {
-                array,
-                ranges,
-                apply,
-                clip: c,
-            } => {
-                let source: &[f64] = match array {
-                    Array::Qpos => data.qpos(),
-                    Array::Qvel => data.qvel(),
-                    Array::QfrcConstraint => data.qfrc_constraint(),
-                    Array::QfrcActuator => data.qfrc_actuator(),
-                    Array::Sensordata => data.sensordata(),
-                    Array::ActuatorForce => data.actuator_force(),
-                };
-                for r in ranges {
-                    let values = &source[r.clone()];
-                    match (apply, c) {
-                        (None, None) => obs.extend_from_slice(values),
-                        (None, Some(_)) => obs.extend(values.iter().map(|&x| clip(x, *c))),
-                        (Some(spec::Apply::Cos), _) => {
-                            obs.extend(values.iter().map(|q| clip(q.cos(), *c)))
-                        }
-                        (Some(spec::Apply::Sin), _) => {
-                            obs.extend(values.iter().map(|q| clip(q.sin(), *c)))
-                        }
-                    }
-                }
-            }
-            Part::Rows { field, rows, clip } => {
-                let (lo, hi) = *clip;
-                let clipped = |x: &f64| x.clamp(lo, hi);
-                for r in rows {
-                    match field {
-                        Rows::Cinert => {
-                            obs.extend(data.cinert()[r.clone()].iter().flatten().map(clipped))
-                        }
-                        Rows::Cvel => {
-                            obs.extend(data.cvel()[r.clone()].iter().flatten().map(clipped))
-                        }
-                        Rows::CfrcExt => {
-                            obs.extend(data.cfrc_ext()[r.clone()].iter().flatten().map(clipped))
-                        }
-                    }
-                }
-            }
-            Part::Quat(b) => obs.extend_from_slice(&data.xquat()[*b]),
-            Part::Command => obs.extend_from_slice(&self.command),
-            Part::Position {
-                of,
-                minus,
-                dims,
-                clip: c,
-            } => {
-                let p = self.vector(*of);
-                match minus {
-                    None => obs.extend(p[..*dims].iter().map(|&x| clip(x, *c))),
-                    Some(m) => {
-                        let q = self.vector(*m);
-                        obs.extend((0..*dims).map(|k| clip(p[k] - q[k], *c)));
-                    }
-                }
-            }
-        }
     }
 }

@@ -12,6 +12,8 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 pub use protocol::config::{ParamValue, TaskParams};
 
 use super::error::EnvError;
+use super::observation::{ObsPart, PartParam};
+pub use super::values::{Axis, Bound, Point, Switch, Value};
 
 /// A task, as its file declares it.
 #[derive(Debug, Clone, Deserialize)]
@@ -88,225 +90,12 @@ pub enum Origin {
     File(PathBuf),
 }
 
-/// `x`, `y` or `z`.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Axis {
-    X,
-    Y,
-    Z,
-}
-
-impl Axis {
-    pub fn index(self) -> usize {
-        match self {
-            Axis::X => 0,
-            Axis::Y => 1,
-            Axis::Z => 2,
-        }
-    }
-}
-
-/// A number given in the file, or the name of a number parameter.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(try_from = "ParamValue")]
-pub enum Value {
-    Number(f64),
-    Param(String),
-}
-
-/// A range given in the file (`[low, high]`, or `c` for `[-c, c]`), or the name of a range
-/// parameter.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(try_from = "ParamValue")]
-pub enum Bound {
-    Range(f64, f64),
-    Param(String),
-}
-
-/// A switch given in the file, or the name of a switch parameter.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(try_from = "ParamValue")]
-pub enum Switch {
-    Fixed(bool),
-    Param(String),
-}
-
-/// A point of the model, read as a vector or (with `axis`, or a one-number joint) a scalar:
-/// exactly one of `joint` (its qpos), `body` (its frame's `xpos`), `site` (`site_xpos`) or
-/// `com = true` (the mass-weighted mean of every body's `xipos`).
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Point {
-    pub joint: Option<String>,
-    pub body: Option<String>,
-    pub site: Option<String>,
-    /// A text parameter naming the body (Gymnasium's `main_body`).
-    pub body_param: Option<String>,
-    #[serde(default)]
-    pub com: bool,
-    pub axis: Option<Axis>,
-}
-
 /// One number of the episode's command.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CommandPart {
     pub name: String,
     pub range: [f64; 2],
-}
-
-/// `cos` or `sin`, applied to each number of a part (before its clip).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Apply {
-    Cos,
-    Sin,
-}
-
-/// One piece of the observation, written in file order.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ObsPart {
-    /// `qpos`, of the named joints or `start..end`, optionally through `apply` and `clip`;
-    /// with `start_when`, `start` applies only while that switch is on (else 0: Gymnasium's
-    /// `exclude_current_positions_from_observation`).
-    Qpos {
-        joints: Option<Vec<String>>,
-        start: Option<usize>,
-        start_when: Option<String>,
-        end: Option<usize>,
-        apply: Option<Apply>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `qvel` (dofs), by joint or index.
-    Qvel {
-        joints: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `qfrc_constraint` (dofs).
-    QfrcConstraint {
-        joints: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `qfrc_actuator` (dofs).
-    QfrcActuator {
-        joints: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `cinert` rows (10 per body) of the named bodies or `start..end`.
-    Cinert {
-        bodies: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `cvel` rows (6 per body: rotational, then linear velocity).
-    Cvel {
-        bodies: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `cfrc_ext` rows (6 per body), the contact forces after `mj_rnePostConstraint`.
-    CfrcExt {
-        bodies: Option<Vec<String>>,
-        start: Option<usize>,
-        end: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `xquat` of a body (4 numbers, w first).
-    BodyQuat { body: String, when: Option<String> },
-    /// A point's position (`of`), less another's (`minus`), its first `dims` coordinates.
-    Position {
-        of: Point,
-        minus: Option<Point>,
-        dims: Option<usize>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// `sensordata` of the named sensors (each its `sensor_dim` numbers).
-    Sensor {
-        sensors: Vec<String>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-    /// The episode's command, every number in `[[command]]` order.
-    Command { when: Option<String> },
-    /// `actuator_force` of the named actuators, or all.
-    ActuatorForce {
-        actuators: Option<Vec<String>>,
-        clip: Option<Bound>,
-        when: Option<String>,
-    },
-}
-
-impl ObsPart {
-    /// The kind's name, as the file writes it.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            ObsPart::Qpos { .. } => "qpos",
-            ObsPart::Qvel { .. } => "qvel",
-            ObsPart::QfrcConstraint { .. } => "qfrc_constraint",
-            ObsPart::QfrcActuator { .. } => "qfrc_actuator",
-            ObsPart::Cinert { .. } => "cinert",
-            ObsPart::Cvel { .. } => "cvel",
-            ObsPart::CfrcExt { .. } => "cfrc_ext",
-            ObsPart::BodyQuat { .. } => "body_quat",
-            ObsPart::Position { .. } => "position",
-            ObsPart::Sensor { .. } => "sensor",
-            ObsPart::ActuatorForce { .. } => "actuator_force",
-            ObsPart::Command { .. } => "command",
-        }
-    }
-
-    /// The switch parameter that leaves this part out when false (Gymnasium's
-    /// `include_*_in_observation`).
-    pub fn when(&self) -> Option<&str> {
-        match self {
-            ObsPart::Qpos { when, .. }
-            | ObsPart::Qvel { when, .. }
-            | ObsPart::QfrcConstraint { when, .. }
-            | ObsPart::QfrcActuator { when, .. }
-            | ObsPart::Cinert { when, .. }
-            | ObsPart::Cvel { when, .. }
-            | ObsPart::CfrcExt { when, .. }
-            | ObsPart::BodyQuat { when, .. }
-            | ObsPart::Position { when, .. }
-            | ObsPart::Sensor { when, .. }
-            | ObsPart::Command { when }
-            | ObsPart::ActuatorForce { when, .. } => when.as_deref(),
-        }
-    }
-
-    pub fn clip(&self) -> Option<&Bound> {
-        match self {
-            ObsPart::Qpos { clip, .. }
-            | ObsPart::Qvel { clip, .. }
-            | ObsPart::QfrcConstraint { clip, .. }
-            | ObsPart::QfrcActuator { clip, .. }
-            | ObsPart::Cinert { clip, .. }
-            | ObsPart::Cvel { clip, .. }
-            | ObsPart::CfrcExt { clip, .. }
-            | ObsPart::Position { clip, .. }
-            | ObsPart::Sensor { clip, .. }
-            | ObsPart::ActuatorForce { clip, .. } => clip.as_ref(),
-            ObsPart::BodyQuat { .. } | ObsPart::Command { .. } => None,
-        }
-    }
 }
 
 /// dm_control's `rewards.tolerance` shapes: 1 inside `bounds`, falling off over `margin` to
@@ -834,52 +623,6 @@ impl<'de> Deserialize<'de> for Params {
     }
 }
 
-// Numbers, ranges and switches given in the file are read as a parameter's value is (one
-// reader, protocol::config::ParamValue's), then narrowed to what the place takes: a string is
-// a parameter's name there.
-
-impl TryFrom<ParamValue> for Value {
-    type Error = String;
-    fn try_from(v: ParamValue) -> Result<Value, String> {
-        match v {
-            ParamValue::Number(x) => Ok(Value::Number(x)),
-            ParamValue::Text(name) => Ok(Value::Param(name)),
-            other => Err(format!(
-                "expected a number or the name of a number parameter, not {other}"
-            )),
-        }
-    }
-}
-
-impl TryFrom<ParamValue> for Bound {
-    type Error = String;
-    fn try_from(v: ParamValue) -> Result<Bound, String> {
-        match v {
-            ParamValue::Range(lo, hi) => Ok(Bound::Range(lo, hi)),
-            ParamValue::Number(c) if c >= 0.0 => Ok(Bound::Range(-c, c)),
-            ParamValue::Number(c) => Err(format!("a clip c = {c} means [-c, c] and must be ≥ 0")),
-            ParamValue::Text(name) => Ok(Bound::Param(name)),
-            other => Err(format!(
-                "expected a range [low, high], a number c for [-c, c], or the name of a range \
-                 parameter, not {other}"
-            )),
-        }
-    }
-}
-
-impl TryFrom<ParamValue> for Switch {
-    type Error = String;
-    fn try_from(v: ParamValue) -> Result<Switch, String> {
-        match v {
-            ParamValue::Bool(b) => Ok(Switch::Fixed(b)),
-            ParamValue::Text(name) => Ok(Switch::Param(name)),
-            other => Err(format!(
-                "expected true, false or the name of a switch parameter, not {other}"
-            )),
-        }
-    }
-}
-
 impl TaskSpec {
     /// Reads a task file's text. `origin` says where relative paths start.
     pub fn parse(text: &str, origin: Origin) -> Result<TaskSpec, EnvError> {
@@ -1170,12 +913,16 @@ impl References {
         push("frame_skip".into(), NUMBER, value(&spec.frame_skip));
         for (i, part) in spec.observation.iter().enumerate() {
             let place = format!("observation[{i}] ({})", part.kind());
-            let when = part.when().map(str::to_string);
-            push(place.clone(), SWITCH, when.as_ref());
-            if let ObsPart::Qpos { start_when, .. } = part {
-                push(place.clone(), SWITCH, start_when.as_ref());
+            let mut named = Vec::new();
+            part.visit(&mut |p| named.push(p), &mut |_| {});
+            for p in named {
+                let (kind, name) = match p {
+                    PartParam::Switch(n) => (SWITCH, n),
+                    PartParam::Number(n) => (NUMBER, n),
+                    PartParam::Range(n) => (RANGE, n),
+                };
+                push(place.clone(), kind, Some(name));
             }
-            push(place, RANGE, bound(part.clip()));
         }
         for (place, point) in points(spec) {
             push(place, text(), point.body_param.as_ref());
@@ -1236,11 +983,8 @@ impl References {
 fn points(spec: &TaskSpec) -> Vec<(String, &Point)> {
     let mut out = Vec::new();
     for (i, part) in spec.observation.iter().enumerate() {
-        if let ObsPart::Position { of, minus, .. } = part {
-            let place = format!("observation[{i}] (position)");
-            out.push((place.clone(), of));
-            out.extend(minus.iter().map(|m| (place.clone(), m)));
-        }
+        let place = format!("observation[{i}] ({})", part.kind());
+        part.visit(&mut |_| {}, &mut |p| out.push((place.clone(), p)));
     }
     fn measure<'a>(place: &str, m: &'a Measure, out: &mut Vec<(String, &'a Point)>) {
         match m {

@@ -1,0 +1,425 @@
+//! Observation parts, each kind's whole story: what the task file writes (`[[observation]]`),
+//! what it resolves to against the model, and how a step reads it. Every kind shares
+//! [`PartShared`]: `when`, then element-wise `transform`, `scale` and `clip`.
+
+use std::ops::Range;
+
+use mujoco_rs::prelude::*;
+use serde::Deserialize;
+
+use super::resolve::{Pt, Resolver};
+use super::values::{Bound, Point, Value};
+
+/// One piece of the observation, written in file order: its kind and what every kind shares.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct ObsPart {
+    // The shared keys are taken first; the kind then refuses any key left over.
+    #[serde(flatten)]
+    pub shared: PartShared,
+    #[serde(flatten)]
+    pub kind: ObsKind,
+}
+
+/// What every part may say, applied to each of its numbers in this order: `transform`, `scale`,
+/// `clip`.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+pub struct PartShared {
+    /// The switch parameter that leaves this part out when false (Gymnasium's
+    /// `include_*_in_observation`).
+    pub when: Option<String>,
+    pub transform: Option<Transform>,
+    /// A factor (a number or a number parameter).
+    pub scale: Option<Value>,
+    pub clip: Option<Bound>,
+}
+
+/// An element-wise squashing function (dm_control observes toe forces through arcsinh).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transform {
+    Arcsinh,
+    Tanh,
+}
+
+/// `cos` or `sin`, applied to each number of a `qpos` part (before the shared steps).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Apply {
+    Cos,
+    Sin,
+}
+
+/// What a part reads.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ObsKind {
+    /// `qpos`, of the named joints or `start..end`, optionally through `apply`; with
+    /// `start_when`, `start` applies only while that switch is on (else 0: Gymnasium's
+    /// `exclude_current_positions_from_observation`).
+    Qpos {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        start_when: Option<String>,
+        end: Option<usize>,
+        apply: Option<Apply>,
+    },
+    /// `qvel` (dofs), by joint or index.
+    Qvel {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `qfrc_constraint` (dofs).
+    QfrcConstraint {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `qfrc_actuator` (dofs).
+    QfrcActuator {
+        joints: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `cinert` rows (10 per body) of the named bodies or `start..end`.
+    Cinert {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `cvel` rows (6 per body: rotational, then linear velocity).
+    Cvel {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `cfrc_ext` rows (6 per body), the contact forces after `mj_rnePostConstraint`.
+    CfrcExt {
+        bodies: Option<Vec<String>>,
+        start: Option<usize>,
+        end: Option<usize>,
+    },
+    /// `xquat` of a body (4 numbers, w first).
+    BodyQuat { body: String },
+    /// A point's position (`of`), less another's (`minus`), its first `dims` coordinates.
+    Position {
+        of: Point,
+        minus: Option<Point>,
+        dims: Option<usize>,
+    },
+    /// `sensordata` of the named sensors (each its `sensor_dim` numbers).
+    Sensor { sensors: Vec<String> },
+    /// The episode's command, every number in `[[command]]` order.
+    Command {},
+    /// `actuator_force` of the named actuators, or all.
+    ActuatorForce { actuators: Option<Vec<String>> },
+}
+
+/// A parameter a part names, by what it must be.
+pub enum PartParam<'a> {
+    Switch(&'a String),
+    Number(&'a String),
+    Range(&'a String),
+}
+
+impl ObsPart {
+    /// The kind's name, as the file writes it.
+    pub fn kind(&self) -> &'static str {
+        match self.kind {
+            ObsKind::Qpos { .. } => "qpos",
+            ObsKind::Qvel { .. } => "qvel",
+            ObsKind::QfrcConstraint { .. } => "qfrc_constraint",
+            ObsKind::QfrcActuator { .. } => "qfrc_actuator",
+            ObsKind::Cinert { .. } => "cinert",
+            ObsKind::Cvel { .. } => "cvel",
+            ObsKind::CfrcExt { .. } => "cfrc_ext",
+            ObsKind::BodyQuat { .. } => "body_quat",
+            ObsKind::Position { .. } => "position",
+            ObsKind::Sensor { .. } => "sensor",
+            ObsKind::ActuatorForce { .. } => "actuator_force",
+            ObsKind::Command { .. } => "command",
+        }
+    }
+
+    /// Every parameter the part names and every point it reads: what the file's check, its
+    /// references and its points see of it.
+    pub fn visit<'a>(
+        &'a self,
+        param: &mut dyn FnMut(PartParam<'a>),
+        point: &mut dyn FnMut(&'a Point),
+    ) {
+        let s = &self.shared;
+        s.when.iter().for_each(|n| param(PartParam::Switch(n)));
+        if let ObsKind::Qpos {
+            start_when: Some(n),
+            ..
+        } = &self.kind
+        {
+            param(PartParam::Switch(n));
+        }
+        if let Some(Value::Param(n)) = &s.scale {
+            param(PartParam::Number(n));
+        }
+        if let Some(Bound::Param(n)) = &s.clip {
+            param(PartParam::Range(n));
+        }
+        if let ObsKind::Position { of, minus, .. } = &self.kind {
+            point(of);
+            minus.iter().for_each(&mut *point);
+        }
+    }
+}
+
+/// A state array a part copies from.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Array {
+    Qpos,
+    Qvel,
+    QfrcConstraint,
+    QfrcActuator,
+    Sensordata,
+    ActuatorForce,
+}
+
+/// A per-body array, read row by row.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Rows {
+    Cinert,
+    Cvel,
+    CfrcExt,
+}
+
+/// A part resolved: what it reads, and what follows.
+#[derive(Debug, Clone)]
+pub(super) struct Part {
+    pub read: Read,
+    pub post: Post,
+}
+
+#[derive(Debug, Clone)]
+pub(super) enum Read {
+    Array {
+        array: Array,
+        ranges: Vec<Range<usize>>,
+        apply: Option<Apply>,
+    },
+    Rows {
+        field: Rows,
+        rows: Vec<Range<usize>>,
+    },
+    Quat(usize),
+    Command,
+    Position {
+        of: Pt,
+        minus: Option<Pt>,
+        dims: usize,
+    },
+}
+
+/// [`PartShared`]'s element-wise steps, resolved.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Post {
+    transform: Option<Transform>,
+    scale: Option<f64>,
+    clip: Option<(f64, f64)>,
+}
+
+impl Post {
+    fn is_identity(&self) -> bool {
+        self.transform.is_none() && self.scale.is_none() && self.clip.is_none()
+    }
+
+    fn apply(&self, x: f64) -> f64 {
+        let x = match self.transform {
+            None => x,
+            Some(Transform::Arcsinh) => x.asinh(),
+            Some(Transform::Tanh) => x.tanh(),
+        };
+        let x = self.scale.map_or(x, |s| x * s);
+        match self.clip {
+            Some((lo, hi)) => x.clamp(lo, hi),
+            None => x,
+        }
+    }
+}
+
+impl Part {
+    /// Whether it reads `cfrc_ext`, which only `mj_rnePostConstraint` computes.
+    pub(super) fn reads_contact_forces(&self) -> bool {
+        matches!(
+            self.read,
+            Read::Rows {
+                field: Rows::CfrcExt,
+                ..
+            }
+        )
+    }
+
+    /// Appends the part's numbers to `obs`: from `data`, the episode's `command`, and points
+    /// read as vectors by `vector`.
+    pub(super) fn write(
+        &self,
+        data: &MjData<Box<MjModel>>,
+        command: &[f64],
+        vector: &dyn Fn(Pt) -> [f64; 3],
+        obs: &mut Vec<f64>,
+    ) {
+        let post = |x: f64| self.post.apply(x);
+        let plain = self.post.is_identity();
+        match &self.read {
+            Read::Array {
+                array,
+                ranges,
+                apply,
+            } => {
+                let source: &[f64] = match array {
+                    Array::Qpos => data.qpos(),
+                    Array::Qvel => data.qvel(),
+                    Array::QfrcConstraint => data.qfrc_constraint(),
+                    Array::QfrcActuator => data.qfrc_actuator(),
+                    Array::Sensordata => data.sensordata(),
+                    Array::ActuatorForce => data.actuator_force(),
+                };
+                for r in ranges {
+                    let values = &source[r.clone()];
+                    match apply {
+                        None if plain => obs.extend_from_slice(values),
+                        None => obs.extend(values.iter().map(|&x| post(x))),
+                        Some(Apply::Cos) => obs.extend(values.iter().map(|q| post(q.cos()))),
+                        Some(Apply::Sin) => obs.extend(values.iter().map(|q| post(q.sin()))),
+                    }
+                }
+            }
+            Read::Rows { field, rows } => {
+                for r in rows {
+                    let rows = match field {
+                        Rows::Cinert => data.cinert()[r.clone()].as_flattened(),
+                        Rows::Cvel => data.cvel()[r.clone()].as_flattened(),
+                        Rows::CfrcExt => data.cfrc_ext()[r.clone()].as_flattened(),
+                    };
+                    obs.extend(rows.iter().map(|&x| post(x)));
+                }
+            }
+            Read::Quat(b) => obs.extend(data.xquat()[*b].iter().map(|&x| post(x))),
+            Read::Command => obs.extend(command.iter().map(|&x| post(x))),
+            Read::Position { of, minus, dims } => {
+                let p = vector(*of);
+                match minus {
+                    None => obs.extend(p[..*dims].iter().map(|&x| post(x))),
+                    Some(m) => {
+                        let q = vector(*m);
+                        obs.extend((0..*dims).map(|k| post(p[k] - q[k])));
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Resolver<'_> {
+    /// `part` against the model: which array and which addresses, and what follows the read.
+    pub(super) fn part(&self, part: &ObsPart) -> Result<Part, String> {
+        let m = self.model.ffi();
+        let (nq, nv, nbody) = (m.nq as usize, m.nv as usize, m.nbody as usize);
+        let qpos_of = |n: &str| self.joint(n).map(|(q, w, _, _)| q..q + w);
+        let dofs_of = |n: &str| self.joint(n).map(|(_, _, v, w)| v..v + w);
+        let body_of = |n: &str| self.id(MjtObjBase::mjOBJ_BODY, n).map(|b| b..b + 1);
+        let array = |array, ranges, apply| Read::Array {
+            array,
+            ranges,
+            apply,
+        };
+        let rows = |field, rows| Read::Rows { field, rows };
+        let read = match &part.kind {
+            ObsKind::Qpos {
+                joints,
+                start,
+                start_when,
+                end,
+                apply,
+                ..
+            } => {
+                let start = match start_when {
+                    Some(switch) if !self.on(switch)? => start.map(|_| 0),
+                    _ => *start,
+                };
+                array(
+                    Array::Qpos,
+                    self.select(joints.as_deref(), (start, *end), nq, &qpos_of)?,
+                    *apply,
+                )
+            }
+            ObsKind::Qvel {
+                joints, start, end, ..
+            }
+            | ObsKind::QfrcConstraint {
+                joints, start, end, ..
+            }
+            | ObsKind::QfrcActuator {
+                joints, start, end, ..
+            } => {
+                let which = match &part.kind {
+                    ObsKind::Qvel { .. } => Array::Qvel,
+                    ObsKind::QfrcConstraint { .. } => Array::QfrcConstraint,
+                    _ => Array::QfrcActuator,
+                };
+                let r = self.select(joints.as_deref(), (*start, *end), nv, &dofs_of)?;
+                array(which, r, None)
+            }
+            ObsKind::Cinert {
+                bodies, start, end, ..
+            }
+            | ObsKind::Cvel {
+                bodies, start, end, ..
+            }
+            | ObsKind::CfrcExt {
+                bodies, start, end, ..
+            } => {
+                let field = match &part.kind {
+                    ObsKind::Cinert { .. } => Rows::Cinert,
+                    ObsKind::Cvel { .. } => Rows::Cvel,
+                    _ => Rows::CfrcExt,
+                };
+                rows(
+                    field,
+                    self.select(bodies.as_deref(), (*start, *end), nbody, &body_of)?,
+                )
+            }
+            ObsKind::BodyQuat { body, .. } => Read::Quat(self.id(MjtObjBase::mjOBJ_BODY, body)?),
+            ObsKind::Command { .. } => Read::Command,
+            ObsKind::Position {
+                of, minus, dims, ..
+            } => {
+                let dims = dims.unwrap_or(3);
+                if !(1..=3).contains(&dims) {
+                    return Err(format!("dims = {dims} must be 1, 2 or 3"));
+                }
+                Read::Position {
+                    of: self.vector(of)?,
+                    minus: minus.as_ref().map(|p| self.vector(p)).transpose()?,
+                    dims,
+                }
+            }
+            ObsKind::Sensor { sensors, .. } => {
+                array(Array::Sensordata, self.sensors(sensors)?, None)
+            }
+            ObsKind::ActuatorForce { actuators, .. } => {
+                let one = |n: &str| self.id(MjtObjBase::mjOBJ_ACTUATOR, n).map(|a| a..a + 1);
+                let r = self.select(actuators.as_deref(), (None, None), m.nu as usize, &one)?;
+                array(Array::ActuatorForce, r, None)
+            }
+        };
+        Ok(Part {
+            read,
+            post: self.post(&part.shared)?,
+        })
+    }
+
+    fn post(&self, shared: &PartShared) -> Result<Post, String> {
+        Ok(Post {
+            transform: shared.transform,
+            scale: shared.scale.as_ref().map(|s| self.number(s)).transpose()?,
+            clip: shared.clip.as_ref().map(|b| self.bound(b)).transpose()?,
+        })
+    }
+}
