@@ -721,3 +721,72 @@ fn a_saved_episode_continues_bit_for_bit_in_another_environment() {
         assert_eq!(trajectory(&mut b, 150, 2), want, "{task}");
     }
 }
+
+/// `transform`, `scale` and `clip` on any part: each number of the part is f(x) × scale, clamped,
+/// against the same task without them (hand computation on the same seeded states); a scale
+/// may name a parameter, and the kind still refuses keys it does not have.
+#[test]
+fn every_part_takes_a_transform_a_scale_and_a_clip() {
+    let dir = integration_tests::TempDir::new("part-transform");
+    let plain_file = integration_tests::write_hopper_task_file(dir.path());
+    let plain_text = std::fs::read_to_string(&plain_file).expect("task file");
+    let qvel = "kind = \"qvel\"\nclip = 10.0";
+    assert!(
+        plain_text.contains(qvel),
+        "the Hopper file's qvel part changed"
+    );
+    let load = |name: &str, text: &str| {
+        let file = dir.path().join(name);
+        std::fs::write(&file, text).expect("write");
+        actor::task::find_task(file.to_str().expect("utf8"))
+            .and_then(|spec| Env::new(spec, &EnvOptions::default()))
+    };
+    assert!(
+        plain_text.contains("[params]\n"),
+        "the Hopper file declares parameters"
+    );
+    let cases: [(&str, fn(f64) -> f64); 2] = [
+        ("transform = \"arcsinh\"\nscale = 0.5\nclip = 0.3", |x| {
+            (x.asinh() * 0.5).clamp(-0.3, 0.3)
+        }),
+        ("transform = \"tanh\"\nscale = \"qvel_scale\"", |x| {
+            x.tanh() * -2.0
+        }),
+    ];
+    for (keys, f) in cases {
+        let mut text = plain_text.replace(qvel, &format!("kind = \"qvel\"\n{keys}"));
+        if keys.contains("qvel_scale") {
+            text = text.replacen("[params]\n", "[params]\nqvel_scale = -2.0\n", 1);
+        }
+        let mut env = load("t.toml", &text).unwrap_or_else(|e| panic!("{keys}: {e}"));
+        let mut plain = load("plain.toml", &plain_text).expect("the plain file");
+        let (a, b) = (plain.reset().to_vec(), env.reset().to_vec());
+        let mut pairs = vec![(a, b)];
+        for _ in 0..50 {
+            let action = [0.7, -0.4, 0.9];
+            plain.step(&action).expect("step");
+            env.step(&action).expect("step");
+            pairs.push((plain.obs().to_vec(), env.obs().to_vec()));
+        }
+        // Hopper: qpos[1:] (5), then qvel (6); this file's keys replace the plain one's clip.
+        for (a, b) in &pairs {
+            assert_eq!(a[..5], b[..5], "{keys}: qpos untouched");
+            // Where the plain file's clip at ±10 cut a number, the raw one is not known here.
+            for (x, y) in a[5..].iter().zip(&b[5..]).filter(|(x, _)| x.abs() < 10.0) {
+                assert_eq!(f(*x).to_bits(), y.to_bits(), "{keys}: {x} became {y}");
+            }
+        }
+    }
+    let wrong = [
+        ("transform = \"arcsin\"", "unknown variant `arcsin`"),
+        ("dims = 2", "unknown field `dims`"),
+        ("scale = \"no_such\"", "no_such"),
+    ];
+    for (keys, words) in wrong {
+        let text = plain_text.replace(qvel, &format!("kind = \"qvel\"\n{keys}"));
+        let err = load("bad.toml", &text)
+            .err()
+            .unwrap_or_else(|| panic!("{keys} accepted"));
+        assert!(err.to_string().contains(words), "{keys}: {err}");
+    }
+}
