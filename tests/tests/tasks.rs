@@ -745,7 +745,8 @@ fn every_part_takes_a_transform_a_scale_and_a_clip() {
         plain_text.contains("[params]\n"),
         "the Hopper file declares parameters"
     );
-    let cases: [(&str, fn(f64) -> f64); 2] = [
+    type Expected = fn(f64) -> f64;
+    let cases: [(&str, Expected); 2] = [
         ("transform = \"arcsinh\"\nscale = 0.5\nclip = 0.3", |x| {
             (x.asinh() * 0.5).clamp(-0.3, 0.3)
         }),
