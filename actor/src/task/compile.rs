@@ -2,67 +2,12 @@
 //! become numbers, so a step reads arrays by index and nothing by name.
 
 use mujoco_rs::prelude::*;
-use mujoco_rs::wrappers::mj_model::MjtJoint;
 
 use super::error::EnvError;
 use super::observation::Part;
-use super::resolve::{Pt, Resolver, Scalar};
+use super::resolve::{Resolver, Scalar};
+use super::reward::Term;
 use super::spec::*;
-
-/// A measure of a shaped term; `Velocity` reads its value before the step from `befores`.
-#[derive(Debug, Clone, Copy)]
-pub(super) enum Meas {
-    Value(Scalar),
-    Velocity(Scalar, usize),
-    Distance(Pt, Pt),
-    Upright(usize),
-    Sensor(usize),
-    Action,
-}
-
-#[derive(Debug, Clone)]
-pub(super) struct CShape {
-    pub measure: Meas,
-    pub tolerance: Option<Tolerance>,
-    pub scale: f64,
-}
-
-#[derive(Debug, Clone)]
-pub(super) enum Term {
-    /// weight × (after − before) / dt, `before` in slot `usize`.
-    Velocity(Scalar, usize, f64),
-    Healthy(f64),
-    CtrlCost(f64),
-    ActionRate(f64),
-    ContactCost {
-        weight: f64,
-        force_clip: Option<(f64, f64)>,
-        cost_clip: Option<(f64, f64)>,
-    },
-    Distance {
-        of: Pt,
-        minus: Pt,
-        weight: f64,
-    },
-    PositionPenalty {
-        of: Pt,
-        coef: [f64; 3],
-        target: [f64; 3],
-    },
-    VelocityPenalty(Vec<(usize, f64)>),
-    Height {
-        of: Scalar,
-        weight: f64,
-        per_timestep: bool,
-    },
-    Upright(usize, f64),
-    /// (qpos address, low, high) of each limited one-dof joint.
-    JointLimit(Vec<(usize, f64, f64)>, f64),
-    Shaped(Vec<(f64, Vec<CShape>)>, f64),
-    /// (the velocity's point, its slot, the command's index, sigma, weight)
-    Tracking(Scalar, usize, usize, f64, f64),
-    Constant(f64),
-}
 
 #[derive(Debug, Clone)]
 pub(super) enum Cond {
@@ -179,7 +124,7 @@ impl Compiler<'_> {
         for (i, term) in self.spec.reward.iter().enumerate() {
             let place = format!("reward[{i}] ({})", term.name());
             terms.push(
-                self.term(term, &mut befores)
+                self.term(term, &self.spec.command, &mut befores)
                     .map_err(|m| self.error(&place, m))?,
             );
         }
@@ -208,166 +153,6 @@ impl Compiler<'_> {
             terminate: self.switch(&self.spec.health.terminate)?,
             reset,
             camera,
-        })
-    }
-
-    fn term(&self, term: &RewardTerm, befores: &mut Vec<Scalar>) -> Result<Term, String> {
-        let mut before = |s: Scalar| {
-            befores.push(s);
-            befores.len() - 1
-        };
-        Ok(match term {
-            RewardTerm::Velocity { of, weight, .. } => {
-                let s = self.scalar(of)?;
-                Term::Velocity(s, before(s), self.number(weight)?)
-            }
-            RewardTerm::Healthy { weight, .. } => Term::Healthy(self.number(weight)?),
-            RewardTerm::CtrlCost { weight, .. } => Term::CtrlCost(self.number(weight)?),
-            RewardTerm::ActionRate { weight, .. } => Term::ActionRate(self.number(weight)?),
-            RewardTerm::ContactCost {
-                weight,
-                force_clip,
-                cost_clip,
-                ..
-            } => Term::ContactCost {
-                weight: self.number(weight)?,
-                force_clip: force_clip.as_ref().map(|b| self.bound(b)).transpose()?,
-                cost_clip: cost_clip.as_ref().map(|b| self.bound(b)).transpose()?,
-            },
-            RewardTerm::Distance {
-                of, minus, weight, ..
-            } => Term::Distance {
-                of: self.vector(of)?,
-                minus: self.vector(minus)?,
-                weight: self.number(weight)?,
-            },
-            RewardTerm::PositionPenalty {
-                of, coef, target, ..
-            } => Term::PositionPenalty {
-                of: self.vector(of)?,
-                coef: *coef,
-                target: *target,
-            },
-            RewardTerm::VelocityPenalty { joints, coef, .. } => {
-                if joints.len() != coef.len() {
-                    return Err(format!(
-                        "{} joints but {} coefficients",
-                        joints.len(),
-                        coef.len()
-                    ));
-                }
-                let dofs = joints
-                    .iter()
-                    .map(|j| self.scalar_joint(j).map(|(_, v)| v))
-                    .collect::<Result<Vec<_>, _>>()?;
-                Term::VelocityPenalty(dofs.into_iter().zip(coef.iter().copied()).collect())
-            }
-            RewardTerm::Height {
-                of,
-                weight,
-                per_timestep,
-                ..
-            } => Term::Height {
-                of: self.scalar(of)?,
-                weight: self.number(weight)?,
-                per_timestep: *per_timestep,
-            },
-            RewardTerm::Upright { body, weight, .. } => {
-                Term::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?, self.number(weight)?)
-            }
-            RewardTerm::JointLimit { weight, .. } => {
-                Term::JointLimit(self.limited_joints(), self.number(weight)?)
-            }
-            RewardTerm::Shaped {
-                factors, weight, ..
-            } => Term::Shaped(self.factors(factors, &mut before)?, self.number(weight)?),
-            RewardTerm::Tracking {
-                of,
-                command,
-                sigma,
-                weight,
-                ..
-            } => {
-                let s = self.scalar(of)?;
-                let c = self
-                    .spec
-                    .command
-                    .iter()
-                    .position(|c| c.name == *command)
-                    .ok_or_else(|| format!("no [[command]] named {command}"))?;
-                Term::Tracking(s, before(s), c, *sigma, self.number(weight)?)
-            }
-            RewardTerm::Constant { value, .. } => Term::Constant(*value),
-        })
-    }
-
-    /// (qpos address, low, high) of every limited hinge or slide joint.
-    fn limited_joints(&self) -> Vec<(usize, f64, f64)> {
-        (0..self.model.ffi().njnt as usize)
-            .filter(|&j| self.model.jnt_limited()[j])
-            .filter(|&j| {
-                matches!(
-                    self.model.jnt_type()[j],
-                    MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE
-                )
-            })
-            .map(|j| {
-                let [lo, hi] = self.model.jnt_range()[j];
-                (self.model.jnt_qposadr()[j] as usize, lo, hi)
-            })
-            .collect()
-    }
-
-    /// A shaped term's factors: each (offset, its summands).
-    fn factors(
-        &self,
-        factors: &[Factor],
-        before: &mut dyn FnMut(Scalar) -> usize,
-    ) -> Result<Vec<(f64, Vec<CShape>)>, String> {
-        let mut out = Vec::new();
-        for f in factors {
-            let mut sum = Vec::new();
-            for s in &f.sum {
-                if let Some(t) = &s.tolerance {
-                    check_tolerance(t)?;
-                }
-                sum.push(CShape {
-                    measure: self.measure(&s.measure, before)?,
-                    tolerance: s.tolerance,
-                    scale: s.scale,
-                });
-            }
-            out.push((f.offset, sum));
-        }
-        Ok(out)
-    }
-
-    fn measure(
-        &self,
-        m: &Measure,
-        before: &mut dyn FnMut(Scalar) -> usize,
-    ) -> Result<Meas, String> {
-        Ok(match m {
-            Measure::Value(p) => Meas::Value(self.scalar(p)?),
-            Measure::Velocity(p) => {
-                let s = self.scalar(p)?;
-                Meas::Velocity(s, before(s))
-            }
-            Measure::Distance { of, minus } => {
-                Meas::Distance(self.vector(of)?, self.vector(minus)?)
-            }
-            Measure::Upright(body) => Meas::Upright(self.id(MjtObjBase::mjOBJ_BODY, body)?),
-            Measure::Sensor { name, index } => {
-                let r = self.sensor(name)?;
-                if *index >= r.len() {
-                    return Err(format!(
-                        "sensor '{name}' has {} numbers; index {index} is past them",
-                        r.len()
-                    ));
-                }
-                Meas::Sensor(r.start + index)
-            }
-            Measure::Action => Meas::Action,
         })
     }
 
@@ -546,7 +331,7 @@ impl Compiler<'_> {
             .spec
             .reward
             .iter()
-            .any(|t| matches!(t, RewardTerm::Velocity { .. }));
+            .any(|t| matches!(t.kind, TermKind::Velocity { .. }));
         let track_body = match &c.track_body {
             Some(BodyRef::Index(b)) if *b >= nbody => {
                 return Err(format!("body {b} does not exist; the model has {nbody}"));
@@ -562,90 +347,5 @@ impl Compiler<'_> {
             elevation: c.elevation,
             azimuth: c.azimuth,
         })
-    }
-}
-
-fn check_tolerance(t: &Tolerance) -> Result<(), String> {
-    let [lo, hi] = t.bounds;
-    if lo.partial_cmp(&hi).is_none_or(|o| o.is_gt()) {
-        return Err(format!("tolerance bounds [{lo}, {hi}] have low > high"));
-    }
-    if t.margin.is_nan() || t.margin < 0.0 {
-        return Err(format!("tolerance margin {} must be ≥ 0", t.margin));
-    }
-    let v = t.value_at_margin;
-    let zero_ok = matches!(
-        t.sigmoid,
-        Sigmoid::Cosine | Sigmoid::Linear | Sigmoid::Quadratic
-    );
-    let ok = if zero_ok {
-        (0.0..1.0).contains(&v)
-    } else {
-        v > 0.0 && v < 1.0
-    };
-    if !ok {
-        return Err(format!(
-            "value_at_margin = {v} must be in {} for the {:?} sigmoid",
-            if zero_ok { "[0, 1)" } else { "(0, 1)" },
-            t.sigmoid
-        ));
-    }
-    Ok(())
-}
-
-/// dm_control's `rewards.tolerance(x, bounds, margin, sigmoid, value_at_margin)`.
-pub(super) fn tolerance(x: f64, t: &Tolerance) -> f64 {
-    let [lower, upper] = t.bounds;
-    let in_bounds = lower <= x && x <= upper;
-    if in_bounds {
-        return 1.0;
-    }
-    if t.margin == 0.0 {
-        return 0.0;
-    }
-    let d = if x < lower { lower - x } else { x - upper } / t.margin;
-    sigmoid(d, t.value_at_margin, t.sigmoid)
-}
-
-fn sigmoid(x: f64, value_at_1: f64, kind: Sigmoid) -> f64 {
-    use std::f64::consts::PI;
-    match kind {
-        Sigmoid::Gaussian => {
-            let scale = (-2.0 * value_at_1.ln()).sqrt();
-            (-0.5 * (x * scale).powi(2)).exp()
-        }
-        Sigmoid::Hyperbolic => {
-            let scale = (1.0 / value_at_1).acosh();
-            1.0 / (x * scale).cosh()
-        }
-        Sigmoid::LongTail => {
-            let scale = (1.0 / value_at_1 - 1.0).sqrt();
-            1.0 / ((x * scale).powi(2) + 1.0)
-        }
-        Sigmoid::Reciprocal => {
-            let scale = 1.0 / value_at_1 - 1.0;
-            1.0 / (x.abs() * scale + 1.0)
-        }
-        Sigmoid::Cosine => {
-            let scale = (2.0 * value_at_1 - 1.0).acos() / PI;
-            let s = x * scale;
-            if s.abs() < 1.0 {
-                (1.0 + (PI * s).cos()) / 2.0
-            } else {
-                0.0
-            }
-        }
-        Sigmoid::Linear => {
-            let s = x * (1.0 - value_at_1);
-            if s.abs() < 1.0 { 1.0 - s } else { 0.0 }
-        }
-        Sigmoid::Quadratic => {
-            let s = x * (1.0 - value_at_1).sqrt();
-            if s.abs() < 1.0 { 1.0 - s * s } else { 0.0 }
-        }
-        Sigmoid::TanhSquared => {
-            let scale = (1.0 - value_at_1).sqrt().atanh();
-            1.0 - (x * scale).tanh().powi(2)
-        }
     }
 }

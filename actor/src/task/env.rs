@@ -205,7 +205,7 @@ impl Env {
             .zip(&self.task.part_kinds)
             .map(|(p, kind)| {
                 obs.clear();
-                p.write(&self.data, &self.command, &|pt| self.vector(pt), &mut obs);
+                p.write(&self.view(), &mut obs);
                 (*kind, obs.len())
             })
             .collect()
@@ -418,11 +418,15 @@ impl Env {
         let healthy = self.is_healthy();
         let terminated = !healthy && self.task.terminate;
         let mut reward = 0.0;
-        for i in 0..self.task.terms.len() {
-            let value = self.term_value(&self.task.terms[i], action, healthy);
-            self.reward_info[i].1 = value;
+        // Taken out and put back, so the view can borrow the rest.
+        let mut reward_info = std::mem::take(&mut self.reward_info);
+        let view = self.view();
+        for (term, (_, info)) in self.task.terms.iter().zip(&mut reward_info) {
+            let value = term.value(&view, action, healthy);
+            *info = value;
             reward += value;
         }
+        self.reward_info = reward_info;
         match &mut self.prev_action {
             Some(prev) => prev.copy_from_slice(action),
             None => self.prev_action = Some(action.to_vec()),

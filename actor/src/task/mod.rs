@@ -18,9 +18,11 @@ mod mujoco_log;
 mod observation;
 mod read;
 mod resolve;
+mod reward;
 pub mod spec;
 mod state;
 mod values;
+mod view;
 
 pub use assets::{ASSETS_ENV, assets_dir};
 pub use compile::CameraView;

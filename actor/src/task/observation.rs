@@ -9,6 +9,7 @@ use serde::Deserialize;
 
 use super::resolve::{Pt, Resolver};
 use super::values::{Bound, Point, Value};
+use super::view::View;
 
 /// One piece of the observation, written in file order: its kind and what every kind shares.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -255,15 +256,9 @@ impl Part {
         )
     }
 
-    /// Appends the part's numbers to `obs`: from `data`, the episode's `command`, and points
-    /// read as vectors by `vector`.
-    pub(super) fn write(
-        &self,
-        data: &MjData<Box<MjModel>>,
-        command: &[f64],
-        vector: &dyn Fn(Pt) -> [f64; 3],
-        obs: &mut Vec<f64>,
-    ) {
+    /// Appends the part's numbers to `obs`.
+    pub(super) fn write(&self, view: &View, obs: &mut Vec<f64>) {
+        let data = view.data;
         let post = |x: f64| self.post.apply(x);
         let plain = self.post.is_identity();
         match &self.read {
@@ -301,13 +296,13 @@ impl Part {
                 }
             }
             Read::Quat(b) => obs.extend(data.xquat()[*b].iter().map(|&x| post(x))),
-            Read::Command => obs.extend(command.iter().map(|&x| post(x))),
+            Read::Command => obs.extend(view.command.iter().map(|&x| post(x))),
             Read::Position { of, minus, dims } => {
-                let p = vector(*of);
+                let p = view.vector(*of);
                 match minus {
                     None => obs.extend(p[..*dims].iter().map(|&x| post(x))),
                     Some(m) => {
-                        let q = vector(*m);
+                        let q = view.vector(*m);
                         obs.extend((0..*dims).map(|k| post(p[k] - q[k])));
                     }
                 }

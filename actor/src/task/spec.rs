@@ -13,7 +13,10 @@ pub use protocol::config::{ParamValue, TaskParams};
 
 use super::error::EnvError;
 use super::observation::{ObsPart, PartParam};
-pub use super::values::{Axis, Bound, Point, Switch, Value};
+pub use super::reward::{
+    Factor, Measure, RewardTerm, Shape, Sigmoid, TermKind, TermParam, Tolerance,
+};
+pub use super::values::{Axis, Bound, CommandPart, Point, Switch, Value};
 
 /// A task, as its file declares it.
 #[derive(Debug, Clone, Deserialize)]
@@ -88,221 +91,6 @@ pub enum Origin {
     Builtin,
     /// A task file on disk; its model path is relative to the file's folder.
     File(PathBuf),
-}
-
-/// One number of the episode's command.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CommandPart {
-    pub name: String,
-    pub range: [f64; 2],
-}
-
-/// dm_control's `rewards.tolerance` shapes: 1 inside `bounds`, falling off over `margin` to
-/// `value_at_margin` at one margin's distance.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Sigmoid {
-    Gaussian,
-    Hyperbolic,
-    LongTail,
-    Reciprocal,
-    Cosine,
-    Linear,
-    Quadratic,
-    TanhSquared,
-}
-
-/// dm_control's `tolerance(x, bounds, margin, sigmoid, value_at_margin)`.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Tolerance {
-    pub bounds: [f64; 2],
-    #[serde(default)]
-    pub margin: f64,
-    #[serde(default = "gaussian")]
-    pub sigmoid: Sigmoid,
-    #[serde(default = "tenth")]
-    pub value_at_margin: f64,
-}
-
-/// A quantity a shaped term reads.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum Measure {
-    /// A point's coordinate (`of` with an axis, or a one-number joint).
-    Value(Point),
-    /// The velocity of a point's coordinate over the step.
-    Velocity(Point),
-    /// ‖of − minus‖.
-    Distance { of: Point, minus: Point },
-    /// The `zz` element of a body's orientation: 1 upright, −1 upside down.
-    Upright(String),
-    /// One number of a sensor's reading.
-    Sensor {
-        name: String,
-        #[serde(default)]
-        index: usize,
-    },
-    /// Each number of the action, shaped, then their mean (dm_control's `small_control`).
-    Action,
-}
-
-/// One summand of a factor: `scale × tolerance(measure)`, or `scale × measure` without one.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Shape {
-    pub measure: Measure,
-    pub tolerance: Option<Tolerance>,
-    #[serde(default = "unit")]
-    pub scale: f64,
-}
-
-/// `offset + Σ sum`; a shaped term multiplies its factors (dm_control's rewards are products
-/// of such sums, e.g. walker's `stand × (5 move + 1) / 6`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Factor {
-    #[serde(default)]
-    pub offset: f64,
-    pub sum: Vec<Shape>,
-}
-
-fn gaussian() -> Sigmoid {
-    Sigmoid::Gaussian
-}
-fn tenth() -> f64 {
-    0.1
-}
-fn unit() -> f64 {
-    1.0
-}
-
-/// One named reward term; the reward is their sum in file order. `name` is the key that
-/// metrics and `actor step` report (Gymnasium's `reward_info` keys for the built-ins).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum RewardTerm {
-    /// weight × (coordinate after − before) / dt; `of` a scalar point (x of the root, of a body,
-    /// of the centre of mass; `axis = "y"` for lateral).
-    Velocity {
-        name: String,
-        of: Point,
-        weight: Value,
-    },
-    /// weight while healthy, else 0.
-    Healthy { name: String, weight: Value },
-    /// −weight × Σ action² (the action as given, before ctrlrange clamps it).
-    CtrlCost { name: String, weight: Value },
-    /// −weight × Σ (action − previous action)², 0 at an episode's first step.
-    ActionRate { name: String, weight: Value },
-    /// −clamp(weight × Σ clip(cfrc_ext, force_clip)², cost_clip) over every body.
-    ContactCost {
-        name: String,
-        weight: Value,
-        force_clip: Option<Bound>,
-        cost_clip: Option<Bound>,
-    },
-    /// −weight × ‖of − minus‖.
-    Distance {
-        name: String,
-        of: Point,
-        minus: Point,
-        weight: Value,
-    },
-    /// −Σₖ coef[k] (position[k] − target[k])² over the coordinates with a non-zero coef.
-    PositionPenalty {
-        name: String,
-        of: Point,
-        coef: [f64; 3],
-        target: [f64; 3],
-    },
-    /// −Σᵢ coef[i] qvel[joint i]² (one-dof joints).
-    VelocityPenalty {
-        name: String,
-        joints: Vec<String>,
-        coef: Vec<f64>,
-    },
-    /// weight × the coordinate, divided by the physics timestep when `per_timestep`.
-    Height {
-        name: String,
-        of: Point,
-        weight: Value,
-        #[serde(default)]
-        per_timestep: bool,
-    },
-    /// weight × the `zz` element of the body's orientation (1 upright).
-    Upright {
-        name: String,
-        body: String,
-        weight: Value,
-    },
-    /// −weight × the number of limited one-dof joints outside their range.
-    JointLimit { name: String, weight: Value },
-    /// weight × Π factors, each `offset + Σ scale × tolerance(measure)`: dm_control's shaped
-    /// rewards.
-    Shaped {
-        name: String,
-        factors: Vec<Factor>,
-        #[serde(default = "one")]
-        weight: Value,
-    },
-    /// weight × exp(−(v − command)² / sigma), v the velocity of `of` over the step and
-    /// command the episode's command number named `command` (legged robots' velocity tracking).
-    Tracking {
-        name: String,
-        of: Point,
-        command: String,
-        sigma: f64,
-        weight: Value,
-    },
-    /// A constant per step.
-    Constant { name: String, value: f64 },
-}
-
-fn one() -> Value {
-    Value::Number(1.0)
-}
-
-impl RewardTerm {
-    /// The kind's name, as the file writes it.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            RewardTerm::Velocity { .. } => "velocity",
-            RewardTerm::Healthy { .. } => "healthy",
-            RewardTerm::CtrlCost { .. } => "ctrl_cost",
-            RewardTerm::ActionRate { .. } => "action_rate",
-            RewardTerm::ContactCost { .. } => "contact_cost",
-            RewardTerm::Distance { .. } => "distance",
-            RewardTerm::PositionPenalty { .. } => "position_penalty",
-            RewardTerm::VelocityPenalty { .. } => "velocity_penalty",
-            RewardTerm::Height { .. } => "height",
-            RewardTerm::Upright { .. } => "upright",
-            RewardTerm::JointLimit { .. } => "joint_limit",
-            RewardTerm::Shaped { .. } => "shaped",
-            RewardTerm::Tracking { .. } => "tracking",
-            RewardTerm::Constant { .. } => "constant",
-        }
-    }
-
-    pub fn name(&self) -> &str {
-        match self {
-            RewardTerm::Velocity { name, .. }
-            | RewardTerm::Healthy { name, .. }
-            | RewardTerm::CtrlCost { name, .. }
-            | RewardTerm::ActionRate { name, .. }
-            | RewardTerm::ContactCost { name, .. }
-            | RewardTerm::Distance { name, .. }
-            | RewardTerm::PositionPenalty { name, .. }
-            | RewardTerm::VelocityPenalty { name, .. }
-            | RewardTerm::Height { name, .. }
-            | RewardTerm::Upright { name, .. }
-            | RewardTerm::JointLimit { name, .. }
-            | RewardTerm::Shaped { name, .. }
-            | RewardTerm::Tracking { name, .. }
-            | RewardTerm::Constant { name, .. } => name,
-        }
-    }
 }
 
 /// When the agent is healthy: every condition of `require` holds (none: always). An unhealthy
@@ -784,6 +572,8 @@ impl TaskSpec {
                     term.name()
                 ));
             }
+            term.check_weight()
+                .map_err(|e| format!("reward[{i}] ({}): {e}", term.name()))?;
         }
         let mut commands = std::collections::HashSet::new();
         for (i, c) in self.command.iter().enumerate() {
@@ -801,7 +591,7 @@ impl TaskSpec {
             }
         }
         for (i, term) in self.reward.iter().enumerate() {
-            if let RewardTerm::Tracking { command, sigma, .. } = term {
+            if let TermKind::Tracking { command, sigma, .. } = &term.kind {
                 if !commands.contains(command.as_str()) {
                     let known: Vec<&str> = self.command.iter().map(|c| c.name.as_str()).collect();
                     return Err(format!(
@@ -929,30 +719,14 @@ impl References {
         }
         for (i, term) in spec.reward.iter().enumerate() {
             let place = format!("reward[{i}] ({})", term.name());
-            match term {
-                RewardTerm::Velocity { weight, .. }
-                | RewardTerm::Healthy { weight, .. }
-                | RewardTerm::CtrlCost { weight, .. }
-                | RewardTerm::ActionRate { weight, .. }
-                | RewardTerm::Distance { weight, .. }
-                | RewardTerm::Height { weight, .. }
-                | RewardTerm::Upright { weight, .. }
-                | RewardTerm::JointLimit { weight, .. }
-                | RewardTerm::Shaped { weight, .. }
-                | RewardTerm::Tracking { weight, .. } => push(place, NUMBER, value(weight)),
-                RewardTerm::ContactCost {
-                    weight,
-                    force_clip,
-                    cost_clip,
-                    ..
-                } => {
-                    push(place.clone(), NUMBER, value(weight));
-                    push(place.clone(), RANGE, bound(force_clip.as_ref()));
-                    push(place, RANGE, bound(cost_clip.as_ref()));
-                }
-                RewardTerm::PositionPenalty { .. }
-                | RewardTerm::VelocityPenalty { .. }
-                | RewardTerm::Constant { .. } => {}
+            let mut named = Vec::new();
+            term.visit(&mut |p| named.push(p), &mut |_| {});
+            for p in named {
+                let (kind, name) = match p {
+                    TermParam::Number(n) => (NUMBER, n),
+                    TermParam::Range(n) => (RANGE, n),
+                };
+                push(place.clone(), kind, Some(name));
             }
         }
         if let Switch::Param(n) = &spec.health.terminate {
@@ -986,34 +760,9 @@ fn points(spec: &TaskSpec) -> Vec<(String, &Point)> {
         let place = format!("observation[{i}] ({})", part.kind());
         part.visit(&mut |_| {}, &mut |p| out.push((place.clone(), p)));
     }
-    fn measure<'a>(place: &str, m: &'a Measure, out: &mut Vec<(String, &'a Point)>) {
-        match m {
-            Measure::Value(p) | Measure::Velocity(p) => out.push((place.to_string(), p)),
-            Measure::Distance { of, minus } => {
-                out.push((place.to_string(), of));
-                out.push((place.to_string(), minus));
-            }
-            Measure::Upright(_) | Measure::Sensor { .. } | Measure::Action => {}
-        }
-    }
     for (i, term) in spec.reward.iter().enumerate() {
         let place = format!("reward[{i}] ({})", term.name());
-        match term {
-            RewardTerm::Velocity { of, .. }
-            | RewardTerm::PositionPenalty { of, .. }
-            | RewardTerm::Height { of, .. }
-            | RewardTerm::Tracking { of, .. } => out.push((place, of)),
-            RewardTerm::Distance { of, minus, .. } => {
-                out.push((place.clone(), of));
-                out.push((place, minus));
-            }
-            RewardTerm::Shaped { factors, .. } => {
-                for shape in factors.iter().flat_map(|f| &f.sum) {
-                    measure(&place, &shape.measure, &mut out);
-                }
-            }
-            _ => {}
-        }
+        term.visit(&mut |_| {}, &mut |p| out.push((place.clone(), p)));
     }
     for (i, cond) in spec.health.require.iter().enumerate() {
         if let Condition::Range { of, .. } | Condition::Above { of, .. } = cond {

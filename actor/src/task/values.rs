@@ -109,3 +109,11 @@ impl TryFrom<ParamValue> for Switch {
         }
     }
 }
+
+/// One number of the episode's command.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandPart {
+    pub name: String,
+    pub range: [f64; 2],
+}
