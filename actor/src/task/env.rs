@@ -6,11 +6,10 @@ use std::sync::Arc;
 use mujoco_rs::prelude::*;
 use protocol::config::TaskParams;
 use rand::{RngExt, SeedableRng};
-use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
 use super::assets::assets_dir;
-use super::compile::{self, CameraView, Compiler, Reset};
+use super::compile::{self, CameraView, Compiler};
 use super::error::EnvError;
 use super::resolve::Resolver;
 use super::spec::{self, Origin, TaskSpec};
@@ -229,7 +228,10 @@ impl Env {
         if !self.zero_reset_noise {
             let steps = std::mem::take(&mut self.task.reset);
             for step in &steps {
-                self.reset_step(step, &mut qpos, &mut qvel);
+                if step.apply(&mut self.rng, &mut self.data, &mut qpos, &mut qvel) {
+                    self.body_mass = self.data.model().body_mass().to_vec();
+                    self.total_mass = self.body_mass.iter().sum();
+                }
             }
             self.task.reset = steps;
             self.draw_command();
@@ -274,103 +276,6 @@ impl Env {
         self.data.forward();
         self.write_obs();
         Ok(&self.obs)
-    }
-
-    fn reset_step(&mut self, step: &Reset, qpos: &mut [f64], qvel: &mut [f64]) {
-        // numpy's uniform(low, high) is low + (high - low) · U[0, 1).
-        fn uniform(rng: &mut Pcg64, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * rng.random::<f64>()
-        }
-        let rng = &mut self.rng;
-        match step {
-            Reset::Noise {
-                state,
-                noise,
-                scale,
-                indices,
-            } => {
-                let s = *scale;
-                let values: &mut [f64] = match state {
-                    spec::State::Qpos => qpos,
-                    spec::State::Qvel => qvel,
-                };
-                let mut add = |x: &mut f64| match noise {
-                    spec::Noise::Uniform => *x += uniform(rng, -s, s),
-                    spec::Noise::Normal => *x += s * rng.sample::<f64, _>(StandardNormal),
-                };
-                match indices {
-                    None => values.iter_mut().for_each(add),
-                    Some(ix) => ix.iter().for_each(|&i| add(&mut values[i])),
-                }
-            }
-            Reset::Place {
-                qpos: at,
-                ranges,
-                min_norm,
-                max_norm,
-            } => {
-                let mut draw = vec![0.0; at.len()];
-                loop {
-                    for (d, r) in draw.iter_mut().zip(ranges) {
-                        *d = uniform(rng, r[0], r[1]);
-                    }
-                    let norm = match draw[..] {
-                        [x, y] => x.hypot(y),
-                        _ => draw.iter().map(|d| d * d).sum::<f64>().sqrt(),
-                    };
-                    if min_norm.is_none_or(|m| norm > m) && max_norm.is_none_or(|m| norm < m) {
-                        break;
-                    }
-                }
-                for (&i, d) in at.iter().zip(draw) {
-                    qpos[i] = d;
-                }
-            }
-            Reset::Set(values) => values.iter().for_each(|&(i, v)| qpos[i] = v),
-            Reset::ZeroVelocity(dofs) => dofs.iter().for_each(|&i| qvel[i] = 0.0),
-            Reset::Randomize(r) => {
-                let draws: Vec<f64> = r
-                    .elements
-                    .iter()
-                    .map(|&(_, file_value)| {
-                        let u = uniform(rng, r.low, r.high);
-                        match r.mode {
-                            spec::RandomizeMode::Scale => file_value * u,
-                            spec::RandomizeMode::Range => u,
-                        }
-                    })
-                    .collect();
-                self.set_model_field(r.field, r.elements.iter().map(|e| e.0).zip(draws));
-            }
-        }
-    }
-
-    /// Writes domain-randomized values into the model (values only, never sizes or addresses).
-    fn set_model_field(
-        &mut self,
-        field: spec::ModelField,
-        values: impl Iterator<Item = (usize, f64)>,
-    ) {
-        // SAFETY: only values of per-element parameter arrays change, at ids the compile step
-        // checked against this model; no size, address or pointer of the model is touched.
-        let m = unsafe { self.data.model_mut().ffi_mut() };
-        for (i, v) in values {
-            unsafe {
-                match field {
-                    spec::ModelField::BodyMass => *m.body_mass.add(i) = v,
-                    spec::ModelField::GeomFriction => *m.geom_friction.add(3 * i) = v,
-                    spec::ModelField::JointDamping => *m.dof_damping.add(i) = v,
-                    spec::ModelField::ActuatorGain => {
-                        *m.actuator_gainprm
-                            .add(mujoco_rs::mujoco_c::mjNGAIN as usize * i) = v
-                    }
-                }
-            }
-        }
-        if field == spec::ModelField::BodyMass {
-            self.body_mass = self.data.model().body_mass().to_vec();
-            self.total_mass = self.body_mass.iter().sum();
-        }
     }
 
     /// Applies `action` as given for frame_skip physics steps. The caller resets after a step that

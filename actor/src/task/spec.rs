@@ -12,7 +12,9 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 pub use protocol::config::{ParamValue, TaskParams};
 
 use super::error::EnvError;
+pub use super::health::{Condition, Ends, Health};
 use super::observation::{ObsPart, PartParam};
+pub use super::reset::{ModelField, Noise, RandomizeMode, ResetStep, State};
 pub use super::reward::{
     Factor, Measure, RewardTerm, Shape, Sigmoid, TermKind, TermParam, Tolerance,
 };
@@ -91,177 +93,6 @@ pub enum Origin {
     Builtin,
     /// A task file on disk; its model path is relative to the file's folder.
     File(PathBuf),
-}
-
-/// When the agent is healthy: every condition of `require` holds (none: always). An unhealthy
-/// step ends the episode as terminated when `terminate` is true, else only stops the bonus.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Health {
-    #[serde(default = "terminate")]
-    pub terminate: Switch,
-    #[serde(default)]
-    pub require: Vec<Condition>,
-}
-
-fn terminate() -> Switch {
-    Switch::Fixed(true)
-}
-
-impl Default for Health {
-    fn default() -> Health {
-        Health {
-            terminate: terminate(),
-            require: Vec::new(),
-        }
-    }
-}
-
-/// Whether a range includes its ends.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Ends {
-    /// low < x < high.
-    #[default]
-    Exclusive,
-    /// low ≤ x ≤ high.
-    Inclusive,
-}
-
-/// One health condition.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Condition {
-    /// A scalar point inside `range` (NaN is outside).
-    Range {
-        of: Point,
-        range: Bound,
-        #[serde(default)]
-        ends: Ends,
-    },
-    /// Not `x ≤ value`: Gymnasium's `terminated = y <= 1` form (a NaN never terminates).
-    Above { of: Point, value: f64 },
-    /// Every number of `[qpos, qvel]` after the first `skip` strictly inside `range`.
-    StateRange {
-        #[serde(default)]
-        skip: usize,
-        range: Bound,
-    },
-    /// Every number of qpos and qvel finite.
-    Finite,
-    /// The body's z axis · world z (`xmat` zz) at least `min`: cos of the tilt it may have.
-    Upright { body: String, min: f64 },
-    /// None of the named geoms touches any of `with` (all other geoms when absent).
-    NoContact {
-        geoms: Vec<String>,
-        with: Option<Vec<String>>,
-    },
-}
-
-impl Condition {
-    /// The kind's name, as the file writes it.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            Condition::Range { .. } => "range",
-            Condition::Above { .. } => "above",
-            Condition::StateRange { .. } => "state_range",
-            Condition::Finite => "finite",
-            Condition::Upright { .. } => "upright",
-            Condition::NoContact { .. } => "no_contact",
-        }
-    }
-}
-
-/// Which state vector a reset step changes.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum State {
-    Qpos,
-    Qvel,
-}
-
-/// A noise distribution: `uniform` adds U(−scale, scale), `normal` adds scale · N(0, 1).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Noise {
-    Uniform,
-    Normal,
-}
-
-/// One step of a reset, after qpos = qpos0 and qvel = 0; then `mj_forward`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ResetStep {
-    /// Adds noise to `state` (of the named joints, or all).
-    Noise {
-        state: State,
-        noise: Noise,
-        scale: Value,
-        joints: Option<Vec<String>>,
-    },
-    /// Sets the named one-number joints to a draw from `ranges` (uniform, one range per joint),
-    /// drawn again until its norm lies strictly between `min_norm` and `max_norm`: a target or
-    /// object placed at random, as Reacher's goal and Pusher's object are.
-    Place {
-        joints: Vec<String>,
-        ranges: Vec<[f64; 2]>,
-        min_norm: Option<f64>,
-        max_norm: Option<f64>,
-    },
-    /// Sets the named one-number joints' qpos to `values`.
-    Set {
-        joints: Vec<String>,
-        values: Vec<f64>,
-    },
-    /// Sets the named joints' velocities to zero.
-    ZeroVelocity { joints: Vec<String> },
-    /// Domain randomization: the named elements' model field, scaled by U(low, high) of its
-    /// value in the model file, or set to U(low, high) (`mode = "range"`).
-    Randomize {
-        field: ModelField,
-        names: Vec<String>,
-        low: f64,
-        high: f64,
-        #[serde(default)]
-        mode: RandomizeMode,
-    },
-}
-
-impl ResetStep {
-    /// The kind's name, as the file writes it.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            ResetStep::Noise { .. } => "noise",
-            ResetStep::Place { .. } => "place",
-            ResetStep::Set { .. } => "set",
-            ResetStep::ZeroVelocity { .. } => "zero_velocity",
-            ResetStep::Randomize { .. } => "randomize",
-        }
-    }
-}
-
-/// The model fields domain randomization may change.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelField {
-    /// `body_mass` of bodies.
-    BodyMass,
-    /// `geom_friction[0]` (sliding) of geoms.
-    GeomFriction,
-    /// `dof_damping` of the named joints' dofs.
-    JointDamping,
-    /// `actuator_gainprm[0]` of actuators.
-    ActuatorGain,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RandomizeMode {
-    /// The file's value × U(low, high).
-    #[default]
-    Scale,
-    /// U(low, high).
-    Range,
 }
 
 /// Gymnasium's `default_camera_config`, for videos: a free camera looking at the median of the
@@ -691,12 +522,6 @@ impl References {
                 Value::Number(_) => None,
             }
         }
-        fn bound(b: Option<&Bound>) -> Option<&String> {
-            match b {
-                Some(Bound::Param(n)) => Some(n),
-                _ => None,
-            }
-        }
         if let ModelRef::Param { param } = &spec.model {
             push("model".into(), text(), Some(param));
         }
@@ -733,21 +558,18 @@ impl References {
             push("health.terminate".into(), SWITCH, Some(n));
         }
         for (i, cond) in spec.health.require.iter().enumerate() {
-            let place = format!("health.require[{i}]");
-            match cond {
-                Condition::Range { range, .. } | Condition::StateRange { range, .. } => {
-                    push(place, RANGE, bound(Some(range)))
-                }
-                Condition::Above { .. }
-                | Condition::Finite
-                | Condition::NoContact { .. }
-                | Condition::Upright { .. } => {}
+            let mut named = Vec::new();
+            cond.visit(&mut |n| named.push(n), &mut |_| {});
+            for n in named {
+                push(format!("health.require[{i}]"), RANGE, Some(n));
             }
         }
         for (i, step) in spec.reset.iter().enumerate() {
-            if let ResetStep::Noise { scale, .. } = step {
-                push(format!("reset[{i}] (noise)"), NUMBER, value(scale));
-            }
+            push(
+                format!("reset[{i}] ({})", step.kind()),
+                NUMBER,
+                step.number_param(),
+            );
         }
         References(refs)
     }
@@ -765,9 +587,8 @@ fn points(spec: &TaskSpec) -> Vec<(String, &Point)> {
         term.visit(&mut |_| {}, &mut |p| out.push((place.clone(), p)));
     }
     for (i, cond) in spec.health.require.iter().enumerate() {
-        if let Condition::Range { of, .. } | Condition::Above { of, .. } = cond {
-            out.push((format!("health.require[{i}]"), of));
-        }
+        let place = format!("health.require[{i}]");
+        cond.visit(&mut |_| {}, &mut |p| out.push((place.clone(), p)));
     }
     out
 }
