@@ -121,8 +121,25 @@ impl RewardTerm {
         &self.shared.name
     }
 
-    /// The weight is there where the kind needs one and absent where it refuses one.
-    pub fn check_weight(&self) -> Result<(), String> {
+    /// What the file's check asks of a term: the weight where the kind needs one and none where
+    /// it refuses one; a tracking term's command among `commands` and a positive sigma.
+    pub fn check(&self, commands: &[CommandPart]) -> Result<(), String> {
+        if let TermKind::Tracking { command, sigma, .. } = &self.kind {
+            if !commands.iter().any(|c| c.name == *command) {
+                let known: Vec<&str> = commands.iter().map(|c| c.name.as_str()).collect();
+                return Err(format!(
+                    "no [[command]] named {command}; the commands are: {}",
+                    if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    }
+                ));
+            }
+            if !(sigma.is_finite() && *sigma > 0.0) {
+                return Err(format!("sigma = {sigma} must be > 0"));
+            }
+        }
         match (self.kind.weight_rule(), &self.shared.weight) {
             (Weight::Required, None) => Err(format!(
                 "a {} term needs a weight (a number or a number parameter)",

@@ -403,8 +403,6 @@ impl TaskSpec {
                     term.name()
                 ));
             }
-            term.check_weight()
-                .map_err(|e| format!("reward[{i}] ({}): {e}", term.name()))?;
         }
         let mut commands = std::collections::HashSet::new();
         for (i, c) in self.command.iter().enumerate() {
@@ -422,27 +420,19 @@ impl TaskSpec {
             }
         }
         for (i, term) in self.reward.iter().enumerate() {
-            if let TermKind::Tracking { command, sigma, .. } = &term.kind {
-                if !commands.contains(command.as_str()) {
-                    let known: Vec<&str> = self.command.iter().map(|c| c.name.as_str()).collect();
-                    return Err(format!(
-                        "reward[{i}] ({}): no [[command]] named {command}; the commands are: {}",
-                        term.name(),
-                        if known.is_empty() {
-                            "none".into()
-                        } else {
-                            known.join(", ")
-                        }
-                    ));
-                }
-                if !(sigma.is_finite() && *sigma > 0.0) {
-                    return Err(format!(
-                        "reward[{i}] ({}): sigma = {sigma} must be > 0",
-                        term.name()
-                    ));
-                }
-            }
+            term.check(&self.command)
+                .map_err(|e| format!("reward[{i}] ({}): {e}", term.name()))?;
         }
+        self.check_references()?;
+        for (place, point) in points(self) {
+            point.check().map_err(|e| format!("{place}: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Every parameter a part, term or rule names is declared, as the kind it is used as, and
+    /// every declared one is named.
+    fn check_references(&self) -> Result<(), String> {
         let refs = References::of(self);
         for (place, kind, name) in &refs.0 {
             let Some(param) = self.param(name) else {
@@ -471,21 +461,6 @@ impl TaskSpec {
                 "parameter {} is declared but no part, term or rule names it",
                 unread.name
             ));
-        }
-        for (place, point) in points(self) {
-            let given = [
-                point.joint.is_some(),
-                point.body.is_some(),
-                point.body_param.is_some(),
-                point.site.is_some(),
-                point.com,
-            ];
-            if given.iter().filter(|&&g| g).count() != 1 {
-                return Err(format!(
-                    "{place}: a point names exactly one of joint, body, body_param, site or \
-                     com = true"
-                ));
-            }
         }
         Ok(())
     }

@@ -110,6 +110,25 @@ impl TryFrom<ParamValue> for Switch {
     }
 }
 
+impl Point {
+    /// A point names exactly one thing.
+    pub fn check(&self) -> Result<(), String> {
+        let given = [
+            self.joint.is_some(),
+            self.body.is_some(),
+            self.body_param.is_some(),
+            self.site.is_some(),
+            self.com,
+        ];
+        if given.iter().filter(|&&g| g).count() != 1 {
+            return Err(
+                "a point names exactly one of joint, body, body_param, site or com = true".into(),
+            );
+        }
+        Ok(())
+    }
+}
+
 /// One number of the episode's command.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
