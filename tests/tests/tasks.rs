@@ -791,3 +791,64 @@ fn every_part_takes_a_transform_a_scale_and_a_clip() {
         assert!(err.to_string().contains(words), "{keys}: {err}");
     }
 }
+
+/// `act` observes actuator activations: a filter's and an integrator's after each step equal
+/// Euler's update by hand (act + h·(ctrl − act)/τ, act + h·ctrl), and an actuator without
+/// activation dynamics is refused by name.
+#[test]
+fn act_observes_activations_as_euler_integrates_them() {
+    let dir = integration_tests::TempDir::new("act-kind");
+    std::fs::write(
+        dir.path().join("act.xml"),
+        r#"<mujoco>
+  <option timestep="0.01"/>
+  <worldbody>
+    <body name="b"><joint name="j" type="slide" axis="1 0 0"/><geom type="sphere" size="0.1" mass="1"/></body>
+  </worldbody>
+  <actuator>
+    <motor name="m" joint="j"/>
+    <general name="f" joint="j" dyntype="filter" dynprm="0.5"/>
+    <general name="i" joint="j" dyntype="integrator"/>
+  </actuator>
+</mujoco>"#,
+    )
+    .expect("model");
+    let task = |observe: &str| {
+        format!(
+            "name = \"Act\"\nmodel = \"act.xml\"\nframe_skip = 1\nmax_episode_steps = 100\n\n\
+             [[observation]]\n{observe}\n\n[[reward]]\nkind = \"constant\"\nname = \"alive\"\nvalue = 1.0\n"
+        )
+    };
+    let load = |text: String| {
+        let file = dir.path().join("act.toml");
+        std::fs::write(&file, text).expect("task file");
+        actor::task::find_task(file.to_str().expect("utf8"))
+            .and_then(|spec| Env::new(spec, &EnvOptions::default()))
+    };
+    let mut all = load(task("kind = \"act\"")).expect("act of all");
+    let mut one = load(task("kind = \"act\"\nactuators = [\"i\"]")).expect("act of one");
+    assert_eq!(all.reset(), [0.0, 0.0]);
+    assert_eq!(one.reset(), [0.0]);
+    let (h, tau) = (0.01, 0.5);
+    let (mut f, mut i) = (0.0f64, 0.0f64);
+    for k in 0..20 {
+        let ctrl = [0.3, 1.0 - 0.1 * k as f64, 0.5];
+        all.step(&ctrl).expect("step");
+        one.step(&ctrl).expect("step");
+        f += h * (ctrl[1] - f) / tau;
+        i += h * ctrl[2];
+        let (got_f, got_i) = (all.obs()[0], all.obs()[1]);
+        assert!(
+            (got_f - f).abs() < 1e-12 && (got_i - i).abs() < 1e-12,
+            "step {k}: {got_f} {got_i} against {f} {i}"
+        );
+        assert_eq!(one.obs(), [got_i]);
+    }
+    let err = load(task("kind = \"act\"\nactuators = [\"m\"]"))
+        .err()
+        .expect("a motor has no act");
+    assert!(
+        err.to_string().contains("actuator 'm' has no activation"),
+        "{err}"
+    );
+}

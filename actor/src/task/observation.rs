@@ -114,6 +114,9 @@ pub enum ObsKind {
     Command {},
     /// `actuator_force` of the named actuators, or all.
     ActuatorForce { actuators: Option<Vec<String>> },
+    /// `act`, the activations of the named actuators (each its `actuator_actnum` numbers), or
+    /// of every actuator that has one (dm_control's observations of muscles and filters).
+    Act { actuators: Option<Vec<String>> },
 }
 
 /// A parameter a part names, by what it must be.
@@ -139,6 +142,7 @@ impl ObsPart {
             ObsKind::Sensor { .. } => "sensor",
             ObsKind::ActuatorForce { .. } => "actuator_force",
             ObsKind::Command { .. } => "command",
+            ObsKind::Act { .. } => "act",
         }
     }
 
@@ -180,6 +184,7 @@ pub(super) enum Array {
     QfrcActuator,
     Sensordata,
     ActuatorForce,
+    Act,
 }
 
 /// A per-body array, read row by row.
@@ -274,6 +279,7 @@ impl Part {
                     Array::QfrcActuator => data.qfrc_actuator(),
                     Array::Sensordata => data.sensordata(),
                     Array::ActuatorForce => data.actuator_force(),
+                    Array::Act => data.act(),
                 };
                 for r in ranges {
                     let values = &source[r.clone()];
@@ -402,6 +408,22 @@ impl Resolver<'_> {
                 let one = |n: &str| self.id(MjtObjBase::mjOBJ_ACTUATOR, n).map(|a| a..a + 1);
                 let r = self.select(actuators.as_deref(), (None, None), m.nu as usize, &one)?;
                 array(Array::ActuatorForce, r, None)
+            }
+            ObsKind::Act { actuators } => {
+                let (adr, num) = (self.model.actuator_actadr(), self.model.actuator_actnum());
+                let of = |a: usize| adr[a] as usize..(adr[a] + num[a]) as usize;
+                let ranges = match actuators {
+                    None => (0..m.nu as usize).filter(|&a| num[a] > 0).map(of).collect(),
+                    Some(names) => (names.iter())
+                        .map(|n| match self.id(MjtObjBase::mjOBJ_ACTUATOR, n)? {
+                            a if num[a] == 0 => Err(format!(
+                                "actuator '{n}' has no activation (its dyntype is none)"
+                            )),
+                            a => Ok(of(a)),
+                        })
+                        .collect::<Result<_, _>>()?,
+                };
+                array(Array::Act, ranges, None)
             }
         };
         Ok(Part {
