@@ -410,26 +410,31 @@ impl Resolver<'_> {
                 array(Array::ActuatorForce, r, None)
             }
             ObsKind::Act { actuators } => {
-                let (adr, num) = (self.model.actuator_actadr(), self.model.actuator_actnum());
-                let of = |a: usize| adr[a] as usize..(adr[a] + num[a]) as usize;
-                let ranges = match actuators {
-                    None => (0..m.nu as usize).filter(|&a| num[a] > 0).map(of).collect(),
-                    Some(names) => (names.iter())
-                        .map(|n| match self.id(MjtObjBase::mjOBJ_ACTUATOR, n)? {
-                            a if num[a] == 0 => Err(format!(
-                                "actuator '{n}' has no activation (its dyntype is none)"
-                            )),
-                            a => Ok(of(a)),
-                        })
-                        .collect::<Result<_, _>>()?,
-                };
-                array(Array::Act, ranges, None)
+                array(Array::Act, self.activations(actuators.as_deref())?, None)
             }
         };
         Ok(Part {
             read,
             post: self.post(&part.shared)?,
         })
+    }
+
+    /// The `act` addresses of the named actuators, or of every one with activation dynamics.
+    fn activations(&self, actuators: Option<&[String]>) -> Result<Vec<Range<usize>>, String> {
+        let (adr, num) = (self.model.actuator_actadr(), self.model.actuator_actnum());
+        let of = |a: usize| adr[a] as usize..(adr[a] + num[a]) as usize;
+        let Some(names) = actuators else {
+            let nu = self.model.ffi().nu as usize;
+            return Ok((0..nu).filter(|&a| num[a] > 0).map(of).collect());
+        };
+        (names.iter())
+            .map(|n| match self.id(MjtObjBase::mjOBJ_ACTUATOR, n)? {
+                a if num[a] == 0 => Err(format!(
+                    "actuator '{n}' has no activation (its dyntype is none)"
+                )),
+                a => Ok(of(a)),
+            })
+            .collect()
     }
 
     fn post(&self, shared: &PartShared) -> Result<Post, String> {
