@@ -145,8 +145,16 @@ impl Failure {
 }
 
 impl From<anyhow::Error> for Failure {
+    /// Exit 1, or [`protocol::exit::INCURABLE`] when a file cannot be written for a reason no
+    /// restart cures (the supervisor then stops instead of restarting into it).
     fn from(error: anyhow::Error) -> Failure {
-        Failure { code: 1, error }
+        let cause: &(dyn std::error::Error + 'static) = error.as_ref();
+        let code = if protocol::exit::is_incurable(cause) {
+            protocol::exit::INCURABLE
+        } else {
+            1
+        };
+        Failure { code, error }
     }
 }
 

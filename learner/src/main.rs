@@ -50,8 +50,14 @@ fn main() -> ExitCode {
             match learner::process::run(&run, cli.resume, cli.token_file.as_deref()) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
+                    // The last line of its log: the orchestrator quotes it when it stops.
                     eprintln!("learner: error: {e:#}");
-                    ExitCode::from(1)
+                    let cause: &(dyn std::error::Error + 'static) = e.as_ref();
+                    if protocol::exit::is_incurable(cause) {
+                        ExitCode::from(protocol::exit::INCURABLE)
+                    } else {
+                        ExitCode::from(1)
+                    }
                 }
             }
         }

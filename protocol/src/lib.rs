@@ -4,6 +4,7 @@
 //! release's layout ([`install`]).
 
 pub mod config;
+pub mod exit;
 pub mod file;
 pub mod install;
 pub mod run_dir;

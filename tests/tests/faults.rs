@@ -600,3 +600,60 @@ fn ctrl_c_at_a_terminal_stops_the_run_in_order_and_restarts_nothing() {
         "children left running"
     );
 }
+
+/// A run dir on a disk that fills up (a 256 KB tmpfs mounted on it in a mount namespace of its
+/// own): the learner's next checkpoint meets ENOSPC, it exits with the code for what a restart
+/// cannot cure, and the run stops (exit 3) at once — no restart into the same full disk — with the
+/// learner's own line (what could not be written, and why) on the user's screen and in
+/// summary.json. What was written before is whole: copied out of the tmpfs, the checkpoint loads
+/// and `up --resume` continues it.
+#[test]
+fn a_full_run_dir_stops_the_run_with_the_cause_instead_of_restarting_into_it() {
+    let _one = lock();
+    let run = Run::new("disk-full");
+    let saved = TempDir::new("disk-full-copy");
+    let copy = saved.path().join("run");
+    let dir = run.dir.display().to_string();
+    let script = format!(
+        "mkdir -p '{dir}' && mount -t tmpfs -o size=256k tmpfs '{dir}' || exit 9; \
+         \"$0\" \"$@\"; rc=$?; cp -a '{dir}' '{}'; exit $rc",
+        copy.display()
+    );
+    let wrapper = ["unshare", "--mount", "sh", "-c", &script].map(String::from);
+    let status = run
+        .start_in(&wrapper, 1, 400 * 1024, &["--set", "checkpoint_every=1"])
+        .wait_for(WATCHDOG);
+    let log = run.log();
+    assert_eq!(status.code(), Some(3), "{log}");
+    assert!(
+        log.contains("the learner cannot go on, and a restart would not help")
+            && log.contains("cannot write checkpoint")
+            && log.contains("No space left on device"),
+        "{log}"
+    );
+    assert!(
+        !log.contains("restarting from the last checkpoint"),
+        "the learner was restarted into the full disk:\n{log}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(copy.join(protocol::run_dir::SUMMARY)).expect("summary.json"),
+    )
+    .expect("summary json");
+    let why = summary["stopped"]["failed"].as_str().unwrap_or_default();
+    assert!(why.contains("No space left on device"), "{summary}");
+    assert_eq!(summary["learner_restarts"], 0, "{summary}");
+    let ckpt = copy.join(protocol::run_dir::CHECKPOINT);
+    let kept = learner::checkpoint::load(&ckpt).expect("the checkpoint before the full disk");
+    assert!(kept.iteration >= 1, "no iteration was kept");
+    let resumed = Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(&copy)
+        .args(["--total-steps", &(kept.global_step + 2048).to_string()])
+        .output()
+        .expect("resume");
+    assert!(
+        resumed.status.success(),
+        "resume after freeing space: {}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+}

@@ -654,6 +654,9 @@ impl Join<'_> {
                     "actor {key} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
                     self.logs.join(format!("actor-{key}.log")).display()
                 ),
+                Event::CannotGoOn { key, why } => {
+                    tracing::error!("actor {key} cannot go on, and a restart would not help: {why}")
+                }
                 Event::SpawnFailed { key, error } => {
                     tracing::error!("restarting actor {key}: {error:#}")
                 }

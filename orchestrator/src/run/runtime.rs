@@ -473,6 +473,31 @@ impl<P: ControlServer> Runtime<P> {
                     self.run_dir.log(&format!("actor-{i}")).display()
                 );
             }
+            Event::CannotGoOn {
+                key: Seat::Learner,
+                why,
+            } => {
+                self.begin_stop(StopReason::Failed(format!(
+                    "the learner cannot go on, and a restart would not help: {why}"
+                )));
+            }
+            Event::CannotGoOn {
+                key: Seat::Evaluator,
+                why,
+            } => {
+                self.report.error(format!(
+                    "the evaluator cannot go on: {why}; the run goes on without evaluations"
+                ));
+            }
+            Event::CannotGoOn {
+                key: Seat::Actor(i),
+                why,
+            } => {
+                self.report.summary.actors_given_up.push(i);
+                self.last_give_up = Some(format!("actor {i} cannot go on: {why}"));
+                self.ports.cleanup_dead_peers();
+                tracing::error!("actor {i} cannot go on, and a restart would not help: {why}");
+            }
             Event::SpawnFailed { key, error } => {
                 self.report.error(format!("restarting {key}: {error:#}"));
             }

@@ -92,6 +92,8 @@ pub struct Slot {
     restarts: Vec<Instant>,
     pub restart_at: Option<Instant>,
     pub given_up: bool,
+    /// Its log file, whose last line says why when it exits [`protocol::exit::INCURABLE`].
+    log: PathBuf,
 }
 
 impl Default for Slot {
@@ -108,6 +110,7 @@ impl Slot {
             spawned_at: Instant::now(),
             joined: false,
             evicted: false,
+            log: PathBuf::new(),
             restarts: Vec::new(),
             restart_at: None,
             given_up: false,
@@ -131,15 +134,24 @@ impl Slot {
         self.evicted = false;
     }
 
-    /// Reaps an exited child; returns how it ended ([`describe`]).
-    fn reap(&mut self) -> Option<String> {
+    /// Reaps an exited child; returns how it ended.
+    fn reap(&mut self) -> Option<std::process::ExitStatus> {
         let child = self.child.as_mut()?;
         match child.try_wait() {
             Ok(Some(status)) => {
                 self.child = None;
-                Some(describe(status))
+                Some(status)
             }
             _ => None,
+        }
+    }
+
+    /// Why a child that exited [`protocol::exit::INCURABLE`] stopped: its log's last line.
+    fn incurable_reason(&self) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        match text.lines().rev().find(|l| !l.trim().is_empty()) {
+            Some(line) => line.trim().to_string(),
+            None => format!("a file could not be written (see {})", self.log.display()),
         }
     }
 
@@ -253,6 +265,9 @@ pub enum Event<K> {
     Stopped { key: K, why: String },
     /// It restarted [`MAX_RESTARTS`] times within [`CRASH_WINDOW`]: given up.
     GaveUp { key: K, why: String },
+    /// It exited [`protocol::exit::INCURABLE`]: a restart would meet the same failure, so it is
+    /// not restarted. `why` is its own last log line.
+    CannotGoOn { key: K, why: String },
     /// A due restart could not spawn it (tried again with backoff unless [`Event::GaveUp`]
     /// follows).
     SpawnFailed { key: K, error: anyhow::Error },
@@ -285,7 +300,9 @@ impl<K: Ord + Copy> Supervisor<K> {
             &self.token,
             &launch.log,
         )?;
-        self.children.entry(key).or_default().set(child);
+        let slot = self.children.entry(key).or_default();
+        slot.set(child);
+        slot.log = launch.log.clone();
         Ok(())
     }
 
@@ -336,14 +353,22 @@ impl<K: Ord + Copy> Supervisor<K> {
     pub fn tick(&mut self, ending: bool, policy: &mut impl Policy<K>) -> Vec<Event<K>> {
         let mut events = Vec::new();
         for (&key, slot) in self.children.iter_mut() {
-            let Some(ended) = slot.reap() else { continue };
+            let Some(status) = slot.reap() else { continue };
             let why = if slot.evicted {
                 "was evicted".to_string()
             } else {
-                ended
+                describe(status)
             };
             let exit = Exit { pid: slot.pid, why };
-            events.push(match policy.exited(key, &exit) {
+            let restart = policy.exited(key, &exit);
+            if !slot.evicted && status.code() == Some(i32::from(protocol::exit::INCURABLE)) {
+                slot.given_up = true;
+                slot.restart_at = None;
+                let why = slot.incurable_reason();
+                events.push(Event::CannotGoOn { key, why });
+                continue;
+            }
+            events.push(match restart {
                 Restart::Never => Event::Stopped { key, why: exit.why },
                 Restart::After(after) => {
                     slot.restart_at = Some(Instant::now() + after);
