@@ -436,9 +436,41 @@ pub fn encode<T: Serialize>(value: &T) -> Vec<u8> {
         .expect("control messages encode")
 }
 
-/// Decodes a control message; `None` for bytes that are not one (a peer of another build).
+/// The most a decoded control message may hold: far above any real one (a Welcome's config, an
+/// iteration's list of episodes), far below what a forged length prefix would otherwise make the
+/// receiver allocate (bincode reserves a string's or list's claimed length before reading it).
+pub const CONTROL_LIMIT: usize = 4 << 20;
+
+/// Decodes a control message; `None` for bytes that are not one (a peer of another build, or a
+/// message claiming more than [`CONTROL_LIMIT`]).
 pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Option<T> {
-    bincode::serde::decode_from_slice(bytes, bincode::config::standard())
+    let config = bincode::config::standard().with_limit::<CONTROL_LIMIT>();
+    bincode::serde::decode_from_slice(bytes, config)
         .ok()
         .map(|(v, _)| v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Response, decode, encode};
+
+    /// Found by tests/tests/fuzz.rs: a length prefix claiming gigabytes made the decoder reserve
+    /// them (648 MB for a 343-byte message), or panic with a capacity overflow.
+    #[test]
+    fn a_forged_length_is_refused_without_reserving_it() {
+        let real = encode(&Response::Refused {
+            reason: "no".into(),
+        });
+        assert_eq!(
+            decode::<Response>(&real),
+            Some(Response::Refused {
+                reason: "no".into()
+            })
+        );
+        // The variant, then bincode's varint marker for a u32 (252) or u64 (253) length.
+        let u32_len = [&real[..1], &[252, 0x00, 0x5e, 0xd0, 0xb2], b"no"].concat();
+        let u64_len = [&real[..1], &[253], &u64::MAX.to_le_bytes()[..], b"no"].concat();
+        assert_eq!(decode::<Response>(&u32_len), None);
+        assert_eq!(decode::<Response>(&u64_len), None);
+    }
 }

@@ -1,0 +1,300 @@
+//! Every decoder that takes bytes or text from outside, fed arbitrary and mutated-valid inputs
+//! (proptest, a fixed case count per target so `make test` stays in seconds; FUZZ_CASES=N for a
+//! longer run): no panic, no call past a time bound, and no allocation past a bound that grows
+//! with the input's size (a counting allocator watches each call). A failing input is shrunk and
+//! kept by proptest in tests/proptest-regressions/fuzz.txt, which it replays first.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use proptest::prelude::*;
+
+/// The system allocator, counting the bytes live and the most live since [`Watch::start`].
+struct Counting;
+
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        // SAFETY: the caller's contract is System's.
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            let now = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: the caller's contract is System's.
+        unsafe { System.dealloc(ptr, layout) };
+        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+/// Runs one decoder call, returning how many bytes it had live at most beyond what was live
+/// before, and how long it took. Tests in this file run one at a time (a lock), so the counts
+/// are the call's own.
+fn watch(f: impl FnOnce()) -> (usize, Duration) {
+    let before = LIVE.load(Ordering::Relaxed);
+    PEAK.store(before, Ordering::Relaxed);
+    let start = Instant::now();
+    f();
+    let took = start.elapsed();
+    (PEAK.load(Ordering::Relaxed).saturating_sub(before), took)
+}
+
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A call may hold this much beyond `per_byte` times its input (parsers' tables, a model's
+/// matrices), and may take this long (a hang guard, not a speed check: the machine is shared).
+const SLACK_BYTES: usize = 16 << 20;
+const TIME_BOUND: Duration = Duration::from_secs(5);
+
+fn bounded(what: &str, input_len: usize, per_byte: usize, f: impl FnOnce()) {
+    let (peak, took) = watch(f);
+    let bound = per_byte * input_len + SLACK_BYTES;
+    assert!(
+        peak <= bound,
+        "{what}: {peak} bytes live for a {input_len}-byte input (bound {bound})"
+    );
+    assert!(
+        took < TIME_BOUND,
+        "{what}: {took:?} for a {input_len}-byte input"
+    );
+}
+
+fn cases() -> u32 {
+    std::env::var("FUZZ_CASES")
+        .ok()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(300)
+}
+
+fn config() -> ProptestConfig {
+    ProptestConfig {
+        cases: cases(),
+        failure_persistence: Some(Box::new(
+            proptest::test_runner::FileFailurePersistence::Direct("proptest-regressions/fuzz.txt"),
+        )),
+        ..ProptestConfig::default()
+    }
+}
+
+/// A valid input with up to `n` of its bytes changed, cut or extended.
+fn mutated(valid: Vec<u8>, n: usize) -> impl Strategy<Value = Vec<u8>> {
+    let len = valid.len().max(1);
+    (
+        proptest::collection::vec((0..len, any::<u8>()), 0..=n),
+        0..=len,
+        proptest::collection::vec(any::<u8>(), 0..16),
+    )
+        .prop_map(move |(flips, cut, tail)| {
+            let mut v = valid.clone();
+            for (at, b) in flips {
+                if at < v.len() {
+                    v[at] = b;
+                }
+            }
+            v.truncate(cut.max(v.len() / 2));
+            v.extend(tail);
+            v
+        })
+}
+
+/// A valid text with up to `n` of its characters replaced by ones from the format's alphabet.
+fn mutated_text(valid: String, n: usize) -> impl Strategy<Value = String> {
+    let alphabet: Vec<char> = "[]{}=\"',.-_ \n0123456789aeinrstxyz#".chars().collect();
+    let chars: Vec<char> = valid.chars().collect();
+    let len = chars.len().max(1);
+    proptest::collection::vec((0..len, 0..alphabet.len()), 1..=n).prop_map(move |edits| {
+        let mut c = chars.clone();
+        for (at, k) in edits {
+            if at < c.len() {
+                c[at] = alphabet[k];
+            }
+        }
+        c.into_iter().collect()
+    })
+}
+
+fn chunk_frame() -> Vec<u8> {
+    let header = protocol::wire::ChunkHeader {
+        steps: 4,
+        obs_dim: 3,
+        act_dim: 2,
+        ..Default::default()
+    };
+    let len = protocol::wire::ChunkLayout::checked_len(&header).expect("a valid header");
+    let payload: Vec<f32> = (0..len).map(|i| i as f32).collect();
+    transport::frame::chunk_frame(&header, &payload)
+}
+
+fn weights_frame() -> Vec<u8> {
+    let header = protocol::wire::WeightsHeader {
+        param_count: 10,
+        obs_dim: 3,
+        ..Default::default()
+    };
+    transport::frame::weights_frame(&header, &[0.5; 16])
+}
+
+fn hello() -> Vec<u8> {
+    protocol::wire::encode(&protocol::wire::Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        build_id: 7,
+        token: "0123456789abcdef0123456789abcdef".into(),
+        role: protocol::wire::Role::Actor { index: Some(1) },
+        instance: 3,
+        pid: 42,
+        host: Some("north".into()),
+    })
+}
+
+/// The files of a trained-like learner: its checkpoint and its model file.
+fn learner_files(dir: &std::path::Path) -> (Vec<u8>, Vec<u8>) {
+    let config = protocol::config::PpoConfig::default();
+    let learner = learner::Learner::new(&config, 11, 3);
+    let ckpt = dir.join("checkpoint.bin");
+    learner::checkpoint::Writer::new(&ckpt)
+        .save(&learner)
+        .expect("a checkpoint");
+    let model = dir.join("model.safetensors");
+    learner::checkpoint::save_model(&learner, &model).expect("a model");
+    (
+        std::fs::read(&ckpt).expect("read"),
+        std::fs::read(&model).expect("read"),
+    )
+}
+
+#[test]
+fn frames_from_the_network() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let inputs = prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..4096),
+        mutated(chunk_frame(), 8),
+        mutated(weights_frame(), 8),
+    ];
+    runner
+        .run(&inputs, |bytes| {
+            tried.set(tried.get() + 1);
+            bounded("read_chunk", bytes.len(), 4, || {
+                let _ = transport::frame::read_chunk(&bytes);
+            });
+            bounded("read_weights", bytes.len(), 4, || {
+                let _ = transport::frame::read_weights(&bytes);
+            });
+            Ok(())
+        })
+        .expect("no frame makes a reader panic or overrun its bounds");
+    eprintln!(
+        "frames: {} inputs, each read as a chunk and as weights",
+        tried.get()
+    );
+}
+
+#[test]
+fn control_messages_from_peers() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let inputs = prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..512),
+        mutated(hello(), 6)
+    ];
+    runner
+        .run(&inputs, |bytes| {
+            tried.set(tried.get() + 1);
+            bounded("Request", bytes.len(), 64, || {
+                let _ = protocol::wire::decode::<protocol::wire::Request>(&bytes);
+            });
+            bounded("Response", bytes.len(), 64, || {
+                let _ = protocol::wire::decode::<protocol::wire::Response>(&bytes);
+            });
+            Ok(())
+        })
+        .expect("no control message makes the decoder panic or overrun its bounds");
+    eprintln!(
+        "control messages: {} inputs, each decoded as a request and a response",
+        tried.get()
+    );
+}
+
+#[test]
+fn checkpoints_and_model_files() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = integration_tests::TempDir::new("fuzz-files");
+    let (ckpt, model) = learner_files(dir.path());
+    let path = dir.path().join("input");
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let inputs = prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..1024),
+        mutated(ckpt, 8),
+        mutated(model, 8),
+    ];
+    runner
+        .run(&inputs, |bytes| {
+            tried.set(tried.get() + 1);
+            std::fs::write(&path, &bytes).expect("write the input");
+            bounded("checkpoint::load", bytes.len(), 8, || {
+                let _ = learner::checkpoint::load(&path);
+            });
+            bounded("load_model", bytes.len(), 8, || {
+                let _ = policy::export::load_model(&path);
+            });
+            Ok(())
+        })
+        .expect("no file makes the checkpoint or model reader panic or overrun its bounds");
+    eprintln!(
+        "checkpoints and models: {} files, each read as both",
+        tried.get()
+    );
+}
+
+#[test]
+fn task_files_configs_and_zoo_expressions() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let task = actor::task::builtin::text("Ant")
+        .expect("a built-in")
+        .to_string();
+    let config_text = protocol::config::PpoConfig::default().to_toml();
+    let zoo = "dict(log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU, \
+               net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+        .to_string();
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let inputs = prop_oneof![
+        "\\PC{0,400}",
+        mutated_text(task, 12),
+        mutated_text(config_text, 12),
+        mutated_text(zoo, 8),
+    ];
+    runner
+        .run(&inputs, |text| {
+            tried.set(tried.get() + 1);
+            let origin = actor::task::Origin::Builtin;
+            bounded("TaskSpec::parse", text.len(), 512, || {
+                let _ = actor::task::TaskSpec::parse(&text, origin);
+            });
+            bounded("PpoConfig::from_toml", text.len(), 512, || {
+                let _ = protocol::config::PpoConfig::from_toml(&text);
+            });
+            bounded("zoo's Python expressions", text.len(), 512, || {
+                let _ = orchestrator::zoo::python::parse(&text);
+            });
+            Ok(())
+        })
+        .expect("no text makes a parser panic or overrun its bounds");
+    eprintln!(
+        "texts: {} inputs, each parsed as a task file, a config and a zoo expression",
+        tried.get()
+    );
+}
