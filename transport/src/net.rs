@@ -138,7 +138,14 @@ pub fn generate_tls(run: &str) -> Result<(Tls, Tls), String> {
         IsCa, KeyPair, KeyUsagePurpose,
     };
     let e = |e: rcgen::Error| format!("generating the run's TLS certificates: {e}");
+    // rcgen's default span, written out: no run outlives it and no skewed clock falls outside
+    // it; the run's own CA and token are what bind a peer (docs/DISTRIBUTED.md).
+    let valid = |p: &mut CertificateParams| {
+        p.not_before = rcgen::date_time_ymd(1975, 1, 1);
+        p.not_after = rcgen::date_time_ymd(4096, 1, 1);
+    };
     let mut ca = CertificateParams::new(Vec::<String>::new()).map_err(e)?;
+    valid(&mut ca);
     ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
     ca.distinguished_name
         .push(DnType::CommonName, format!("ppo run {run} CA"));
@@ -150,6 +157,7 @@ pub fn generate_tls(run: &str) -> Result<(Tls, Tls), String> {
     let leaf = |name: &str, usage: ExtendedKeyUsagePurpose| -> Result<Tls, String> {
         let mut p = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()])
             .map_err(e)?;
+        valid(&mut p);
         p.distinguished_name
             .push(DnType::CommonName, format!("ppo run {run} {name}"));
         p.extended_key_usages = vec![usage];
