@@ -650,8 +650,8 @@ impl Join<'_> {
                     tracing::info!("actor {key} is started again in {after:?}")
                 }
                 Event::Stopped { .. } => {}
-                Event::GaveUp { key, why } => tracing::error!(
-                    "actor {key} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
+                Event::GaveUp { key, why, said } => tracing::error!(
+                    "actor {key} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {}); its log ends: {said}",
                     self.logs.join(format!("actor-{key}.log")).display()
                 ),
                 Event::CannotGoOn { key, why } => {

@@ -445,15 +445,18 @@ impl<P: ControlServer> Runtime<P> {
             Event::GaveUp {
                 key: Seat::Learner,
                 why,
+                said,
             } => {
                 self.begin_stop(StopReason::Failed(format!(
-                    "the learner {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {})",
-                    self.run_dir.log("learner").display()
+                    "the learner {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up (see {}){}",
+                    self.run_dir.log("learner").display(),
+                    last_words(&said)
                 )));
             }
             Event::GaveUp {
                 key: Seat::Evaluator,
                 why,
+                ..
             } => {
                 self.report.error(format!(
                     "the evaluator {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; \
@@ -464,9 +467,10 @@ impl<P: ControlServer> Runtime<P> {
             Event::GaveUp {
                 key: Seat::Actor(i),
                 why,
+                said,
             } => {
                 self.report.summary.actors_given_up.push(i);
-                self.last_give_up = Some(format!("actor {i} {why}"));
+                self.last_give_up = Some(format!("actor {i} {why}{}", last_words(&said)));
                 self.ports.cleanup_dead_peers();
                 tracing::error!(
                     "actor {i} {why} and restarted {MAX_RESTARTS} times within {CRASH_WINDOW:?}; giving up on it (see {})",
@@ -528,5 +532,14 @@ impl<P: ControlServer> Runtime<P> {
                 self.run_dir.logs().display()
             )));
         }
+    }
+}
+
+/// A given-up child's last log line, appended to the stop line: its own error, on the screen.
+fn last_words(said: &str) -> String {
+    if said.is_empty() {
+        String::new()
+    } else {
+        format!("; its log ends: {said}")
     }
 }

@@ -146,12 +146,21 @@ impl Slot {
         }
     }
 
+    /// The last line of its log (empty when there is none), without terminal colour codes: a
+    /// child's own one-line error, as a rule.
+    fn last_line(&self) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let line = text.lines().rev().find(|l| !l.trim().is_empty());
+        without_colours(line.unwrap_or_default()).trim().to_string()
+    }
+
     /// Why a child that exited [`protocol::exit::INCURABLE`] stopped: its log's last line.
     fn incurable_reason(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        match text.lines().rev().find(|l| !l.trim().is_empty()) {
-            Some(line) => line.trim().to_string(),
-            None => format!("a file could not be written (see {})", self.log.display()),
+        match self.last_line() {
+            line if line.is_empty() => {
+                format!("a file could not be written (see {})", self.log.display())
+            }
+            line => line,
         }
     }
 
@@ -223,6 +232,25 @@ pub fn shm_bytes() -> Option<(u64, u64)> {
     Some((bytes(st.f_bavail), bytes(st.f_blocks)))
 }
 
+/// `line` without ANSI colour sequences (ESC [ … m), which tracing writes into log files.
+fn without_colours(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            // Skip to the sequence's final letter.
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// How to start a child: which binary, its arguments after `--run RUN`, and its log file.
 pub struct Launch {
     pub bin: &'static str,
@@ -263,8 +291,9 @@ pub enum Event<K> {
     Waiting { key: K, after: Duration },
     /// It exited and stays stopped.
     Stopped { key: K, why: String },
-    /// It restarted [`MAX_RESTARTS`] times within [`CRASH_WINDOW`]: given up.
-    GaveUp { key: K, why: String },
+    /// It restarted [`MAX_RESTARTS`] times within [`CRASH_WINDOW`]: given up. `said`: the last
+    /// line of its log (its own error, as a rule), for the stop line.
+    GaveUp { key: K, why: String, said: String },
     /// It exited [`protocol::exit::INCURABLE`]: a restart would meet the same failure, so it is
     /// not restarted. `why` is its own last log line.
     CannotGoOn { key: K, why: String },
@@ -377,7 +406,11 @@ impl<K: Ord + Copy> Supervisor<K> {
                 Restart::Backoff if slot.schedule_restart() => {
                     Event::Restarting { key, why: exit.why }
                 }
-                Restart::Backoff => Event::GaveUp { key, why: exit.why },
+                Restart::Backoff => Event::GaveUp {
+                    key,
+                    why: exit.why,
+                    said: slot.last_line(),
+                },
             });
         }
         let now = Instant::now();
@@ -395,7 +428,8 @@ impl<K: Ord + Copy> Supervisor<K> {
                 let why = format!("could not be started: {error:#}");
                 events.push(Event::SpawnFailed { key, error });
                 if !self.retry_later(key) {
-                    events.push(Event::GaveUp { key, why });
+                    let said = String::new();
+                    events.push(Event::GaveUp { key, why, said });
                 }
             }
         }
@@ -529,5 +563,15 @@ mod tests {
         tick_until(&mut s, &mut p, true, Duration::from_millis(300), pending);
         assert!(!s.any_alive() && !s.any_pending());
         let _ = std::fs::remove_file(&p.log);
+    }
+
+    #[test]
+    fn a_log_line_loses_its_colours_and_keeps_its_words() {
+        let line =
+            "\u{1b}[2m2026-12-25T01:10:25Z\u{1b}[0m \u{1b}[31mERROR\u{1b}[0m learner: no space";
+        assert_eq!(
+            super::without_colours(line),
+            "2026-12-25T01:10:25Z ERROR learner: no space"
+        );
     }
 }
