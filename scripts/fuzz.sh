@@ -7,4 +7,4 @@
 #   scripts/fuzz.sh [CASES]     (default 100000 per target)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-FUZZ_CASES=${1:-100000} cargo test --release -p integration-tests --test fuzz -- --nocapture --test-threads 1
+FUZZ_CASES=${1:-100000} cargo test -p integration-tests --test fuzz -- --nocapture --test-threads 1
