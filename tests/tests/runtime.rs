@@ -202,31 +202,33 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     run.assert_steps_rise_to(30 * 1024);
 }
 
+/// A checkpoint write that meets ENOSPC (its temp file planted as a link to /dev/full): the
+/// learner fails loudly and exits with the code for what a restart cannot cure; the run stops
+/// (exit 3) naming the cause instead of restarting it into the same disk; nothing is lost: the
+/// temp file is removed, the last checkpoint is intact and `up --resume` completes the run.
 #[test]
 fn a_disk_full_while_checkpointing_loses_nothing_and_the_run_recovers() {
     let _one = lock();
     let run = Run::new("disk-full");
     let mut child = run.start(2, 30 * 1024, &[]);
     run.wait_rows(2);
-    // The next checkpoint's temp file leads to /dev/full: its write fails with ENOSPC, as on a
-    // full disk. The learner must fail loudly, keep the last checkpoint, and resume from it.
     let tmp = run.dir.join("checkpoint.bin.tmp");
     let start = Instant::now();
     while std::os::unix::fs::symlink("/dev/full", &tmp).is_err() {
         assert!(start.elapsed() < WATCHDOG, "could not plant the full disk");
         std::thread::sleep(Duration::from_millis(1));
     }
-    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let status = child.wait_for(WATCHDOG);
+    assert_eq!(status.code(), Some(3), "{}", run.log());
     let s = run.summary();
-    assert!(s["learner_restarts"].as_u64().unwrap_or(0) >= 1, "{s}");
-    assert_eq!(s["completed"], true);
-    let learner_log =
-        std::fs::read_to_string(run.dir.join("logs/learner.log")).expect("learner.log");
+    assert_eq!(s["learner_restarts"], 0, "{s}");
+    let why = s["stopped"]["failed"].as_str().unwrap_or_default();
     assert!(
-        learner_log.contains("cannot write checkpoint") && learner_log.contains("No space left"),
-        "{learner_log}"
+        why.contains("cannot write checkpoint") && why.contains("No space left"),
+        "{s}"
     );
     assert!(!tmp.exists(), "the failed temp file is removed");
+    run.resume_to(30 * 1024);
     run.assert_steps_rise_to(30 * 1024);
 }
 
