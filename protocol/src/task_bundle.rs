@@ -76,9 +76,8 @@ pub fn pack(dir: &std::path::Path, manifest: TaskManifest) -> Result<Vec<u8>, St
 /// Checks a received bundle (each file against its hash, the hashes against the manifest's,
 /// every path inside the bundle) and writes it into `dir` with `manifest.json`.
 pub fn unpack_into(bytes: &[u8], dir: &std::path::Path) -> Result<TaskManifest, String> {
-    let (p, _): (Packed, usize) =
-        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
-            .map_err(|e| format!("an undecodable task bundle ({e})"))?;
+    let p: Packed =
+        decode_within(bytes).map_err(|e| format!("an undecodable task bundle ({e})"))?;
     let m = p.manifest;
     if bundle_hash(&m.files) != m.hash {
         return Err("the task bundle's files do not add up to its hash".into());
@@ -116,6 +115,28 @@ pub fn unpack_into(bytes: &[u8], dir: &std::path::Path) -> Result<TaskManifest, 
     std::fs::write(&manifest_path, m.to_json())
         .map_err(|e| format!("writing {}: {e}", manifest_path.display()))?;
     Ok(m)
+}
+
+/// bincode under a limit a few times the input's size: nothing a bundle holds can claim more bytes
+/// than the bundle has, so a forged length prefix is refused instead of reserved (bincode reserves
+/// a string's claimed length before reading it; found by tests/tests/fuzz.rs: 2.5 GB for 682
+/// bytes).
+fn decode_within<T: serde::de::DeserializeOwned>(
+    bytes: &[u8],
+) -> Result<T, bincode::error::DecodeError> {
+    fn with<const N: usize, T: serde::de::DeserializeOwned>(
+        bytes: &[u8],
+    ) -> Result<T, bincode::error::DecodeError> {
+        let config = bincode::config::standard().with_limit::<N>();
+        bincode::serde::decode_from_slice(bytes, config).map(|(v, _)| v)
+    }
+    match bytes.len() {
+        n if n <= 1 << 12 => with::<{ 1 << 14 }, T>(bytes),
+        n if n <= 1 << 18 => with::<{ 1 << 20 }, T>(bytes),
+        n if n <= 1 << 24 => with::<{ 1 << 26 }, T>(bytes),
+        n if n <= 1 << 28 => with::<{ 1 << 30 }, T>(bytes),
+        _ => with::<{ usize::MAX }, T>(bytes),
+    }
 }
 
 /// The manifest's name in a bundle's folder.

@@ -298,3 +298,88 @@ fn task_files_configs_and_zoo_expressions() {
         tried.get()
     );
 }
+
+/// A task bundle as a run sends it to a joining host: its manifest and files, bincode.
+fn bundle(dir: &std::path::Path) -> Vec<u8> {
+    let files = [
+        ("t.toml", b"name = \"T\"\n".as_slice()),
+        ("m/a.xml", b"<mujoco/>"),
+    ];
+    let mut listed = Vec::new();
+    for (path, bytes) in files {
+        let at = dir.join(path);
+        std::fs::create_dir_all(at.parent().expect("a parent")).expect("dir");
+        std::fs::write(&at, bytes).expect("file");
+        listed.push(protocol::task_bundle::BundleFile {
+            path: path.into(),
+            sha256: protocol::task_bundle::sha256_hex(bytes),
+            bytes: bytes.len() as u64,
+        });
+    }
+    let manifest = protocol::task_bundle::TaskManifest {
+        task: "T".into(),
+        builtin: false,
+        task_file: "t.toml".into(),
+        hash: protocol::task_bundle::bundle_hash(&listed),
+        files: listed,
+    };
+    protocol::task_bundle::pack(dir, manifest).expect("a bundle")
+}
+
+#[test]
+fn task_bundles_manifests_and_credentials() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = integration_tests::TempDir::new("fuzz-bundles");
+    let valid = bundle(&dir.path().join("source"));
+    let manifest = std::fs::read_to_string(dir.path().join("source/t.toml")).expect("file");
+    let credentials = "run = \"r\"\ntoken = \"0123\"\nendpoint = \"tls/127.0.0.1:7447\"\n";
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let bytes = prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..1024),
+        mutated(valid, 8)
+    ];
+    let target = dir.path().join("unpacked");
+    runner
+        .run(&bytes, |bytes| {
+            tried.set(tried.get() + 1);
+            bounded("unpack_into", bytes.len(), 8, || {
+                let _ = protocol::task_bundle::unpack_into(&bytes, &target);
+            });
+            // Nothing lands outside the folder it was unpacked into.
+            let beside: Vec<_> = std::fs::read_dir(dir.path())
+                .expect("the test's dir")
+                .filter_map(|e| e.ok().map(|e| e.file_name()))
+                .filter(|n| n != "source" && n != "unpacked")
+                .collect();
+            prop_assert!(
+                beside.is_empty(),
+                "a bundle wrote beside its folder: {beside:?}"
+            );
+            let _ = std::fs::remove_dir_all(&target);
+            Ok(())
+        })
+        .expect("no bundle makes the unpacker panic, overrun its bounds or write outside");
+    let texts = prop_oneof![
+        "\\PC{0,400}",
+        mutated_text(manifest, 8),
+        mutated_text(credentials.to_string(), 8),
+    ];
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    runner
+        .run(&texts, |text| {
+            tried.set(tried.get() + 1);
+            bounded("TaskManifest::from_json", text.len(), 512, || {
+                let _ = protocol::task_bundle::TaskManifest::from_json(&text);
+            });
+            bounded("Credentials::from_toml", text.len(), 512, || {
+                let _ = transport::net::Credentials::from_toml(&text);
+            });
+            Ok(())
+        })
+        .expect("no manifest or credentials text makes its parser panic or overrun its bounds");
+    eprintln!(
+        "bundles, manifests, credentials: {} inputs (bundles unpacked, texts parsed as both)",
+        tried.get()
+    );
+}
