@@ -99,28 +99,27 @@ impl Table {
     /// unreadable row is an error naming its line.
     pub fn records<T: serde::de::DeserializeOwned>(&self) -> anyhow::Result<Vec<T>> {
         let header = csv::StringRecord::from(self.header.clone());
-        (self.rows.iter())
-            .map(|row| {
-                row.deserialize(Some(&header)).with_context(|| {
-                    format!(
-                        "{} line {}: unreadable row",
-                        self.path.display(),
-                        row.position().map_or(0, |p| p.line())
-                    )
-                })
-            })
+        self.rows
+            .iter()
+            .map(|row| self.record(&header, row))
             .collect()
     }
 
-    /// The last row deserialized by column name into `T` (columns `T` does not name are ignored).
+    /// The last row deserialized by column name into `T`, as [`Table::records`] reads each.
     pub fn last<T: serde::de::DeserializeOwned>(&self) -> anyhow::Result<Option<T>> {
-        let Some(row) = self.rows.last() else {
-            return Ok(None);
-        };
         let header = csv::StringRecord::from(self.header.clone());
-        row.deserialize(Some(&header)).map(Some).with_context(|| {
+        let last = self.rows.last();
+        last.map(|row| self.record(&header, row)).transpose()
+    }
+
+    fn record<T: serde::de::DeserializeOwned>(
+        &self,
+        header: &csv::StringRecord,
+        row: &csv::StringRecord,
+    ) -> anyhow::Result<T> {
+        row.deserialize(Some(header)).with_context(|| {
             format!(
-                "{} line {}: unreadable last row",
+                "{} line {}: unreadable row",
                 self.path.display(),
                 row.position().map_or(0, |p| p.line())
             )
