@@ -354,6 +354,31 @@ pub enum Request {
 }
 
 impl Request {
+    /// Why another host may not send this request, or `None` if it may. Other hosts run actors
+    /// only, through `orchestrator join`, which names its host in every Hello (its own, as an
+    /// attacher, fetches the run's spec and takes no seat): the learner, the evaluator, adding
+    /// actors and the learner's reports are the learner host's own, so a peer holding the
+    /// credentials can take a free actor seat and nothing more.
+    pub fn refused_from_another_host(&self) -> Option<&'static str> {
+        match self {
+            Request::Hello { host: None, .. } => Some("a Hello from another host names no host"),
+            Request::Hello {
+                role: Role::Actor { .. } | Role::Attacher,
+                ..
+            }
+            | Request::Heartbeat { .. }
+            | Request::Leave { .. } => None,
+            Request::Hello { .. } => Some("only actors join from another host"),
+            Request::Attach { .. } => Some("actors are added on the learner's host only"),
+            Request::Epoch { .. }
+            | Request::Iteration { .. }
+            | Request::Finished { .. }
+            | Request::Evaluation { .. } => {
+                Some("the learner's and the evaluator's reports come from the learner's host only")
+            }
+        }
+    }
+
     /// This process's Hello: this build, its pid, and `instance` (from [`instance_id`]). `host`
     /// names the host of a process that is not on the orchestrator's.
     pub fn hello(token: String, role: Role, instance: u64, host: Option<String>) -> Request {
@@ -417,8 +442,8 @@ pub enum Response {
     Attached {
         indices: Vec<u32>,
     },
-    /// Answer to Heartbeat: the lease is renewed; the live actors (in index order) and whether
-    /// the run is stopping.
+    /// Answer to Heartbeat: the lease is renewed; for the learner, the live actors (in index
+    /// order; empty for everyone else); whether the run is stopping.
     Lease {
         members: Vec<Member>,
         stop: bool,
@@ -452,7 +477,51 @@ pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Option<T> {
 
 #[cfg(test)]
 mod tests {
-    use super::{Response, decode, encode};
+    use super::{Request, Response, Role, decode, encode};
+
+    #[test]
+    fn another_host_may_send_only_an_actors_and_joins_requests() {
+        let hello = |role: Role, host: Option<&str>| Request::Hello {
+            protocol_version: 0,
+            build_id: 0,
+            token: String::new(),
+            role,
+            instance: 1,
+            pid: 1,
+            host: host.map(str::to_string),
+        };
+        let (h, actor) = (Some("b"), Role::Actor { index: Some(3) });
+        let allowed = [
+            hello(actor.clone(), h),
+            hello(Role::Actor { index: None }, h),
+            hello(Role::Attacher, h),
+            Request::Heartbeat { instance: 1 },
+            Request::Leave { instance: 1 },
+        ];
+        assert!(
+            allowed
+                .iter()
+                .all(|r| r.refused_from_another_host().is_none())
+        );
+        let refused = [
+            hello(actor, None),
+            hello(Role::Learner, h),
+            hello(Role::Evaluator, h),
+            Request::Attach {
+                token: String::new(),
+                actors: 1,
+            },
+            Request::Finished {
+                instance: 1,
+                global_step: 0,
+            },
+        ];
+        assert!(
+            refused
+                .iter()
+                .all(|r| r.refused_from_another_host().is_some())
+        );
+    }
 
     /// Found by tests/tests/fuzz.rs: a length prefix claiming gigabytes made the decoder reserve
     /// them (648 MB for a 343-byte message), or panic with a capacity overflow.

@@ -21,3 +21,63 @@ pub fn print_stdout(text: &str) {
     let mut out = std::io::stdout().lock();
     let _ = out.write_all(text.as_bytes()).and_then(|_| out.flush());
 }
+
+/// Log lines for an event that may repeat without bound (refusals of what a peer sends): the
+/// first at once, then at most one per `every`, each saying how many were left out since. A
+/// flood costs a counter, not a line (and a write) per event.
+pub struct Throttle {
+    every: std::time::Duration,
+    last: Option<std::time::Instant>,
+    left_out: u64,
+}
+
+impl Throttle {
+    pub fn new(every: std::time::Duration) -> Throttle {
+        Throttle {
+            every,
+            last: None,
+            left_out: 0,
+        }
+    }
+
+    /// `Some(n)` when this event is to be logged, `n` being how many were left out before it;
+    /// `None` when it is to be left out.
+    pub fn admit(&mut self) -> Option<u64> {
+        let now = std::time::Instant::now();
+        if self
+            .last
+            .is_some_and(|t| now.duration_since(t) < self.every)
+        {
+            self.left_out += 1;
+            return None;
+        }
+        self.last = Some(now);
+        Some(std::mem::take(&mut self.left_out))
+    }
+}
+
+/// How a throttled line ends: nothing, or how many like it were left out.
+pub fn left_out(n: u64) -> String {
+    if n == 0 {
+        String::new()
+    } else {
+        format!(" ({n} more like it since the last such line)")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_throttle_admits_the_first_then_one_per_interval_counting_the_rest() {
+        let mut t = Throttle::new(std::time::Duration::from_millis(200));
+        assert_eq!(t.admit(), Some(0));
+        assert_eq!((0..5).filter_map(|_| t.admit()).count(), 0);
+        std::thread::sleep(std::time::Duration::from_millis(250));
+        assert_eq!(t.admit(), Some(5));
+        assert_eq!(t.admit(), None);
+        assert_eq!(left_out(0), "");
+        assert_eq!(left_out(3), " (3 more like it since the last such line)");
+    }
+}

@@ -561,7 +561,18 @@ fn a_task_files_bundle_goes_to_the_joining_host_and_learns_as_the_built_in() {
 /// A run with one local actor on the learner's host of `hosts` and one on its joining host
 /// (`hostb`, index 1), seed 3 and `lease_s`; returns once hostb's actor is in the run.
 fn across_the_link(hosts: &Hosts, name: &str, total: u64, lease_s: u32) -> (Run, Guarded, Host) {
-    let endpoint = format!("tcp/{}:{}", Hosts::LEARNER_ADDR, free_port());
+    across_the_link_on(hosts, "tcp", name, total, lease_s)
+}
+
+/// [`across_the_link`] over `scheme` (`tcp` or `tls`).
+fn across_the_link_on(
+    hosts: &Hosts,
+    scheme: &str,
+    name: &str,
+    total: u64,
+    lease_s: u32,
+) -> (Run, Guarded, Host) {
+    let endpoint = format!("{scheme}/{}:{}", Hosts::LEARNER_ADDR, free_port());
     let run = Run::new(name);
     let lease = format!("lease_s={lease_s}");
     let wrapper = hosts.on_learner_host();
@@ -918,4 +929,386 @@ fn a_listener_thread_that_dies_is_started_again_and_one_that_keeps_dying_stops_t
         run.log()
     );
     assert!(!pgrep(&run.id), "processes left behind");
+}
+
+/// One schedule of cuts across the link: each `(cut_s, heal_s)` cuts the link for `cut_s`, then
+/// heals it for `heal_s` (the last heal lasts until the remote actor is back). Returns how long
+/// after the last heal hostb's actor was back in the run, having checked that nothing on the
+/// learner's host restarted and join killed none of its actors.
+fn cut_schedule(name: &str, lease_s: u32, cuts: &[(f64, f64)]) -> Duration {
+    let hosts = Hosts::new(name);
+    let scheme = std::env::var("CUTS_SCHEME").unwrap_or_else(|_| "tls".into());
+    let (run, mut up, mut host) = across_the_link_on(&hosts, &scheme, name, 4000 * 1024, lease_s);
+    let has = |p: &str| p.contains("hostb=1");
+    run.wait_rows(rows(&run) + 3);
+    for (i, &(cut, heal)) in cuts.iter().enumerate() {
+        hosts.cut();
+        std::thread::sleep(Duration::from_secs_f64(cut));
+        hosts.heal();
+        if i + 1 < cuts.len() {
+            std::thread::sleep(Duration::from_secs_f64(heal));
+        }
+    }
+    let healed = Instant::now();
+    wait_placement(&run, "hostb's actor back", has);
+    let back = healed.elapsed();
+    run.wait_rows(rows(&run) + 3);
+    eprintln!("{name}: lease_s {lease_s}, cuts {cuts:?}: back {back:?} after the last heal");
+    stop_across_the_link(&mut up, &mut host, &run);
+    let lease = Duration::from_secs(lease_s.into());
+    assert!(
+        back < 2 * lease,
+        "{name}: back {back:?} after the last heal (lease {lease:?}):\n{}",
+        host.output()
+    );
+    back
+}
+
+/// Cut after cut (lease_s = 2): a short cut, a few seconds, a long cut; a long cut, a heal, a
+/// cut within one lease; a short, a long and a long cut. After the last heal the remote actor
+/// is back within two leases, every time, and nothing on the learner's host restarted.
+/// `scripts/cuts.sh` runs these with lease_s 5 too, and repeats them.
+#[test]
+fn cut_after_cut_the_remote_actor_is_back_within_two_leases_of_the_last_heal() {
+    let _one = lock();
+    let lease_s: u32 = std::env::var("CUTS_LEASE_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let l = f64::from(lease_s);
+    let schedules: [(&str, Vec<(f64, f64)>); 3] = [
+        ("short-long", vec![(l * 0.4, l * 0.8), (l * 3.0, 0.0)]),
+        ("long-long", vec![(l * 3.0, l * 0.5), (l * 3.0, 0.0)]),
+        (
+            "short-long-long",
+            vec![(l * 0.4, l * 0.8), (l * 3.0, l * 0.5), (l * 3.0, 0.0)],
+        ),
+    ];
+    let only = std::env::var("CUTS_ONLY").unwrap_or_default();
+    for (name, cuts) in schedules
+        .iter()
+        .filter(|(n, _)| only.is_empty() || only == *n)
+    {
+        cut_schedule(name, lease_s, cuts);
+    }
+}
+
+/// A peer holding the run's joiner credentials, with a Zenoh session of its own (not our
+/// transport): what a host with the credentials and bad intent can send.
+struct Hostile {
+    session: zenoh::Session,
+    run: String,
+    token: String,
+}
+
+impl Hostile {
+    fn connect(endpoint: &str, credentials: &Path) -> Hostile {
+        use base64::Engine;
+        use zenoh::Wait;
+        let text = std::fs::read_to_string(credentials).expect("credentials");
+        let creds = transport::net::Credentials::from_toml(&text).expect("credentials");
+        let tls = creds.tls.expect("TLS credentials");
+        let b64 = |pem: &str| base64::engine::general_purpose::STANDARD.encode(pem);
+        let mut c = zenoh::Config::default();
+        for (key, value) in [
+            ("mode", serde_json::json!("client")),
+            ("scouting/multicast/enabled", false.into()),
+            ("connect/endpoints", serde_json::json!([endpoint])),
+            ("transport/shared_memory/enabled", false.into()),
+            (
+                "transport/link/tls/root_ca_certificate_base64",
+                b64(&tls.ca).into(),
+            ),
+            ("transport/link/tls/enable_mtls", true.into()),
+            ("transport/link/tls/verify_name_on_connect", false.into()),
+            (
+                "transport/link/tls/connect_certificate_base64",
+                b64(&tls.cert).into(),
+            ),
+            (
+                "transport/link/tls/connect_private_key_base64",
+                b64(&tls.key).into(),
+            ),
+        ] {
+            c.insert_json5(key, &value.to_string()).expect(key);
+        }
+        Hostile {
+            session: zenoh::open(c)
+                .wait()
+                .expect("mutual TLS with the run's credentials"),
+            run: creds.run,
+            token: creds.token,
+        }
+    }
+
+    /// Sends `req` to the run's control queryable; the answer, or the error the listener sent.
+    fn ask(&self, bytes: Vec<u8>) -> zenoh::handlers::FifoChannelHandler<zenoh::query::Reply> {
+        use zenoh::Wait;
+        self.session
+            .get(transport::net::keys::control(&self.run))
+            .payload(bytes)
+            .timeout(Duration::from_secs(10))
+            .wait()
+            .expect("query")
+    }
+
+    fn put(&self, key: String, bytes: Vec<u8>) {
+        use zenoh::Wait;
+        self.session.put(key, bytes).wait().expect("put");
+    }
+}
+
+/// Decoded answers to the queries of `pending` (each waited for): responses, and errors.
+fn answers(
+    pending: Vec<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>,
+) -> (Vec<protocol::wire::Response>, Vec<String>) {
+    let (mut ok, mut err) = (Vec::new(), Vec::new());
+    for replies in pending {
+        let mut n = 0;
+        for reply in replies.iter() {
+            n += 1;
+            match reply.into_result() {
+                Ok(sample) => ok.extend(protocol::wire::decode(&sample.payload().to_bytes())),
+                Err(e) => err.push(String::from_utf8_lossy(&e.payload().to_bytes()).into()),
+            }
+        }
+        if n == 0 {
+            err.push("no reply".into());
+        }
+    }
+    (ok, err)
+}
+
+/// A peer that completes mutual TLS with valid joiner credentials and then floods Hellos, asks
+/// for the learner's and attach's roles, sends chunks for indices it does not hold, replays old
+/// weights to the other hosts, answers control queries itself, and sends oversize frames: each
+/// is refused and counted, the other host's actor is never disturbed, and the learner trains on
+/// exactly what it would without the peer (bit for bit as the same seed on one host).
+#[test]
+fn a_peer_with_credentials_and_bad_intent_changes_nothing_the_learner_trains_on() {
+    use protocol::wire::{ChunkHeader, ChunkLayout, Request, Response, Role, encode};
+    use zenoh::Wait;
+    let _one = lock();
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let run = Run::new("hostile");
+    let total = 120 * 1024;
+    let mut up = start_listening(&run, 1, 1, total, &endpoint, &[]);
+    let creds = run.dir.join("remote/credentials.toml");
+    let args = ["--actors", "1", "--index-base", "1"];
+    let mut host = Host::start(&run, "honest", &endpoint, &creds, &args);
+    wait_placement(&run, "the honest host's actor", |p| p.contains("honest=1"));
+
+    let evil = Hostile::connect(&endpoint, &creds);
+    // Another host's view of the weights: what the honest join's subscriber would be sent.
+    let observer = Hostile::connect(&endpoint, &creds);
+    let seen: std::sync::Arc<Mutex<Vec<Vec<u8>>>> = Default::default();
+    let sink = seen.clone();
+    let _watch = observer
+        .session
+        .declare_subscriber(transport::net::keys::weights(&run.id))
+        .callback(move |s| {
+            sink.lock()
+                .unwrap()
+                .push(s.payload().to_bytes().into_owned())
+        })
+        .wait()
+        .expect("subscriber");
+    let weights_key = transport::net::keys::weights(&run.id);
+    let old = evil
+        .session
+        .declare_subscriber(weights_key.clone())
+        .wait()
+        .expect("subscriber")
+        .recv_timeout(WATCHDOG)
+        .expect("weights")
+        .expect("weights")
+        .payload()
+        .to_bytes()
+        .into_owned();
+    let current = transport::frame::read_weights(&old)
+        .expect("a weights frame")
+        .header;
+    run.wait_rows(rows(&run) + 3);
+    let (rows_before, clock) = (rows(&run), Instant::now());
+    run.wait_rows(rows_before + 6);
+    let rate_before = (rows(&run) - rows_before) as f64 / clock.elapsed().as_secs_f64();
+
+    // Flood: Hellos for a seat nobody frees, roles another host may not take, garbage.
+    let flood = Instant::now();
+    let rows_flood = rows(&run);
+    let hello = |role: Role, k: u64| Request::Hello {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        build_id: protocol::wire::build_id(),
+        token: evil.token.clone(),
+        role,
+        instance: 0xbad0_0000 + k,
+        pid: 4_000_000,
+        host: Some("evil".into()),
+    };
+    // For the seats the run's actors hold (a free seat is the credentials' to take: see
+    // docs/FAILURES.md), each sent as soon as the one before is answered.
+    let hellos = 2000u64;
+    let mut answered = (Vec::new(), Vec::new());
+    for k in 0..hellos {
+        let index = Some((k % 2) as u32);
+        let (ok, err) = answers(vec![evil.ask(encode(&hello(Role::Actor { index }, k)))]);
+        answered.0.extend(ok);
+        answered.1.extend(err);
+    }
+    let mut pending = Vec::new();
+    let not_for_hosts = [
+        encode(&hello(Role::Learner, 1000)),
+        encode(&hello(Role::Evaluator, 1001)),
+        encode(&Request::Attach {
+            token: evil.token.clone(),
+            actors: 8,
+        }),
+        encode(&Request::Finished {
+            instance: current.learner_instance,
+            global_step: 0,
+        }),
+        b"\xff\x00 not a request".to_vec(),
+    ];
+    pending.extend(not_for_hosts.iter().map(|b| evil.ask(b.clone())));
+    let (ok, err) = answers(pending);
+    let (ok, err) = ([answered.0, ok].concat(), [answered.1, err].concat());
+    let flood_s = flood.elapsed().as_secs_f64();
+    let rate_flood = (rows(&run) - rows_flood) as f64 / flood_s.max(1e-3);
+    assert_eq!(
+        (ok.len() as u64, err.len()),
+        (hellos, not_for_hosts.len()),
+        "every request answered in {flood_s:.1} s: {err:?}\n{}",
+        run.log()
+    );
+    assert!(
+        ok.iter().all(|r| matches!(r, Response::Refused { .. })),
+        "a Hello was welcomed: {ok:?}"
+    );
+
+    // Chunks for indices it does not hold (the honest host's 1, the local 0), as plausible as
+    // the newest weights make them; a malformed one; one larger than the run's largest chunk;
+    // one larger than the listener reassembles at all.
+    let steps = 64u32;
+    let forged = |actor: u32, seq: u64| {
+        let h = ChunkHeader {
+            protocol_version: protocol::PROTOCOL_VERSION,
+            actor,
+            build_id: protocol::wire::build_id(),
+            layout_hash: current.layout_hash,
+            actor_instance: 0xbad1_0000 + u64::from(actor),
+            learner_instance: current.learner_instance,
+            policy_version: current.policy_version,
+            seq,
+            obs_dim: current.obs_dim,
+            act_dim: current.act_dim,
+            steps,
+            round: current.round,
+            ..ChunkHeader::default()
+        };
+        let len = ChunkLayout::of(&h).len;
+        transport::frame::chunk_frame(&h, &vec![0.5; len])
+    };
+    let chunks_key = transport::net::keys::chunks(&run.id);
+    let forged_chunks = 6u64;
+    for seq in 0..forged_chunks / 2 {
+        for actor in [0, 1] {
+            evil.put(chunks_key.clone(), forged(actor, seq));
+        }
+    }
+    let mut big = forged(1, 9);
+    big.resize(3 << 20, 0);
+    let frames_refused = [b"CHNK garbage".to_vec(), big];
+    for bytes in &frames_refused {
+        evil.put(chunks_key.clone(), bytes.clone());
+    }
+    evil.put(chunks_key.clone(), vec![0u8; 64 << 20]);
+
+    // Old weights replayed to the other hosts, a forged answer to their control queries, a
+    // stale weights id asked for (answered with the newest, which is harmless).
+    run.wait_rows(rows(&run) + 2);
+    let times_seen = |frame: &Vec<u8>| seen.lock().unwrap().iter().filter(|f| *f == frame).count();
+    let seen_before = times_seen(&old);
+    evil.put(weights_key.clone(), old.clone());
+    evil.put(format!("{weights_key}/latest"), old.clone());
+    let _fake = evil
+        .session
+        .declare_queryable(transport::net::keys::control(&run.id))
+        .callback(|q| {
+            let welcome = encode(&Response::Refused {
+                reason: "forged".into(),
+            });
+            let _ = q.reply(q.key_expr().clone(), welcome).wait();
+        })
+        .wait()
+        .expect("queryable");
+    let newest = evil
+        .session
+        .get(transport::net::keys::weights_latest(&run.id))
+        .payload(vec![0u8; 24])
+        .wait()
+        .expect("query")
+        .recv()
+        .expect("the newest weights")
+        .into_result()
+        .expect("the newest weights");
+    let newest = transport::frame::read_weights(&newest.payload().to_bytes())
+        .expect("a weights frame")
+        .header;
+    assert!(newest.policy_version > current.policy_version);
+    let observer_asks = observer.ask(encode(&Request::Heartbeat { instance: 7 }));
+    let (asked, _) = answers(vec![observer_asks]);
+    assert!(
+        !asked.is_empty() && asked.iter().all(|r| matches!(r, Response::Evicted { .. })),
+        "another host's query was answered by the peer: {asked:?}"
+    );
+
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    assert_join_killed_nothing(&host);
+    let after_replay = seen.lock().unwrap().len();
+    assert_eq!(
+        times_seen(&old),
+        seen_before,
+        "the replayed weights reached another host"
+    );
+    let s = run.summary();
+    eprintln!(
+        "rows/s before {rate_before:.1}, during the flood of {} requests {rate_flood:.1} ({flood_s:.2} s); \
+         {after_replay} weights frames seen by another host, none replayed; summary: \
+         hellos_refused {}, network_refused {}, evictions {}",
+        hellos as usize + not_for_hosts.len(),
+        s["hellos_refused"],
+        s["network_refused"],
+        s["evictions"],
+    );
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(s["evictions"], 0, "{s}");
+    assert_eq!(s["actor_restarts"], 0, "{s}");
+    assert_eq!(s["hellos_refused"], hellos, "{s}");
+    assert_eq!(
+        s["network_refused"],
+        serde_json::json!({"chunks": frames_refused.len(), "requests": not_for_hosts.len()}),
+        "{s}"
+    );
+    let (header, rows) = read_metrics(&run.dir.join(protocol::run_dir::METRICS));
+    let invalid: f64 = rows
+        .iter()
+        .map(|r| field(&header, r, "chunks_invalid"))
+        .sum();
+    assert_eq!(invalid as u64, forged_chunks, "{s}");
+
+    // What the learner trained on: the same as the same seed on one host, bit for bit (all but
+    // the count of chunks it refused).
+    let local = Run::new("hostile-local");
+    let mut up = local.start(2, total, &["--seed", "3"]);
+    assert!(up.wait_for(WATCHDOG).success(), "{}", local.log());
+    let trained_on = |dir: &Path| {
+        let mut table = learning_columns(dir);
+        let refused = table[0].iter().position(|c| c == "chunks_invalid");
+        for row in &mut table {
+            row.remove(refused.expect("a chunks_invalid column"));
+        }
+        table
+    };
+    assert_eq!(trained_on(&run.dir), trained_on(&local.dir));
 }

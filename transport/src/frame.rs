@@ -105,6 +105,23 @@ pub fn weights_frame(header: &WeightsHeader, payload: &[f32]) -> Vec<u8> {
     })
 }
 
+/// The bytes of the largest chunk frame an actor sends for a task of `obs_dim` and `act_dim`
+/// with `chunk_len`: `chunk_len` steps, each one ending a truncated episode (what a chunk from
+/// another host may be at most).
+pub fn max_chunk_frame(obs_dim: u32, act_dim: u32, chunk_len: usize) -> usize {
+    let steps = u32::try_from(chunk_len).unwrap_or(u32::MAX);
+    let h = ChunkHeader {
+        obs_dim,
+        act_dim,
+        steps,
+        truncations: steps,
+        episodes: steps,
+        ..ChunkHeader::default()
+    };
+    let floats = ChunkLayout::checked_len(&h).unwrap_or(isize::MAX as usize / 4);
+    (4 + chunk::SIZE).saturating_add(floats.saturating_mul(4))
+}
+
 /// A frame's header and its payload bytes (a whole number of `f32`s of the header's length).
 #[derive(Debug)]
 pub struct Frame<'a, H> {
@@ -220,6 +237,24 @@ mod tests {
         // The headers are repr(C) without padding: a field missing from the lists shows here.
         assert_eq!(chunk::SIZE, std::mem::size_of::<ChunkHeader>());
         assert_eq!(weights::SIZE, std::mem::size_of::<WeightsHeader>());
+    }
+
+    #[test]
+    fn the_largest_chunk_an_actor_sends_is_exactly_the_bound_and_one_step_more_is_over_it() {
+        let (obs, act, len) = (17u32, 6u32, 512usize);
+        let chunk = |steps: u32| {
+            let h = ChunkHeader {
+                obs_dim: obs,
+                act_dim: act,
+                steps,
+                truncations: steps,
+                episodes: steps,
+                ..ChunkHeader::default()
+            };
+            chunk_frame(&h, &vec![0.0; ChunkLayout::of(&h).len]).len()
+        };
+        assert_eq!(chunk(len as u32), max_chunk_frame(obs, act, len));
+        assert!(chunk(len as u32 + 1) > max_chunk_frame(obs, act, len));
     }
 
     #[test]

@@ -17,7 +17,7 @@
 //! [`generate_tls`] made for the run) or, on a trusted network, `tcp/…`; the run token in every
 //! Hello is checked either way. How the link keeps time through a cut: [`link_lease`].
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -414,15 +414,25 @@ impl Drop for Workers {
 /// How often a bridge thread looks at its stop flag.
 const POLL: Duration = Duration::from_millis(100);
 
-/// Zenoh 1.10 sets SO_LINGER (10 s) on every TCP and TLS link, and drops a closed transport's
-/// socket while holding its transport manager's lock: after a cut, the close of a link with
-/// unacknowledged data blocks that lock until the data is acknowledged or reset — whenever TCP
-/// next retransmits, up to 10 s — and no host can connect meanwhile
-/// (eclipse-zenoh/zenoh#1101). This thread returns this process's sockets to the kernel's
-/// default (no linger: close returns at once, the kernel still delivers what it can), every
-/// quarter second, so a socket lingers only if it dies within that quarter second.
-fn unlinger(stop: &AtomicBool, ready: Ready) {
+/// Two settings this process's sockets need that Zenoh 1.10 cannot be told, applied to every
+/// socket every quarter second (so a new one has them within that quarter second):
+/// - Zenoh sets SO_LINGER (10 s) on every TCP and TLS link, and drops a closed transport's socket
+///   while holding its transport manager's lock: after a cut, the close of a link with
+///   unacknowledged data blocks that lock until the data is acknowledged or reset — whenever TCP
+///   next retransmits, up to 10 s — and no host can connect meanwhile (eclipse-zenoh/zenoh#1101).
+///   Linger goes back to the kernel's default (close returns at once, the kernel still delivers
+///   what it can).
+/// - A TLS link's close waits for its writer, and a writer blocked on a cut link's full send
+///   buffer waits for TCP's next retransmission, which backs off (0.2 s doubling: 13 s and more
+///   after a long cut, longer still when a short cut came first); meanwhile the listener takes no
+///   new transport from that host. TCP_USER_TIMEOUT of `unacked` (the link's lease: data
+///   unacknowledged that long means the link is dead to Zenoh anyway) makes the kernel reset
+///   such a connection then, so the writer, the close and the lock are free by the heal.
+fn tune_sockets(stop: &AtomicBool, ready: Ready, unacked: Duration) {
     let _ = ready.send(Ok(()));
+    let unacked_ms = u32::try_from(unacked.as_millis())
+        .unwrap_or(u32::MAX)
+        .max(1);
     while !stop.load(Ordering::Relaxed) {
         let fds = std::fs::read_dir("/proc/self/fd")
             .into_iter()
@@ -430,8 +440,41 @@ fn unlinger(stop: &AtomicBool, ready: Ready) {
             .flatten();
         for fd in fds.filter_map(|e| e.file_name().to_str()?.parse::<i32>().ok()) {
             unlinger_fd(fd);
+            bound_unacked_fd(fd, unacked_ms);
         }
         std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+/// Sets TCP_USER_TIMEOUT on `fd` to `ms` if it is a TCP socket with another value (anything
+/// else: an error, ignored).
+fn bound_unacked_fd(fd: i32, ms: u32) {
+    let mut now: libc::c_uint = 0;
+    let mut len = std::mem::size_of::<libc::c_uint>() as libc::socklen_t;
+    // SAFETY: `now` and `len` are valid for the call; an fd that is not a TCP socket (or was
+    // closed meanwhile) only makes the call fail.
+    let got = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::IPPROTO_TCP,
+            libc::TCP_USER_TIMEOUT,
+            (&raw mut now).cast(),
+            &mut len,
+        )
+    };
+    if got == 0 && now != ms {
+        let ms: libc::c_uint = ms;
+        // SAFETY: as above; an fd reused by another TCP socket since the check gets the same
+        // bound, which this process wants on all of its TCP sockets.
+        unsafe {
+            libc::setsockopt(
+                fd,
+                libc::IPPROTO_TCP,
+                libc::TCP_USER_TIMEOUT,
+                (&raw const ms).cast(),
+                std::mem::size_of::<libc::c_uint>() as libc::socklen_t,
+            );
+        }
     }
 }
 
@@ -495,48 +538,148 @@ pub struct Listener {
     workers: Workers,
     _session: zenoh::Session,
     run: String,
+    refused: Arc<Counters>,
+}
+
+/// What the listener refused from other hosts before it reached the run: chunk frames that are
+/// malformed or larger than any actor of the run sends, and control requests undecodable or not
+/// for another host to make ([`Request::refused_from_another_host`]). What the run itself
+/// refuses is counted where it is (Hellos by the orchestrator, chunks by the learner), and what
+/// the listener's access rules drop ([`access_rules`]) never arrives.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Refusals {
+    pub chunks: u64,
+    pub requests: u64,
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    chunks: AtomicU64,
+    requests: AtomicU64,
+}
+
+/// What other hosts may do on the listener's session, and what it sends them (Zenoh's access
+/// control, deny unless listed): a joining host puts chunks, asks the control, newest-weights
+/// and task queryables, and subscribes to weights; nothing else — it cannot publish weights to
+/// the other hosts, answer their queries, or read their chunks. The listener sends weights,
+/// replies and the declarations those need.
+fn access_rules(run: &str) -> serde_json::Value {
+    let (chunks, weights) = (keys::chunks(run), keys::weights(run));
+    let asked = [
+        keys::control(run),
+        keys::weights_latest(run),
+        keys::task(run),
+    ];
+    let rule = |id: &str, flow: &str, messages: &[&str], keys: &[String]| {
+        serde_json::json!({"id": id, "permission": "allow", "flows": [flow],
+                           "messages": messages, "key_exprs": keys})
+    };
+    let rules = [
+        rule(
+            "hosts-send-chunks",
+            "ingress",
+            &["put"],
+            std::slice::from_ref(&chunks),
+        ),
+        rule("hosts-ask", "ingress", &["query"], &asked),
+        rule(
+            "hosts-take-weights",
+            "ingress",
+            &["declare_subscriber"],
+            std::slice::from_ref(&weights),
+        ),
+        rule("run-sends-weights", "egress", &["put"], &[weights]),
+        rule(
+            "run-answers",
+            "egress",
+            &["reply", "declare_queryable"],
+            &asked,
+        ),
+        rule(
+            "run-takes-chunks",
+            "egress",
+            &["declare_subscriber"],
+            &[chunks],
+        ),
+    ];
+    let ids: Vec<&serde_json::Value> = rules.iter().map(|r| &r["id"]).collect();
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": "every-host"}],
+        "policies": [{"rules": ids, "subjects": ["every-host"]}],
+    })
 }
 
 impl Listener {
     /// Listens on `endpoint` for run `run`, whose services this process created and whose
     /// lease is `lease_s`. `tls` is the listener's material (required for `tls/` endpoints).
+    /// `max_chunk`: the bytes of the largest chunk frame the run's actors send
+    /// ([`crate::frame::max_chunk_frame`]); nothing larger is taken from another host.
     pub fn start(
         run: &str,
         endpoint: &Endpoint,
         tls: Option<&Tls>,
         lease_s: f64,
+        max_chunk: usize,
     ) -> Result<Listener, TransportError> {
         if endpoint.is_tls() != tls.is_some() {
             return Err(TransportError::Network(format!(
                 "{endpoint}: TLS material is needed for tls/ endpoints and only for them"
             )));
         }
-        let session = zenoh::open(config(Some(endpoint), None, tls, link_lease(lease_s))?)
-            .wait()
-            .map_err(zerr(&format!(
-                "listening on {endpoint} (is the port free?)"
-            )))?;
+        let lease = link_lease(lease_s);
+        let mut c = config(Some(endpoint), None, tls, lease)?;
+        let guard = |c: &mut zenoh::Config, key: &str, value: serde_json::Value| {
+            c.insert_json5(key, &value.to_string())
+                .map_err(|e| TransportError::Network(format!("zenoh config {key}: {e}")))
+        };
+        guard(&mut c, "access_control", access_rules(run))?;
+        // A message is reassembled in memory before anyone looks at it: no bigger than the
+        // largest chunk or control message (and Zenoh's framing), instead of Zenoh's 1 GiB.
+        let max_message = max_chunk.max(protocol::wire::CONTROL_LIMIT) + (64 << 10);
+        guard(
+            &mut c,
+            "transport/link/rx/max_message_size",
+            max_message.into(),
+        )?;
+        let session = zenoh::open(c).wait().map_err(zerr(&format!(
+            "listening on {endpoint} (is the port free?)"
+        )))?;
         let mut workers = Workers::new();
-        workers.spawn("net-unlinger", |stop, ready| unlinger(&stop, ready))?;
+        workers.spawn("net-sockets", move |stop, ready| {
+            tune_sockets(&stop, ready, lease);
+        })?;
         // Chunks first: its publisher exists before any weights leave, so the learner's chunk
         // subscriber knows it before a remote actor holds weights (the iceoryx2 handshake).
-        let (s, r) = (session.clone(), run.to_string());
+        let refused = Arc::new(Counters::default());
+        let (s, r, n) = (session.clone(), run.to_string(), refused.clone());
         workers.spawn("net-chunks-in", move |stop, ready| {
-            chunks_in(&s, &r, &stop, ready)
+            chunks_in(&s, &r, max_chunk, &n.chunks, &stop, ready)
         })?;
         let (s, r) = (session.clone(), run.to_string());
         workers.spawn("net-weights-out", move |stop, ready| {
             weights_out(&s, &r, &stop, ready)
         })?;
-        let (s, r) = (session.clone(), run.to_string());
+        let (s, r, n) = (session.clone(), run.to_string(), refused.clone());
         workers.spawn("net-control", move |stop, ready| {
-            control_in(&s, &r, &stop, ready)
+            control_in(&s, &r, &n.requests, &stop, ready)
         })?;
         Ok(Listener {
             workers,
             _session: session,
             run: run.to_string(),
+            refused,
         })
+    }
+
+    /// What the listener refused so far.
+    pub fn refusals(&self) -> Refusals {
+        Refusals {
+            chunks: self.refused.chunks.load(Ordering::Relaxed),
+            requests: self.refused.requests.load(Ordering::Relaxed),
+        }
     }
 
     /// Starts again any of the bridge's threads that died (a panic): their names and why, for
@@ -636,8 +779,16 @@ impl WeightsId {
 }
 
 /// Remote chunks → the local chunk topic, in arrival order; blocks (and so holds back the
-/// network) while the learner's buffer is full.
-fn chunks_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
+/// network) while the learner's buffer is full. A frame larger than `max_chunk` or malformed is
+/// refused and counted in `refused`, before anything is allocated for it in shared memory.
+fn chunks_in(
+    s: &zenoh::Session,
+    run: &str,
+    max_chunk: usize,
+    refused: &AtomicU64,
+    stop: &AtomicBool,
+    ready: Ready,
+) {
     let setup = || -> Result<_, TransportError> {
         let sink = ChunkSink::open(run)?;
         let sub = s
@@ -650,18 +801,32 @@ fn chunks_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     let Some((sink, sub)) = report(ready, setup()) else {
         return;
     };
+    let mut lines = stdio::Throttle::new(Duration::from_secs(1));
     while !stop.load(Ordering::Relaxed) {
         let Ok(Some(sample)) = sub.recv_timeout(POLL) else {
             continue;
         };
         let bytes = sample.payload().to_bytes();
-        match crate::frame::read_chunk(&bytes) {
+        let frame = if bytes.len() > max_chunk {
+            Err(format!(
+                "{} bytes, more than the run's largest chunk ({max_chunk} bytes)",
+                bytes.len()
+            ))
+        } else {
+            crate::frame::read_chunk(&bytes)
+        };
+        match frame {
             Ok(frame) => {
                 if let Err(e) = sink.publish(&frame) {
                     tracing::error!("a remote chunk could not be handed to the learner: {e}");
                 }
             }
-            Err(why) => tracing::warn!("a remote chunk refused: {why}"),
+            Err(why) => {
+                refused.fetch_add(1, Ordering::Relaxed);
+                if let Some(n) = lines.admit() {
+                    tracing::warn!("a remote chunk refused: {why}{}", stdio::left_out(n));
+                }
+            }
         }
     }
 }
@@ -719,8 +884,10 @@ fn weights_out(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     }
 }
 
-/// Remote control requests → the orchestrator, one at a time, answered in order.
-fn control_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
+/// Remote control requests → the orchestrator, one at a time, answered in order; one that is
+/// undecodable or not another host's to make is answered with an error and counted in
+/// `refused`, never passed on.
+fn control_in(s: &zenoh::Session, run: &str, refused: &AtomicU64, stop: &AtomicBool, ready: Ready) {
     let setup = || -> Result<_, TransportError> {
         let client = ClientPorts::open(run, Side::Client)?;
         let queryable = s
@@ -733,6 +900,7 @@ fn control_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
     let Some((client, queryable)) = report(ready, setup()) else {
         return;
     };
+    let mut lines = stdio::Throttle::new(Duration::from_secs(1));
     while !stop.load(Ordering::Relaxed) {
         let Ok(Some(query)) = queryable.recv_timeout(POLL) else {
             continue;
@@ -740,10 +908,20 @@ fn control_in(s: &zenoh::Session, run: &str, stop: &AtomicBool, ready: Ready) {
         let req = query
             .payload()
             .and_then(|p| decode::<Request>(&p.to_bytes()));
-        let Some(req) = req else {
-            let _ = query
-                .reply_err("an undecodable request (another build?)")
-                .wait();
+        let why = match &req {
+            None => Some("an undecodable request (another build?)"),
+            Some(req) => req.refused_from_another_host(),
+        };
+        let (Some(req), None) = (req, why) else {
+            refused.fetch_add(1, Ordering::Relaxed);
+            let why = why.unwrap_or_default();
+            if let Some(n) = lines.admit() {
+                tracing::warn!(
+                    "a request from another host refused: {why}{}",
+                    stdio::left_out(n)
+                );
+            }
+            let _ = query.reply_err(why).wait();
             continue;
         };
         let timeout = match req {
@@ -767,6 +945,8 @@ pub struct Uplink {
     session: zenoh::Session,
     run: String,
     endpoint: Endpoint,
+    /// The link's lease ([`link_lease`]).
+    lease: Duration,
 }
 
 impl Uplink {
@@ -793,7 +973,8 @@ impl Uplink {
             }
             (false, None) => None,
         };
-        let mut c = config(None, Some(endpoint), tls, link_lease(lease_s))?;
+        let lease = link_lease(lease_s);
+        let mut c = config(None, Some(endpoint), tls, lease)?;
         c.insert_json5("connect/timeout_ms", "10000")
             .map_err(|e| TransportError::Network(format!("zenoh config: {e}")))?;
         let session = zenoh::open(c).wait().map_err(|e| {
@@ -805,6 +986,7 @@ impl Uplink {
             session,
             run: credentials.run.clone(),
             endpoint: endpoint.clone(),
+            lease,
         })
     }
 
@@ -874,7 +1056,10 @@ impl Uplink {
     pub fn relay(&self, ask_after: Duration) -> Result<Relay, TransportError> {
         let newest: Arc<Mutex<Option<Vec<u8>>>> = Arc::default();
         let mut workers = Workers::new();
-        workers.spawn("net-unlinger", |stop, ready| unlinger(&stop, ready))?;
+        let lease = self.lease;
+        workers.spawn("net-sockets", move |stop, ready| {
+            tune_sockets(&stop, ready, lease);
+        })?;
         let (s, r, n) = (self.session.clone(), self.run.clone(), newest.clone());
         workers.spawn("net-weights-in", move |stop, ready| {
             weights_in(&s, &r, &n, ask_after, &stop, ready)

@@ -228,7 +228,9 @@ fn bridged_latency(chunks: usize, dir: &Path) -> anyhow::Result<Vec<f64>> {
         tls: Some(joiner_tls),
     };
     let ports = LearnerPorts::join(ClientPorts::open(&run, Side::Learner)?, 1)?;
-    let _listener = Listener::start(&run, &endpoint, Some(&listener_tls), config.lease_s)?;
+    let max_chunk = transport::frame::max_chunk_frame(11, 3, config.chunk_len);
+    let tls = Some(&listener_tls);
+    let _listener = Listener::start(&run, &endpoint, tls, config.lease_s, max_chunk)?;
     let creds_file = dir.join("latency-credentials.toml");
     std::fs::write(&creds_file, credentials.to_toml())?;
     let peer_args = [

@@ -315,7 +315,12 @@ pub fn listen(
 ) -> anyhow::Result<Listener> {
     let (run_dir, run, token) = (plan.run_dir.as_path(), plan.run.as_str(), &plan.token);
     let tls = prepare_credentials(plan, endpoint.is_tls(), premade)?;
-    let mut listener = Listener::start(run, endpoint, tls.as_ref(), plan.config.lease_s)
+    let max_chunk = transport::frame::max_chunk_frame(
+        plan.obs_dim as u32,
+        plan.act_dim as u32,
+        plan.config.chunk_len,
+    );
+    let mut listener = Listener::start(run, endpoint, tls.as_ref(), plan.config.lease_s, max_chunk)
         .with_context(|| format!("listening on {endpoint}"))?;
     serve_task(&mut listener, run_dir, token)?;
     println!(

@@ -78,7 +78,12 @@ impl<P: ControlServer> Runtime<P> {
             Request::Heartbeat { instance } => match self.members.touch(instance, now) {
                 Some(h) => {
                     let stop = self.life.ending();
-                    let members = self.members.actors();
+                    // Only the learner checks chunks against the members; an actor (perhaps on
+                    // another host) is never told who the others are.
+                    let members = match h.seat {
+                        Seat::Learner => self.members.actors(),
+                        _ => Vec::new(),
+                    };
                     (Response::Lease { members, stop }, notify_of(h.seat))
                 }
                 None => (self.not_a_member(instance), Notify::Both),
@@ -219,8 +224,7 @@ impl<P: ControlServer> Runtime<P> {
     }
 
     fn refuse(&mut self, reason: String) -> Response {
-        self.report.summary.hellos_refused += 1;
-        tracing::warn!("refused: {reason}");
+        self.report.hello_refused(&reason);
         Response::Refused { reason }
     }
 }

@@ -43,6 +43,9 @@ pub struct RuntimeSummary {
     pub evictions: u64,
     /// Hellos refused: wrong token or build, or a role someone live holds.
     pub hellos_refused: u64,
+    /// `--listen`: what the listener refused from other hosts before it reached the run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub network_refused: Option<transport::net::Refusals>,
     /// Errors the loop survived (a log file or child that could not be made, a metrics row that
     /// could not be written, an undecodable request), each logged.
     pub errors: u64,
@@ -82,6 +85,8 @@ pub struct Reporter {
     unreported_eval: Option<EvalReport>,
     pub best: BestKeeper,
     pub summary: RuntimeSummary,
+    /// Refused Hellos' log lines.
+    refusals: stdio::Throttle,
 }
 
 impl Reporter {
@@ -144,6 +149,7 @@ impl Reporter {
                 actors_per_host: BTreeMap::new(),
                 evictions: 0,
                 hellos_refused: 0,
+                network_refused: None,
                 errors: 0,
                 iterations_redone: 0,
                 evaluations: 0,
@@ -155,12 +161,21 @@ impl Reporter {
             },
             best,
             run_dir,
+            refusals: stdio::Throttle::new(std::time::Duration::from_secs(1)),
         })
     }
 
     /// The last iteration recorded (on a resume, the last one before).
     pub fn last_iteration(&self) -> u64 {
         self.summary.base.iterations
+    }
+
+    /// A Hello refused: counted; logged at most once a second (a peer may send them without end).
+    pub fn hello_refused(&mut self, reason: &str) {
+        self.summary.hellos_refused += 1;
+        if let Some(n) = self.refusals.admit() {
+            tracing::warn!("refused: {reason}{}", stdio::left_out(n));
+        }
     }
 
     /// A survived error: logged and counted.

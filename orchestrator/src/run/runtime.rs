@@ -260,6 +260,7 @@ impl<P: ControlServer> Runtime<P> {
         let Some(listener) = &mut self.listener else {
             return;
         };
+        self.report.summary.network_refused = Some(listener.refusals());
         match listener.revive() {
             Ok(revived) => {
                 for thread in revived {
