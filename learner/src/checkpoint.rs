@@ -3,7 +3,6 @@
 //! half checkpoint behind and a damaged file is refused with a clear error. During a run a
 //! [`Writer`] thread writes them, so training does not wait for the disk.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -110,21 +109,11 @@ fn framed(magic: &[u8; 8], body: &[u8]) -> Vec<u8> {
     file
 }
 
-/// Writes `bytes` to `path` atomically: a temp file, fsync, rename.
+/// Writes `bytes` to `path` atomically: a temp file, fsync, rename ([`protocol::file`]).
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let tmp = path.with_extension("bin.tmp");
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|source| {
-        let _ = std::fs::remove_file(&tmp);
-        CheckpointError::Write {
-            path: path.to_path_buf(),
-            source,
-        }
+    protocol::file::write_atomic(path, bytes).map_err(|source| CheckpointError::Write {
+        path: path.to_path_buf(),
+        source,
     })
 }
 

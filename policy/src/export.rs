@@ -134,16 +134,12 @@ pub(crate) fn described(
     .chain(info.evaluation.iter().flat_map(Evaluation::metadata))
 }
 
-/// Writes `bytes` to `path` through a temporary file renamed into place.
+/// Writes `bytes` to `path` whole or not at all ([`protocol::file::write_atomic`]).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    std::fs::write(&tmp, bytes)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|source| ModelError::Write {
-            path: path.display().to_string(),
-            source,
-        })
+    protocol::file::write_atomic(path, bytes).map_err(|source| ModelError::Write {
+        path: path.display().to_string(),
+        source,
+    })
 }
 
 /// Writes `snapshot` (its parameters) and the observation statistics to `path`, atomically.

@@ -1,14 +1,24 @@
-//! A file replaced whole: written beside itself (`<name>.tmp`), then renamed into place, so a
-//! reader (a resumed run, another process) sees the old file or the new one, never half of one.
+//! A file replaced whole: written beside itself (`<name>.tmp`), flushed to the disk, then renamed
+//! into place, so a reader (a resumed run, another process, the machine after a power cut) sees
+//! the old file or the new one, never half of one.
 
+use std::io::Write;
 use std::path::Path;
 
-/// Writes `bytes` to `path` through `<path>.tmp` renamed into place.
+/// Writes `bytes` to `path` through `<path>.tmp`, fsynced and renamed into place. On failure (a
+/// full disk) the temp file is removed and `path` is as it was.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    write().inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })
 }
 
 #[cfg(test)]

@@ -657,3 +657,146 @@ fn a_full_run_dir_stops_the_run_with_the_cause_instead_of_restarting_into_it() {
         String::from_utf8_lossy(&resumed.stderr)
     );
 }
+
+/// Every record of a TensorBoard event file whole: length, its masked CRC, data, its CRC, to the
+/// last byte. The number of records.
+fn whole_event_records(path: &std::path::Path) -> usize {
+    use orchestrator::run::tensorboard::masked_crc32c;
+    let bytes = std::fs::read(path).expect("event file");
+    let (mut at, mut records) = (0usize, 0usize);
+    let u32_at = |i: usize| u32::from_le_bytes(bytes[i..i + 4].try_into().expect("4 bytes"));
+    while at < bytes.len() {
+        assert!(
+            at + 12 <= bytes.len(),
+            "{}: a torn record header",
+            path.display()
+        );
+        let len = u64::from_le_bytes(bytes[at..at + 8].try_into().expect("8 bytes")) as usize;
+        assert_eq!(
+            masked_crc32c(&bytes[at..at + 8]),
+            u32_at(at + 8),
+            "length CRC"
+        );
+        let data = at + 12;
+        assert!(
+            data + len + 4 <= bytes.len(),
+            "{}: a torn record",
+            path.display()
+        );
+        assert_eq!(
+            masked_crc32c(&bytes[data..data + len]),
+            u32_at(data + len),
+            "data CRC"
+        );
+        at = data + len + 4;
+        records += 1;
+    }
+    records
+}
+
+/// A run dir that fills up mid-run (a 4 MB tmpfs in a mount namespace of its own; once ten rows
+/// are in, a file takes what is left): whichever file meets the full disk first — a metrics row,
+/// a TensorBoard event, a checkpoint, an evaluation's policy or best.* — the run stops (exit 3)
+/// with the cause on the screen instead of going on without its records or restarting into the
+/// disk, and every file written before is whole: metrics.csv ends with a whole row, the event
+/// file with a whole record, summary.json and the checkpoint load, best.* and the model load, no
+/// temp file is left; with the space freed, `up --resume` completes the run.
+#[test]
+fn a_run_dir_that_fills_mid_run_keeps_every_file_whole_and_resumes() {
+    let _one = lock();
+    // An evaluation's best.* (written every other iteration), then a metrics row or its event.
+    let with_eval = fill_mid_run(&["--set", "checkpoint_every=3", "--set", "eval_every=2"]);
+    assert!(with_eval.contains("best"), "{with_eval}");
+    let without = fill_mid_run(&["--set", "checkpoint_every=5"]);
+    assert!(
+        without.contains("metrics.csv") || without.contains("tfevents"),
+        "{without}"
+    );
+}
+
+/// The run of [`a_run_dir_that_fills_mid_run_keeps_every_file_whole_and_resumes`] with
+/// `settings`; the line saying why it stopped.
+fn fill_mid_run(settings: &[&str]) -> String {
+    let run = Run::new("disk-fills");
+    let saved = TempDir::new("disk-fills-copy");
+    let copy = saved.path().join("run");
+    let dir = run.dir.display().to_string();
+    let script = format!(
+        "mkdir -p '{dir}' && mount -t tmpfs -o size=4m tmpfs '{dir}' || exit 9; \
+         ( while [ \"$(cat '{dir}/metrics.csv' 2>/dev/null | wc -l)\" -lt 11 ]; do sleep 0.05; done; \
+           cat /dev/zero > '{dir}/filler' 2>/dev/null ) & \
+         \"$0\" \"$@\"; rc=$?; cp -a '{dir}' '{}'; exit $rc",
+        copy.display()
+    );
+    let wrapper = ["unshare", "--mount", "sh", "-c", &script].map(String::from);
+    let status = run
+        .start_in(&wrapper, 1, 400 * 1024, settings)
+        .wait_for(WATCHDOG);
+    let log = run.log();
+    assert_eq!(status.code(), Some(3), "{log}");
+    assert!(
+        log.contains("a restart would not help") && log.contains("No space left on device"),
+        "{log}"
+    );
+    assert!(
+        !log.contains("restarting from the last checkpoint"),
+        "restarted into the full disk:\n{log}"
+    );
+    let why = log.lines().find(|l| l.contains("stopping the run"));
+    let why = why.unwrap_or_default().to_string();
+    eprintln!("{settings:?}: {why}");
+    std::fs::remove_file(copy.join("filler")).expect("the filler");
+
+    let (header, rows) = read_metrics(&copy.join(protocol::run_dir::METRICS));
+    assert!(rows.len() >= 10, "{} rows", rows.len());
+    let text = std::fs::read_to_string(copy.join(protocol::run_dir::METRICS)).expect("csv");
+    assert!(text.ends_with('\n'), "metrics.csv ends with a torn row");
+    assert!(rows.iter().all(|r| r.len() == header.len()), "a torn row");
+    let tb = std::fs::read_dir(copy.join(protocol::run_dir::TENSORBOARD)).expect("tb");
+    for event_file in tb.flatten() {
+        assert!(whole_event_records(&event_file.path()) >= 1);
+    }
+    let ckpt = learner::checkpoint::load(&copy.join(protocol::run_dir::CHECKPOINT))
+        .expect("the checkpoint before the full disk");
+    for model in [protocol::run_dir::MODEL, protocol::run_dir::BEST] {
+        let path = copy.join(model);
+        if path.exists() {
+            policy::export::load_model(&path).expect(model);
+        }
+    }
+    let tmp = Command::new("find")
+        .arg(&copy)
+        .args(["-name", "*.tmp"])
+        .output()
+        .expect("find");
+    assert!(
+        tmp.stdout.is_empty(),
+        "temp files left: {}",
+        String::from_utf8_lossy(&tmp.stdout)
+    );
+    if let Ok(text) = std::fs::read_to_string(copy.join(protocol::run_dir::SUMMARY)) {
+        serde_json::from_str::<serde_json::Value>(&text).expect("summary.json");
+    }
+
+    let resumed = Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(&copy)
+        .args(["--total-steps", &(ckpt.global_step + 4096).to_string()])
+        .output()
+        .expect("resume");
+    assert!(
+        resumed.status.success(),
+        "resume after freeing space: {}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    let (_, after) = read_metrics(&copy.join(protocol::run_dir::METRICS));
+    let iterations: Vec<f64> = after
+        .iter()
+        .map(|r| r[0].parse().expect("iteration"))
+        .collect();
+    assert!(
+        iterations.windows(2).all(|w| w[1] == w[0] + 1.0),
+        "the resumed rows go on from the last whole one: {iterations:?}"
+    );
+    why
+}

@@ -630,7 +630,7 @@ fn write_run_dir(plan: &mut RunPlan) -> anyhow::Result<()> {
             prepare_run_dir(dir)?;
             crate::run::task::install(&mut plan.config, &plan.task, dir, plan.assets.as_deref())?;
         }
-        std::fs::write(files.config(), plan.config.to_toml())
+        protocol::file::write_atomic(&files.config(), plan.config.to_toml().as_bytes())
             .map_err(|e| anyhow::anyhow!("writing {}: {e}", files.config().display()))?;
         if plan.resume {
             if !files.token().exists() {

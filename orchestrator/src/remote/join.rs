@@ -451,6 +451,8 @@ impl Join<'_> {
             }
             if last_revive.elapsed() > Duration::from_secs(1) {
                 self.revive_relay();
+                self.children
+                    .bound_logs(crate::run::supervise::LOG_CAP_BYTES);
                 last_revive = Instant::now();
             }
             self.supervise(&answers);

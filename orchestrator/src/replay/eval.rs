@@ -176,7 +176,8 @@ pub fn run_curve(args: &EvalArgs) -> anyhow::Result<(PathBuf, usize)> {
         ));
     }
     let out = RunDir::new(run).eval_curve();
-    std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
+    protocol::file::write_atomic(&out, text.as_bytes())
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok((out, policies.len()))
 }
 

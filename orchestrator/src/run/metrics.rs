@@ -2,7 +2,7 @@
 
 use std::collections::VecDeque;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::Path;
 
 use anyhow::Context;
@@ -194,9 +194,12 @@ impl Columns {
 }
 
 /// Appends rows to the run dir's metrics.csv and to TensorBoard event files in its `tb/`, each
-/// flushed after every row so a crash loses nothing written.
+/// written out after every row so a crash loses nothing written. A row goes in whole or not at
+/// all: one that fails (a full disk) is cut off again, so the file always ends with a whole row.
 pub struct MetricsWriter {
-    out: BufWriter<File>,
+    out: File,
+    /// metrics.csv's length after its last whole row.
+    len: u64,
     events: EventWriter,
     eval: bool,
 }
@@ -205,14 +208,15 @@ impl MetricsWriter {
     /// A new metrics.csv in `run_dir` with `columns`.
     pub fn create(run_dir: &Path, columns: Columns) -> anyhow::Result<MetricsWriter> {
         let path = RunDir::new(run_dir).metrics();
-        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = BufWriter::new(file);
-        writeln!(out, "{}", table::line(columns.header().split(',')))
+        let mut out =
+            File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let header = table::line(columns.header().split(',')) + "\n";
+        out.write_all(header.as_bytes())
             .context("writing metrics.csv")?;
-        out.flush().context("writing metrics.csv")?;
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
             out,
+            len: header.len() as u64,
             events,
             eval: columns.eval,
         })
@@ -231,13 +235,15 @@ impl MetricsWriter {
         if first.is_some_and(|h| h != header) {
             migrate(&path, &text, &header)?;
         }
-        let file = std::fs::OpenOptions::new()
+        let out = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)
             .with_context(|| format!("opening {}", path.display()))?;
+        let len = out.metadata().context("metrics.csv")?.len();
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
-            out: BufWriter::new(file),
+            out,
+            len,
             events,
             eval: columns.eval,
         })
@@ -248,9 +254,14 @@ impl MetricsWriter {
         if self.eval {
             fields.extend(row.eval_fields());
         }
-        writeln!(self.out, "{}", table::line(&fields))
-            .and_then(|_| self.out.flush())
-            .context("writing metrics.csv")?;
+        let line = table::line(&fields) + "\n";
+        if let Err(e) = self.out.write_all(line.as_bytes()) {
+            // Whatever part of the row went in is cut off again (a torn last row would be read
+            // as one, and a resumed run would append to it).
+            let _ = self.out.set_len(self.len);
+            return Err(anyhow::Error::new(e).context("writing metrics.csv"));
+        }
+        self.len += line.len() as u64;
         let columns = serde_json::to_value(row).context("metrics row")?;
         let columns = columns.as_object().context("metrics row is a record")?;
         // NaN (no episode finished yet) serializes as null and is left out.
@@ -303,9 +314,8 @@ fn migrate(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
             .collect::<Vec<&str>>()
     });
     let out = table::text(&new, rows);
-    let tmp = path.with_extension("csv.tmp");
-    std::fs::write(&tmp, out).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    protocol::file::write_atomic(path, out.as_bytes())
+        .with_context(|| format!("rewriting {}", path.display()))?;
     let added: Vec<&&str> = (new.iter())
         .filter(|c| !old.iter().any(|o| o == *c))
         .collect();

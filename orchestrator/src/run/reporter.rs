@@ -87,6 +87,9 @@ pub struct Reporter {
     pub summary: RuntimeSummary,
     /// Refused Hellos' log lines.
     refusals: stdio::Throttle,
+    /// A file of the run dir could not be written for a reason no retry cures (a full or
+    /// read-only disk, [`protocol::exit::is_incurable`]): what, for the run's stop reason.
+    pub cannot_write: Option<String>,
 }
 
 impl Reporter {
@@ -162,6 +165,7 @@ impl Reporter {
             best,
             run_dir,
             refusals: stdio::Throttle::new(std::time::Duration::from_secs(1)),
+            cannot_write: None,
         })
     }
 
@@ -176,6 +180,16 @@ impl Reporter {
         if let Some(n) = self.refusals.admit() {
             tracing::warn!("refused: {reason}{}", stdio::left_out(n));
         }
+    }
+
+    /// A file of the run dir not written: a survived error, and if no retry can cure it, the
+    /// reason the run stops ([`Reporter::cannot_write`]).
+    fn write_failed(&mut self, what: String, e: &anyhow::Error) {
+        let line = format!("{what}: {e:#}");
+        if protocol::exit::is_incurable(e.as_ref()) && self.cannot_write.is_none() {
+            self.cannot_write = Some(line.clone());
+        }
+        self.error(line);
     }
 
     /// A survived error: logged and counted.
@@ -240,7 +254,7 @@ impl Reporter {
             eval: self.unreported_eval.take(),
         };
         if let Err(e) = self.metrics.write(&row) {
-            self.error(format!("iteration {}: {e:#}", r.iteration));
+            self.write_failed(format!("iteration {}", r.iteration), &e);
         }
         self.progress.update(&row, Some(actors.alive));
     }
@@ -252,7 +266,7 @@ impl Reporter {
         self.summary.last_evaluation = Some(*r);
         self.unreported_eval = Some(*r);
         if let Err(e) = self.metrics.evaluation(r) {
-            self.error(format!("evaluation of iteration {}: {e:#}", r.iteration));
+            self.write_failed(format!("evaluation of iteration {}", r.iteration), &e);
         }
         tracing::info!(
             "evaluation of iteration {} (step {}): return {:.1} ± {:.1} over {} episodes",
@@ -263,7 +277,7 @@ impl Reporter {
             r.episodes
         );
         if let Err(e) = self.best.record(r) {
-            self.error(format!("keeping the best policy: {e:#}"));
+            self.write_failed("keeping the best policy".into(), &e);
         }
     }
 
@@ -294,12 +308,22 @@ impl Reporter {
         s.base.final_episode_return_mean = ret;
         s.base.final_episode_length_mean = len;
         s.base.episodes = self.episodes.total;
-        write_json_atomic(&self.run_dir.summary(), &self.summary)?;
         let kept = KeptEpisodes {
             iteration: self.summary.base.iterations,
             window: self.episodes,
         };
-        write_json_atomic(&self.run_dir.episodes(), &kept)?;
+        // On a full disk the old files stay whole and the summary still reaches the screen,
+        // with the reason the run stopped.
+        let written = write_json_atomic(&self.run_dir.summary(), &self.summary)
+            .and_then(|()| write_json_atomic(&self.run_dir.episodes(), &kept));
+        if let Err(e) = written {
+            self.summary.errors += 1;
+            tracing::error!("{e:#}");
+            if protocol::exit::is_incurable(e.as_ref()) && self.summary.stopped.is_none() {
+                self.summary.completed = false;
+                self.summary.stopped = Some(StopReason::Failed(format!("{e:#}")));
+            }
+        }
         Ok(self.summary)
     }
 }

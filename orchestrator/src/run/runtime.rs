@@ -186,6 +186,12 @@ impl<P: ControlServer> Runtime<P> {
                 self.begin_stop(StopReason::Signal);
             }
             self.answer_requests(&ports);
+            if let Some(why) = self.report.cannot_write.take() {
+                self.begin_stop(StopReason::Failed(format!(
+                    "the orchestrator cannot write the run dir, and a restart would not help: {why}; \
+                     what it holds is whole: free space, then `orchestrator up --resume`"
+                )));
+            }
             self.start_learner_when_ready();
             self.expire_leases();
             self.supervise();
@@ -193,6 +199,7 @@ impl<P: ControlServer> Runtime<P> {
             if last_cleanup.elapsed() > Duration::from_secs(1) {
                 self.ports.cleanup_dead_peers();
                 self.revive_listener();
+                self.children.bound_logs(super::supervise::LOG_CAP_BYTES);
                 last_cleanup = Instant::now();
             }
             let learner_gone = self

@@ -66,7 +66,7 @@ pub fn run(
     learner.task_hash = Some(task_hash);
 
     let files = RunDir::new(run_dir);
-    std::fs::write(files.config(), config.to_toml())
+    protocol::file::write_atomic(&files.config(), config.to_toml().as_bytes())
         .with_context(|| format!("writing {}", files.config().display()))?;
     let columns = Columns {
         runtime: false,

@@ -81,6 +81,30 @@ pub fn spawn_child(
         .with_context(|| format!("spawning {}", bin.display()))
 }
 
+/// How large a child's log grows before it is rotated ([`bound_log`]): each log takes at most
+/// twice this on disk, however long the run.
+pub const LOG_CAP_BYTES: u64 = 64 << 20;
+
+/// Where [`bound_log`] keeps a log's older part: `<name>.log.1`.
+pub fn rotated(log: &Path) -> PathBuf {
+    let mut name = log.as_os_str().to_owned();
+    name.push(".1");
+    PathBuf::from(name)
+}
+
+/// Rotates `log` once it is larger than `cap`: its content moves to [`rotated`] (replacing the
+/// older part kept there) and the file is emptied in place, so children writing to it (opened
+/// for appending) go on writing at its new start. Lines written between the copy and the
+/// truncation, a few microseconds, are lost.
+pub fn bound_log(log: &Path, cap: u64) -> std::io::Result<bool> {
+    if std::fs::metadata(log)?.len() <= cap {
+        return Ok(false);
+    }
+    std::fs::copy(log, rotated(log))?;
+    OpenOptions::new().write(true).open(log)?.set_len(0)?;
+    Ok(true)
+}
+
 /// One supervised child process.
 pub struct Slot {
     pub child: Option<Child>,
@@ -149,9 +173,15 @@ impl Slot {
     /// The last line of its log (empty when there is none), without terminal colour codes: a
     /// child's own one-line error, as a rule.
     fn last_line(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        let line = text.lines().rev().find(|l| !l.trim().is_empty());
-        without_colours(line.unwrap_or_default()).trim().to_string()
+        // Just after a rotation the line is in the older file.
+        let line = [self.log.clone(), rotated(&self.log)]
+            .iter()
+            .find_map(|path| {
+                let text = std::fs::read_to_string(path).unwrap_or_default();
+                let line = text.lines().rev().find(|l| !l.trim().is_empty())?;
+                Some(without_colours(line).trim().to_string())
+            });
+        line.unwrap_or_default()
     }
 
     /// Why a child that exited [`protocol::exit::INCURABLE`] stopped: its log's last line.
@@ -339,6 +369,23 @@ impl<K: Ord + Copy> Supervisor<K> {
     /// was given up instead.
     pub fn retry_later(&mut self, key: K) -> bool {
         self.children.entry(key).or_default().schedule_restart()
+    }
+
+    /// Rotates every child's log larger than `cap` ([`bound_log`]); errors (a full disk) are
+    /// left for the next call.
+    pub fn bound_logs(&self, cap: u64) {
+        for slot in self.children.values() {
+            match bound_log(&slot.log, cap) {
+                Ok(true) => tracing::info!(
+                    "{} rotated to {}",
+                    slot.log.display(),
+                    rotated(&slot.log).display()
+                ),
+                Ok(false) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => tracing::warn!("rotating {}: {e}", slot.log.display()),
+            }
+        }
     }
 
     /// The child whose live process is `pid`.
@@ -563,6 +610,41 @@ mod tests {
         tick_until(&mut s, &mut p, true, Duration::from_millis(300), pending);
         assert!(!s.any_alive() && !s.any_pending());
         let _ = std::fs::remove_file(&p.log);
+    }
+
+    #[test]
+    fn a_log_past_its_cap_is_rotated_and_its_writer_goes_on_at_the_start() {
+        use std::io::Write;
+        let log = std::env::temp_dir().join(format!("rotate-{}.log", std::process::id()));
+        let _ = std::fs::remove_file(rotated(&log));
+        // As a child holds it: opened for appending.
+        let mut child = OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .append(true)
+            .open(&log)
+            .expect("log");
+        let old = "an old line\n".repeat(300);
+        child.write_all(old.as_bytes()).expect("write");
+        assert!(!bound_log(&log, 1 << 20).expect("under the cap"));
+        assert!(bound_log(&log, 1024).expect("over the cap"));
+        assert_eq!(
+            std::fs::read_to_string(rotated(&log)).expect("rotated"),
+            old
+        );
+        child.write_all(b"error: the last line\n").expect("write");
+        assert_eq!(
+            std::fs::read_to_string(&log).expect("log"),
+            "error: the last line\n",
+            "no hole where the old content was"
+        );
+        let mut slot = Slot::new();
+        slot.log = log.clone();
+        assert_eq!(slot.last_line(), "error: the last line");
+        std::fs::write(&log, "").expect("empty");
+        assert_eq!(slot.last_line(), "an old line", "just after a rotation");
+        let _ = std::fs::remove_file(rotated(&log));
+        let _ = std::fs::remove_file(&log);
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //! ```
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -23,9 +23,13 @@ pub fn masked_crc32c(bytes: &[u8]) -> u32 {
     crc.rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
-/// Appends events to a new `events.out.tfevents.*` file in a directory.
+/// Appends events to a new `events.out.tfevents.*` file in a directory, each record whole or
+/// not at all (one that fails, on a full disk, is cut off again: TensorBoard would stop reading
+/// the file at a torn record).
 pub struct EventWriter {
-    out: BufWriter<File>,
+    out: File,
+    /// The file's length after its last whole record.
+    len: u64,
     path: PathBuf,
 }
 
@@ -45,7 +49,8 @@ impl EventWriter {
         ));
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut writer = EventWriter {
-            out: BufWriter::new(file),
+            out: file,
+            len: 0,
             path,
         };
         let mut event = Vec::new();
@@ -76,13 +81,18 @@ impl EventWriter {
 
     fn record(&mut self, data: &[u8]) -> anyhow::Result<()> {
         let len = (data.len() as u64).to_le_bytes();
-        let out = &mut self.out;
-        out.write_all(&len)
-            .and_then(|_| out.write_all(&masked_crc32c(&len).to_le_bytes()))
-            .and_then(|_| out.write_all(data))
-            .and_then(|_| out.write_all(&masked_crc32c(data).to_le_bytes()))
-            .and_then(|_| out.flush())
-            .with_context(|| format!("writing {}", self.path.display()))
+        let mut record = Vec::with_capacity(data.len() + 16);
+        record.extend_from_slice(&len);
+        record.extend_from_slice(&masked_crc32c(&len).to_le_bytes());
+        record.extend_from_slice(data);
+        record.extend_from_slice(&masked_crc32c(data).to_le_bytes());
+        if let Err(e) = self.out.write_all(&record) {
+            let _ = self.out.set_len(self.len);
+            let _ = self.out.seek(std::io::SeekFrom::Start(self.len));
+            return Err(anyhow::Error::new(e).context(format!("writing {}", self.path.display())));
+        }
+        self.len += record.len() as u64;
+        Ok(())
     }
 }
 
