@@ -182,7 +182,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
-            eprintln!("actor: error: {:#}", f.error);
+            stdio::print_stderr(&format!("actor: error: {:#}", f.error));
             ExitCode::from(f.code)
         }
     }

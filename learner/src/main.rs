@@ -38,7 +38,7 @@ fn main() -> ExitCode {
     match (cli.command, cli.run) {
         (Some(Command::Bench { reps }), _) => {
             if reps == 0 {
-                eprintln!("learner: error: --reps must be ≥ 1");
+                stdio::print_stderr("learner: error: --reps must be ≥ 1");
                 return ExitCode::from(2);
             }
             learner::bench::run(reps);
@@ -51,7 +51,7 @@ fn main() -> ExitCode {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     // The last line of its log: the orchestrator quotes it when it stops.
-                    eprintln!("learner: error: {e:#}");
+                    stdio::print_stderr(&format!("learner: error: {e:#}"));
                     let cause: &(dyn std::error::Error + 'static) = e.as_ref();
                     if protocol::exit::is_incurable(cause) {
                         ExitCode::from(protocol::exit::INCURABLE)
@@ -62,8 +62,8 @@ fn main() -> ExitCode {
             }
         }
         (None, None) => {
-            eprintln!(
-                "learner: error: pass --run ID (started by `orchestrator up`), or `learner bench`"
+            stdio::print_stderr(
+                "learner: error: pass --run ID (started by `orchestrator up`), or `learner bench`",
             );
             ExitCode::from(2)
         }

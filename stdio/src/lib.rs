@@ -4,7 +4,9 @@
 use std::io::Write;
 
 /// Logging to stderr, filtered by RUST_LOG (default info, and warnings only from the Zenoh
-/// crates). Call it once, first in `main` (after installing any signal handler).
+/// crates). Call it once, first in `main` (after installing any signal handler). A line that
+/// cannot be written (the log's disk is full) is lost, and nothing else: tracing would report it
+/// with `eprintln!`, which panics on that same stderr.
 pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -12,7 +14,18 @@ pub fn init_logging() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
         )
         .with_writer(std::io::stderr)
+        .log_internal_errors(false)
         .init();
+}
+
+/// Writes `text` and a newline to stderr; one that cannot be written (a full disk, a closed
+/// pipe) is lost instead of panicking as `eprintln!` does.
+pub fn print_stderr(text: &str) {
+    let mut err = std::io::stderr().lock();
+    let _ = err
+        .write_all(text.as_bytes())
+        .and_then(|_| err.write_all(b"\n"))
+        .and_then(|_| err.flush());
 }
 
 /// Writes `text` to stdout; a closed stdout (`| head`) ends the output quietly instead of

@@ -645,10 +645,16 @@ fn a_full_run_dir_stops_the_run_with_the_cause_instead_of_restarting_into_it() {
     let ckpt = copy.join(protocol::run_dir::CHECKPOINT);
     let kept = learner::checkpoint::load(&ckpt).expect("the checkpoint before the full disk");
     assert!(kept.iteration >= 1, "no iteration was kept");
+    resume_after_freeing_space(&copy, kept.global_step + 2048);
+}
+
+/// `up --resume` of the run dir `copy` (a full disk's, its space freed) to `total` steps: it
+/// completes.
+fn resume_after_freeing_space(copy: &std::path::Path, total: u64) {
     let resumed = Command::new(bin("orchestrator"))
         .args(["up", "--resume"])
-        .arg(&copy)
-        .args(["--total-steps", &(kept.global_step + 2048).to_string()])
+        .arg(copy)
+        .args(["--total-steps", &total.to_string()])
         .output()
         .expect("resume");
     assert!(
@@ -778,17 +784,7 @@ fn fill_mid_run(settings: &[&str]) -> String {
         serde_json::from_str::<serde_json::Value>(&text).expect("summary.json");
     }
 
-    let resumed = Command::new(bin("orchestrator"))
-        .args(["up", "--resume"])
-        .arg(&copy)
-        .args(["--total-steps", &(ckpt.global_step + 4096).to_string()])
-        .output()
-        .expect("resume");
-    assert!(
-        resumed.status.success(),
-        "resume after freeing space: {}",
-        String::from_utf8_lossy(&resumed.stderr)
-    );
+    resume_after_freeing_space(&copy, ckpt.global_step + 4096);
     let (_, after) = read_metrics(&copy.join(protocol::run_dir::METRICS));
     let iterations: Vec<f64> = after
         .iter()

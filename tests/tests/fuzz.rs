@@ -299,6 +299,66 @@ fn task_files_configs_and_zoo_expressions() {
     );
 }
 
+/// Entries as rl-zoo's ppo.yml writes them (anchors, merge keys, a schedule, policy_kwargs).
+const ZOO_YAML: &str = r#"atari: &atari
+  n_envs: 8
+  policy: 'CnnPolicy'
+HalfCheetah-v4: &mujoco-defaults
+  normalize: true
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  batch_size: 64
+  n_steps: 512
+  gamma: 0.98
+  learning_rate: 2.0633e-05
+  ent_coef: 0.000401762
+  clip_range: lin_0.1
+  n_epochs: 20
+  gae_lambda: 0.92
+  max_grad_norm: 0.8
+  vf_coef: 0.58096
+  policy_kwargs: "dict(log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU,
+                       net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+Hopper-v4:
+  <<: *mujoco-defaults
+  n_envs: 1
+  learning_rate: !!float 3e-5
+"#;
+
+#[test]
+fn zoo_yaml_files() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    orchestrator::zoo::parse(ZOO_YAML, "ppo.yml", "Hopper").expect("the valid file maps");
+    let tried = std::cell::Cell::new(0u64);
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    // A billion laughs too: aliases of aliases, which a YAML reader must not expand without end.
+    let laughs = (1..12).fold("a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n".to_string(), |t, i| {
+        t + &format!("a{i}: &a{i} [*a{p}, *a{p}, *a{p}, *a{p}, *a{p}, *a{p}, *a{p}, *a{p}, *a{p}, *a{p}]\n", p = i - 1)
+    }) + "Hopper-v4:\n  <<: *a11\n";
+    let err = orchestrator::zoo::parse(&laughs, "laughs.yml", "Hopper").expect_err("laughs");
+    assert!(
+        format!("{err:#}").contains("aliases stand for more values"),
+        "{err:#}"
+    );
+    let inputs = prop_oneof![
+        "\\PC{0,400}",
+        mutated_text(ZOO_YAML.to_string(), 16),
+        mutated_text(laughs, 4),
+    ];
+    runner
+        .run(&inputs, |text| {
+            tried.set(tried.get() + 1);
+            for task in ["Hopper", "HalfCheetah"] {
+                bounded("zoo::parse", text.len(), 512, || {
+                    let _ = orchestrator::zoo::parse(&text, "ppo.yml", task);
+                });
+            }
+            Ok(())
+        })
+        .expect("no zoo file makes the reader panic or overrun its bounds");
+    eprintln!("zoo YAML: {} inputs, each read for two tasks", tried.get());
+}
+
 /// A task bundle as a run sends it to a joining host: its manifest and files, bincode.
 fn bundle(dir: &std::path::Path) -> Vec<u8> {
     let files = [

@@ -18,6 +18,14 @@ fn lock() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Where a [`Host`] runs: on the joining side of `network` (else the learner's network), after
+/// the shell lines of `prelude` (inside its namespaces).
+#[derive(Default)]
+struct Place<'a> {
+    network: Option<&'a Hosts>,
+    prelude: &'a str,
+}
+
 /// One joined "host": `orchestrator join` as PID 1's child in fresh namespaces. Its stdout (a
 /// file) ends with what the namespace held after join exited.
 struct Host {
@@ -28,13 +36,25 @@ struct Host {
 
 impl Host {
     fn start(run: &Run, name: &str, endpoint: &str, credentials: &Path, extra: &[&str]) -> Host {
-        Host::start_for(run, &run.id, name, endpoint, credentials, extra, None)
+        Host::start_for(
+            run,
+            &run.id,
+            name,
+            endpoint,
+            credentials,
+            extra,
+            Place::default(),
+        )
     }
 
     /// A join on the joining host of `hosts`, linked to the learner's host by their network.
     fn start_on(hosts: &Hosts, run: &Run, name: &str, endpoint: &str, extra: &[&str]) -> Host {
         let creds = run.dir.join("remote/credentials.toml");
-        Host::start_for(run, &run.id, name, endpoint, &creds, extra, Some(hosts))
+        let place = Place {
+            network: Some(hosts),
+            ..Place::default()
+        };
+        Host::start_for(run, &run.id, name, endpoint, &creds, extra, place)
     }
 
     /// A join for run `id` (another run's id, to test refusals).
@@ -45,12 +65,13 @@ impl Host {
         endpoint: &str,
         credentials: &Path,
         extra: &[&str],
-        network: Option<&Hosts>,
+        place: Place<'_>,
     ) -> Host {
         let creds = std::fs::read_to_string(credentials).expect("credentials file");
         let join = bin("orchestrator");
         let script = format!(
-            "{join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
+            "{prelude}\n\
+             {join} join --connect {endpoint} --run {id} --credentials /tmp/credentials.toml \
                --host {name} --logs /tmp/logs {extra}\n\
              rc=$?\n\
              echo \"join exit $rc\"\n\
@@ -60,12 +81,13 @@ impl Host {
              exit $rc\n",
             join = join.display(),
             extra = extra.join(" "),
+            prelude = place.prelude,
         );
         let out = run.dir.with_extension(format!("{name}.out"));
         let err = run.dir.with_extension(format!("{name}.err"));
         let cmd =
             orchestrator::remote::other_host(join.parent().expect("bin dir"), &creds, &script);
-        let child = match network {
+        let child = match place.network {
             Some(hosts) => hosts.on_join_host(&cmd),
             None => cmd,
         }
@@ -450,7 +472,8 @@ fn wrong_credentials_plain_tcp_and_another_run_are_refused_and_the_run_goes_on()
         .1
         .len();
     for (name, id, file, ep, why) in cases {
-        let mut host = Host::start_for(&run, id, name, &ep, &file, &["--actors", "1"], None);
+        let one = ["--actors", "1"];
+        let mut host = Host::start_for(&run, id, name, &ep, &file, &one, Place::default());
         assert_eq!(host.finish(), 2, "{name}: {}", host.output());
         assert!(host.output().contains(why), "{name}: {}", host.output());
     }
@@ -1311,4 +1334,64 @@ fn a_peer_with_credentials_and_bad_intent_changes_nothing_the_learner_trains_on(
         table
     };
     assert_eq!(trained_on(&run.dir), trained_on(&local.dir));
+}
+
+/// A join with credentials whose certificate expired (a site's own short-lived ones, or a
+/// host's clock far off) is refused before it tries the link, with a message saying so and what
+/// to do, exit 2; ours (`up --listen`, `orchestrator credentials`) are valid 1975–4096.
+#[test]
+fn a_join_with_expired_credentials_is_refused_saying_so() {
+    let day = Duration::from_secs(86_400);
+    let now = std::time::SystemTime::now();
+    let run = "expired-run";
+    let (_, tls) =
+        transport::net::generate_tls_valid(run, now - 90 * day, now - day).expect("certificates");
+    let creds = transport::net::Credentials {
+        run: run.into(),
+        token: "0".repeat(32),
+        tls: Some(tls),
+    };
+    let dir = integration_tests::TempDir::new("expired-credentials");
+    let file = dir.path().join("credentials.toml");
+    std::fs::write(&file, creds.to_toml()).expect("credentials");
+    let out = Command::new(bin("orchestrator"))
+        .args(["join", "--connect"])
+        .arg(format!("tls/127.0.0.1:{}", free_port()))
+        .args(["--run", run, "--credentials"])
+        .arg(&file)
+        .args(["--actors", "1", "--logs"])
+        .arg(dir.path().join("logs"))
+        .output()
+        .expect("join");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("is expired: valid from") && err.contains("orchestrator credentials"),
+        "{err}"
+    );
+}
+
+/// A joining host whose logs folder is a full disk (a 64 KB tmpfs filled before join starts):
+/// its actor's log lines are lost, nothing else — the actor joins, contributes and stops in
+/// order, join exits 0, and the run completes.
+#[test]
+fn a_joining_host_whose_log_disk_is_full_still_contributes() {
+    let _one = lock();
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let run = Run::new("remote-logs-full");
+    let mut up = start_listening(&run, 1, 1, 12 * 1024, &endpoint, &[]);
+    let creds = run.dir.join("remote/credentials.toml");
+    let place = Place {
+        prelude: "mkdir -p /tmp/logs && mount -t tmpfs -o size=64k tmpfs /tmp/logs || exit 9\n\
+                  cat /dev/zero > /tmp/logs/filler 2>/dev/null",
+        ..Place::default()
+    };
+    let args = ["--actors", "1", "--index-base", "1"];
+    let mut host = Host::start_for(&run, &run.id, "full", &endpoint, &creds, &args, place);
+    assert!(up.wait_for(WATCHDOG).success(), "{}", run.log());
+    assert_eq!(host.finish(), 0, "{}", host.output());
+    let s = run.summary();
+    assert_eq!(s["completed"], true, "{s}");
+    assert!(s["chunks_per_actor"]["1"].as_u64().unwrap_or(0) > 0, "{s}");
+    assert_eq!(s["actors_per_host"]["full"], serde_json::json!([1]), "{s}");
 }

@@ -108,6 +108,56 @@ pub struct Tls {
     pub key: String,
 }
 
+impl Tls {
+    /// Why these certificates cannot be used at `now` (the run's CA or this side's own one
+    /// expired, not yet valid, or unreadable), to say before a link is tried: the TLS handshake
+    /// would fail with an alert that says less. `None` when both are valid.
+    pub fn validity_problem(&self, now: std::time::SystemTime) -> Option<String> {
+        let now = now
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs() as i64);
+        let certs = [
+            ("the run's CA certificate", &self.ca),
+            ("this host's certificate", &self.cert),
+        ];
+        certs.into_iter().find_map(|(what, pem)| {
+            let span = validity(pem);
+            match span {
+                Err(e) => Some(format!("{what} cannot be read ({e})")),
+                Ok((from, to)) if now < from.timestamp() || now > to.timestamp() => {
+                    let clock = x509_parser::time::ASN1Time::from_timestamp(now)
+                        .map_or_else(|_| now.to_string(), |t| t.to_string());
+                    let state = if now > to.timestamp() { "expired" } else { "not valid yet" };
+                    Some(format!(
+                        "{what} is {state}: valid from {from} to {to}, and this host's clock says {clock}"
+                    ))
+                }
+                Ok(_) => None,
+            }
+        })
+    }
+}
+
+/// A PEM certificate's validity span.
+fn validity(
+    pem: &str,
+) -> Result<(x509_parser::time::ASN1Time, x509_parser::time::ASN1Time), String> {
+    let (_, pem) = x509_parser::pem::parse_x509_pem(pem.as_bytes()).map_err(|e| e.to_string())?;
+    let cert = pem.parse_x509().map_err(|e| e.to_string())?;
+    let v = cert.validity();
+    Ok((v.not_before, v.not_after))
+}
+
+/// `tls`'s [`Tls::validity_problem`] now, as the error a link is refused with.
+fn check_validity(tls: Option<&Tls>, whose: &str) -> Result<(), TransportError> {
+    match tls.and_then(|t| t.validity_problem(std::time::SystemTime::now())) {
+        None => Ok(()),
+        Some(problem) => Err(TransportError::Network(format!(
+            "{whose}: {problem}; make new credentials (`orchestrator credentials`), or set this host's clock right"
+        ))),
+    }
+}
+
 /// What a host needs to join run `run`: `up --listen` writes it into the run dir (owner-only);
 /// the user copies it to each joining host.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -133,16 +183,28 @@ impl Credentials {
 /// signs. The listener's certificate names `localhost` and 127.0.0.1 only: both sides check the
 /// chain against the run's CA, not a host name (see [`config`]).
 pub fn generate_tls(run: &str) -> Result<(Tls, Tls), String> {
+    // rcgen's default span, written out: no run outlives it and no skewed clock falls outside
+    // it; the run's own CA and token are what bind a peer (docs/DISTRIBUTED.md).
+    let from = rcgen::date_time_ymd(1975, 1, 1).into();
+    let to = rcgen::date_time_ymd(4096, 1, 1).into();
+    generate_tls_valid(run, from, to)
+}
+
+/// [`generate_tls`] with certificates valid from `from` to `to` (certificates of a span a
+/// site's policy asks for, or expired ones for a test).
+pub fn generate_tls_valid(
+    run: &str,
+    from: std::time::SystemTime,
+    to: std::time::SystemTime,
+) -> Result<(Tls, Tls), String> {
     use rcgen::{
         BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose,
         IsCa, KeyPair, KeyUsagePurpose,
     };
     let e = |e: rcgen::Error| format!("generating the run's TLS certificates: {e}");
-    // rcgen's default span, written out: no run outlives it and no skewed clock falls outside
-    // it; the run's own CA and token are what bind a peer (docs/DISTRIBUTED.md).
     let valid = |p: &mut CertificateParams| {
-        p.not_before = rcgen::date_time_ymd(1975, 1, 1);
-        p.not_after = rcgen::date_time_ymd(4096, 1, 1);
+        p.not_before = from.into();
+        p.not_after = to.into();
     };
     let mut ca = CertificateParams::new(Vec::<String>::new()).map_err(e)?;
     valid(&mut ca);
@@ -446,72 +508,39 @@ fn tune_sockets(stop: &AtomicBool, ready: Ready, unacked: Duration) {
     }
 }
 
-/// Sets TCP_USER_TIMEOUT on `fd` to `ms` if it is a TCP socket with another value (anything
-/// else: an error, ignored).
+/// Sets TCP_USER_TIMEOUT on `fd` to `ms` if it is a TCP socket with another value.
 fn bound_unacked_fd(fd: i32, ms: u32) {
-    let mut now: libc::c_uint = 0;
-    let mut len = std::mem::size_of::<libc::c_uint>() as libc::socklen_t;
-    // SAFETY: `now` and `len` are valid for the call; an fd that is not a TCP socket (or was
-    // closed meanwhile) only makes the call fail.
-    let got = unsafe {
-        libc::getsockopt(
-            fd,
-            libc::IPPROTO_TCP,
-            libc::TCP_USER_TIMEOUT,
-            (&raw mut now).cast(),
-            &mut len,
-        )
-    };
-    if got == 0 && now != ms {
-        let ms: libc::c_uint = ms;
-        // SAFETY: as above; an fd reused by another TCP socket since the check gets the same
-        // bound, which this process wants on all of its TCP sockets.
-        unsafe {
-            libc::setsockopt(
-                fd,
-                libc::IPPROTO_TCP,
-                libc::TCP_USER_TIMEOUT,
-                (&raw const ms).cast(),
-                std::mem::size_of::<libc::c_uint>() as libc::socklen_t,
-            );
-        }
-    }
+    let ms: libc::c_uint = ms;
+    retune(fd, libc::IPPROTO_TCP, libc::TCP_USER_TIMEOUT, ms, |&now| {
+        now != ms
+    });
 }
 
-/// Clears SO_LINGER on `fd` if it is a socket with it set (anything else: an error, ignored).
+/// Clears SO_LINGER on `fd` if it is a socket with it set.
 fn unlinger_fd(fd: i32) {
-    let mut linger = libc::linger {
+    let off = libc::linger {
         l_onoff: 0,
         l_linger: 0,
     };
-    let mut len = std::mem::size_of::<libc::linger>() as libc::socklen_t;
-    // SAFETY: `linger` and `len` are valid for the call; an fd that is not a socket (or was
-    // closed meanwhile) only makes the call fail.
-    let got = unsafe {
-        libc::getsockopt(
-            fd,
-            libc::SOL_SOCKET,
-            libc::SO_LINGER,
-            (&raw mut linger).cast(),
-            &mut len,
-        )
-    };
-    if got == 0 && linger.l_onoff != 0 {
-        let off = libc::linger {
-            l_onoff: 0,
-            l_linger: 0,
-        };
-        // SAFETY: as above; turning linger off is the kernel's default for any socket, so an
-        // fd reused by another socket since the check is left as it would be anyway.
-        unsafe {
-            libc::setsockopt(
-                fd,
-                libc::SOL_SOCKET,
-                libc::SO_LINGER,
-                (&raw const off).cast(),
-                std::mem::size_of::<libc::linger>() as libc::socklen_t,
-            );
-        }
+    retune(fd, libc::SOL_SOCKET, libc::SO_LINGER, off, |now| {
+        now.l_onoff != 0
+    });
+}
+
+/// Sets option `level`/`name` of `fd` to `want` when `fd` has the option (a socket of that
+/// kind) and `stale` says its value is not what this process wants; anything else (not a
+/// socket, another kind, an fd closed meanwhile) is left alone.
+fn retune<T: Copy>(fd: i32, level: i32, name: i32, want: T, stale: impl Fn(&T) -> bool) {
+    let mut now = want;
+    let size = std::mem::size_of::<T>() as libc::socklen_t;
+    let mut len = size;
+    // SAFETY: `now` and `len` are valid for the call and `T` is the option's plain C type; an
+    // fd without the option only makes the call fail.
+    let got = unsafe { libc::getsockopt(fd, level, name, (&raw mut now).cast(), &mut len) };
+    if got == 0 && len == size && stale(&now) {
+        // SAFETY: as above; an fd reused by another socket of the kind since the check gets the
+        // value this process wants on all of its sockets of that kind.
+        unsafe { libc::setsockopt(fd, level, name, (&raw const want).cast(), size) };
     }
 }
 
@@ -629,6 +658,7 @@ impl Listener {
                 "{endpoint}: TLS material is needed for tls/ endpoints and only for them"
             )));
         }
+        check_validity(tls, "the listener's credentials")?;
         let lease = link_lease(lease_s);
         let mut c = config(Some(endpoint), None, tls, lease)?;
         let guard = |c: &mut zenoh::Config, key: &str, value: serde_json::Value| {
@@ -973,6 +1003,7 @@ impl Uplink {
             }
             (false, None) => None,
         };
+        check_validity(tls, "the credentials file")?;
         let lease = link_lease(lease_s);
         let mut c = config(None, Some(endpoint), tls, lease)?;
         c.insert_json5("connect/timeout_ms", "10000")
@@ -1208,6 +1239,41 @@ fn chunks_out(
 #[cfg(test)]
 mod tests {
     use super::WeightsId;
+    use std::time::{Duration, SystemTime};
+
+    #[test]
+    fn certificates_out_of_their_span_are_named_with_it_before_a_link_is_tried() {
+        let day = Duration::from_secs(86_400);
+        let now = SystemTime::now();
+        let (listener, joiner) = super::generate_tls("r").expect("certificates");
+        assert_eq!(listener.validity_problem(now), None);
+        assert_eq!(joiner.validity_problem(now), None);
+        assert!(super::check_validity(Some(&joiner), "join").is_ok());
+        let (_, expired) =
+            super::generate_tls_valid("r", now - 30 * day, now - day).expect("certificates");
+        let why = expired.validity_problem(now).expect("expired");
+        assert!(
+            why.contains("CA certificate is expired: valid from"),
+            "{why}"
+        );
+        assert!(why.contains("this host's clock says"), "{why}");
+        let (_, early) =
+            super::generate_tls_valid("r", now + day, now + 30 * day).expect("certificates");
+        let why = early.validity_problem(now).expect("not yet");
+        assert!(why.contains("not valid yet"), "{why}");
+        let err = super::check_validity(Some(&early), "the credentials file").expect_err("early");
+        assert!(
+            err.to_string().contains("orchestrator credentials"),
+            "{err}"
+        );
+        let mut garbled = joiner.clone();
+        garbled.cert = "-----BEGIN CERTIFICATE-----\nAAAA\n-----END CERTIFICATE-----\n".into();
+        let why = garbled.validity_problem(now).expect("unreadable");
+        assert!(
+            why.contains("this host's certificate cannot be read"),
+            "{why}"
+        );
+    }
 
     #[test]
     fn a_weights_id_is_three_little_endian_u64s() {

@@ -71,7 +71,7 @@ pub fn main_with(cli: Cli) -> ExitCode {
     match dispatch(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
-            eprintln!("orchestrator: error: {:#}", f.error);
+            stdio::print_stderr(&format!("orchestrator: error: {:#}", f.error));
             ExitCode::from(f.code)
         }
     }

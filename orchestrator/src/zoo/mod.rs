@@ -29,13 +29,19 @@ pub struct ZooMapping {
 pub fn read(file: &Path, task: &str) -> anyhow::Result<ZooMapping> {
     let text =
         std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    parse(&text, &file.display().to_string(), task)
+}
+
+/// [`read`] of a zoo file's `text`, named `file` in errors.
+pub fn parse(text: &str, file: &str, task: &str) -> anyhow::Result<ZooMapping> {
+    within_node_budget(text).with_context(|| format!("{file} is not YAML"))?;
     let mut doc: serde_yaml::Value =
-        serde_yaml::from_str(&text).with_context(|| format!("{} is not YAML", file.display()))?;
+        serde_yaml::from_str(text).with_context(|| format!("{file} is not YAML"))?;
     doc.apply_merge()
-        .with_context(|| format!("{}: merge keys", file.display()))?;
+        .with_context(|| format!("{file}: merge keys"))?;
     let map = doc
         .as_mapping()
-        .with_context(|| format!("{} is not a mapping of entries", file.display()))?;
+        .with_context(|| format!("{file} is not a mapping of entries"))?;
     let base = task.strip_suffix("-v5").unwrap_or(task);
     let names = ["-v5", "-v4", "-v3", "-v2", ""].map(|v| format!("{base}{v}"));
     let Some((entry, value)) = names
@@ -44,8 +50,7 @@ pub fn read(file: &Path, task: &str) -> anyhow::Result<ZooMapping> {
     else {
         let entries: Vec<&str> = map.keys().filter_map(|k| k.as_str()).collect();
         bail!(
-            "{} has no entry for {task} (looked for {}); its entries: {}",
-            file.display(),
+            "{file} has no entry for {task} (looked for {}); its entries: {}",
             names.join(", "),
             entries.join(", ")
         );
@@ -53,7 +58,86 @@ pub fn read(file: &Path, task: &str) -> anyhow::Result<ZooMapping> {
     let keys = value
         .as_mapping()
         .with_context(|| format!("{entry} is not a mapping of hyperparameters"))?;
-    map_entry(&entry, keys).with_context(|| format!("{}: entry {entry}", file.display()))
+    map_entry(&entry, keys).with_context(|| format!("{file}: entry {entry}"))
+}
+
+/// YAML's aliases repeat what they name, and aliases inside what they name repeat it again:
+/// a file of a few hundred bytes can stand for millions of values (the "billion laughs"; the
+/// YAML reader stops only at a hundred repetitions per event, after tens of megabytes). Before
+/// the file is read into values, a pass that keeps nothing counts them, and more than a few per
+/// byte of the file (rl-zoo's files hold well under one) is refused.
+fn within_node_budget(text: &str) -> anyhow::Result<()> {
+    use serde::de::{DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
+    struct Count<'a>(&'a std::cell::Cell<usize>);
+    impl<'de> DeserializeSeed<'de> for Count<'_> {
+        type Value = ();
+        fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+            d.deserialize_any(self)
+        }
+    }
+    impl Count<'_> {
+        fn take<E: serde::de::Error>(&self) -> Result<(), E> {
+            let left = self.0.get().checked_sub(1).ok_or_else(|| {
+                E::custom("its aliases stand for more values than a file of its size holds")
+            })?;
+            self.0.set(left);
+            Ok(())
+        }
+    }
+    impl<'de> Visitor<'de> for Count<'_> {
+        type Value = ();
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("YAML")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<(), A::Error> {
+            self.take()?;
+            while seq.next_element_seed(Count(self.0))?.is_some() {}
+            Ok(())
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
+            self.take()?;
+            while map.next_key_seed(Count(self.0))?.is_some() {
+                map.next_value_seed(Count(self.0))?;
+            }
+            Ok(())
+        }
+        fn visit_bool<E: serde::de::Error>(self, _: bool) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_i64<E: serde::de::Error>(self, _: i64) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_u64<E: serde::de::Error>(self, _: u64) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_f64<E: serde::de::Error>(self, _: f64) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_str<E: serde::de::Error>(self, _: &str) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_unit<E: serde::de::Error>(self) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_none<E: serde::de::Error>(self) -> Result<(), E> {
+            self.take()
+        }
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+            d.deserialize_any(self)
+        }
+        fn visit_enum<A: serde::de::EnumAccess<'de>>(self, data: A) -> Result<(), A::Error> {
+            // A tagged value (`!!float 1e6`, `!Custom x`): its tag, then its content.
+            use serde::de::VariantAccess;
+            self.take()?;
+            let ((), variant) = data.variant_seed(Count(self.0))?;
+            variant.newtype_variant_seed(Count(self.0))
+        }
+    }
+    let budget = std::cell::Cell::new(4 * text.len() + 4096);
+    for document in serde_yaml::Deserializer::from_str(text) {
+        Count(&budget).deserialize(document)?;
+    }
+    Ok(())
 }
 
 /// SB3 2.x PPO's defaults for what an entry leaves out.
