@@ -2,7 +2,7 @@
 CARGO ?= cargo
 TASK ?= Hopper
 
-.PHONY: up test setup test-setup build dist install image lint bench fixtures clean
+.PHONY: up test setup test-setup build dist install image wheel lint bench fixtures clean
 
 setup:
 	scripts/setup.sh
@@ -25,6 +25,10 @@ install: build
 # An OCI image of the release, from scratch (no base image to pull), entrypoint orchestrator.
 image: dist
 	scripts/image.sh
+
+# The Python package (docs/PYTHON.md): dist/ppo_iox-*.whl, abi3 for CPython 3.9+, libmujoco inside.
+wheel: setup
+	scripts/wheel.sh
 
 # The main job: PPO with a learner and two actor processes; writes runs/<task>-s<seed>-<time>/.
 up: build

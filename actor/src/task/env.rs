@@ -220,6 +220,18 @@ impl Env {
         &mut self.data
     }
 
+    /// Restarts the reset RNG from `seed`, as [`EnvOptions::seed`] starts it: the episodes after
+    /// it are those of an environment made with that seed (Gymnasium's `reset(seed=…)`).
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = Pcg64::seed_from_u64(seed);
+    }
+
+    /// The model's initial positions (`qpos0`) and the number of velocities (`nv`): a state
+    /// [`Env::set_state`] takes.
+    pub fn state_sizes(&self) -> (&[f64], usize) {
+        (&self.qpos0, self.nv)
+    }
+
     /// Starts a new episode: `mj_resetData`, the task's reset steps, `mj_forward`.
     pub fn reset(&mut self) -> &[f64] {
         self.data.reset();
@@ -236,14 +248,41 @@ impl Env {
             self.task.reset = steps;
             self.draw_command();
         }
-        self.data.qpos_mut().copy_from_slice(&qpos);
-        self.data.qvel_mut().copy_from_slice(&qvel);
+        self.begin_episode_at(&qpos, &qvel);
+        &self.obs
+    }
+
+    /// Starts a new episode in the state (qpos, qvel) instead of the task's reset steps:
+    /// `mj_resetData`, the state, `mj_forward`, as Gymnasium's reset does with the state its
+    /// `reset_model` draws (for replaying episodes recorded elsewhere).
+    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], EnvError> {
+        self.check_state(qpos, qvel)?;
+        self.data.reset();
+        self.begin_episode_at(qpos, qvel);
+        Ok(&self.obs)
+    }
+
+    fn begin_episode_at(&mut self, qpos: &[f64], qvel: &[f64]) {
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
         self.elapsed = 0;
         self.prev_action = None;
         self.befores_saved = false;
         self.write_obs();
-        &self.obs
+    }
+
+    fn check_state(&self, qpos: &[f64], qvel: &[f64]) -> Result<(), EnvError> {
+        let (nq, nv) = (self.qpos0.len(), self.nv);
+        if qpos.len() != nq || qvel.len() != nv {
+            return Err(EnvError::Param(format!(
+                "a state of {} has {nq} qpos and {nv} qvel numbers, not {} and {}",
+                self.spec.gym_id(),
+                qpos.len(),
+                qvel.len()
+            )));
+        }
+        Ok(())
     }
 
     /// Draws the episode's command, each number uniform in its range (after the reset steps).
@@ -262,15 +301,7 @@ impl Env {
     /// Puts the simulation in the state (qpos, qvel), as a reset would leave it (`mj_forward`),
     /// within the current episode: for tools and tests that replay states recorded elsewhere.
     pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], EnvError> {
-        let (nq, nv) = (self.qpos0.len(), self.nv);
-        if qpos.len() != nq || qvel.len() != nv {
-            return Err(EnvError::Param(format!(
-                "a state of {} has {nq} qpos and {nv} qvel numbers, not {} and {}",
-                self.spec.gym_id(),
-                qpos.len(),
-                qvel.len()
-            )));
-        }
+        self.check_state(qpos, qvel)?;
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
