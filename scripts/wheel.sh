@@ -25,6 +25,9 @@ assets=python/python/ppo_iox/assets
 rm -rf "$assets" && mkdir -p "$assets" && cp third_party/assets/*.xml "$assets/"
 mkdir -p "$out"
 rm -f "$out"/ppo_iox-*.whl
+# maturin repairs its copy of the extension in place (the NEEDED name of libmujoco rewritten to
+# the bundled one's) and would take that copy again when cargo has nothing new to build.
+rm -rf target/maturin
 # maturin finds libmujoco.so through the extension's rpath (build/binaries.rs) and copies it
 # into the wheel (ppo_iox.libs/), rewriting the rpath to $ORIGIN/…; patchelf does the rewrite.
 PATH="$root/$venv/bin:$PATH" "$venv/bin/maturin" build --quiet --profile "$profile" \

@@ -186,7 +186,8 @@ struct VecCore {
     envs: Vec<Env>,
     /// Ended at the last step: reset at the next.
     ended: Vec<bool>,
-    threads: usize,
+    /// The stepping threads, when more than one.
+    pool: Option<rayon::ThreadPool>,
 }
 
 /// One environment's share of a vector step: its rows of every output.
@@ -221,28 +222,19 @@ impl Row<'_> {
     }
 }
 
-/// Runs `rows` on `threads` threads (inline when one is enough); the first error, if any.
-fn run_rows(rows: Vec<Row<'_>>, threads: usize) -> Result<(), actor::task::EnvError> {
-    if threads <= 1 || rows.len() <= 1 {
-        return rows.into_iter().try_for_each(Row::step);
+/// Runs `rows` on `pool` (inline when it has one thread or there is one row); the first error,
+/// if any.
+fn run_rows(
+    rows: Vec<Row<'_>>,
+    pool: Option<&rayon::ThreadPool>,
+) -> Result<(), actor::task::EnvError> {
+    use rayon::prelude::*;
+    match pool {
+        Some(pool) if rows.len() > 1 => {
+            pool.install(|| rows.into_par_iter().try_for_each(Row::step))
+        }
+        _ => rows.into_iter().try_for_each(Row::step),
     }
-    let per = rows.len().div_ceil(threads);
-    let mut groups: Vec<Vec<Row<'_>>> = Vec::new();
-    let mut rows = rows.into_iter().peekable();
-    while rows.peek().is_some() {
-        groups.push(rows.by_ref().take(per).collect());
-    }
-    std::thread::scope(|s| {
-        let handles: Vec<_> = groups
-            .into_iter()
-            .map(|g| s.spawn(move || g.into_iter().try_for_each(Row::step)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or(Ok(())))
-            .collect::<Result<Vec<()>, _>>()
-            .map(|_| ())
-    })
 }
 
 #[pymethods]
@@ -267,10 +259,20 @@ impl VecCore {
             .map(|k| make_env(&spec, &params, assets.as_ref(), seed + k, max_episode_steps))
             .collect::<PyResult<Vec<Env>>>()?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = threads.unwrap_or(cores).clamp(1, num_envs);
+        let pool = (threads > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|k| format!("ppo_iox-{k}"))
+                    .build()
+            })
+            .transpose()
+            .map_err(|e| PyValueError::new_err(format!("starting {threads} threads: {e}")))?;
         Ok(VecCore {
             ended: vec![false; num_envs],
             envs,
-            threads: threads.unwrap_or(cores).max(1),
+            pool,
         })
     }
 
@@ -293,6 +295,26 @@ impl VecCore {
         }
         self.ended.fill(false);
         Ok(())
+    }
+
+    /// Resets now every environment that ended at the last step, writing its first observation
+    /// into its row of `obs` (num_envs × obs_dim): same-step autoreset, as Stable-Baselines3's
+    /// vector envs have it, on top of [`VecCore::step`]. The indices reset.
+    fn reset_ended(&mut self, mut obs: PyReadwriteArray2<'_, f64>) -> PyResult<Vec<usize>> {
+        let dim = self.envs[0].obs_dim();
+        let obs = obs.as_slice_mut()?;
+        check_len("obs", obs.len(), self.envs.len() * dim)?;
+        let mut reset = Vec::new();
+        for (k, ((env, ended), row)) in (self.envs.iter_mut().zip(self.ended.iter_mut()))
+            .zip(obs.chunks_mut(dim))
+            .enumerate()
+        {
+            if std::mem::take(ended) {
+                row.copy_from_slice(env.reset());
+                reset.push(k);
+            }
+        }
+        Ok(reset)
     }
 
     /// One step of every environment, the GIL released: `actions` (num_envs × act_dim) in;
@@ -321,7 +343,7 @@ impl VecCore {
         check_len("terminated", terminated.len(), n)?;
         check_len("truncated", truncated.len(), n)?;
         check_len("reward terms", terms.len(), n * nt)?;
-        let threads = self.threads;
+        let pool = self.pool.as_ref();
         let rows: Vec<Row<'_>> = self
             .envs
             .iter_mut()
@@ -344,7 +366,7 @@ impl VecCore {
                 },
             )
             .collect();
-        py.detach(|| run_rows(rows, threads)).map_err(env_error)
+        py.detach(|| run_rows(rows, pool)).map_err(env_error)
     }
 }
 
