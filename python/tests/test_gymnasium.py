@@ -41,6 +41,13 @@ def test_every_example_task_file_passes_the_checker_by_path_and_by_text(path):
 
 
 def test_registered_with_gymnasium_and_made_by_its_make_and_make_vec():
+    import subprocess
+    import sys
+
+    # A fresh interpreter: Gymnasium imports the package named before the colon.
+    fresh = "import gymnasium as g; e = g.make('ppo_iox:ppo_iox/Hopper-v5'); print(e.reset(seed=1)[0].shape)"
+    out = subprocess.run([sys.executable, "-c", fresh], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "(11,)"
     env = gym.make("ppo_iox/Hopper-v5", ctrl_cost_weight=0.01)
     obs, _ = env.reset(seed=3)
     assert obs.shape == (11,)

@@ -1,8 +1,9 @@
 //! The Python package: the wheel `scripts/wheel.sh` builds (what `make wheel` runs; here with the
 //! debug build's profile), installed into a fresh venv with Gymnasium from PyPI, and its tests
 //! (python/tests) run where the build tree's libmujoco.so and the Rust toolchain are hidden
-//! (empty tmpfs over them in a mount namespace of its own), so what runs is the wheel's own.
-//! Needs root (unshare), as CI runs.
+//! (empty tmpfs over them in a mount namespace of its own), so what runs is the wheel's own;
+//! then the installed packages alone, copied out, with the whole checkout hidden too. Needs
+//! root (unshare), as CI runs.
 
 use std::process::Command;
 

@@ -6,7 +6,8 @@
     envs = ppo_iox.make_vec("Humanoid", num_envs=64)      # stepped in Rust threads
 
 The built-ins equal Gymnasium's v5 tasks bit for bit; their keyword arguments are Gymnasium's.
-Also registered with Gymnasium: ``gymnasium.make("ppo_iox/Hopper-v5")``,
+Also registered with Gymnasium once imported (``gymnasium.make("ppo_iox:ppo_iox/Hopper-v5")``
+imports it): ``gymnasium.make("ppo_iox/Hopper-v5")``,
 ``gymnasium.make("ppo_iox/TaskFile-v0", task="my_robot.toml")`` and
 ``gymnasium.make_vec("ppo_iox/Hopper-v5", num_envs=8, vectorization_mode="vector_entry_point")``.
 
@@ -196,7 +197,7 @@ def make_vec(task: str, num_envs: int = 1, **kwargs: Any) -> TaskVectorEnv:
 
 def register_envs() -> None:
     """Registers ``ppo_iox/<Task>-v5`` for every built-in and ``ppo_iox/TaskFile-v0`` (with
-    ``task=``) with Gymnasium; Gymnasium calls it through the package's entry point."""
+    ``task=``) with Gymnasium; importing the package does it."""
     for gym_id in _core.builtins():
         name = f"ppo_iox/{gym_id}"
         if name not in gym.registry:
