@@ -7,8 +7,11 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use actor::task::{Env, EnvOptions, Origin, ParamValue, TaskParams, TaskSpec};
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1, PyReadwriteArray2};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use numpy::{
+    PyArray1, PyArray3, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
+    PyReadwriteArray2,
+};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
@@ -175,6 +178,57 @@ impl Core {
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let obs = self.env.set_state(&qpos, &qvel).map_err(env_error)?;
         Ok(PyArray1::from_slice(py, obs))
+    }
+}
+
+/// MuJoCo's offscreen renderer of one [`Core`], with the task's Gymnasium camera (made on the
+/// first frame, as Gymnasium frames its camera on the first frame's geoms). Its OpenGL context
+/// belongs to the thread that made it, so it is used from that thread only.
+#[pyclass(module = "ppo_iox._core", unsendable)]
+struct Renderer {
+    renderer: Option<actor::task::render::MjRenderer>,
+    width: u32,
+    height: u32,
+}
+
+#[pymethods]
+impl Renderer {
+    #[new]
+    #[pyo3(signature = (width=480, height=480))]
+    fn new(width: u32, height: u32) -> PyResult<Renderer> {
+        if width == 0 || height == 0 {
+            return Err(PyValueError::new_err("a frame is at least 1 × 1 pixels"));
+        }
+        Ok(Renderer {
+            renderer: None,
+            width,
+            height,
+        })
+    }
+
+    /// `core`'s current state as an RGB image, (height, width, 3) uint8.
+    fn render<'py>(
+        &mut self,
+        py: Python<'py>,
+        mut core: PyRefMut<'_, Core>,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let env = &mut core.env;
+        let renderer = match &mut self.renderer {
+            Some(r) => r,
+            None => {
+                let r = actor::task::render::renderer(env, self.width, self.height).map_err(|e| {
+                    PyRuntimeError::new_err(format!(
+                        "{e}: rendering needs EGL and Mesa (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri)"
+                    ))
+                })?;
+                self.renderer.insert(r)
+            }
+        };
+        let rgb = actor::task::render::frame(renderer, env).map_err(PyRuntimeError::new_err)?;
+        let (h, w) = (self.height as usize, self.width as usize);
+        PyArray1::from_slice(py, rgb)
+            .reshape([h, w, 3])
+            .map_err(|e| PyRuntimeError::new_err(format!("a frame of {w} × {h}: {e}")))
     }
 }
 
@@ -393,6 +447,7 @@ fn builtins() -> Vec<String> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Core>()?;
     m.add_class::<VecCore>()?;
+    m.add_class::<Renderer>()?;
     m.add_function(wrap_pyfunction!(builtins, m)?)?;
     Ok(())
 }

@@ -152,7 +152,35 @@ def test_bad_input_is_a_clear_error():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(np.zeros(2))
-    with pytest.raises(gym.error.Error, match="render"):
-        env.render()
+    with pytest.raises(gym.error.Error, match="rgb_array"):
+        ppo_iox.make("Hopper", render_mode="human")
     with pytest.raises(ValueError, match="num_envs"):
         ppo_iox.make_vec("Hopper", 0)
+
+
+def egl_present():
+    import ctypes
+
+    try:
+        ctypes.CDLL("libEGL.so.1")
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("task", ["Hopper", "Ant"])
+def test_render_gives_rgb_frames_of_the_current_state(task):
+    env = ppo_iox.make(task, render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    if not egl_present():
+        with pytest.raises(RuntimeError, match="EGL"):
+            env.render()
+        return
+    first = env.render()
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8
+    assert first.std() > 0, "a blank frame"
+    for _ in range(20):
+        env.step(env.action_space.high)
+    assert not np.array_equal(env.render(), first), "the frame does not follow the state"
+    check_env(env)
+    env.close()

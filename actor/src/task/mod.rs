@@ -18,6 +18,8 @@ mod health;
 mod mujoco_log;
 mod observation;
 mod read;
+#[cfg(feature = "render")]
+pub mod render;
 mod reset;
 mod resolve;
 mod reward;

@@ -8,7 +8,6 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 
 use actor::task::Env;
 use anyhow::{Context, bail};
-use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use serde_json::json;
 
@@ -181,11 +180,7 @@ pub fn run(
                 return sink.skip();
             }
             let r = renderer.as_mut().expect("just built");
-            r.sync_data(env.mujoco())
-                .map_err(|e| anyhow::anyhow!("updating the scene: {e:?}"))?;
-            r.render()
-                .map_err(|e| anyhow::anyhow!("rendering a frame: {e:?}"))?;
-            let rgb = r.rgb_flat().context("the renderer drew no RGB image")?;
+            let rgb = actor::task::render::frame(r, env).map_err(anyhow::Error::msg)?;
             sink.push(rgb)
         })?;
         returns.push(ret);
@@ -206,63 +201,10 @@ pub fn run(
     })
 }
 
-/// An offscreen renderer with the task's Gymnasium camera: a free camera looking at the median of
-/// the geoms from `stat.extent` away, then the task's `default_camera_config`. Where that names a
-/// body to track, ours follows it (MuJoCo's free camera would ignore trackbodyid); a task that
-/// runs (a forward reward) but names none (HalfCheetah, Swimmer, Ant) follows its root body, so
-/// the runner stays in the frame.
+/// [`actor::task::render::renderer`], its error saying what to install.
 fn new_renderer(env: &mut Env, width: u32, height: u32) -> anyhow::Result<MjRenderer> {
-    let camera = env.camera();
-    let data = env.mujoco();
-    let model = data.model();
-    let mut cam = MjvCamera::default();
-    let geoms = data.geom_xpos();
-    for axis in 0..3 {
-        let mut column: Vec<f64> = geoms.iter().map(|p| p[axis]).collect();
-        cam.lookat[axis] = median(&mut column);
-    }
-    cam.distance = model.stat().extent;
-    if let Some(lookat) = camera.lookat {
-        cam.lookat = lookat;
-    }
-    if let Some(d) = camera.distance {
-        cam.distance = d;
-    }
-    if let Some(e) = camera.elevation {
-        cam.elevation = e;
-    }
-    if let Some(a) = camera.azimuth {
-        cam.azimuth = a;
-    }
-    let track = camera.track_body;
-    if let Some(body) = track {
-        cam.type_ = MjtCamera::mjCAMERA_TRACKING as i32;
-        cam.trackbodyid = body as i32;
-    }
-    MjRenderer::builder()
-        .width(width)
-        .height(height)
-        .rgb(true)
-        .depth(false)
-        .camera(cam)
-        .build(model)
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "could not create an offscreen OpenGL context through EGL ({e:?}): {}",
-                install_hint()
-            )
-        })
-}
-
-/// numpy's median: the middle value, or the mean of the two middle values.
-fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    match n {
-        0 => 0.0,
-        _ if n % 2 == 1 => values[n / 2],
-        _ => (values[n / 2 - 1] + values[n / 2]) / 2.0,
-    }
+    actor::task::render::renderer(env, width, height)
+        .map_err(|e| anyhow::anyhow!("{e}: {}", install_hint()))
 }
 
 /// Frames into a video file, written under a temporary name and renamed when complete, so a

@@ -58,30 +58,35 @@ def _spaces(d: dict) -> tuple[spaces.Box, spaces.Box]:
 class TaskEnv(gym.Env):
     """One environment of a task: a built-in's name, a task file's path, or a task file's text.
 
-    Keyword arguments are the task's parameters (Gymnasium's keyword arguments for a built-in).
+    Keyword arguments are the task's parameters (Gymnasium's keyword arguments for a built-in);
+    ``render_mode="rgb_array"`` (``width``, ``height``) makes ``render()`` return frames.
     ``info["reward_terms"]`` holds each step's reward terms by name. ``reset(options={"qpos":
     …, "qvel": …})`` starts the episode in that state instead of the task's reset.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(
         self,
         task: str,
         render_mode: Optional[str] = None,
         max_episode_steps: Optional[int] = None,
+        width: int = 480,
+        height: int = 480,
         **params: Any,
     ):
-        if render_mode is not None:
+        if render_mode not in (None, "rgb_array"):
             raise gym.error.Error(
-                f"render_mode={render_mode!r}: this build of ppo_iox does not render; "
-                "`orchestrator render` renders a trained policy to a video"
+                f"render_mode={render_mode!r}: ppo_iox renders 'rgb_array' frames only"
             )
         self._core = _core.Core(task, params, _assets(), 0, max_episode_steps)
         self.task = self._core.describe()
         self.observation_space, self.action_space = _spaces(self.task)
-        self.metadata = {"render_modes": [], "render_fps": int(round(1.0 / self.task["dt"]))}
-        self.render_mode = None
+        fps = int(round(1.0 / self.task["dt"]))
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": fps}
+        self.render_mode = render_mode
+        self._size = (width, height)
+        self._renderer = None
         self._seeded = False
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
@@ -104,10 +109,18 @@ class TaskEnv(gym.Env):
         return self._core.set_state(list(qpos), list(qvel))
 
     def render(self):
-        raise gym.error.Error(
-            "this build of ppo_iox does not render; `orchestrator render` renders a trained "
-            "policy to a video"
-        )
+        """The current state as an RGB image, (height, width, 3) uint8, from the task's
+        Gymnasium camera (MuJoCo's offscreen renderer through EGL; a clear error where EGL is
+        missing). With ``render_mode=None`` it returns None, as Gymnasium's environments do."""
+        if self.render_mode is None:
+            gym.logger.warn("render() without render_mode='rgb_array' returns None")
+            return None
+        if self._renderer is None:
+            self._renderer = _core.Renderer(*self._size)
+        return self._renderer.render(self._core)
+
+    def close(self):
+        self._renderer = None
 
 
 class TaskVectorEnv(VectorEnv):
