@@ -314,7 +314,7 @@ fn describe_text(spec: &TaskSpec, env: &Env) -> String {
     let none = |s: String| if s.is_empty() { "none".to_string() } else { s };
     format!(
         "{} ({}), {}\n  observation {}: {}\n  action {}: {}\n  frame_skip {}  dt {}  \
-         limit {}\n  reward: {}\n  health: {} (terminates when unhealthy: {})\n  reset: {}\n  \
+         limit {}\n  reward: {}\n  health: {}\n  reset: {}\n  \
          task_params: {}\n",
         spec.gym_id(),
         spec.origin.label(),
@@ -327,13 +327,21 @@ fn describe_text(spec: &TaskSpec, env: &Env) -> String {
         env.dt(),
         spec.max_episode_len(),
         rewards.join(", "),
-        none(kinds(
-            spec.health.require.iter().map(|c| c.kind()).collect()
-        )),
-        env.terminates_when_unhealthy(),
+        health(spec, env),
         none(kinds(spec.reset.iter().map(|r| r.kind()).collect())),
         none(params.join(", ")),
     )
+}
+
+/// The health rules and what an unhealthy step does; "none" for a task without rules (which
+/// never terminates, whatever its `terminate` setting says).
+fn health(spec: &TaskSpec, env: &Env) -> String {
+    let rules: Vec<&str> = spec.health.require.iter().map(|c| c.kind()).collect();
+    match (rules.is_empty(), env.terminates_when_unhealthy()) {
+        (true, _) => "none".to_string(),
+        (false, true) => format!("{} (an unhealthy step terminates the episode)", rules.join(", ")),
+        (false, false) => format!("{} (an unhealthy step only loses the healthy bonus)", rules.join(", ")),
+    }
 }
 
 /// `actor tasks`: one built-in per two lines.
