@@ -339,8 +339,14 @@ fn health(spec: &TaskSpec, env: &Env) -> String {
     let rules: Vec<&str> = spec.health.require.iter().map(|c| c.kind()).collect();
     match (rules.is_empty(), env.terminates_when_unhealthy()) {
         (true, _) => "none".to_string(),
-        (false, true) => format!("{} (an unhealthy step terminates the episode)", rules.join(", ")),
-        (false, false) => format!("{} (an unhealthy step only loses the healthy bonus)", rules.join(", ")),
+        (false, true) => format!(
+            "{} (an unhealthy step terminates the episode)",
+            rules.join(", ")
+        ),
+        (false, false) => format!(
+            "{} (an unhealthy step only loses the healthy bonus)",
+            rules.join(", ")
+        ),
     }
 }
 
