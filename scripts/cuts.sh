@@ -16,7 +16,7 @@ cargo build --workspace --bins --quiet
 : >"$out"
 for rep in $(seq "$reps"); do
   for lease in 2 5; do
-    CUTS_LEASE_S=$lease cargo test --quiet -p integration-tests --test remote cut_after_cut -- \
+    CUTS_ONLY=all CUTS_LEASE_S=$lease cargo test --quiet -p integration-tests --test remote cut_after_cut -- \
       --nocapture 2>&1 | grep -E 'back .* after the last heal' | tee -a "$out" || true
   done
 done

@@ -990,7 +990,7 @@ fn cut_schedule(name: &str, lease_s: u32, cuts: &[(f64, f64)]) -> Duration {
 /// Cut after cut (lease_s = 2): a short cut, a few seconds, a long cut; a long cut, a heal, a
 /// cut within one lease; a short, a long and a long cut. After the last heal the remote actor
 /// is back within two leases, every time, and nothing on the learner's host restarted.
-/// `scripts/cuts.sh` runs these with lease_s 5 too, and repeats them.
+/// `scripts/cuts.sh` runs all three (`CUTS_ONLY=all`) with lease_s 5 too, and repeats them.
 #[test]
 fn cut_after_cut_the_remote_actor_is_back_within_two_leases_of_the_last_heal() {
     let _one = lock();
@@ -1007,10 +1007,12 @@ fn cut_after_cut_the_remote_actor_is_back_within_two_leases_of_the_last_heal() {
             vec![(l * 0.4, l * 0.8), (l * 3.0, l * 0.5), (l * 3.0, 0.0)],
         ),
     ];
-    let only = std::env::var("CUTS_ONLY").unwrap_or_default();
+    // make test runs the three-cut schedule, which holds the other two's patterns (a short cut
+    // then a long one; a long cut, a heal within a lease, a long cut); scripts/cuts.sh all three.
+    let only = std::env::var("CUTS_ONLY").unwrap_or_else(|_| "short-long-long".into());
     for (name, cuts) in schedules
         .iter()
-        .filter(|(n, _)| only.is_empty() || only == *n)
+        .filter(|(n, _)| only == "all" || only == *n)
     {
         cut_schedule(name, lease_s, cuts);
     }
