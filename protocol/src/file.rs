@@ -1,4 +1,4 @@
-//! A file replaced whole: written beside itself (`<name>.tmp`), flushed to the disk, then renamed
+//! Files written whole. One replaced whole: written beside itself (`<name>.tmp`), flushed to the disk, then renamed
 //! into place, so a reader (a resumed run, another process, the machine after a power cut) sees
 //! the old file or the new one, never half of one.
 
@@ -19,6 +19,43 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write().inspect_err(|_| {
         let _ = std::fs::remove_file(&tmp);
     })
+}
+
+/// A file that grows by whole records (a metrics row, a TensorBoard event): each [`Appender::
+/// append`] goes in whole or not at all; one that fails (a full disk) is cut off again, so the
+/// file always ends with a whole record and a later append continues after it.
+pub struct Appender {
+    file: std::fs::File,
+    /// The file's length after its last whole record.
+    len: u64,
+}
+
+impl Appender {
+    /// A new, empty file at `path` (an existing one is emptied).
+    pub fn create(path: &Path) -> std::io::Result<Appender> {
+        Ok(Appender {
+            file: std::fs::File::create(path)?,
+            len: 0,
+        })
+    }
+
+    /// The file at `path`, appended to after what it holds.
+    pub fn open(path: &Path) -> std::io::Result<Appender> {
+        let file = std::fs::OpenOptions::new().append(true).open(path)?;
+        let len = file.metadata()?.len();
+        Ok(Appender { file, len })
+    }
+
+    pub fn append(&mut self, record: &[u8]) -> std::io::Result<()> {
+        use std::io::Seek;
+        if let Err(e) = self.file.write_all(record) {
+            let _ = self.file.set_len(self.len);
+            let _ = self.file.seek(std::io::SeekFrom::Start(self.len));
+            return Err(e);
+        }
+        self.len += record.len() as u64;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -590,17 +590,7 @@ impl Run {
     /// `orchestrator up --resume D --total-steps total` to its end; panics with its stderr when
     /// it fails.
     pub fn resume_to(&self, total: u64) {
-        let out = std::process::Command::new(bin("orchestrator"))
-            .args(["up", "--resume"])
-            .arg(&self.dir)
-            .args(["--total-steps", &total.to_string()])
-            .output()
-            .expect("resume");
-        assert!(
-            out.status.success(),
-            "resume failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        resume_to(&self.dir, total);
     }
 
     pub fn summary(&self) -> serde_json::Value {
@@ -686,6 +676,22 @@ pub fn write_hopper_task_file(dir: &Path) -> PathBuf {
     let file = dir.join("my_hopper.toml");
     std::fs::write(&file, text).expect("task file");
     file
+}
+
+/// `orchestrator up --resume DIR --total-steps total` to its end (a run dir, whoever made it);
+/// panics with its stderr when it fails.
+pub fn resume_to(dir: &Path, total: u64) {
+    let out = std::process::Command::new(bin("orchestrator"))
+        .args(["up", "--resume"])
+        .arg(dir)
+        .args(["--total-steps", &total.to_string()])
+        .output()
+        .expect("resume");
+    assert!(
+        out.status.success(),
+        "resume failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// A throwaway Python venv with `requirements` (a file under the repo, pinned versions) from

@@ -601,6 +601,19 @@ fn ctrl_c_at_a_terminal_stops_the_run_in_order_and_restarts_nothing() {
     );
 }
 
+/// A wrapper ([`Run::start_in`]) that runs `run` on a disk of its own: a tmpfs of `size` mounted
+/// on its run dir in a mount namespace, `meanwhile` (shell, in the background) beside it, and
+/// the run dir copied to `copy` when it ends (the tmpfs goes with the namespace).
+fn on_a_small_disk(run: &Run, size: &str, meanwhile: &str, copy: &std::path::Path) -> [String; 5] {
+    let dir = run.dir.display().to_string();
+    let script = format!(
+        "mkdir -p '{dir}' && mount -t tmpfs -o size={size} tmpfs '{dir}' || exit 9; {meanwhile} \
+         \"$0\" \"$@\"; rc=$?; cp -a '{dir}' '{}'; exit $rc",
+        copy.display()
+    );
+    ["unshare", "--mount", "sh", "-c", &script].map(String::from)
+}
+
 /// A run dir on a disk that fills up (a 256 KB tmpfs mounted on it in a mount namespace of its
 /// own): the learner's next checkpoint meets ENOSPC, it exits with the code for what a restart
 /// cannot cure, and the run stops (exit 3) at once — no restart into the same full disk — with the
@@ -613,13 +626,7 @@ fn a_full_run_dir_stops_the_run_with_the_cause_instead_of_restarting_into_it() {
     let run = Run::new("disk-full");
     let saved = TempDir::new("disk-full-copy");
     let copy = saved.path().join("run");
-    let dir = run.dir.display().to_string();
-    let script = format!(
-        "mkdir -p '{dir}' && mount -t tmpfs -o size=256k tmpfs '{dir}' || exit 9; \
-         \"$0\" \"$@\"; rc=$?; cp -a '{dir}' '{}'; exit $rc",
-        copy.display()
-    );
-    let wrapper = ["unshare", "--mount", "sh", "-c", &script].map(String::from);
+    let wrapper = on_a_small_disk(&run, "256k", "", &copy);
     let status = run
         .start_in(&wrapper, 1, 400 * 1024, &["--set", "checkpoint_every=1"])
         .wait_for(WATCHDOG);
@@ -645,23 +652,7 @@ fn a_full_run_dir_stops_the_run_with_the_cause_instead_of_restarting_into_it() {
     let ckpt = copy.join(protocol::run_dir::CHECKPOINT);
     let kept = learner::checkpoint::load(&ckpt).expect("the checkpoint before the full disk");
     assert!(kept.iteration >= 1, "no iteration was kept");
-    resume_after_freeing_space(&copy, kept.global_step + 2048);
-}
-
-/// `up --resume` of the run dir `copy` (a full disk's, its space freed) to `total` steps: it
-/// completes.
-fn resume_after_freeing_space(copy: &std::path::Path, total: u64) {
-    let resumed = Command::new(bin("orchestrator"))
-        .args(["up", "--resume"])
-        .arg(copy)
-        .args(["--total-steps", &total.to_string()])
-        .output()
-        .expect("resume");
-    assert!(
-        resumed.status.success(),
-        "resume after freeing space: {}",
-        String::from_utf8_lossy(&resumed.stderr)
-    );
+    integration_tests::resume_to(&copy, kept.global_step + 2048);
 }
 
 /// Every record of a TensorBoard event file whole: length, its masked CRC, data, its CRC, to the
@@ -727,14 +718,11 @@ fn fill_mid_run(settings: &[&str]) -> String {
     let saved = TempDir::new("disk-fills-copy");
     let copy = saved.path().join("run");
     let dir = run.dir.display().to_string();
-    let script = format!(
-        "mkdir -p '{dir}' && mount -t tmpfs -o size=4m tmpfs '{dir}' || exit 9; \
-         ( while [ \"$(cat '{dir}/metrics.csv' 2>/dev/null | wc -l)\" -lt 11 ]; do sleep 0.05; done; \
-           cat /dev/zero > '{dir}/filler' 2>/dev/null ) & \
-         \"$0\" \"$@\"; rc=$?; cp -a '{dir}' '{}'; exit $rc",
-        copy.display()
+    let fill = format!(
+        "( while [ \"$(cat '{dir}/metrics.csv' 2>/dev/null | wc -l)\" -lt 11 ]; do sleep 0.05; done; \
+           cat /dev/zero > '{dir}/filler' 2>/dev/null ) &"
     );
-    let wrapper = ["unshare", "--mount", "sh", "-c", &script].map(String::from);
+    let wrapper = on_a_small_disk(&run, "4m", &fill, &copy);
     let status = run
         .start_in(&wrapper, 1, 400 * 1024, settings)
         .wait_for(WATCHDOG);
@@ -784,7 +772,7 @@ fn fill_mid_run(settings: &[&str]) -> String {
         serde_json::from_str::<serde_json::Value>(&text).expect("summary.json");
     }
 
-    resume_after_freeing_space(&copy, ckpt.global_step + 4096);
+    integration_tests::resume_to(&copy, ckpt.global_step + 4096);
     let (_, after) = read_metrics(&copy.join(protocol::run_dir::METRICS));
     let iterations: Vec<f64> = after
         .iter()

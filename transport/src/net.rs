@@ -263,10 +263,7 @@ fn config(
     lease: Duration,
 ) -> Result<zenoh::Config, TransportError> {
     let mut c = zenoh::Config::default();
-    let mut set = |key: &str, value: serde_json::Value| {
-        c.insert_json5(key, &value.to_string())
-            .map_err(|e| TransportError::Network(format!("zenoh config {key}: {e}")))
-    };
+    let mut set = |key: &str, value: serde_json::Value| set_config(&mut c, key, value);
     let b64 =
         |pem: &str| serde_json::Value::from(base64::engine::general_purpose::STANDARD.encode(pem));
     set(
@@ -327,6 +324,16 @@ fn config(
         }
     }
     Ok(c)
+}
+
+/// Sets one key of a Zenoh configuration.
+fn set_config(
+    c: &mut zenoh::Config,
+    key: &str,
+    value: serde_json::Value,
+) -> Result<(), TransportError> {
+    c.insert_json5(key, &value.to_string())
+        .map_err(|e| TransportError::Network(format!("zenoh config {key}: {e}")))
 }
 
 /// How a bridge thread starts: again after it died, with a fresh stop-flag check.
@@ -661,15 +668,11 @@ impl Listener {
         check_validity(tls, "the listener's credentials")?;
         let lease = link_lease(lease_s);
         let mut c = config(Some(endpoint), None, tls, lease)?;
-        let guard = |c: &mut zenoh::Config, key: &str, value: serde_json::Value| {
-            c.insert_json5(key, &value.to_string())
-                .map_err(|e| TransportError::Network(format!("zenoh config {key}: {e}")))
-        };
-        guard(&mut c, "access_control", access_rules(run))?;
+        set_config(&mut c, "access_control", access_rules(run))?;
         // A message is reassembled in memory before anyone looks at it: no bigger than the
         // largest chunk or control message (and Zenoh's framing), instead of Zenoh's 1 GiB.
         let max_message = max_chunk.max(protocol::wire::CONTROL_LIMIT) + (64 << 10);
-        guard(
+        set_config(
             &mut c,
             "transport/link/rx/max_message_size",
             max_message.into(),
@@ -1006,8 +1009,7 @@ impl Uplink {
         check_validity(tls, "the credentials file")?;
         let lease = link_lease(lease_s);
         let mut c = config(None, Some(endpoint), tls, lease)?;
-        c.insert_json5("connect/timeout_ms", "10000")
-            .map_err(|e| TransportError::Network(format!("zenoh config: {e}")))?;
+        set_config(&mut c, "connect/timeout_ms", 10_000.into())?;
         let session = zenoh::open(c).wait().map_err(|e| {
             TransportError::Network(format!(
                 "could not connect to {endpoint} ({e}); is `up --listen` running there, with this protocol (tls/ or tcp/)?"

@@ -1,12 +1,11 @@
 //! The run directory's `metrics.csv` (one row per iteration) and `summary.json`.
 
 use std::collections::VecDeque;
-use std::fs::File;
-use std::io::Write;
 use std::path::Path;
 
 use anyhow::Context;
 
+use protocol::file::Appender;
 use protocol::run_dir::RunDir;
 use protocol::wire::{EvalReport, UpdateFigures};
 
@@ -197,9 +196,7 @@ impl Columns {
 /// written out after every row so a crash loses nothing written. A row goes in whole or not at
 /// all: one that fails (a full disk) is cut off again, so the file always ends with a whole row.
 pub struct MetricsWriter {
-    out: File,
-    /// metrics.csv's length after its last whole row.
-    len: u64,
+    out: Appender,
     events: EventWriter,
     eval: bool,
 }
@@ -209,14 +206,13 @@ impl MetricsWriter {
     pub fn create(run_dir: &Path, columns: Columns) -> anyhow::Result<MetricsWriter> {
         let path = RunDir::new(run_dir).metrics();
         let mut out =
-            File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+            Appender::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let header = table::line(columns.header().split(',')) + "\n";
-        out.write_all(header.as_bytes())
+        out.append(header.as_bytes())
             .context("writing metrics.csv")?;
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
             out,
-            len: header.len() as u64,
             events,
             eval: columns.eval,
         })
@@ -235,15 +231,10 @@ impl MetricsWriter {
         if first.is_some_and(|h| h != header) {
             migrate(&path, &text, &header)?;
         }
-        let out = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        let len = out.metadata().context("metrics.csv")?.len();
+        let out = Appender::open(&path).with_context(|| format!("opening {}", path.display()))?;
         let events = EventWriter::create(&RunDir::new(run_dir).tensorboard())?;
         Ok(MetricsWriter {
             out,
-            len,
             events,
             eval: columns.eval,
         })
@@ -255,13 +246,10 @@ impl MetricsWriter {
             fields.extend(row.eval_fields());
         }
         let line = table::line(&fields) + "\n";
-        if let Err(e) = self.out.write_all(line.as_bytes()) {
-            // Whatever part of the row went in is cut off again (a torn last row would be read
-            // as one, and a resumed run would append to it).
-            let _ = self.out.set_len(self.len);
-            return Err(anyhow::Error::new(e).context("writing metrics.csv"));
-        }
-        self.len += line.len() as u64;
+        // A torn last row would be read as one, and a resumed run would append to it.
+        self.out
+            .append(line.as_bytes())
+            .context("writing metrics.csv")?;
         let columns = serde_json::to_value(row).context("metrics row")?;
         let columns = columns.as_object().context("metrics row is a record")?;
         // NaN (no episode finished yet) serializes as null and is left out.

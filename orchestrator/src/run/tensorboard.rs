@@ -10,8 +10,7 @@
 //! Value   { string tag = 1; float simple_value = 2; }
 //! ```
 
-use std::fs::File;
-use std::io::{Seek, Write};
+use protocol::file::Appender;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -27,9 +26,7 @@ pub fn masked_crc32c(bytes: &[u8]) -> u32 {
 /// not at all (one that fails, on a full disk, is cut off again: TensorBoard would stop reading
 /// the file at a torn record).
 pub struct EventWriter {
-    out: File,
-    /// The file's length after its last whole record.
-    len: u64,
+    out: Appender,
     path: PathBuf,
 }
 
@@ -47,12 +44,9 @@ impl EventWriter {
             "events.out.tfevents.{now}.{host}.{}",
             std::process::id()
         ));
-        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut writer = EventWriter {
-            out: file,
-            len: 0,
-            path,
-        };
+        let out =
+            Appender::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut writer = EventWriter { out, path };
         let mut event = Vec::new();
         put_f64(&mut event, 1, wall_time());
         put_bytes(&mut event, 3, b"brain.Event:2");
@@ -86,13 +80,9 @@ impl EventWriter {
         record.extend_from_slice(&masked_crc32c(&len).to_le_bytes());
         record.extend_from_slice(data);
         record.extend_from_slice(&masked_crc32c(data).to_le_bytes());
-        if let Err(e) = self.out.write_all(&record) {
-            let _ = self.out.set_len(self.len);
-            let _ = self.out.seek(std::io::SeekFrom::Start(self.len));
-            return Err(anyhow::Error::new(e).context(format!("writing {}", self.path.display())));
-        }
-        self.len += record.len() as u64;
-        Ok(())
+        self.out
+            .append(&record)
+            .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 
