@@ -18,7 +18,10 @@ use crate::reward_scale::RewardScaler;
 /// Version 2 appends the return statistics (normalize_value) after the version-1 body, so a
 /// version-1 checkpoint still loads (with fresh return statistics: its runs could not use them).
 /// Version 3 appends the task's hash after those; older checkpoints load without one.
-const MAGIC: &[u8; 8] = b"PPOCKPT3";
+/// Version 4 appends the adaptive schedule's learning rate; older ones start it at lr (their
+/// runs could not use it).
+const MAGIC: &[u8; 8] = b"PPOCKPT4";
+const MAGIC_V3: &[u8; 8] = b"PPOCKPT3";
 const MAGIC_V2: &[u8; 8] = b"PPOCKPT2";
 const MAGIC_V1: &[u8; 8] = b"PPOCKPT1";
 
@@ -70,11 +73,14 @@ pub enum CheckpointError {
 fn encode(mut l: Learner) -> Vec<u8> {
     let return_rms = std::mem::replace(&mut l.return_rms, RunningMeanStd::new(1));
     let task_hash = l.task_hash.take();
+    let adaptive_lr = l.adaptive_lr;
     let mut body = version1_body(l);
     bincode::serde::encode_into_std_write(&return_rms, &mut body, bincode::config::standard())
         .expect("return statistics encode");
     bincode::serde::encode_into_std_write(&task_hash, &mut body, bincode::config::standard())
         .expect("the task hash encodes");
+    bincode::serde::encode_into_std_write(adaptive_lr, &mut body, bincode::config::standard())
+        .expect("the learning rate encodes");
     framed(MAGIC, &body)
 }
 
@@ -243,7 +249,11 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         why: why.to_string(),
     };
     let magic = bytes.get(..8).unwrap_or_default();
-    if bytes.len() < 24 || ![MAGIC, MAGIC_V2, MAGIC_V1].iter().any(|m| magic == *m) {
+    if bytes.len() < 24
+        || ![MAGIC, MAGIC_V3, MAGIC_V2, MAGIC_V1]
+            .iter()
+            .any(|m| magic == *m)
+    {
         return Err(corrupt("no checkpoint header"));
     }
     let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
@@ -261,23 +271,26 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
     let (s, used): (Stored, usize) =
         bincode::serde::decode_from_slice(body, bincode::config::standard())
             .map_err(|e| corrupt(&e.to_string()))?;
-    let (return_rms, task_hash) = if &bytes[..8] == MAGIC_V1 {
-        (RunningMeanStd::new(1), None)
-    } else {
-        let (rms, more): (RunningMeanStd, usize) =
-            bincode::serde::decode_from_slice(&body[used..], bincode::config::standard())
-                .map_err(|e| corrupt(&e.to_string()))?;
-        let hash = if &bytes[..8] == MAGIC_V2 {
-            None
-        } else {
-            bincode::serde::decode_from_slice(&body[used + more..], bincode::config::standard())
-                .map_err(|e| corrupt(&e.to_string()))?
-                .0
-        };
-        (rms, hash)
-    };
+    // The magic's last byte is the version's digit, '1' to '4' (checked above).
+    let version = magic[7] - b'0';
+    let mut rest = &body[used..];
     let config = PpoConfig::from_toml(&s.config_toml)
         .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
+    let return_rms: RunningMeanStd = if version >= 2 {
+        take(&mut rest).map_err(|e| corrupt(&e))?
+    } else {
+        RunningMeanStd::new(1)
+    };
+    let task_hash: Option<String> = if version >= 3 {
+        take(&mut rest).map_err(|e| corrupt(&e))?
+    } else {
+        None
+    };
+    let adaptive_lr: f64 = if version >= 4 {
+        take(&mut rest).map_err(|e| corrupt(&e))?
+    } else {
+        config.lr
+    };
     let layout = transport::run_layout(&config, s.layout.obs_dim, s.layout.act_dim)
         .map_err(|e| corrupt(&format!("its configuration: {e}")))?;
     if layout.activation != s.layout.activation
@@ -300,8 +313,17 @@ pub fn load(path: &Path) -> Result<Learner, CheckpointError> {
         rng: s.rng,
         iteration: s.iteration,
         global_step: s.global_step,
+        adaptive_lr,
         task_hash,
     })
+}
+
+/// Decodes the next appended item of a checkpoint's body and moves past it.
+fn take<T: serde::de::DeserializeOwned>(rest: &mut &[u8]) -> Result<T, String> {
+    let (value, used) = bincode::serde::decode_from_slice(rest, bincode::config::standard())
+        .map_err(|e| e.to_string())?;
+    *rest = &rest[used..];
+    Ok(value)
 }
 
 /// Writes the current policy where `video_every`, `policy_every` and `eval_every` (for the
@@ -416,11 +438,16 @@ mod tests {
         let path = RunDir::new(&dir).checkpoint();
         let mut l = learner_at(7);
         l.return_rms.update(&[3.0, 5.0, 10.0]);
+        l.adaptive_lr = 1.25e-5;
         Writer::new(&path).save(&l).expect("written");
-        assert_eq!(load(&path).expect("loads"), l);
+        assert_eq!(load(&path).expect("loads"), l, "the adaptive lr too");
         std::fs::write(&path, framed(MAGIC_V1, &version1_body(l.clone()))).expect("written");
         let old = load(&path).expect("a version-1 checkpoint loads");
         assert_eq!(old.return_rms, policy::normalizer::RunningMeanStd::new(1));
+        assert_eq!(
+            old.adaptive_lr, old.config.lr,
+            "an older run's starts at lr"
+        );
         assert_eq!((old.params, old.iteration), (l.params, 7));
         std::fs::remove_dir_all(&dir).expect("clean up");
     }

@@ -28,6 +28,18 @@ pub enum GradClip {
     Joint,
 }
 
+/// How Adam's learning rate moves over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// From lr linearly toward min_lr over the run (CleanRL's anneal; constant when equal).
+    Linear,
+    /// Set by the policy's movement: after each iteration divided by 1.5 when its approx KL
+    /// passed 2 × target_kl, multiplied by 1.5 when it stayed under target_kl / 2, kept within
+    /// [max(min_lr, 1e-6), 1e-2] (rl_games' adaptive schedule, per iteration).
+    Adaptive,
+}
+
 /// What the clipped surrogate of a sample collected with an older policy version (max_policy_lag
 /// > 0) is taken against; samples of the current version are the same under both.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -197,6 +209,10 @@ pub struct PpoConfig {
     /// Final learning rate: decays linearly from lr toward min_lr over the run (min_lr = lr:
     /// constant).
     pub min_lr: f64,
+    /// "linear" (lr → min_lr over the run) or "adaptive" (set by the approx KL, see target_kl).
+    pub lr_schedule: LrSchedule,
+    /// The approx KL per iteration the adaptive schedule steers toward, > 0 (rl_games: 0.008).
+    pub target_kl: f64,
     /// Split each epoch into minibatches of batch_size; false = one full-rollout batch.
     pub batchify: bool,
     /// Minibatch size when batchify, in [1, rollout_len].
@@ -310,6 +326,13 @@ pub struct PpoConfig {
     pub eval_every: u64,
     /// Episodes of each evaluation (eval_every), ≥ 1.
     pub eval_episodes: usize,
+    /// Stop after the first iteration that ends past this many seconds of the run's wall clock
+    /// (everything of the run counted, time before a resume included), with the checkpoint, the
+    /// model and summary.json as at the end; inf = never.
+    pub max_wall_s: f64,
+    /// Returns whose first crossing summary.json records, by the training return (the last 100
+    /// episodes, once 100 have ended) and, with eval_every, the evaluation's.
+    pub score_thresholds: Vec<f64>,
     /// Task parameter overrides (Gymnasium keyword names), e.g. ctrl_cost_weight; `actor tasks`
     /// lists each task's.
     pub task_params: TaskParams,
@@ -330,6 +353,8 @@ impl Default for PpoConfig {
             anneal_clip: false,
             lr: 3e-4,
             min_lr: 0.0,
+            lr_schedule: LrSchedule::Linear,
+            target_kl: 0.008,
             batchify: true,
             batch_size: 64,
             clip_grad: true,
@@ -368,6 +393,8 @@ impl Default for PpoConfig {
             policy_every: 0,
             eval_every: 0,
             eval_episodes: 10,
+            max_wall_s: f64::INFINITY,
+            score_thresholds: Vec::new(),
             task_params: TaskParams::default(),
         }
     }
@@ -507,9 +534,29 @@ impl PpoConfig {
         start + (end - start) * frac
     }
 
-    /// Adam's learning rate at an iteration (0-based).
+    /// Adam's learning rate at an iteration (0-based) under the linear schedule; the adaptive
+    /// one starts at lr and moves by [`PpoConfig::adapt_lr`].
     pub fn lr_at(&self, iteration: u64) -> f64 {
         self.anneal(self.lr, self.min_lr, iteration)
+    }
+
+    /// The adaptive schedule's next learning rate after an iteration run with `lr` whose policy
+    /// moved by `approx_kl` (a NaN KL, from an iteration without epochs, keeps it).
+    pub fn adapt_lr(&self, lr: f64, approx_kl: f64) -> f64 {
+        let (floor, ceiling) = (self.min_lr.max(ADAPTIVE_LR_FLOOR), ADAPTIVE_LR_CEILING);
+        let next = if approx_kl > 2.0 * self.target_kl {
+            lr / 1.5
+        } else if approx_kl < self.target_kl / 2.0 {
+            lr * 1.5
+        } else {
+            lr
+        };
+        next.clamp(floor.min(ceiling), ceiling)
+    }
+
+    /// Whether a run whose wall clock reads `wall_s` has spent its budget (max_wall_s).
+    pub fn past_wall_budget(&self, wall_s: f64) -> bool {
+        wall_s > self.max_wall_s
     }
 
     /// The surrogate's clip range at an iteration (0-based).
@@ -638,6 +685,12 @@ impl PpoConfig {
                 "must be in [0, lr]",
             ),
             Rule::new(
+                "target_kl",
+                finite_positive(c.target_kl),
+                c.target_kl,
+                positive_rule,
+            ),
+            Rule::new(
                 "batch_size",
                 !c.batchify || (1..=c.rollout_len).contains(&c.batch_size),
                 c.batch_size,
@@ -750,6 +803,18 @@ impl PpoConfig {
                 "must be in [0.5, 3600] seconds",
             ),
             Rule::new(
+                "max_wall_s",
+                c.max_wall_s > 0.0,
+                c.max_wall_s,
+                "must be > 0 seconds (inf: no wall budget)",
+            ),
+            Rule::new(
+                "score_thresholds",
+                c.score_thresholds.iter().all(|t| t.is_finite()),
+                format!("{:?}", c.score_thresholds),
+                "must be finite returns, e.g. [1000, 3000]",
+            ),
+            Rule::new(
                 "eval_episodes",
                 (1..=10_000).contains(&c.eval_episodes),
                 c.eval_episodes,
@@ -758,6 +823,10 @@ impl PpoConfig {
         ]
     }
 }
+
+/// The adaptive lr schedule's bounds (rl_games' AdaptiveScheduler); min_lr raises the floor.
+pub const ADAPTIVE_LR_FLOOR: f64 = 1e-6;
+pub const ADAPTIVE_LR_CEILING: f64 = 1e-2;
 
 /// configs/default.toml, built in: `up` without `--config` uses it, per-task tables included.
 pub const DEFAULT_TOML: &str = include_str!("../../configs/default.toml");

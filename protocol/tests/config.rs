@@ -369,3 +369,29 @@ fn every_per_task_table_is_checked_even_for_other_tasks() {
     );
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
+
+#[test]
+fn the_adaptive_lr_divides_multiplies_or_keeps_within_its_bounds() {
+    let c = PpoConfig::load(None, &["target_kl=0.01".into(), "min_lr=1e-5".into()]).expect("valid");
+    assert_eq!(c.adapt_lr(3e-4, 0.021), 3e-4 / 1.5);
+    assert_eq!(c.adapt_lr(3e-4, 0.0049), 3e-4 * 1.5);
+    assert_eq!(c.adapt_lr(3e-4, 0.01), 3e-4);
+    assert_eq!(
+        c.adapt_lr(3e-4, f64::NAN),
+        3e-4,
+        "an iteration without a KL keeps it"
+    );
+    assert_eq!(c.adapt_lr(1.2e-5, 1.0), 1e-5, "min_lr is the floor");
+    assert_eq!(c.adapt_lr(9e-3, 0.0), 1e-2, "1e-2 is the ceiling");
+    let d = PpoConfig::default();
+    assert_eq!(d.adapt_lr(1.2e-6, 1.0), 1e-6, "1e-6 without min_lr");
+    for bad in [
+        "target_kl=0",
+        "target_kl=inf",
+        "max_wall_s=0",
+        "score_thresholds=[1, inf]",
+        "lr_schedule=\"cosine\"",
+    ] {
+        assert!(PpoConfig::load(None, &[bad.into()]).is_err(), "{bad}");
+    }
+}

@@ -935,3 +935,16 @@ impl FixtureStream {
         }
     }
 }
+
+/// The adaptive schedule's rule, written here from docs/CONFIG.md: ÷1.5 past 2 × target_kl,
+/// ×1.5 under target_kl / 2, within [1e-6, 1e-2].
+pub fn adapted_lr(lr: f64, kl: f64, target: f64) -> f64 {
+    let next = if kl > 2.0 * target {
+        lr / 1.5
+    } else if kl < target / 2.0 {
+        lr * 1.5
+    } else {
+        lr
+    };
+    next.clamp(1e-6, 1e-2)
+}

@@ -827,3 +827,96 @@ fn kept_policies_give_an_eval_curve_whose_last_point_is_the_final_model() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn a_wall_budget_ends_the_run_whole_records_its_thresholds_and_a_larger_one_resumes_it() {
+    let _one = lock();
+    let run = Run::new("wall-budget");
+    let mut child = run.start(
+        2,
+        100_000_000,
+        &[
+            "--max-wall-s",
+            "4",
+            "--set",
+            "score_thresholds=[-1e9, 1e9]",
+            "--set",
+            "lr_schedule=\"adaptive\"",
+        ],
+    );
+    assert!(child.wait_for(WATCHDOG).success(), "{}", run.log());
+    let s = run.summary();
+    assert_eq!(s["stopped"], "wall_budget", "{s}");
+    assert_eq!(s["completed"], false);
+    for file in [protocol::run_dir::CHECKPOINT, protocol::run_dir::MODEL] {
+        assert!(run.dir.join(file).is_file(), "{file} is written");
+    }
+    let metrics = run.dir.join(protocol::run_dir::METRICS);
+    let (header, rows) = read_metrics(&metrics);
+    let wall = |r: &Vec<String>| field(&header, r, "wall_s");
+    assert!(
+        wall(rows.last().expect("rows")) > 4.0,
+        "it ran to its budget"
+    );
+    assert_eq!(s["iterations"].as_u64(), Some(rows.len() as u64));
+    // The first crossing of -1e9, found here from the rows: the first with 100 episodes ended.
+    let first = rows
+        .iter()
+        .find(|r| field(&header, r, "episodes") >= 100.0)
+        .expect("100 episodes ended");
+    let crossed = &s["thresholds"][0];
+    assert_eq!(crossed["value"], -1e9);
+    assert_eq!(crossed["training"]["wall_s"].as_f64(), Some(wall(first)));
+    assert_eq!(
+        crossed["training"]["step"].as_f64(),
+        Some(field(&header, first, "global_step"))
+    );
+    assert!(s["thresholds"][1]["training"].is_null(), "{s}");
+    assert!(
+        s["thresholds"][0].get("evaluation").is_none(),
+        "no evaluations, no field"
+    );
+
+    // The same budget again: nothing to do, nothing touched.
+    let again = |budget: &str| {
+        Command::new(bin("orchestrator"))
+            .args(["up", "--resume"])
+            .arg(&run.dir)
+            .args(["--max-wall-s", budget])
+            .output()
+            .expect("resume")
+    };
+    let out = again("4");
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && said.contains("its wall budget"),
+        "{said}"
+    );
+    assert_eq!(read_metrics(&metrics).1.len(), rows.len());
+
+    // A larger one continues the curve, the adaptive lr from where it was.
+    let out = again("8");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (header, more) = read_metrics(&metrics);
+    assert!(more.len() > rows.len(), "the resumed run went on");
+    assert_eq!(more[..rows.len()], rows[..]);
+    let steps: Vec<f64> = more
+        .iter()
+        .map(|r| field(&header, r, "global_step"))
+        .collect();
+    assert!(steps.windows(2).all(|w| w[1] > w[0]), "{steps:?}");
+    assert!(field(&header, more.last().expect("rows"), "wall_s") > 8.0);
+    let at = rows.len();
+    let (lr, kl) = (
+        field(&header, &more[at - 1], "lr"),
+        field(&header, &more[at - 1], "approx_kl"),
+    );
+    let next = field(&header, &more[at], "lr");
+    let want = integration_tests::adapted_lr(lr, kl, 0.008);
+    assert!((next - want).abs() <= 1e-12 * want, "{lr} {kl} {next}");
+    assert_eq!(run.summary()["stopped"], "wall_budget");
+}

@@ -2,7 +2,7 @@
 
 use std::process::{Command, Output};
 
-use integration_tests::{TempDir, WALL_CLOCK_COLUMNS, bin, field, read_metrics};
+use integration_tests::{TempDir, WALL_CLOCK_COLUMNS, adapted_lr, bin, field, read_metrics};
 
 fn up(args: &[&str]) -> Output {
     Command::new(bin("orchestrator"))
@@ -383,4 +383,52 @@ fn a_run_dir_that_cannot_be_created_is_a_clear_error() {
         "{}",
         stderr(&out)
     );
+}
+
+#[test]
+fn the_adaptive_lr_moves_by_each_iterations_kl_down_and_up_to_its_bounds() {
+    for (target, moved) in [("1e-6", "falls"), ("100", "rises")] {
+        let tmp = TempDir::new("adaptive-lr");
+        let run = tmp.path().join("run");
+        let out = up(&[
+            "--serial",
+            "--total-steps",
+            "12288",
+            "--run-dir",
+            run.to_str().expect("utf8"),
+            "--set",
+            "rollout_len=1024",
+            "--set",
+            "batch_size=256",
+            "--set",
+            "lr_schedule=\"adaptive\"",
+            "--set",
+            &format!("target_kl={target}"),
+        ]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let (header, rows) = read_metrics(&run.join(protocol::run_dir::METRICS));
+        let lr: Vec<f64> = rows.iter().map(|r| field(&header, r, "lr")).collect();
+        let kl: Vec<f64> = rows
+            .iter()
+            .map(|r| field(&header, r, "approx_kl"))
+            .collect();
+        assert_eq!(lr[0], 3e-4, "it starts at lr");
+        let t: f64 = target.parse().expect("number");
+        for i in 1..lr.len() {
+            let want = adapted_lr(lr[i - 1], kl[i - 1], t);
+            assert!(
+                (lr[i] - want).abs() <= 1e-12 * want,
+                "row {}: lr {} after lr {} and KL {}, want {want}",
+                i + 1,
+                lr[i],
+                lr[i - 1],
+                kl[i - 1]
+            );
+        }
+        let last = *lr.last().expect("rows");
+        match moved {
+            "falls" => assert!(last < 3e-4 / 1.5f64.powi(10), "{lr:?}"),
+            _ => assert_eq!(last, 1e-2, "it rises to its ceiling: {lr:?}"),
+        }
+    }
 }

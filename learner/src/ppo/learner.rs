@@ -10,7 +10,9 @@ use policy::mlp::ForwardCache;
 use policy::normalizer::{ObsStats, RunningMeanStd};
 use policy::rollout::{AsStream, Stream};
 use policy::snapshot::PolicySnapshot;
-use protocol::config::{GradClip, LagObjective, PpoConfig, RewardNormOrder, RewardNormReset};
+use protocol::config::{
+    GradClip, LagObjective, LrSchedule, PpoConfig, RewardNormOrder, RewardNormReset,
+};
 use protocol::wire::UpdateStats;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -40,6 +42,9 @@ pub struct Learner {
     pub iteration: u64,
     /// Environment steps learned from.
     pub global_step: u64,
+    /// The coming iteration's learning rate under lr_schedule = "adaptive" (it starts at lr);
+    /// the linear schedule's comes from the iteration alone.
+    pub adaptive_lr: f64,
     /// How the epochs use threads, from learner_threads. Not part of the state (a checkpoint
     /// resumed elsewhere takes that host's), but part of what makes a run's numbers.
     pub threads: Threads,
@@ -72,6 +77,7 @@ impl Learner {
             rng,
             iteration: 0,
             global_step: 0,
+            adaptive_lr: config.lr,
             threads: Threads::of(config.learner_threads),
             task_hash: None,
         };
@@ -98,6 +104,14 @@ impl Learner {
     pub fn replan(&mut self, total_timesteps: u64) {
         self.config.total_timesteps = total_timesteps;
         self.set_scheduled_std();
+    }
+
+    /// The coming iteration's learning rate.
+    pub fn lr(&self) -> f64 {
+        match self.config.lr_schedule {
+            LrSchedule::Linear => self.config.lr_at(self.iteration),
+            LrSchedule::Adaptive => self.adaptive_lr,
+        }
     }
 
     /// With a fixed std, the schedule's value for the coming iteration.
@@ -163,6 +177,11 @@ impl Learner {
             "one permutation of the {total} samples per epoch"
         );
         let stats = self.run_epochs(&batch, orders, gate);
+        if self.config.lr_schedule == LrSchedule::Adaptive {
+            self.adaptive_lr = self
+                .config
+                .adapt_lr(self.adaptive_lr, stats.figures.approx_kl);
+        }
         if self.config.normalize_value {
             self.return_rms.update(&batch.targets.raw_returns());
         }
@@ -361,7 +380,7 @@ impl Learner {
         let cfg = &self.config;
         let layout = self.layout;
         let total = batch.len();
-        let lr = cfg.lr_at(self.iteration);
+        let lr = self.lr();
         let std = self.params[layout.log_std_range()]
             .iter()
             .map(|ls| ls.exp() as f64)

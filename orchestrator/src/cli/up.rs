@@ -64,6 +64,11 @@ pub struct UpArgs {
     /// Overrides the config's `total_timesteps`.
     #[arg(long, value_name = "N")]
     pub total_steps: Option<u64>,
+    /// Stop after the first iteration past S seconds of the run's wall clock, with the checkpoint
+    /// and model, exit 0 (the config's `max_wall_s`); with --resume, a larger S continues a run
+    /// that stopped at its budget
+    #[arg(long, value_name = "S")]
+    pub max_wall_s: Option<f64>,
     /// Record one deterministic episode every N iterations into <run dir>/videos/ as MP4 (the
     /// config's `video_every`); rendering shares the cores with the run.
     #[arg(long, value_name = "N")]
@@ -132,9 +137,7 @@ pub fn settings(args: &UpArgs) -> anyhow::Result<Settings> {
     if let Some(seed) = args.seed {
         sets.push(format!("seed={seed}"));
     }
-    if let Some(n) = args.total_steps {
-        sets.push(format!("total_timesteps={n}"));
-    }
+    sets.extend(budget_sets(args));
     if let Some(n) = args.video_every {
         sets.push(format!("video_every={n}"));
     }
@@ -256,16 +259,17 @@ pub struct Resolved {
     listen: Option<Endpoint>,
     credentials: Option<crate::remote::CredentialFiles>,
     /// A resumed run whose checkpoint is its last iteration: there is nothing to run.
-    complete: bool,
+    /// A resumed run that has nothing left to run: why (its last iteration, or its wall budget).
+    complete: Option<String>,
 }
 
 /// A stopped run to continue: its config.toml (with a new total), run.json and checkpoint, and
 /// the task its copy holds, and whether that checkpoint is already the run's last iteration
-/// (nothing is left to do).
+/// (nothing is left to do), or its wall budget is spent: why.
 fn resume_run(
     args: &UpArgs,
     dir: &Path,
-) -> Result<(PpoConfig, Arc<TaskSpec>, RunInfo, bool), Failure> {
+) -> Result<(PpoConfig, Arc<TaskSpec>, RunInfo, Option<String>), Failure> {
     let files = RunDir::new(dir);
     let info_path = files.run_info();
     let text = std::fs::read_to_string(&info_path).map_err(|e| {
@@ -277,12 +281,7 @@ fn resume_run(
     })?;
     let info: RunInfo = serde_json::from_str(&text)
         .map_err(|e| usage(anyhow::anyhow!("{} is damaged: {e}", info_path.display())))?;
-    let sets: Vec<String> = args
-        .total_steps
-        .iter()
-        .map(|n| format!("total_timesteps={n}"))
-        .collect();
-    let config = PpoConfig::load(Some(&files.config()), &sets).map_err(usage)?;
+    let config = PpoConfig::load(Some(&files.config()), &budget_sets(args)).map_err(usage)?;
     check_video(&config).map_err(usage)?;
     let ckpt = files.checkpoint();
     if !ckpt.exists() {
@@ -299,8 +298,26 @@ fn resume_run(
         let hash = learner.task_hash.as_deref();
         crate::run::task::check_hash(&ckpt, &config.task, hash, &spec, now).map_err(usage)?;
     }
-    let complete = learner.iteration >= config.iterations();
+    let complete = if learner.iteration >= config.iterations() {
+        Some(format!("{} iterations", config.iterations()))
+    } else {
+        let wall = crate::run::reporter::wall_so_far(dir).map_err(usage)?;
+        config.past_wall_budget(wall).then(|| {
+            format!(
+                "its wall budget: {wall:.0} s of max_wall_s = {}",
+                config.max_wall_s
+            )
+        })
+    };
     Ok((config, spec, info, complete))
+}
+
+/// The run's length as the command line sets it: --total-steps and --max-wall-s (the keys a
+/// resumed run may change).
+fn budget_sets(args: &UpArgs) -> Vec<String> {
+    let steps = args.total_steps.map(|n| format!("total_timesteps={n}"));
+    let wall = args.max_wall_s.map(|s| format!("max_wall_s={s}"));
+    steps.into_iter().chain(wall).collect()
 }
 
 /// learner_threads as the run records it (a resumed run keeps it, and with it its numbers):
@@ -350,7 +367,7 @@ pub fn resolve(args: &UpArgs) -> Result<Resolved, Failure> {
         }
     };
     let resume = matches!(start, Start::Resume(_));
-    let mut complete = false;
+    let mut complete = None;
     let (config, task, run, run_dir, actors, assets) = match start {
         Start::Resume(dir) => {
             let (config, task, info, done) = resume_run(args, &dir)?;
@@ -552,13 +569,12 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         credentials,
         complete,
     } = resolved;
-    if complete {
+    if let Some(why) = complete {
         // A requeued job of a run that already ended: done, and nothing is touched.
         println!(
-            "run {} in {} is complete ({} iterations); nothing to do (a larger --total-steps with --resume extends it)",
+            "run {} in {} is complete ({why}); nothing to do (a larger --total-steps or --max-wall-s with --resume extends it)",
             plan.run,
             plan.run_dir.display(),
-            plan.config.iterations()
         );
         return Ok(());
     }
@@ -588,6 +604,7 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         }
         None => None,
     };
+    let plan_budget = plan.config.max_wall_s;
     let runtime = crate::run::runtime::Runtime::new(plan, ports)
         .map_err(error)?
         .with_listener(listener);
@@ -602,14 +619,17 @@ pub fn launch(resolved: Resolved) -> Result<(), Failure> {
         s.actor_restarts,
         s.learner_restarts,
         s.evictions,
-        if s.completed {
-            ""
-        } else {
-            " (stopped early; continue with --resume)"
+        match (&s.stopped, s.completed) {
+            (_, true) => String::new(),
+            (Some(StopReason::WallBudget), _) => format!(
+                " (stopped at its wall budget, max_wall_s = {}; --resume with a larger --max-wall-s continues it)",
+                plan_budget
+            ),
+            _ => " (stopped early; continue with --resume)".into(),
         }
     );
     match (&s.stopped, s.completed) {
-        (_, true) => Ok(()),
+        (_, true) | (Some(StopReason::WallBudget), _) => Ok(()),
         (Some(StopReason::Failed(why)), _) => Err(failed(anyhow::anyhow!(
             "the run failed: {why}; the checkpoint and model are kept"
         ))),

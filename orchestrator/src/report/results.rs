@@ -54,15 +54,19 @@ pub struct SeedResult {
     pub eval: f64,
     pub wall_s: f64,
     pub steps: u64,
-    /// "completed", "stopped: <reason>", "no summary" or "no run dir".
+    /// "completed", "wall budget" (it ran to its max_wall_s), "stopped: <reason>", "no summary"
+    /// or "no run dir".
     pub status: String,
 }
 
 impl SeedResult {
+    /// It ran to its end: its last step, or its wall budget.
     pub fn completed(&self) -> bool {
-        self.status == "completed"
+        self.status == "completed" || self.status == WALL_BUDGET
     }
 }
+
+const WALL_BUDGET: &str = "wall budget";
 
 pub fn run(args: &ResultsArgs) -> anyhow::Result<()> {
     let found = run_dirs(&args.out)?;
@@ -185,14 +189,13 @@ fn read_seed(out: &Path, task: &str, seed: u64) -> SeedResult {
         .get("total_steps")
         .and_then(|x| x.as_u64())
         .unwrap_or(0);
+    let stopped = summary.get("stopped").and_then(|x| x.as_str());
     r.status = if summary.get("completed").and_then(|x| x.as_bool()) == Some(true) {
         "completed".into()
+    } else if stopped == Some("wall_budget") {
+        WALL_BUDGET.into()
     } else {
-        let reason = summary
-            .get("stopped")
-            .and_then(|x| x.as_str())
-            .unwrap_or("not completed");
-        format!("stopped: {reason}")
+        format!("stopped: {}", stopped.unwrap_or("not completed"))
     };
     if let Some(eval) = json(files.eval()) {
         r.eval = number(&eval, "return_mean").unwrap_or(f64::NAN);

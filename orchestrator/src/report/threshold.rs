@@ -11,7 +11,7 @@ use anyhow::bail;
 use protocol::run_dir::RunDir;
 
 use crate::report::stats::{bootstrap_ci, iqm, median};
-use crate::run::metrics::EPISODE_WINDOW;
+use crate::run::metrics::{At, Crossing, EPISODE_WINDOW};
 use crate::run::table::Table;
 
 /// A threshold for one task, or (task `None`) for every task.
@@ -50,13 +50,55 @@ pub fn parse(text: &str) -> anyhow::Result<Vec<Threshold>> {
 /// (wall_s, global_step), or none.
 pub fn first_crossing(run_dir: &Path, value: f64) -> anyhow::Result<Option<(f64, f64)>> {
     let table = Table::read(&RunDir::new(run_dir).metrics())?;
-    let walls = table.points("wall_s", "episode_return_mean")?;
-    let steps = table.points("global_step", "episode_return_mean")?;
-    let episodes = table.points("episodes", "episode_return_mean")?;
-    let window = EPISODE_WINDOW as f64;
-    Ok((walls.iter().zip(&steps).zip(&episodes))
-        .find(|((w, _), e)| e.0 >= window && w.1 >= value)
-        .map(|((&(wall, _), &(step, _)), _)| (wall, step)))
+    Ok(training_crossing(&table, value)?.map(|at| (at.wall_s, at.step as f64)))
+}
+
+/// Each of `values`' crossings in a run dir's metrics.csv (a resumed run's rows included).
+pub fn crossings(run_dir: &Path, values: &[f64]) -> anyhow::Result<Vec<Crossing>> {
+    if values.is_empty() {
+        return Ok(Vec::new());
+    }
+    let table = Table::read(&RunDir::new(run_dir).metrics())?;
+    let evaluated = table.column("eval_return_mean").is_ok();
+    values
+        .iter()
+        .map(|&value| {
+            Ok(Crossing {
+                value,
+                training: training_crossing(&table, value)?,
+                evaluation: if evaluated {
+                    evaluation_crossing(&table, value)?
+                } else {
+                    None
+                },
+            })
+        })
+        .collect()
+}
+
+/// The first row whose training return, over a full window of episodes, reached `value`.
+fn training_crossing(table: &Table, value: f64) -> anyhow::Result<Option<At>> {
+    let returns = table.numbers("episode_return_mean")?;
+    let episodes = table.numbers("episodes")?;
+    let at =
+        (0..returns.len()).find(|&i| episodes[i] >= EPISODE_WINDOW as f64 && returns[i] >= value);
+    at_row(table, at, "global_step")
+}
+
+/// The first row whose evaluation reached `value`: its wall clock when it arrived, and the steps
+/// of the policy it scored.
+fn evaluation_crossing(table: &Table, value: f64) -> anyhow::Result<Option<At>> {
+    let returns = table.numbers("eval_return_mean")?;
+    let at = returns.iter().position(|&r| r >= value);
+    at_row(table, at, "eval_global_step")
+}
+
+fn at_row(table: &Table, row: Option<usize>, steps: &str) -> anyhow::Result<Option<At>> {
+    let Some(i) = row else { return Ok(None) };
+    Ok(Some(At {
+        wall_s: table.numbers("wall_s")?[i],
+        step: table.numbers(steps)?[i] as u64,
+    }))
 }
 
 /// One row per task and threshold over `seeds` (the completed seeds' run dirs in `out`).

@@ -358,6 +358,26 @@ pub struct Summary {
     pub episodes: u64,
     pub kl_early_stops: u64,
     pub skipped_updates: u64,
+    /// score_thresholds: when each was first crossed (left out without any).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub thresholds: Vec<Crossing>,
+}
+
+/// Where a return was first reached: the run's wall clock and the policy's environment steps.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct At {
+    pub wall_s: f64,
+    pub step: u64,
+}
+
+/// summary.json's record of one of score_thresholds: when the training return first reached it
+/// and, in a run with evaluations, when an evaluation's mean return did (null: not yet).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Crossing {
+    pub value: f64,
+    pub training: Option<At>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub evaluation: Option<At>,
 }
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file, then rename).

@@ -58,6 +58,9 @@ pub struct RunPlan {
 pub enum StopReason {
     /// SIGINT/SIGTERM: resumable, exit 1.
     Signal,
+    /// The run's wall clock passed max_wall_s: an end as planned, exit 0 (a resume with a larger
+    /// `--max-wall-s` continues it).
+    WallBudget,
     /// The run cannot go on (the learner crash-looped, every actor was given up): exit 3.
     Failed(String),
 }

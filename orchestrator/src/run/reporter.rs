@@ -90,6 +90,8 @@ pub struct Reporter {
     /// A file of the run dir could not be written for a reason no retry cures (a full or
     /// read-only disk, [`protocol::exit::is_incurable`]): what, for the run's stop reason.
     pub cannot_write: Option<String>,
+    /// score_thresholds, whose crossings summary.json records.
+    thresholds: Vec<f64>,
 }
 
 impl Reporter {
@@ -129,6 +131,7 @@ impl Reporter {
             progress: Progress::new(config.iterations(), last_iteration),
             video: VideoRecorder::new(config.video_every, &plan.run_dir, config.seed),
             unreported_eval: None,
+            thresholds: config.score_thresholds.clone(),
             summary: RuntimeSummary {
                 run: plan.run.clone(),
                 base: Summary {
@@ -142,6 +145,7 @@ impl Reporter {
                     episodes: 0,
                     kl_early_stops: 0,
                     skipped_updates: 0,
+                    thresholds: Vec::new(),
                 },
                 chunks_per_actor: BTreeMap::new(),
                 chunks_stale: 0,
@@ -286,7 +290,8 @@ impl Reporter {
         self.progress.finish();
     }
 
-    fn wall_s(&self) -> f64 {
+    /// The run's wall clock: this process's time and the time before a resume.
+    pub fn wall_s(&self) -> f64 {
         self.wall_offset + self.started.elapsed().as_secs_f64()
     }
 
@@ -308,6 +313,7 @@ impl Reporter {
         s.base.final_episode_return_mean = ret;
         s.base.final_episode_length_mean = len;
         s.base.episodes = self.episodes.total;
+        s.base.thresholds = crossings(self.run_dir.path(), &self.thresholds);
         let kept = KeptEpisodes {
             iteration: self.summary.base.iterations,
             window: self.episodes,
@@ -326,6 +332,15 @@ impl Reporter {
         }
         Ok(self.summary)
     }
+}
+
+/// score_thresholds' crossings in metrics.csv as written so far; a file that cannot be read loses
+/// only them (logged).
+pub fn crossings(run_dir: &Path, values: &[f64]) -> Vec<super::metrics::Crossing> {
+    crate::report::threshold::crossings(run_dir, values).unwrap_or_else(|e| {
+        tracing::error!("summary.json's threshold crossings: {e:#}");
+        Vec::new()
+    })
 }
 
 /// The episode window as of a metrics row, which a resumed run's rows go on from.
@@ -348,6 +363,16 @@ fn kept_episodes(run_dir: &RunDir, last_iteration: u64) -> EpisodeWindow {
             EpisodeWindow::default()
         }
     }
+}
+
+/// The wall clock a run dir's metrics.csv has reached (0 without one): where a resumed run's
+/// wall_s goes on from.
+pub fn wall_so_far(run_dir: &Path) -> anyhow::Result<f64> {
+    let path = RunDir::new(run_dir).metrics();
+    if !path.exists() {
+        return Ok(0.0);
+    }
+    Ok(last_row(&path)?.2)
 }
 
 /// (iteration, global_step, wall_s) of the last row of an existing metrics.csv.

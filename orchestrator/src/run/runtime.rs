@@ -186,6 +186,7 @@ impl<P: ControlServer> Runtime<P> {
                 self.begin_stop(StopReason::Signal);
             }
             self.answer_requests(&ports);
+            self.check_wall_budget();
             if let Some(why) = self.report.cannot_write.take() {
                 self.begin_stop(StopReason::Failed(format!(
                     "the orchestrator cannot write the run dir, and a restart would not help: {why}; \
@@ -282,6 +283,17 @@ impl<P: ControlServer> Runtime<P> {
                     "the listener for other hosts failed: {e}"
                 )));
             }
+        }
+    }
+
+    /// max_wall_s: once the run's wall clock passes it, the learner is told to stop after its
+    /// iteration, as at the end.
+    fn check_wall_budget(&mut self) {
+        let config = &self.plan.config;
+        if !self.life.ending() && config.past_wall_budget(self.report.wall_s()) {
+            let budget = config.max_wall_s;
+            tracing::info!("the run reached its wall budget (max_wall_s = {budget} s): stopping");
+            self.begin_stop(StopReason::WallBudget);
         }
     }
 

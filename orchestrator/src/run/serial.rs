@@ -93,6 +93,13 @@ pub fn run(
         progress.update(&row, None);
         learner::checkpoint::save_policies_if_due(&learner, run_dir);
         video.on_iteration(learner.iteration);
+        if config.past_wall_budget(state.start.elapsed().as_secs_f64()) {
+            tracing::info!(
+                "the run reached its wall budget (max_wall_s = {} s)",
+                config.max_wall_s
+            );
+            break;
+        }
     }
     progress.finish();
     video.finish();
@@ -108,13 +115,14 @@ pub fn run(
         task: spec.gym_id(),
         seed: config.seed,
         total_steps: learner.global_step,
-        iterations,
+        iterations: learner.iteration,
         wall_s: start.elapsed().as_secs_f64(),
         final_episode_return_mean: ret,
         final_episode_length_mean: len,
         episodes: episodes.total,
         kl_early_stops,
         skipped_updates,
+        thresholds: crate::run::reporter::crossings(run_dir, &config.score_thresholds),
     };
     learner::checkpoint::save_run_model(&learner, run_dir)?;
     write_json_atomic(&files.summary(), &summary)?;

@@ -446,7 +446,11 @@ fn optimizer_rows(s: &Sb3) -> Vec<Row<'static>> {
         (
             "learning_rate",
             lr_text,
-            vec![("lr", f(lr)), ("min_lr", f(min_lr))],
+            vec![
+                ("lr", f(lr)),
+                ("min_lr", f(min_lr)),
+                ("lr_schedule", "\"linear\"".into()),
+            ],
             "",
         ),
         (
