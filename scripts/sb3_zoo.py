@@ -12,11 +12,18 @@ evaluation, the wall time, and the learning curve (that mean after every rollout
 update's approx_kl, clip fraction and std). SB3_OBS_STATS=rollout runs VecNormalize with our
 actors' timing (statistics fixed through a rollout, updated at its end) to tell whether that
 difference matters.
+
+With SB3_WALL_S=S the run stops at its first step past S seconds (the same wall budget as our
+max_wall_s) instead of at STEPS, and with SB3_RUN_DIR=D it also writes D/config.toml (the task)
+and D/metrics.csv (iteration, global_step, wall_s, episode_return_mean, episodes after every
+rollout), a run dir `orchestrator plot --x wall` and `results --thresholds` read beside ours.
 """
 import json
 import os
 import sys
 import time
+
+began = time.time()  # the wall budget and the curve's wall_s count the whole process, as ours
 
 import gymnasium as gym
 import numpy as np
@@ -93,6 +100,16 @@ model = PPO(policy, env, seed=seed, device="cpu", verbose=0, **kwargs)
 model.set_logger(Logger(folder=None, output_formats=[]))
 
 
+wall_budget = float(os.environ.get("SB3_WALL_S", "inf"))
+run_dir = os.environ.get("SB3_RUN_DIR")
+if run_dir:
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.toml"), "w") as f:
+        f.write(f'task = "{task}"\nseed = {seed}\n')
+    metrics = open(os.path.join(run_dir, "metrics.csv"), "w")
+    metrics.write("iteration,global_step,wall_s,episode_return_mean,episodes\n")
+
+
 class Curve(BaseCallback):
     """After every rollout: steps, the mean of the last 100 training episodes, and the previous
     update's approx_kl, clip_fraction and std (our metrics.csv's global_step,
@@ -101,9 +118,11 @@ class Curve(BaseCallback):
     def __init__(self):
         super().__init__()
         self.points = []
+        self.episodes = 0
 
     def _on_step(self):
-        return True
+        self.episodes += sum("episode" in i for i in self.locals.get("infos", []))
+        return time.time() - began <= wall_budget
 
     def _on_rollout_end(self):
         if isinstance(getattr(self.training_env, "obs_rms", None), RolloutStats):
@@ -114,6 +133,9 @@ class Curve(BaseCallback):
         update = [float(logged.get(k, float("nan"))) for k in ("train/approx_kl", "train/clip_fraction", "train/std")]
         mean = float(np.mean(recent)) if recent else float("nan")
         self.points.append([self.num_timesteps, mean] + update)
+        if run_dir:
+            metrics.write(f"{len(self.points)},{self.num_timesteps},{time.time() - began:.3f},{mean},{self.episodes}\n")
+            metrics.flush()
 
 
 curve = Curve()

@@ -53,7 +53,8 @@ for task in $tasks; do labels="$labels $(label "$task")"; done
 for task in $tasks; do
   for seed in $seeds; do
     dir="$out/$(label "$task")-s$seed"
-    if [ -f "$dir/summary.json" ] && grep -q '"completed": true' "$dir/summary.json"; then
+    # Done: it completed, or ran to its wall budget (SET="max_wall_s=600").
+    if [ -f "$dir/summary.json" ] && grep -q '"completed": true\|"stopped": "wall_budget"' "$dir/summary.json"; then
       continue
     fi
     if [ -f "$dir/checkpoint.bin" ] && [ -f "$dir/run.json" ]; then

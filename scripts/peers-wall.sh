@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# The peers on the same wall budget as ours (docs/RESULTS.md, "Time to a score"), one run at a
+# time with both cores of this machine, each stopped at BUDGET seconds of its whole process:
+#   SB3:  Stable-Baselines3 2.9.2 with rl-baselines3-zoo 2.9.2's PPO entry for the task
+#         (scripts/sb3_zoo.py, SB3_WALL_S), on Gymnasium 1.4.0's v5 task: ours exactly;
+#   SF:   Sample Factory 2.1.1's MuJoCo example (`sf_examples.mujoco.train_mujoco`, its own
+#         MuJoCo defaults, `--num_workers=2 --device=cpu --train_for_seconds=BUDGET`), on the v4
+#         task of the Gymnasium (< 1.0) it requires: Ant-v4 observes no contact forces and leaves
+#         out their cost, an easier task than Ant-v5.
+# Each run becomes a run dir in our shape (config.toml naming the task, metrics.csv with
+# iteration, global_step, wall_s, episode_return_mean over the last 100 episodes, episodes), so
+# `orchestrator plot --x wall` draws them beside ours and `orchestrator results --thresholds`
+# times them:
+#   OUT/sb3/<Task>-s<seed>/   OUT/sample-factory/<Task>-s<seed>/
+# The peers install from PyPI into venvs of their own (PEERS_VENV=DIR keeps and reuses them:
+# DIR/sb3 and DIR/sf). Done runs (a metrics.csv and a done file) are skipped.
+#
+#   scripts/peers-wall.sh TASK BUDGET_S [SEEDS] [OUT]
+#   scripts/peers-wall.sh Ant 600 "1 2 3" runs/peers
+set -euo pipefail
+task=${1:?usage: peers-wall.sh TASK BUDGET_S [SEEDS] [OUT]}
+budget=${2:?usage: peers-wall.sh TASK BUDGET_S [SEEDS] [OUT]}
+seeds=${3:-"1 2 3"}
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+out=${4:-"$root/runs/peers"}
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+venvs=${PEERS_VENV:-"$work/venvs"}
+# Sample Factory names its MuJoCo tasks itself.
+case "$task" in
+  Ant) sf_env=mujoco_ant ;; Humanoid) sf_env=mujoco_humanoid ;; Hopper) sf_env=mujoco_hopper ;;
+  HalfCheetah) sf_env=mujoco_halfcheetah ;; Walker2d) sf_env=mujoco_walker ;;
+  *) echo "peers-wall: no Sample Factory MuJoCo example for $task" >&2; exit 2 ;;
+esac
+venv() { # NAME PACKAGES...: a venv with them, made once
+  local dir="$venvs/$1"; shift
+  if [ ! -x "$dir/bin/python" ]; then
+    python3 -m venv "$dir"
+    "$dir/bin/pip" install --quiet "$@"
+  fi
+  echo "$dir/bin/python"
+}
+sb3=$(venv sb3 "stable-baselines3==2.9.2" "gymnasium[mujoco]==1.4.0" "mujoco==3.17.0" pyyaml)
+sf=$(venv sf "sample-factory==2.1.1" "gymnasium[mujoco]<1.0")
+python3 -m pip download --quiet --no-deps --require-hashes -r "$root/tests/zoo/requirements.txt" -d "$work"
+python3 -c 'import sys, zipfile, glob; z = zipfile.ZipFile(glob.glob(sys.argv[1] + "/rl_zoo3-2.9.2-*.whl")[0]); open(sys.argv[1] + "/ppo.yml", "wb").write(z.read("rl_zoo3/hyperparams/ppo.yml"))' "$work"
+
+for seed in $seeds; do
+  dir="$out/sb3/$task-s$seed"
+  if [ ! -f "$dir/done" ]; then
+    rm -rf "$dir"
+    SB3_WALL_S=$budget SB3_RUN_DIR=$dir "$sb3" "$root/scripts/sb3_zoo.py" "$work/ppo.yml" "$task" "$seed" \
+      1000000000000 "$work/sb3.json" >"$work/sb3.log" 2>&1 || { tail -n 20 "$work/sb3.log" >&2; exit 1; }
+    mv "$work/sb3.json" "$dir/sb3.json" && touch "$dir/done"
+  fi
+  echo "peers-wall: SB3 $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"
+
+  dir="$out/sample-factory/$task-s$seed"
+  if [ ! -f "$dir/done" ]; then
+    rm -rf "$dir" && mkdir -p "$dir"
+    began=$(date +%s.%N)
+    "$sf" -m sf_examples.mujoco.train_mujoco --env="$sf_env" --num_workers=2 --device=cpu \
+      --train_for_seconds="$budget" --seed="$seed" --experiment="$task-s$seed" --train_dir="$work/sf" \
+      >"$dir/sf.log" 2>&1 || { tail -n 20 "$dir/sf.log" >&2; exit 1; }
+    # Its log's report lines ("[time][pid] Fps is … Total num frames: N." then "Avg episode
+    # reward: [(0, 'R')]", R over its last 100 episodes), timed from this process's start.
+    "$sf" - "$dir" "$began" "$task" "$seed" <<'PY'
+import datetime, re, sys
+dir, began, task, seed = sys.argv[1], float(sys.argv[2]), sys.argv[3], sys.argv[4]
+stamp = re.compile(r"^\[(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})\]")
+frames, rows = None, []
+for line in open(f"{dir}/sf.log", errors="replace"):
+    line = re.sub(r"\x1b\[[0-9;]*m", "", line)
+    m = stamp.match(line)
+    if not m:
+        continue
+    t = datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp() - began
+    if (f := re.search(r"Total num frames: (\d+)", line)):
+        frames = int(f.group(1))
+    elif (r := re.search(r"Avg episode reward: \[\(0, '([-0-9.naninf]+)'\)\]", line)) and frames is not None:
+        rows.append((frames, t, float(r.group(1))))
+if not rows:
+    sys.exit(f"peers-wall: Sample Factory's log {dir}/sf.log has no reward lines")
+with open(f"{dir}/config.toml", "w") as f:
+    f.write(f'task = "{task}"\nseed = {seed}\n')
+# SF logs no episode count: its mean is over its last ≤ 100 episodes (stats_avg), written as 100
+# so results --thresholds takes every row; a crossing in SF's first 100 episodes would count early.
+with open(f"{dir}/metrics.csv", "w") as f:
+    f.write("iteration,global_step,wall_s,episode_return_mean,episodes\n")
+    for i, (frames, t, r) in enumerate(rows, 1):
+        f.write(f"{i},{frames},{t:.3f},{r},100\n")
+PY
+    touch "$dir/done"
+  fi
+  echo "peers-wall: Sample Factory $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"
+done
