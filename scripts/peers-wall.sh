@@ -4,7 +4,7 @@
 #   SB3:  Stable-Baselines3 2.9.2 with rl-baselines3-zoo 2.9.2's PPO entry for the task
 #         (scripts/sb3_zoo.py, SB3_WALL_S), on Gymnasium 1.4.0's v5 task: ours exactly;
 #   SF:   Sample Factory 2.1.1's MuJoCo example (`sf_examples.mujoco.train_mujoco`, its own
-#         MuJoCo defaults, `--num_workers=2 --device=cpu --train_for_seconds=BUDGET`), on the v4
+#         MuJoCo defaults, `--num_workers=2 --device=cpu`, stopped at BUDGET by SIGINT), on the v4
 #         task of the Gymnasium (< 1.0) it requires: Ant-v4 observes no contact forces and leaves
 #         out their cost, an easier task than Ant-v5.
 # Each run becomes a run dir in our shape (config.toml naming the task, metrics.csv with
@@ -12,8 +12,9 @@
 # `orchestrator plot --x wall` draws them beside ours and `orchestrator results --thresholds`
 # times them:
 #   OUT/sb3/<Task>-s<seed>/   OUT/sample-factory/<Task>-s<seed>/
-# The peers install from PyPI into venvs of their own (PEERS_VENV=DIR keeps and reuses them:
-# DIR/sb3 and DIR/sf). Done runs (a metrics.csv and a done file) are skipped.
+# The peers install from PyPI into venvs of their own (scripts/peers-venvs.sh has the pins;
+# PEERS_VENV=DIR keeps and reuses them: DIR/sb3 and DIR/sf). Done runs (a metrics.csv and a
+# done file) are skipped. PEERS="sb3" or PEERS="sf" runs one of them (default both).
 #
 #   scripts/peers-wall.sh TASK BUDGET_S [SEEDS] [OUT]
 #   scripts/peers-wall.sh Ant 600 "1 2 3" runs/peers
@@ -26,42 +27,49 @@ out=${4:-"$root/runs/peers"}
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 venvs=${PEERS_VENV:-"$work/venvs"}
+peers=${PEERS:-"sb3 sf"}
+for p in $peers; do
+  case "$p" in sb3|sf) ;; *) echo "peers-wall: PEERS takes sb3 and sf, not '$p'" >&2; exit 2 ;; esac
+done
+wants() { [[ " $peers " == *" $1 "* ]]; }
 # Sample Factory names its MuJoCo tasks itself.
 case "$task" in
   Ant) sf_env=mujoco_ant ;; Humanoid) sf_env=mujoco_humanoid ;; Hopper) sf_env=mujoco_hopper ;;
   HalfCheetah) sf_env=mujoco_halfcheetah ;; Walker2d) sf_env=mujoco_walker ;;
   *) echo "peers-wall: no Sample Factory MuJoCo example for $task" >&2; exit 2 ;;
 esac
-venv() { # NAME PACKAGES...: a venv with them, made once
-  local dir="$venvs/$1"; shift
-  if [ ! -x "$dir/bin/python" ]; then
-    python3 -m venv "$dir"
-    "$dir/bin/pip" install --quiet "$@"
-  fi
-  echo "$dir/bin/python"
-}
-sb3=$(venv sb3 "stable-baselines3==2.9.2" "gymnasium[mujoco]==1.4.0" "mujoco==3.17.0" pyyaml)
-sf=$(venv sf "sample-factory==2.1.1" "gymnasium[mujoco]<1.0")
-python3 -m pip download --quiet --no-deps --require-hashes -r "$root/tests/zoo/requirements.txt" -d "$work"
-python3 -c 'import sys, zipfile, glob; z = zipfile.ZipFile(glob.glob(sys.argv[1] + "/rl_zoo3-2.9.2-*.whl")[0]); open(sys.argv[1] + "/ppo.yml", "wb").write(z.read("rl_zoo3/hyperparams/ppo.yml"))' "$work"
+source "$root/scripts/peers-venvs.sh"
+if wants sf; then
+  SF_VENV=${SF_VENV:-"$venvs/sf"} sf_venv "$work"
+  sf=$venv/bin/python
+fi
+if wants sb3; then
+  SB3_VENV=${SB3_VENV:-"$venvs/sb3"} sb3_venv "$work"
+  sb3=$venv/bin/python
+  zoo_ppo_yml "$work"
+fi
 
 for seed in $seeds; do
   dir="$out/sb3/$task-s$seed"
-  if [ ! -f "$dir/done" ]; then
+  if wants sb3 && [ ! -f "$dir/done" ]; then
     rm -rf "$dir"
     SB3_WALL_S=$budget SB3_RUN_DIR=$dir "$sb3" "$root/scripts/sb3_zoo.py" "$work/ppo.yml" "$task" "$seed" \
       1000000000000 "$work/sb3.json" >"$work/sb3.log" 2>&1 || { tail -n 20 "$work/sb3.log" >&2; exit 1; }
     mv "$work/sb3.json" "$dir/sb3.json" && touch "$dir/done"
   fi
-  echo "peers-wall: SB3 $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"
+  if wants sb3; then echo "peers-wall: SB3 $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"; fi
 
   dir="$out/sample-factory/$task-s$seed"
-  if [ ! -f "$dir/done" ]; then
+  if wants sf && [ ! -f "$dir/done" ]; then
     rm -rf "$dir" && mkdir -p "$dir"
     began=$(date +%s.%N)
-    "$sf" -m sf_examples.mujoco.train_mujoco --env="$sf_env" --num_workers=2 --device=cpu \
-      --train_for_seconds="$budget" --seed="$seed" --experiment="$task-s$seed" --train_dir="$work/sf" \
-      >"$dir/sf.log" 2>&1 || { tail -n 20 "$dir/sf.log" >&2; exit 1; }
+    # SF 2.1.1's --train_for_seconds never ends a run (Runner.total_train_seconds stays 0), so
+    # the budget is timeout's: SIGINT ends its event loop, which saves and stops its workers.
+    rc=0
+    timeout --signal=INT --kill-after=60 "$budget" "$sf" -m sf_examples.mujoco.train_mujoco \
+      --env="$sf_env" --num_workers=2 --device=cpu --seed="$seed" --experiment="$task-s$seed" \
+      --train_dir="$work/sf" >"$dir/sf.log" 2>&1 || rc=$?
+    [ "$rc" = 0 ] || [ "$rc" = 124 ] || { tail -n 20 "$dir/sf.log" >&2; exit 1; }
     # Its log's report lines ("[time][pid] Fps is … Total num frames: N." then "Avg episode
     # reward: [(0, 'R')]", R over its last 100 episodes), timed from this process's start.
     "$sf" - "$dir" "$began" "$task" "$seed" <<'PY'
@@ -92,5 +100,5 @@ with open(f"{dir}/metrics.csv", "w") as f:
 PY
     touch "$dir/done"
   fi
-  echo "peers-wall: Sample Factory $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"
+  if wants sf; then echo "peers-wall: Sample Factory $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"; fi
 done

@@ -8,8 +8,9 @@
 #          on one Hopper-v4 env, SB3_STEPS steps;
 #   SF:    `sf_examples.mujoco.train_mujoco --env=mujoco_hopper --num_workers=2 --device=cpu`
 #          (its own MuJoCo defaults), SF_STEPS steps; its closing "FPS" figure.
-# The peers install from PyPI into a throwaway venv (PEERS_VENV=DIR keeps and reuses one). They
-# ship Gymnasium 0.29's Hopper-v4, the same model and frame skip as our v5. The last line is JSON.
+# The peers install from PyPI into throwaway venvs (scripts/peers-venvs.sh; PEERS_VENV=DIR keeps
+# and reuses them, DIR/sb3 and DIR/sf). Both run Hopper-v4, the same model and frame skip as our
+# v5 (SF's Gymnasium 0.29 has no v5). The last line is JSON.
 #
 #   scripts/peers.sh                  # after `make build`
 #   SB3_STEPS=50000 SF_STEPS=300000 scripts/peers.sh
@@ -20,14 +21,14 @@ bin="$root/target/release/orchestrator"
 sb3_steps=${SB3_STEPS:-100000}
 sf_steps=${SF_STEPS:-500000}
 work=$(mktemp -d)
-venv=${PEERS_VENV:-"$work/venv"}
+venvs=${PEERS_VENV:-"$work/venvs"}
 trap 'rm -rf "$work"' EXIT
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  # gymnasium[mujoco]: neither peer pulls in the MuJoCo bindings its Hopper-v4 needs.
-  "$venv/bin/pip" install --quiet "sample-factory==2.1.1" "stable-baselines3==2.9.2" "gymnasium[mujoco]"
-fi
+# Two venvs, as their pins differ (scripts/peers-venvs.sh).
+source "$root/scripts/peers-venvs.sh"
+SB3_VENV=${SB3_VENV:-"$venvs/sb3"} sb3_venv "$work"
 py="$venv/bin/python"
+SF_VENV=${SF_VENV:-"$venvs/sf"} sf_venv "$work"
+sf="$venv/bin/python"
 
 ours() { # MODE SETTINGS...: one 1M-step run; prints steps/s
   local mode=$1; shift
@@ -51,12 +52,13 @@ print(steps / (time.time() - start))
 PY
 )
 
-"$py" -m sf_examples.mujoco.train_mujoco --env=mujoco_hopper --num_workers=2 --device=cpu \
+"$sf" -m sf_examples.mujoco.train_mujoco --env=mujoco_hopper --num_workers=2 --device=cpu \
   --train_for_env_steps="$sf_steps" --experiment=peers --train_dir="$work/sf" >"$work/sf.log" 2>&1
 sf_sps=$(grep -o 'FPS: [0-9.]*' "$work/sf.log" | tail -n 1 | cut -d' ' -f2)
 [ -n "$sf_sps" ] || { echo "peers: Sample Factory printed no FPS; its log:" >&2; tail -n 30 "$work/sf.log" >&2; exit 1; }
 
-versions=$("$py" -c 'import importlib.metadata as m; print(", ".join(f"{p} {m.version(p)}" for p in ["sample-factory","stable-baselines3","torch","gymnasium","mujoco"]))')
+version() { "$1" -c 'import importlib.metadata as m, sys; print(", ".join(f"{p} {m.version(p)}" for p in sys.argv[1:]))' "${@:2}"; }
+versions="$(version "$py" stable-baselines3 torch gymnasium mujoco); $(version "$sf" sample-factory torch gymnasium mujoco)"
 "$py" - "$sync_sps" "$sync_wall" "$pipe_sps" "$pipe_wall" "$sb3_sps" "$sf_sps" "$versions" <<'PY'
 import json, sys
 sync, sync_wall, pipe, pipe_wall, sb3, sf = map(float, sys.argv[1:7])

@@ -6,11 +6,7 @@ set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
 wheel=$(scripts/wheel.sh | tail -1)
-venv=${SB3_VENV:-target/python-sb3-venv}
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet "stable-baselines3==2.9.2" "torch==2.16.0" "numpy==2.4.6" \
-    "gymnasium==1.4.0" "pytest==9.2.0"
-fi
+source scripts/peers-venvs.sh
+SB3_VENV=${SB3_VENV:-target/python-sb3-venv} sb3_venv target "pytest==9.2.0"
 "$venv/bin/pip" install --quiet --force-reinstall --no-deps "$wheel"
 "$venv/bin/python" -m pytest -q -p no:cacheprovider -W ignore::UserWarning python/tests/test_sb3.py

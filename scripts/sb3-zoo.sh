@@ -20,14 +20,10 @@ steps=${4:-1000000}
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-venv=${SB3_VENV:-"$work/venv"}
 mkdir -p "$out"
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet "stable-baselines3==2.9.2" "gymnasium[mujoco]==1.4.0" "mujoco==3.17.0" pyyaml
-fi
-python3 -m pip download --quiet --no-deps --require-hashes -r "$root/tests/zoo/requirements.txt" -d "$work"
-python3 -c 'import sys, zipfile, glob; z = zipfile.ZipFile(glob.glob(sys.argv[1] + "/rl_zoo3-2.9.2-*.whl")[0]); open(sys.argv[1] + "/ppo.yml", "wb").write(z.read("rl_zoo3/hyperparams/ppo.yml"))' "$work"
+source "$root/scripts/peers-venvs.sh"
+sb3_venv "$work"
+zoo_ppo_yml "$work"
 for seed in $seeds; do
   result="$out/sb3-$task-s$seed.json"
   [ -f "$result" ] && continue

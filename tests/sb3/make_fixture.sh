@@ -7,12 +7,7 @@ set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-venv=${SB3_VENV:-"$work/venv"}
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet "stable-baselines3==2.9.2" "torch==2.16.0" "numpy==2.4.6" \
-    "gymnasium[mujoco]==1.4.0" "mujoco==3.17.0" "PyYAML==6.0.5"
-fi
-python3 -m pip download --quiet --no-deps --require-hashes -r "$here/../zoo/requirements.txt" -d "$work"
-python3 -c 'import sys, zipfile, glob; z = zipfile.ZipFile(glob.glob(sys.argv[1] + "/rl_zoo3-2.9.2-*.whl")[0]); open(sys.argv[1] + "/ppo.yml", "wb").write(z.read("rl_zoo3/hyperparams/ppo.yml"))' "$work"
+source "$here/../../scripts/peers-venvs.sh"
+sb3_venv "$work"
+zoo_ppo_yml "$work"
 "$venv/bin/python" "$here/sb3_update.py" "$work/ppo.yml" "$here/../fixtures/sb3"
