@@ -934,3 +934,30 @@ fn the_data_parallel_update_is_reproducible_per_thread_count_and_close_to_one_th
         }
     }
 }
+
+#[test]
+fn obs_norm_window_caps_the_learners_observation_count_and_inf_leaves_it() {
+    use learner::ppo::{KlLimit, Learner};
+    let streams = two_streams(); // two streams of 40 steps: 80 per update
+    let figures = |window: f64| {
+        let config = protocol::config::PpoConfig {
+            rollout_len: 80,
+            batch_size: 20,
+            obs_norm_window: window,
+            ..Default::default()
+        };
+        let mut l = Learner::new(&config, 3, 2);
+        for _ in 0..3 {
+            l.update(&streams, &mut KlLimit(f64::INFINITY));
+        }
+        l.obs_rms
+    };
+    assert_eq!(figures(50.0).count, 50.0, "capped after every stream joins");
+    let all = figures(f64::INFINITY);
+    assert!((all.count - 240.0).abs() < 1e-3, "every step counted");
+    assert_eq!(
+        figures(1e9),
+        all,
+        "a window wider than the run changes nothing"
+    );
+}

@@ -61,6 +61,12 @@ impl RunningMeanStd {
         self.merge(&batch_mean, &batch_var, n as f64);
     }
 
+    /// Caps the count at `window` steps, so that later batches weigh as if only the last
+    /// `window` steps had been seen (an exponential average); inf leaves it as it is.
+    pub fn cap_count(&mut self, window: f64) {
+        self.count = self.count.min(window);
+    }
+
     /// Merges one scalar stream value (dim 1).
     pub fn update_scalar(&mut self, x: f64) {
         self.merge(&[x], &[0.0], 1.0);

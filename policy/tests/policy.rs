@@ -170,6 +170,29 @@ fn sampling_has_the_policy_mean_and_std() {
 }
 
 #[test]
+fn a_capped_count_weighs_new_batches_as_if_only_the_window_had_been_seen() {
+    // By hand: 8 zeros, the count capped at 4, then 4 twos: the twos weigh 4 / (4 + 4), so the
+    // mean is 1 and the variance (0·4 + 0·4 + 2²·4·4/8) / 8 = 1; uncapped they weigh 4 / 12.
+    let mut capped = RunningMeanStd::new(1);
+    let mut uncapped = RunningMeanStd::new(1);
+    for rms in [&mut capped, &mut uncapped] {
+        rms.update(&[0.0; 8]);
+    }
+    capped.cap_count(4.0);
+    uncapped.cap_count(f64::INFINITY);
+    assert!(
+        (uncapped.count - 8.0).abs() < 1e-3,
+        "inf leaves the count as it is"
+    );
+    assert_eq!(capped.count, 4.0);
+    for rms in [&mut capped, &mut uncapped] {
+        rms.update(&[2.0; 4]);
+    }
+    assert!((capped.mean[0] - 1.0).abs() < 1e-12 && (capped.var[0] - 1.0).abs() < 1e-12);
+    assert!((uncapped.mean[0] - 2.0 * 4.0 / 12.0).abs() < 1e-5);
+}
+
+#[test]
 fn running_mean_std_merges_batches_like_one_pass() {
     let data: Vec<f32> = (0..300)
         .map(|i| ((i * 53 % 101) as f32) * 0.1 - 3.0)

@@ -270,6 +270,11 @@ pub struct PpoConfig {
     pub ortho_init: bool,
     /// Normalize observations by running mean/variance (clipped to ±10).
     pub normalize_obs: bool,
+    /// The observation statistics weigh at most this many steps: their count is capped at it
+    /// after each rollout joins them, so they keep following the observations of a long run
+    /// (an exponential average over about this many steps) instead of freezing at the mean of
+    /// everything seen; inf = every step weighs the same (Gymnasium's and SB3's running mean).
+    pub obs_norm_window: f64,
     /// Divide rewards by the running std of the discounted return (clipped to ±10).
     pub normalize_reward: bool,
     /// The value network learns returns divided by the running std of the returns, and its
@@ -377,6 +382,7 @@ impl Default for PpoConfig {
             tanh_acts: true,
             ortho_init: true,
             normalize_obs: true,
+            obs_norm_window: f64::INFINITY,
             normalize_reward: true,
             normalize_value: false,
             reward_norm_reset: RewardNormReset::Episode,
@@ -801,6 +807,12 @@ impl PpoConfig {
                 (0.5..=3600.0).contains(&c.lease_s),
                 c.lease_s,
                 "must be in [0.5, 3600] seconds",
+            ),
+            Rule::new(
+                "obs_norm_window",
+                c.obs_norm_window >= 1.0,
+                c.obs_norm_window,
+                "must be ≥ 1 step (inf: every step seen weighs the same)",
             ),
             Rule::new(
                 "max_wall_s",

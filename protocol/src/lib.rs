@@ -15,12 +15,13 @@ pub mod wire;
 /// Bumped on any change to a wire type or service name, or to the configuration's keys (the
 /// Welcome carries the run's config.toml, which a peer without a key would refuse); processes of
 /// different versions refuse to talk. 8: learner_threads. 9: the task bundle's manifest carries
-/// the edited model's hash.
-pub const PROTOCOL_VERSION: u32 = 9;
+/// the edited model's hash. 10: lr_schedule "adaptive", target_kl, max_wall_s, score_thresholds,
+/// obs_norm_window.
+pub const PROTOCOL_VERSION: u32 = 10;
 
 /// What every binary's `--version` prints after its name: the release, the commit it was built
 /// from (the binary's build script gives it) and the protocol version, which decides who can
-/// talk to whom: `0.1.0 (commit 1a2b3c4d5e6f, protocol 9)`.
+/// talk to whom: `0.1.0 (commit 1a2b3c4d5e6f, protocol 10)`.
 pub fn long_version(commit: &'static str) -> &'static str {
     let text = format!(
         "{} (commit {commit}, protocol {PROTOCOL_VERSION})",

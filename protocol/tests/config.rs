@@ -389,6 +389,7 @@ fn the_adaptive_lr_divides_multiplies_or_keeps_within_its_bounds() {
         "target_kl=0",
         "target_kl=inf",
         "max_wall_s=0",
+        "obs_norm_window=0.5",
         "score_thresholds=[1, inf]",
         "lr_schedule=\"cosine\"",
     ] {

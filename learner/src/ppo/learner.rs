@@ -430,6 +430,7 @@ impl Learner {
             for r in rollouts {
                 let parts: Vec<&[f32]> = r.parts.iter().map(|p| p.obs).collect();
                 self.obs_rms.update_parts(&parts);
+                self.obs_rms.cap_count(self.config.obs_norm_window);
             }
         }
         self.global_step += rollouts.iter().map(Stream::len).sum::<usize>() as u64;
