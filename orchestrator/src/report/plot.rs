@@ -278,6 +278,8 @@ fn draw_panel(
     let mut chart = ChartBuilder::on(panel)
         .caption(task, ("sans-serif", 20))
         .margin(8)
+        // Room for the last x label, centred on the right edge ("10 min").
+        .margin_right(24)
         .x_label_area_size(38)
         .y_label_area_size(58)
         .build_cartesian_2d(0f64..xmax.max(1.0), (lo - pad)..(hi + pad))
