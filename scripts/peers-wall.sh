@@ -8,7 +8,8 @@
 #         task of the Gymnasium (< 1.0) it requires: Ant-v4 observes no contact forces and leaves
 #         out their cost, an easier task than Ant-v5.
 # Each run becomes a run dir in our shape (config.toml naming the task, metrics.csv with
-# iteration, global_step, wall_s, episode_return_mean over the last 100 episodes, episodes), so
+# iteration, global_step, wall_s, episode_return_mean over the last 100 episodes, episodes, and
+# summary.json as ours at a wall budget: the last row's steps, wall_s and return), so
 # `orchestrator plot --x wall` draws them beside ours and `orchestrator results --thresholds`
 # times them:
 #   OUT/sb3/<Task>-s<seed>/   OUT/sample-factory/<Task>-s<seed>/
@@ -49,13 +50,28 @@ if wants sb3; then
   zoo_ppo_yml "$work"
 fi
 
+summarize() { # DIR TASK SEED: summary.json from the run's metrics.csv, as ours at a wall budget
+  python3 - "$@" <<'PY'
+import csv, json, sys
+dir, task, seed = sys.argv[1], sys.argv[2], int(sys.argv[3])
+rows = list(csv.DictReader(open(f"{dir}/metrics.csv")))
+if not rows:
+    sys.exit(f"peers-wall: {dir}/metrics.csv has no rows")
+last = rows[-1]
+json.dump({"task": task, "seed": seed, "total_steps": int(last["global_step"]),
+           "wall_s": float(last["wall_s"]), "final_episode_return_mean": float(last["episode_return_mean"]),
+           "completed": False, "stopped": "wall_budget"}, open(f"{dir}/summary.json", "w"), indent=2)
+PY
+}
+
 for seed in $seeds; do
   dir="$out/sb3/$task-s$seed"
   if wants sb3 && [ ! -f "$dir/done" ]; then
     rm -rf "$dir"
     SB3_WALL_S=$budget SB3_RUN_DIR=$dir "$sb3" "$root/scripts/sb3_zoo.py" "$work/ppo.yml" "$task" "$seed" \
       1000000000000 "$work/sb3.json" >"$work/sb3.log" 2>&1 || { tail -n 20 "$work/sb3.log" >&2; exit 1; }
-    mv "$work/sb3.json" "$dir/sb3.json" && touch "$dir/done"
+    mv "$work/sb3.json" "$dir/sb3.json"
+    summarize "$dir" "$task" "$seed" && touch "$dir/done"
   fi
   if wants sb3; then echo "peers-wall: SB3 $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"; fi
 
@@ -98,7 +114,7 @@ with open(f"{dir}/metrics.csv", "w") as f:
     for i, (frames, t, r) in enumerate(rows, 1):
         f.write(f"{i},{frames},{t:.3f},{r},100\n")
 PY
-    touch "$dir/done"
+    summarize "$dir" "$task" "$seed" && touch "$dir/done"
   fi
   if wants sf; then echo "peers-wall: Sample Factory $task seed $seed: $(tail -n 1 "$dir/metrics.csv")"; fi
 done
