@@ -188,7 +188,8 @@ fn a_capped_count_weighs_new_batches_as_if_only_the_window_had_been_seen() {
     for rms in [&mut capped, &mut uncapped] {
         rms.update(&[2.0; 4]);
     }
-    assert!((capped.mean[0] - 1.0).abs() < 1e-12 && (capped.var[0] - 1.0).abs() < 1e-12);
+    // The 1e-4 prior count (variance 1) leaves ~1e-5 in the variance.
+    assert!((capped.mean[0] - 1.0).abs() < 1e-12 && (capped.var[0] - 1.0).abs() < 1e-4);
     assert!((uncapped.mean[0] - 2.0 * 4.0 / 12.0).abs() < 1e-5);
 }
 
