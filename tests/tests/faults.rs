@@ -702,8 +702,21 @@ fn whole_event_records(path: &std::path::Path) -> usize {
 fn a_run_dir_that_fills_mid_run_keeps_every_file_whole_and_resumes() {
     let _one = lock();
     // An evaluation's best.* (written every other iteration), then a metrics row or its event.
-    let with_eval = fill_mid_run(&["--set", "checkpoint_every=3", "--set", "eval_every=2"]);
-    assert!(with_eval.contains("best"), "{with_eval}");
+    // Which write meets the full disk first is a race (the evaluator runs beside the loop, and
+    // a row's event can come first), so the best.* case gets three tries, each checked whole.
+    let mut reasons = Vec::new();
+    while reasons.len() < 3 && !reasons.last().is_some_and(|r: &String| r.contains("best")) {
+        reasons.push(fill_mid_run(&[
+            "--set",
+            "checkpoint_every=3",
+            "--set",
+            "eval_every=2",
+        ]));
+    }
+    assert!(
+        reasons.iter().any(|r| r.contains("best")),
+        "best.* never met the full disk first: {reasons:#?}"
+    );
     let without = fill_mid_run(&["--set", "checkpoint_every=5"]);
     assert!(
         without.contains("metrics.csv") || without.contains("tfevents"),
