@@ -46,13 +46,6 @@ pub fn parse(text: &str) -> anyhow::Result<Vec<Threshold>> {
     Ok(out)
 }
 
-/// When a run's training return, over a full window of episodes, first reached `value`:
-/// (wall_s, global_step), or none.
-pub fn first_crossing(run_dir: &Path, value: f64) -> anyhow::Result<Option<(f64, f64)>> {
-    let table = Table::read(&RunDir::new(run_dir).metrics())?;
-    Ok(training_crossing(&table, value)?.map(|at| (at.wall_s, at.step as f64)))
-}
-
 /// Each of `values`' crossings in a run dir's metrics.csv (a resumed run's rows included).
 pub fn crossings(run_dir: &Path, values: &[f64]) -> anyhow::Result<Vec<Crossing>> {
     if values.is_empty() {
@@ -111,24 +104,32 @@ pub fn table(
     let mut rows = String::new();
     for task in tasks {
         let mine: Vec<u64> = seeds.iter().filter(|s| &s.0 == task).map(|s| s.1).collect();
-        for t in thresholds
+        let values: Vec<f64> = thresholds
             .iter()
             .filter(|t| t.task.as_deref().is_none_or(|n| n == task))
-        {
+            .map(|t| t.value)
+            .collect();
+        // Each seed's metrics.csv read once, for all of the task's thresholds.
+        let found: Vec<(u64, anyhow::Result<Vec<Crossing>>)> = mine
+            .iter()
+            .map(|&seed| {
+                (
+                    seed,
+                    crossings(&out.join(format!("{task}-s{seed}")), &values),
+                )
+            })
+            .collect();
+        for (i, &value) in values.iter().enumerate() {
             let mut crossed: Vec<(u64, f64, f64)> = Vec::new();
             let mut missed = Vec::new();
-            for &seed in &mine {
-                match first_crossing(&out.join(format!("{task}-s{seed}")), t.value) {
-                    Ok(Some((wall, step))) => crossed.push((seed, wall, step)),
+            for (seed, c) in &found {
+                match c.as_ref().map(|c| c[i].training) {
+                    Ok(Some(at)) => crossed.push((*seed, at.wall_s, at.step as f64)),
                     Ok(None) => missed.push(seed.to_string()),
                     Err(e) => missed.push(format!("{seed} ({e:#})")),
                 }
             }
-            let _ = writeln!(
-                rows,
-                "{}",
-                row(task, t.value, mine.len(), &crossed, &missed)
-            );
+            let _ = writeln!(rows, "{}", row(task, value, mine.len(), &crossed, &missed));
         }
     }
     format!(
@@ -241,15 +242,11 @@ mod tests {
              2,200,2.5,500,40\n3,300,3.5,120,100\n4,400,4.5,90,130\n5,500,5.5,130,160\n",
         )
         .expect("metrics");
-        assert_eq!(
-            first_crossing(&dir, 100.0).expect("reads"),
-            Some((3.5, 300.0))
-        );
-        assert_eq!(
-            first_crossing(&dir, 125.0).expect("reads"),
-            Some((5.5, 500.0))
-        );
-        assert_eq!(first_crossing(&dir, 200.0).expect("reads"), None);
+        let c = crossings(&dir, &[100.0, 125.0, 200.0]).expect("reads");
+        let at = |wall_s, step| Some(At { wall_s, step });
+        assert_eq!(c[0].training, at(3.5, 300));
+        assert_eq!(c[1].training, at(5.5, 500));
+        assert_eq!(c[2].training, None);
         std::fs::remove_dir_all(&dir).expect("clean up");
     }
 }
